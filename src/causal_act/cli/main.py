@@ -1,0 +1,113 @@
+"""The ``causal-act`` command line: one subcommand per stage of the pipeline."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def parse_hw(text: str) -> tuple[int, int]:
+    """'120x160' -> (120, 160)."""
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HxW such as 120x160, got '{text}'") from None
+    if h <= 0 or w <= 0:
+        raise argparse.ArgumentTypeError(f"image size must be positive, got '{text}'")
+    return h, w
+
+
+def _add_image_args(p: argparse.ArgumentParser, default_size="480x640") -> None:
+    p.add_argument("--image-size", type=parse_hw, default=parse_hw(default_size), metavar="HxW",
+                   help=f"image size stored / shown (default {default_size}, the paper's top camera)")
+    p.add_argument("--render-size", type=parse_hw, default=None, metavar="HxW",
+                   help="render larger and area-downsample to --image-size (an integer multiple of it)")
+    p.add_argument("--quality", choices=("fast", "full"), default="fast",
+                   help="fast: no shadows or multisampling (~10x faster on CPU); full: gym-aloha's look")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="causal-act", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("record", help="record scripted demonstrations as HDF5 episodes")
+    p.add_argument("--scene", required=True, help="clean | distractors | randomized:K | path/to/scene.json")
+    p.add_argument("--episodes", type=int, required=True, help="successful episodes wanted")
+    p.add_argument("--out", type=Path, required=True, help="dataset folder (rerun to resume)")
+    p.add_argument("--seed-start", type=int, default=0, help="first seed (data seeds are 0..99999)")
+    p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    p.add_argument("--physical", action="store_true", help="distractors collide (default: visual only)")
+    p.add_argument("--keep-failed", action="store_true", help="also keep episodes that did not reach reward 4")
+    _add_image_args(p)
+    p.set_defaults(func=cmd_record)
+
+    p = sub.add_parser("show", help="write a PNG of a scene (and an MP4 of a scripted episode)")
+    p.add_argument("--scene", default="all", help="a scene name or file, or 'all' for an overview")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=None, help="output PNG (default outputs/scene_<name>.png)")
+    p.add_argument("--video", action="store_true", help="also write an MP4 of the scripted expert")
+    p.add_argument("--physical", action="store_true")
+    _add_image_args(p)
+    p.set_defaults(func=cmd_show)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args) or 0
+    except (ValueError, FileNotFoundError, RuntimeError) as exc:
+        print(f"causal-act {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+# ----------------------------------------------------------------------------------------------------------
+
+
+def cmd_record(args) -> int:
+    from causal_act.data.record import RecordConfig, record_dataset
+    from causal_act.sim.scene import load_scene
+
+    load_scene(args.scene)  # fail fast on a bad scene name or file
+    if args.episodes <= 0:
+        raise ValueError("--episodes must be positive")
+    cfg = RecordConfig(
+        scene=args.scene, episodes=args.episodes, out=args.out, seed_start=args.seed_start,
+        image_size=args.image_size, render_size=args.render_size, quality=args.quality,
+        physical=args.physical, keep_failed=args.keep_failed, workers=args.workers,
+    )
+    summary = record_dataset(cfg)
+    mb = (summary.mean_episode_bytes or 0) / 1e6
+    print(
+        f"{summary.scene}: {summary.episodes} episodes in {summary.out} | expert success "
+        f"{summary.succeeded}/{summary.attempted} = {summary.success_rate:.0%} | "
+        f"{summary.recorded_now} recorded now in {summary.seconds:.0f} s | {mb:.1f} MB per episode"
+    )
+    return 0 if summary.episodes >= args.episodes else 1
+
+
+def cmd_show(args) -> int:
+    from causal_act.visualize.scenes import scene_overview, scene_video, single_scene_picture
+
+    outputs = Path("outputs")
+    if args.scene == "all":
+        out = args.out or outputs / "scenes.png"
+        scene_overview(out, seed=args.seed, image_size=args.image_size, quality=args.quality)
+    else:
+        name = Path(args.scene).stem if args.scene.endswith(".json") else args.scene.replace(":", "_")
+        out = args.out or outputs / f"scene_{name}.png"
+        single_scene_picture(args.scene, out, seed=args.seed, image_size=args.image_size,
+                             render_size=args.render_size, quality=args.quality, physical=args.physical)
+        if args.video:
+            video = out.with_suffix(".mp4")
+            result = scene_video(args.scene, video, seed=args.seed, image_size=args.image_size,
+                                 render_size=args.render_size, quality=args.quality, physical=args.physical)
+            print(f"wrote {video} (expert max reward {result['max_reward']})")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,186 @@
+"""Policy checkpoints: a directory with model.safetensors (tensors) and config.json (everything else).
+
+    <dir>/model.safetensors   the state dict (parameters and persistent buffers, incl. normalisation stats)
+    <dir>/config.json         {"format_version", "policy_type", "config", "backbone_init", "normalization",
+                               "image_pipeline", "extra"}
+
+No pickles are written or read. Both files are written to a temporary file in the same directory and moved into
+place with os.replace, so a crash never leaves a half-written file under the final name.
+
+A policy class usable here has: class attributes `policy_type` (str) and `config_class` (with to_dict /
+from_dict), a constructor `(config, load_backbone_weights: bool)`, `.config` and `get_normalization()`.
+New policy types are added to `POLICY_CLASSES`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+MODEL_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+FORMAT_VERSION = 1
+
+# policy_type -> "module:Class". Imported lazily so that this module has no dependency on any policy.
+POLICY_CLASSES: dict[str, str] = {
+    "act": "causal_act.policies.act.modeling:ACTPolicy",
+}
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint cannot be read: missing or corrupt file, unknown policy, mismatched tensors."""
+
+
+def register_policy(policy_type: str, target: str) -> None:
+    """Make `load_checkpoint` know a policy type; `target` is "package.module:ClassName"."""
+    POLICY_CLASSES[policy_type] = target
+
+
+def _policy_class(policy_type: str) -> type:
+    if policy_type not in POLICY_CLASSES:
+        raise CheckpointError(f"unknown policy_type {policy_type!r}; known: {sorted(POLICY_CLASSES)}")
+    module_name, class_name = POLICY_CLASSES[policy_type].split(":")
+    return getattr(importlib.import_module(module_name), class_name)
+
+
+def _jsonable(value: Any) -> Any:
+    """Tensors / numpy arrays / numpy scalars / paths / tuples -> JSON types (recursively)."""
+    if isinstance(value, torch.Tensor):
+        return value.detach().cpu().tolist()
+    if hasattr(value, "tolist") and type(value).__module__.startswith("numpy"):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    return value
+
+
+def _atomic_write(path: Path, write) -> None:  # noqa: ANN001 - write(tmp_path: str) -> None
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_checkpoint(directory: str | Path, model: nn.Module, config: Any = None, extra: dict | None = None) -> Path:
+    """Write `model` (state dict) and its config + metadata to `directory` (created if needed).
+
+    Args:
+        directory: the checkpoint directory.
+        model: a policy (see the module docstring).
+        config: the policy's config; defaults to `model.config`. It must be the model's (resolved) config.
+        extra: JSON-serialisable metadata (training step, data set, seed, ...); returned by `load_checkpoint`.
+    Returns the directory.
+    """
+    from safetensors.torch import save_file
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    config = model.config if config is None else config
+    if config.to_dict() != model.config.to_dict():
+        raise ValueError("save_checkpoint: config differs from model.config (pass the model's own config)")
+
+    state = {k: v.detach().to("cpu").contiguous().clone() for k, v in model.state_dict().items()}
+    cfg = config.to_dict()
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "policy_type": model.policy_type,
+        "config": cfg,
+        "backbone_init": cfg.get("backbone_init"),
+        "normalization": model.get_normalization(),
+        "image_pipeline": {
+            "key_input": "uint8 (B, 3, H, W) in [0, 255] or float in [0, 1]; uint8 is divided by 255",
+            "image_size": cfg.get("image_size"),
+            "mean": [0.485, 0.456, 0.406],
+            "std": [0.229, 0.224, 0.225],
+            "used": cfg.get("input_mode") == "image",
+        },
+        "extra": _jsonable(extra or {}),
+    }
+    try:
+        text = json.dumps(meta, indent=2, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"save_checkpoint: metadata/extra is not JSON-serialisable: {exc}") from exc
+
+    _atomic_write(directory / MODEL_FILE, lambda tmp: save_file(state, tmp, metadata={"format": "pt"}))
+
+    def write_json(tmp: str) -> None:
+        with open(tmp, "w") as f:
+            f.write(text)
+
+    _atomic_write(directory / CONFIG_FILE, write_json)
+    return directory
+
+
+def read_checkpoint_metadata(directory: str | Path) -> dict[str, Any]:
+    """The parsed config.json of a checkpoint (CheckpointError naming the file if missing or corrupt)."""
+    path = Path(directory) / CONFIG_FILE
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint file {path} is missing")
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"checkpoint file {path} is corrupt (not valid JSON): {exc}") from exc
+    for key in ("policy_type", "config"):
+        if not isinstance(meta, dict) or key not in meta:
+            raise CheckpointError(f"checkpoint file {path} lacks the key {key!r}")
+    return meta
+
+
+def load_checkpoint(directory: str | Path, map_location: str | torch.device = "cpu") -> tuple[nn.Module, Any, dict]:
+    """Rebuild a policy from `directory`. Returns (model in eval mode, config, extra)."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    directory = Path(directory)
+    meta = read_checkpoint_metadata(directory)
+    config_path = directory / CONFIG_FILE
+    policy_cls = _policy_class(meta["policy_type"])
+    try:
+        config = policy_cls.config_class.from_dict(meta["config"])
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"checkpoint file {config_path}: invalid 'config': {exc}") from exc
+
+    model_path = directory / MODEL_FILE
+    if not model_path.is_file():
+        raise CheckpointError(f"checkpoint file {model_path} is missing")
+    try:
+        state = load_file(str(model_path), device="cpu")
+    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"checkpoint file {model_path} is corrupt: {exc}") from exc
+
+    model = policy_cls(config, load_backbone_weights=False)
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    if missing:
+        raise CheckpointError(f"checkpoint file {model_path} lacks key(s) {missing[:10]} (of {len(missing)})")
+    if unexpected:
+        raise CheckpointError(
+            f"checkpoint file {model_path} has unexpected key(s) {unexpected[:10]} (of {len(unexpected)})"
+        )
+    for key, tensor in state.items():
+        if tensor.shape != expected[key].shape:
+            raise CheckpointError(
+                f"checkpoint file {model_path}: key {key!r} has shape {tuple(tensor.shape)}, "
+                f"the model built from {config_path} expects {tuple(expected[key].shape)}"
+            )
+    model.load_state_dict(state, strict=True)
+    model.to(map_location)
+    model.eval()
+    return model, config, meta.get("extra", {})

@@ -1,0 +1,27 @@
+"""Disjoint seed ranges: no evaluation ever runs on a seed a dataset, a choice or a search has seen.
+
+A seed fixes an episode completely (cube pose and, in randomized scenes, the distractors), so keeping the
+ranges apart is what makes held-out numbers held-out.
+"""
+
+from __future__ import annotations
+
+SEED_RANGES = {
+    "data": (0, 100_000),  # demonstrations
+    "dev": (100_000, 200_000),  # development: every choice of preset, layout, encoding, granularity
+    "search": (200_000, 300_000),  # the graph search's rollouts
+    "eval": (300_000, 400_000),  # final evaluation
+}
+
+
+def seed_range(purpose: str) -> tuple[int, int]:
+    if purpose not in SEED_RANGES:
+        raise ValueError(f"unknown seed purpose '{purpose}'; one of {sorted(SEED_RANGES)}")
+    return SEED_RANGES[purpose]
+
+
+def purpose_of(seed: int) -> str:
+    for name, (lo, hi) in SEED_RANGES.items():
+        if lo <= seed < hi:
+            return name
+    return "other"

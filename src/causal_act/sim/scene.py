@@ -1,0 +1,256 @@
+"""Scenes: what is on the table besides the red cube.
+
+A scene is either a fixed list of distractor cubes (``clean``, ``distractors`` or a user's JSON file) or a
+domain-randomization recipe (``randomized:K``) that draws the distractors anew from each reset seed.
+Distractors are visual-only by default (no contacts); ``physical`` makes them collidable obstacles fixed
+to the table.
+"""
+
+from __future__ import annotations
+
+import colorsys
+import json
+import math
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from causal_act.sim.constants import CUBE_HALF_SIZE, CUBE_X_RANGE, CUBE_Y_RANGE
+
+MAX_RANDOM_DISTRACTORS = 6
+
+# Where distractor centres may go. The band |y - 0.5| < 0.2 holds the target's sampling square (with the
+# open fingers' reach around it) and everything both arms sweep at table height, so distractors live in
+# two strips in front of and behind it, inside the table and the top camera's view.
+ALLOWED_REGIONS: tuple[tuple[tuple[float, float], tuple[float, float]], ...] = (
+    ((-0.35, 0.40), (0.25, 0.30)),  # strip nearer the camera's bottom edge
+    ((-0.35, 0.40), (0.70, 0.85)),  # strip behind the target square
+)
+MIN_GAP = 0.01  # metres of free table between any two cubes
+MIN_HUE_DISTANCE_FROM_RED = 60.0  # degrees
+
+
+@dataclass(frozen=True)
+class Distractor:
+    pos: tuple[float, float]  # centre on the table (x, y), metres
+    size: float = 2 * CUBE_HALF_SIZE  # edge length, metres
+    rgba: tuple[float, float, float, float] = (0.0, 0.0, 1.0, 1.0)
+
+    @property
+    def half_size(self) -> float:
+        return self.size / 2
+
+
+@dataclass(frozen=True)
+class Scene:
+    name: str
+    distractors: tuple[Distractor, ...] = ()
+    randomize_k: float | None = None  # set for randomized:K; math.inf means always 6 distractors
+    physical: bool = False
+    description: str = ""
+    extra: dict = field(default_factory=dict, compare=False)
+
+    @property
+    def is_randomized(self) -> bool:
+        return self.randomize_k is not None
+
+    @property
+    def num_slots(self) -> int:
+        """Distractor bodies the compiled model needs."""
+        return MAX_RANDOM_DISTRACTORS if self.is_randomized else len(self.distractors)
+
+    def sample_distractors(self, rng: np.random.Generator) -> tuple[Distractor, ...]:
+        """The distractors of one episode (fixed scenes ignore rng)."""
+        if not self.is_randomized:
+            return self.distractors
+        return sample_random_distractors(rng, self.randomize_k)
+
+    def with_physical(self, physical: bool) -> "Scene":
+        return Scene(self.name, self.distractors, self.randomize_k, physical, self.description)
+
+    def to_dict(self) -> dict:
+        """JSON-able description, stored with every dataset and result."""
+        return {
+            "name": self.name,
+            "description": self.description,
+            "physical": self.physical,
+            "randomize_k": None if self.randomize_k is None else _k_to_json(self.randomize_k),
+            "distractors": [
+                {"pos": list(d.pos), "size": d.size, "rgba": list(d.rgba)} for d in self.distractors
+            ],
+        }
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Domain randomization
+
+
+def count_probabilities(k: float) -> np.ndarray:
+    """P(i) = i^k / sum_j j^k for i = 1..6 (k = inf puts all mass on 6)."""
+    counts = np.arange(1, MAX_RANDOM_DISTRACTORS + 1, dtype=np.float64)
+    if math.isinf(k):
+        p = np.zeros(MAX_RANDOM_DISTRACTORS)
+        p[-1] = 1.0
+        return p
+    weights = counts**k
+    return weights / weights.sum()
+
+
+def random_distractor_color(rng: np.random.Generator) -> tuple[float, float, float, float]:
+    """A saturated color at least 60 degrees of hue away from the target's red."""
+    hue = rng.uniform(MIN_HUE_DISTANCE_FROM_RED, 360.0 - MIN_HUE_DISTANCE_FROM_RED) / 360.0
+    r, g, b = colorsys.hsv_to_rgb(hue, rng.uniform(0.6, 1.0), rng.uniform(0.6, 1.0))
+    return (float(r), float(g), float(b), 1.0)
+
+
+def sample_random_distractors(rng: np.random.Generator, k: float) -> tuple[Distractor, ...]:
+    n = int(rng.choice(np.arange(1, MAX_RANDOM_DISTRACTORS + 1), p=count_probabilities(k)))
+    placed: list[Distractor] = []
+    areas = np.array([(x[1] - x[0]) * (y[1] - y[0]) for x, y in ALLOWED_REGIONS])
+    while len(placed) < n:  # rejection sampling; the strips hold far more than six cubes
+        (x_lo, x_hi), (y_lo, y_hi) = ALLOWED_REGIONS[rng.choice(len(areas), p=areas / areas.sum())]
+        candidate = Distractor(
+            pos=(float(rng.uniform(x_lo, x_hi)), float(rng.uniform(y_lo, y_hi))),
+            rgba=random_distractor_color(rng),
+        )
+        if not any(boxes_overlap(candidate, other) for other in placed):
+            placed.append(candidate)
+    return tuple(placed)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Geometry checks shared by the sampler, the scene-file validator and the tests
+
+
+def boxes_overlap(a: Distractor, b: Distractor, gap: float = MIN_GAP) -> bool:
+    reach = a.half_size + b.half_size + gap
+    return abs(a.pos[0] - b.pos[0]) < reach and abs(a.pos[1] - b.pos[1]) < reach
+
+
+def overlaps_target_area(d: Distractor) -> bool:
+    """Does the distractor touch the square the target cube's footprint can cover?"""
+    reach = d.half_size + CUBE_HALF_SIZE
+    return (
+        CUBE_X_RANGE[0] - reach < d.pos[0] < CUBE_X_RANGE[1] + reach
+        and CUBE_Y_RANGE[0] - reach < d.pos[1] < CUBE_Y_RANGE[1] + reach
+    )
+
+
+def in_allowed_region(d: Distractor) -> bool:
+    return any(x0 <= d.pos[0] <= x1 and y0 <= d.pos[1] <= y1 for (x0, x1), (y0, y1) in ALLOWED_REGIONS)
+
+
+def hue_distance_from_red(rgba) -> float:
+    hue, _, _ = colorsys.rgb_to_hsv(*rgba[:3])
+    degrees = hue * 360.0
+    return min(degrees, 360.0 - degrees)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Loading
+
+
+BUILTIN_SCENES = ("clean", "distractors")
+_SCENE_KEYS = {"name", "description", "physical", "distractors"}
+_DISTRACTOR_KEYS = {"pos", "size", "color", "rgba"}
+
+
+def load_scene(spec: "str | Path | Scene", physical: bool | None = None) -> Scene:
+    """``clean`` | ``distractors`` | ``randomized:K`` (K a number or ``inf``) | path to a JSON scene file."""
+    if isinstance(spec, Scene):
+        scene = spec
+    else:
+        text = str(spec)
+        if text.startswith("randomized:"):
+            scene = _randomized_scene(text)
+        elif text in BUILTIN_SCENES:
+            with resources.files("causal_act.scenes").joinpath(f"{text}.json").open() as f:
+                scene = scene_from_dict(json.load(f), source=f"built-in scene '{text}'")
+        elif text.endswith((".json", ".JSON")) or Path(text).is_file():
+            scene = load_scene_file(Path(text))
+        else:
+            raise ValueError(
+                f"Unknown scene '{text}'. Use one of {', '.join(BUILTIN_SCENES)}, randomized:K "
+                "(K >= 0 or inf, e.g. randomized:3) or a path to a JSON scene file."
+            )
+    return scene if physical is None else scene.with_physical(physical)
+
+
+def _randomized_scene(text: str) -> Scene:
+    raw = text.split(":", 1)[1]
+    try:
+        k = float(raw)
+    except ValueError:
+        raise ValueError(f"Bad scene '{text}': K must be a number >= 0 or 'inf'") from None
+    if not k >= 0:
+        raise ValueError(f"Bad scene '{text}': K must be >= 0 or 'inf'")
+    name = f"randomized:{_k_to_json(k)}"
+    return Scene(name=name, randomize_k=k, description="domain randomization, P(i) ~ i^K distractors")
+
+
+def _k_to_json(k: float):
+    return "inf" if math.isinf(k) else (int(k) if float(k).is_integer() else k)
+
+
+def load_scene_file(path: Path) -> Scene:
+    try:
+        data = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"Scene file not found: {path}") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"Scene file {path} is not valid JSON: {exc}") from None
+    return scene_from_dict(data, source=str(path))
+
+
+def scene_from_dict(data: dict, source: str) -> Scene:
+    """Parse and validate a scene description; errors name the source and the key."""
+    if not isinstance(data, dict):
+        raise ValueError(f"{source}: a scene file holds a JSON object")
+    unknown = set(data) - _SCENE_KEYS
+    if unknown:
+        raise ValueError(f"{source}: unknown key(s) {sorted(unknown)}; allowed: {sorted(_SCENE_KEYS)}")
+    if "name" not in data:
+        raise ValueError(f"{source}: missing key 'name'")
+    distractors = []
+    for i, item in enumerate(data.get("distractors", [])):
+        where = f"{source}: distractors[{i}]"
+        unknown = set(item) - _DISTRACTOR_KEYS
+        if unknown:
+            raise ValueError(f"{where}: unknown key(s) {sorted(unknown)}; allowed: {sorted(_DISTRACTOR_KEYS)}")
+        if "pos" not in item or len(item["pos"]) != 2:
+            raise ValueError(f"{where}: 'pos' must be [x, y] in metres")
+        color = item.get("rgba", item.get("color", [0.0, 0.0, 1.0]))
+        if len(color) not in (3, 4) or not all(0.0 <= c <= 1.0 for c in color):
+            raise ValueError(f"{where}: 'color' must be [r, g, b] or [r, g, b, a] in [0, 1]")
+        size = float(item.get("size", 2 * CUBE_HALF_SIZE))
+        if not 0.0 < size <= 0.2:
+            raise ValueError(f"{where}: 'size' (edge length in metres) must be in (0, 0.2]")
+        d = Distractor(
+            pos=(float(item["pos"][0]), float(item["pos"][1])),
+            size=size,
+            rgba=tuple(float(c) for c in color) + ((1.0,) if len(color) == 3 else ()),
+        )
+        if overlaps_target_area(d):
+            raise ValueError(f"{where}: at {d.pos} it overlaps the target cube's sampling square")
+        distractors.append(d)
+    return Scene(
+        name=str(data["name"]),
+        distractors=tuple(distractors),
+        physical=bool(data.get("physical", False)),
+        description=str(data.get("description", "")),
+    )
+
+
+__all__ = [
+    "ALLOWED_REGIONS",
+    "Distractor",
+    "Scene",
+    "boxes_overlap",
+    "count_probabilities",
+    "hue_distance_from_red",
+    "in_allowed_region",
+    "load_scene",
+    "overlaps_target_area",
+]

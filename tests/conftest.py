@@ -1,0 +1,31 @@
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("TQDM_DISABLE", "1")
+
+SMALL = (48, 64)  # image size for fast tests
+
+
+@pytest.fixture(scope="session")
+def expert():
+    from causal_act.expert.scripted import ScriptedExpert
+
+    return ScriptedExpert()
+
+
+def run_expert(env, expert, seed: int, on_step=None):
+    """Roll the scripted expert out; returns (actions, robot qpos, rewards, final info)."""
+    obs, info = env.reset(seed=seed)
+    expert.reset(info["cube_pose"])
+    actions, qpos, rewards = [], [], []
+    for t in range(400):
+        a = expert.select_action(t, env.cube_pose)
+        obs, r, term, trunc, info = env.step(a)
+        actions.append(a)
+        qpos.append(obs["qpos"])
+        rewards.append(r)
+        if on_step is not None:
+            on_step(env, t)
+    return np.array(actions), np.array(qpos), np.array(rewards), info
