@@ -103,7 +103,8 @@ def test_image_pipeline_validation_and_area_downsample():
     img = np.arange(4 * 4 * 3, dtype=np.uint8).reshape(4, 4, 3)
     small = area_downsample(img, 2)
     assert small.shape == (2, 2, 3)
-    assert small[0, 0, 0] == np.rint(img[:2, :2, 0].mean())
+    assert small[0, 0, 0] == np.floor(img[:2, :2, 0].mean() + 0.5)
+    assert small[1, 1, 2] == np.floor(img[2:, 2:, 2].mean() + 0.5)
 
 
 def test_full_quality_renders():

@@ -51,6 +51,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--physical", action="store_true")
     _add_image_args(p)
     p.set_defaults(func=cmd_show)
+
+    p = sub.add_parser("quickstart", help="the pipeline at a small size: record demonstrations, picture the scenes")
+    p.add_argument("--out", type=Path, default=Path("outputs/quickstart"))
+    p.add_argument("--episodes", type=int, default=3)
+    p.add_argument("--workers", type=int, default=2)
+    _add_image_args(p, default_size="120x160")
+    p.set_defaults(func=cmd_quickstart)
     return parser
 
 
@@ -106,6 +113,27 @@ def cmd_show(args) -> int:
                                  render_size=args.render_size, quality=args.quality, physical=args.physical)
             print(f"wrote {video} (expert max reward {result['max_reward']})")
     print(f"wrote {out}")
+    return 0
+
+
+def cmd_quickstart(args) -> int:
+    from causal_act.data.record import RecordConfig, record_dataset
+    from causal_act.visualize.scenes import scene_overview, scene_video
+
+    out: Path = args.out
+    print(f"1/3 scene overview -> {out / 'scenes.png'}")
+    scene_overview(out / "scenes.png", image_size=(240, 320), quality=args.quality)
+    print(f"2/3 recording {args.episodes} scripted demonstrations in the training scene -> {out / 'data'}")
+    summary = record_dataset(RecordConfig(
+        scene="distractors", episodes=args.episodes, out=out / "data", image_size=args.image_size,
+        render_size=args.render_size, quality=args.quality, workers=args.workers,
+    ))
+    print(f"    expert success {summary.succeeded}/{summary.attempted}; "
+          f"{(summary.mean_episode_bytes or 0) / 1e6:.1f} MB per episode; {summary.seconds:.0f} s")
+    print(f"3/3 video of the scripted expert -> {out / 'expert_distractors.mp4'}")
+    result = scene_video("distractors", out / "expert_distractors.mp4", image_size=(240, 320), quality=args.quality)
+    print(f"    expert reached reward {result['max_reward']} of 4")
+    print(f"done: look at {out / 'scenes.png'} and {out / 'expert_distractors.mp4'}")
     return 0
 
 

@@ -104,7 +104,7 @@ def save_checkpoint(directory: str | Path, model: nn.Module, config: Any = None,
         "backbone_init": cfg.get("backbone_init"),
         "normalization": model.get_normalization(),
         "image_pipeline": {
-            "key_input": "uint8 (B, 3, H, W) in [0, 255] or float in [0, 1]; uint8 is divided by 255",
+            "input": "uint8 (B, 3, H, W) in [0, 255] or float in [0, 1]; uint8 is divided by 255",
             "image_size": cfg.get("image_size"),
             "mean": [0.485, 0.456, 0.406],
             "std": [0.229, 0.224, 0.225],

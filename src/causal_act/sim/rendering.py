@@ -25,6 +25,14 @@ def select_gl_backend() -> str:
     chosen = os.environ.get("MUJOCO_GL")
     if chosen:
         return chosen
+    if "mujoco" in sys.modules:
+        import warnings
+
+        warnings.warn(
+            "mujoco was imported before causal_act and MUJOCO_GL is unset, so MuJoCo may have picked a windowed "
+            "GL backend; for headless rendering set MUJOCO_GL=egl (or osmesa) or import causal_act first",
+            stacklevel=2,
+        )
     if sys.platform == "darwin":  # macOS has no EGL; MuJoCo's default (glfw/cgl) works there
         return "default"
     for backend, library in (("egl", "EGL"), ("osmesa", "OSMesa")):

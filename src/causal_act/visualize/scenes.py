@@ -46,7 +46,7 @@ def single_scene_picture(scene: str, out: Path, seed: int = 0, **env_kwargs) -> 
 
 
 def scene_overview(out: Path, seed: int = 0, scenes=OVERVIEW_SCENES, **env_kwargs) -> Path:
-    fig, axes = plt.subplots(2, 3, figsize=(12, 6.4), dpi=100)
+    fig, axes = plt.subplots(2, 3, figsize=(12, 6.8), dpi=100)
     for i, (ax, scene) in enumerate(zip(axes.ravel(), scenes)):
         env = TransferCubeEnv(scene, **_env_kwargs(env_kwargs))
         episode_seed = seed + i if env.scene.is_randomized else seed  # show a variety of random draws

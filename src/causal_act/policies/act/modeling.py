@@ -611,7 +611,8 @@ class ACTPolicy(nn.Module):
         """Tokens (B, N, D) and position embeddings (1 or B, N, D) of the observation encoder.
 
         Subclasses (Causal-ACT) may extend this to append tokens."""
-        b = qpos.shape[0]
+        if feature_mask is not None and self.config.input_mode != "image":
+            raise ValueError(f"feature_mask given but input_mode={self.config.input_mode!r} has no image features")
         qpos_token = self.qpos_proj(qpos)  # (B, D)
         tokens = [latent_token[:, None], qpos_token[:, None]]  # each (B, 1, D)
         pos = [self.token_pos_embed.weight[None]]  # (1, 2 or 3, D)
@@ -626,12 +627,9 @@ class ACTPolicy(nn.Module):
             feats = self.image_features(batch[OBS_IMAGE], feature_mask)  # (B, D, H', W')
             tokens.append(feats.flatten(2).transpose(1, 2))  # (B, H'*W', D)
             pos.append(self.image_pos)  # (1, H'*W', D)
-        if feature_mask is not None and self.config.input_mode != "image":
-            raise ValueError(f"feature_mask given but input_mode={self.config.input_mode!r} has no image features")
-        dtype = tokens[-1].dtype
+        dtype = tokens[-1].dtype  # bf16 under autocast
         x = torch.cat([t.to(dtype) for t in tokens], dim=1)  # (B, N, D)
-        assert x.shape[0] == b
-        return x, torch.cat(pos, dim=1)
+        return x, torch.cat(pos, dim=1)  # (B, N, D), (1, N, D)
 
     def forward(
         self, batch: Mapping[str, Tensor], feature_mask: Tensor | None = None

@@ -1,0 +1,456 @@
+"""Tests of the ACT policy model (pure torch, CPU, fast)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+
+import pytest
+import torch
+import torchvision
+
+from causal_act.policies.act import ACTConfig, ACTPolicy, act_preset
+from causal_act.policies.act.modeling import TORCHVISION_RESNET18_FILE
+from causal_act.policies.checkpoint import CONFIG_FILE, MODEL_FILE, CheckpointError, load_checkpoint, save_checkpoint
+from causal_act.policies.keys import ACTION, ACTION_IS_PAD, OBS_CUBE_POSE, OBS_IMAGE, OBS_QPOS
+
+# 2 cores. Override with CAUSAL_ACT_TEST_THREADS=1 when other jobs load the machine: oversubscribed OpenMP
+# threads make every op wait for a descheduled thread (measured: 35x slower).
+torch.set_num_threads(int(os.environ.get("CAUSAL_ACT_TEST_THREADS", "2")))
+
+
+def tiny_config(**changes) -> ACTConfig:
+    """A small but structurally complete ACT (2 decoder layers so the decoder-bug switch matters)."""
+    base = dict(
+        image_size=(64, 64),
+        backbone_weights=None,
+        backbone_init="scratch",
+        norm="group_norm",
+        hidden_dim=64,
+        n_heads=4,
+        dim_feedforward=128,
+        n_encoder_layers=2,
+        n_vae_encoder_layers=2,
+        n_decoder_layers=2,
+        chunk_size=10,
+    )
+    base.update(changes)
+    return ACTConfig(**base)
+
+
+def random_stats(config: ACTConfig, seed: int = 123) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    stats = {
+        OBS_QPOS: {"mean": torch.randn(config.state_dim, generator=g), "std": torch.rand(config.state_dim, generator=g) + 0.5},
+        ACTION: {"mean": torch.randn(config.action_dim, generator=g), "std": torch.rand(config.action_dim, generator=g) + 0.5},
+    }
+    if config.input_mode == "oracle":
+        stats[OBS_CUBE_POSE] = {"mean": torch.zeros(7), "std": torch.full((7,), 0.05)}
+    return stats
+
+
+def make_model(config: ACTConfig, seed: int = 0, **kwargs) -> ACTPolicy:
+    torch.manual_seed(seed)
+    model = ACTPolicy(config, **kwargs)
+    model.set_normalization(random_stats(model.config))
+    return model
+
+
+def make_batch(config: ACTConfig, batch_size: int = 2, seed: int = 1, n_pad: int = 3) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    h, w = config.image_size
+    is_pad = torch.zeros(batch_size, config.chunk_size, dtype=torch.bool)
+    if n_pad:
+        is_pad[:, -n_pad:] = True
+    batch = {
+        OBS_QPOS: torch.randn(batch_size, config.state_dim, generator=g),
+        ACTION: torch.randn(batch_size, config.chunk_size, config.action_dim, generator=g),
+        ACTION_IS_PAD: is_pad,
+    }
+    if config.input_mode == "image":
+        batch[OBS_IMAGE] = torch.randint(0, 256, (batch_size, 3, h, w), generator=g, dtype=torch.uint8)
+    if config.input_mode == "oracle":
+        batch[OBS_CUBE_POSE] = torch.randn(batch_size, 7, generator=g) * 0.05
+    return batch
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Shapes and presets.
+# --------------------------------------------------------------------------------------------------------------
+def test_cpu_preset_shapes():
+    config = act_preset("cpu")
+    model = make_model(config)
+    print(f"cpu preset parameters: {model.num_parameters():,}")
+    assert model.feature_shape() == (256, 4, 5)
+    batch = make_batch(config, batch_size=2)
+    actions, (mu, logvar) = model(batch)
+    assert actions.shape == (2, 100, 14)
+    assert mu.shape == logvar.shape == (2, 32)
+    loss, info = model.compute_loss(batch)
+    assert set(info) == {"l1", "kl", "loss"} and torch.isfinite(loss)
+    model.eval()
+    chunk = model.predict_chunk(batch)
+    assert chunk.shape == (2, 100, 14) and chunk.dtype == torch.float32
+    # predict_chunk = un-normalised forward without actions (z = 0).
+    obs = {k: v for k, v in batch.items() if k not in (ACTION, ACTION_IS_PAD)}
+    with torch.no_grad():
+        norm_pred, (mu0, _) = model(obs)
+    assert mu0 is None
+    torch.testing.assert_close(chunk, norm_pred * model.action_std + model.action_mean)
+
+
+def test_paper_preset_parameter_count_and_one_step():
+    # The paper's architecture: frozen BatchNorm (as with ImageNet weights; none are loaded here).
+    config = act_preset("paper").replace(backbone_init="imagenet")
+    model = make_model(config, load_backbone_weights=False)
+    n = model.num_parameters()
+    print(f"paper preset parameters: {n:,}")
+    assert 82_000_000 <= n <= 86_000_000
+    assert model.feature_shape() == (512, 15, 20)
+    assert config.hidden_dim == 512 and config.n_decoder_layers == 7 and config.dim_feedforward == 3200
+    batch = make_batch(model.config, batch_size=1, n_pad=10)
+    t0 = time.perf_counter()
+    loss, info = model.compute_loss(batch)
+    loss.backward()
+    print(f"paper preset forward+backward at batch 1: {time.perf_counter() - t0:.2f} s, {info}")
+    assert torch.isfinite(loss)
+    assert model.input_proj.weight.grad is not None
+    # The known ACT bug: decoder layers 1..6 exist but get no gradient.
+    assert all(p.grad is None for p in model.decoder.layers[1].parameters())
+
+
+def test_presets_and_unknown_preset():
+    assert act_preset("paper").lr == 1e-5 and act_preset("paper").chunk_size == 100
+    assert act_preset("cpu").image_size == (120, 160)
+    with pytest.raises(ValueError, match="paper.*cpu|cpu.*paper"):
+        act_preset("huge")
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Loss.
+# --------------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("loss_name", ["l1", "mse"])
+def test_padding_is_masked_out_of_the_loss(loss_name):
+    config = tiny_config(loss=loss_name)
+    model = make_model(config).eval()  # eval: no dropout, z = posterior mean (deterministic)
+    batch = make_batch(config, n_pad=4)
+    loss, info = model.compute_loss(batch)
+    assert set(info) == {loss_name, "kl", "loss"}
+    assert info["loss"] == pytest.approx(info[loss_name] + config.kl_weight * info["kl"], rel=1e-5)
+
+    changed_pad = dict(batch)
+    changed_pad[ACTION] = batch[ACTION].clone()
+    changed_pad[ACTION][:, -4:] += 100.0
+    loss_pad, _ = model.compute_loss(changed_pad)
+    torch.testing.assert_close(loss_pad, loss, rtol=0, atol=1e-6)
+
+    changed_valid = dict(batch)
+    changed_valid[ACTION] = batch[ACTION].clone()
+    changed_valid[ACTION][0, 0, 0] += 1.0
+    loss_valid, _ = model.compute_loss(changed_valid)
+    assert abs(loss_valid.item() - loss.item()) > 1e-4
+
+
+def test_loss_is_mean_over_valid_entries_and_kl_is_ace_style():
+    config = tiny_config(kl_weight=0.0)
+    model = make_model(config).eval()
+    batch = make_batch(config, n_pad=4)
+    pred, (mu, logvar) = model(batch)
+    target = (batch[ACTION] - model.action_mean) / model.action_std
+    valid = ~batch[ACTION_IS_PAD]
+    expected = (pred - target).abs()[valid].mean()
+    loss, info = model.compute_loss(batch)
+    torch.testing.assert_close(loss, expected)
+    kl = (-0.5 * (1 + logvar - mu**2 - logvar.exp())).sum(-1).mean()
+    assert info["kl"] == pytest.approx(kl.item(), rel=1e-5)
+
+
+def test_without_vae_there_is_no_kl():
+    config = tiny_config(use_vae=False)
+    model = make_model(config)
+    loss, info = model.compute_loss(make_batch(config))
+    assert info["kl"] == 0.0 and info["loss"] == pytest.approx(info["l1"])
+    assert not any(name.startswith("vae_") for name, _ in model.named_parameters())
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Input modes.
+# --------------------------------------------------------------------------------------------------------------
+def test_blind_variant_runs_without_image():
+    config = tiny_config(input_mode="blind")
+    model = make_model(config)
+    batch = make_batch(config)
+    assert OBS_IMAGE not in batch
+    loss, _ = model.compute_loss(batch)
+    loss.backward()
+    assert not hasattr(model, "backbone")
+    assert model.predict_chunk(batch).shape == (2, 10, 14)
+    with pytest.raises(ValueError, match="no image features"):
+        model.feature_shape()
+
+
+def test_oracle_variant_runs_and_uses_cube_pose():
+    config = tiny_config(input_mode="oracle")
+    model = make_model(config).eval()
+    batch = make_batch(config)
+    loss, _ = model.compute_loss(batch)
+    assert torch.isfinite(loss)
+    a = model.predict_chunk(batch)
+    moved = dict(batch, **{OBS_CUBE_POSE: batch[OBS_CUBE_POSE] + 0.05})
+    b = model.predict_chunk(moved)
+    assert a.shape == (2, 10, 14) and not torch.allclose(a, b)
+    with pytest.raises(KeyError, match="cube_pose"):
+        model.predict_chunk({k: v for k, v in batch.items() if k != OBS_CUBE_POSE})
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Feature mask hook.
+# --------------------------------------------------------------------------------------------------------------
+def test_zero_feature_mask_makes_image_irrelevant():
+    config = tiny_config()
+    model = make_model(config).eval()
+    batch = make_batch(config)
+    other = dict(batch, **{OBS_IMAGE: torch.randint(0, 256, batch[OBS_IMAGE].shape, dtype=torch.uint8)})
+    zeros = torch.zeros(model.feature_shape())  # (D, H', W'), broadcast over the batch
+    torch.testing.assert_close(model.predict_chunk(batch, zeros), model.predict_chunk(other, zeros))
+    assert not torch.allclose(model.predict_chunk(batch), model.predict_chunk(other))
+    with pytest.raises(ValueError, match="does not broadcast"):
+        model.predict_chunk(batch, torch.ones(3, 3, 3))
+
+
+def test_masked_feature_entries_get_zero_gradient():
+    config = tiny_config()
+    model = make_model(config)
+    batch = make_batch(config)
+    captured = {}
+
+    def keep(module, inputs, output):
+        output.retain_grad()
+        captured["features"] = output
+
+    handle = model.input_proj.register_forward_hook(keep)
+    d, h, w = model.feature_shape()
+    mask = (torch.rand(2, d, h, w, generator=torch.Generator().manual_seed(5)) < 0.5).float()  # (B, D, H', W')
+    loss, _ = model.compute_loss(batch, feature_mask=mask)
+    loss.backward()
+    handle.remove()
+    grad = captured["features"].grad
+    assert grad.shape == (2, d, h, w)
+    assert torch.all(grad[mask == 0] == 0)
+    assert grad[mask == 1].abs().sum() > 0
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Checkpoints.
+# --------------------------------------------------------------------------------------------------------------
+def test_save_load_round_trip(tmp_path):
+    config = tiny_config()
+    model = make_model(config).eval()
+    batch = make_batch(config)
+    extra = {"step": 7, "dataset": "train_6_distractors", "stats_mean": torch.arange(3.0)}
+    save_checkpoint(tmp_path / "ckpt", model, model.config, extra)
+    assert (tmp_path / "ckpt" / MODEL_FILE).is_file()
+    meta = json.loads((tmp_path / "ckpt" / CONFIG_FILE).read_text())
+    assert meta["backbone_init"] == "scratch" and meta["policy_type"] == "act"
+    assert meta["normalization"][OBS_QPOS]["mean"] == pytest.approx(model.qpos_mean.tolist())
+    assert not [p for p in (tmp_path / "ckpt").iterdir() if p.name.endswith(".tmp")]
+
+    loaded, loaded_config, loaded_extra = load_checkpoint(tmp_path / "ckpt")
+    assert loaded_config == model.config
+    assert loaded_extra == {"step": 7, "dataset": "train_6_distractors", "stats_mean": [0.0, 1.0, 2.0]}
+    assert not loaded.training
+    assert torch.equal(model.predict_chunk(batch), loaded.predict_chunk(batch))
+    torch.testing.assert_close(loaded.action_std, model.action_std)
+
+
+def test_corrupt_or_mismatched_checkpoint_gives_clear_error(tmp_path):
+    config = tiny_config()
+    model = make_model(config)
+    ckpt = save_checkpoint(tmp_path / "ckpt", model, model.config, {})
+
+    # Corrupt tensor file.
+    (ckpt / MODEL_FILE).write_bytes(b"this is not a safetensors file")
+    with pytest.raises(CheckpointError, match=MODEL_FILE.replace(".", r"\.")):
+        load_checkpoint(ckpt)
+
+    # Mismatched tensor shape: a checkpoint of a wider model under a narrower config.
+    wide = make_model(tiny_config(dim_feedforward=256))
+    wide_dir = save_checkpoint(tmp_path / "wide", wide, wide.config, {})
+    (ckpt / MODEL_FILE).write_bytes((wide_dir / MODEL_FILE).read_bytes())
+    with pytest.raises(CheckpointError, match=r"model\.safetensors: key '[a-z_.0-9]*linear1\.(weight|bias)' has shape"):
+        load_checkpoint(ckpt)
+
+    # Corrupt / missing config.
+    (ckpt / CONFIG_FILE).write_text("{ not json")
+    with pytest.raises(CheckpointError, match=CONFIG_FILE.replace(".", r"\.")):
+        load_checkpoint(ckpt)
+    (ckpt / CONFIG_FILE).unlink()
+    with pytest.raises(CheckpointError, match="missing"):
+        load_checkpoint(ckpt)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Config.
+# --------------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("hidden_dim", -4),
+        ("n_heads", 7),  # does not divide hidden_dim
+        ("input_mode", "lidar"),
+        ("loss", "huber"),
+        ("dropout", 1.5),
+        ("backbone_layer", "layer2"),
+        ("image_size", (10, 10)),
+        ("betas", (0.9, 1.5)),
+        ("chunk_size", 0),
+        ("use_vae", "yes"),
+        ("norm", "batch_norm"),
+    ],
+)
+def test_invalid_config_value_names_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        tiny_config(**{field: value})
+
+
+def test_inconsistent_backbone_init_and_norm():
+    with pytest.raises(ValueError, match="norm"):
+        ACTConfig(backbone_init="imagenet", norm="group_norm")
+    with pytest.raises(ValueError, match="norm"):
+        ACTConfig(backbone_init="scratch", norm="frozen_bn")
+
+
+def test_config_json_round_trip_and_unknown_keys():
+    for config in (act_preset("paper"), act_preset("cpu"), tiny_config(input_mode="oracle")):
+        data = json.loads(json.dumps(config.to_dict()))
+        assert ACTConfig.from_dict(data) == config
+    with pytest.raises(ValueError, match="bogus_field"):
+        ACTConfig.from_dict({**act_preset("cpu").to_dict(), "bogus_field": 1})
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Determinism, numerics, internals.
+# --------------------------------------------------------------------------------------------------------------
+def test_same_seed_same_init():
+    config = tiny_config()
+    a, b, c = make_model(config, seed=3), make_model(config, seed=3), make_model(config, seed=4)
+    sa, sb, sc = a.state_dict(), b.state_dict(), c.state_dict()
+    assert sa.keys() == sb.keys()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert not all(torch.equal(sa[k], sc[k]) for k in sa)
+
+
+def test_bf16_autocast_and_channels_last():
+    config = tiny_config()
+    model = make_model(config).to(memory_format=torch.channels_last)
+    batch = make_batch(config)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        loss, info = model.compute_loss(batch)
+    loss.backward()
+    assert torch.isfinite(loss)
+    assert model.backbone.conv1.weight.grad is not None
+    model.eval()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model.predict_chunk(batch)
+    ref = model.predict_chunk(batch)
+    assert out.dtype == torch.float32 and out.shape == ref.shape
+    # bf16 has ~3 significant digits; the predictions must still agree roughly.
+    assert (out - ref).abs().mean() < 0.1 * ref.abs().mean() + 0.05
+
+
+def test_uint8_and_float_images_agree():
+    config = tiny_config()
+    model = make_model(config).eval()
+    batch = make_batch(config)
+    as_float = dict(batch, **{OBS_IMAGE: batch[OBS_IMAGE].float() / 255.0})
+    torch.testing.assert_close(model.predict_chunk(batch), model.predict_chunk(as_float))
+    with pytest.raises(ValueError, match="image_size"):
+        model.predict_chunk(dict(batch, **{OBS_IMAGE: torch.zeros(2, 3, 32, 32)}))
+
+
+def test_decoder_bug_switch():
+    batch = make_batch(tiny_config())
+    for use_all in (False, True):
+        model = make_model(tiny_config(use_all_decoder_layers=use_all)).eval()
+        before = model.predict_chunk(batch)
+        with torch.no_grad():
+            for p in model.decoder.layers[1].parameters():
+                p.add_(0.5)
+        changed = not torch.allclose(before, model.predict_chunk(batch))
+        assert changed == use_all
+
+
+def test_cvae_cls_only_last_layer_is_exact():
+    config = tiny_config()
+    model = make_model(config).eval()
+    x = torch.randn(2, 12, 64)
+    mask = torch.zeros(2, 12, dtype=torch.bool)
+    mask[:, -3:] = True
+    full = model.vae_encoder(x, model.vae_pos, mask)[:, :1]
+    cls_only = model.vae_encoder(x, model.vae_pos, mask, n_out=1)
+    torch.testing.assert_close(cls_only, full, rtol=1e-5, atol=1e-6)
+
+
+def test_normalization_must_be_set_and_std_is_clipped():
+    config = tiny_config()
+    model = ACTPolicy(config)
+    with pytest.raises(RuntimeError, match="set_normalization"):
+        model.compute_loss(make_batch(config))
+    stats = random_stats(config)
+    stats[ACTION]["std"] = torch.zeros(14)
+    model.set_normalization(stats)
+    assert torch.all(model.action_std == 1e-2)
+    with pytest.raises(ValueError, match="shape"):
+        model.set_normalization({**stats, OBS_QPOS: {"mean": [0.0] * 3, "std": [1.0] * 3}})
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Backbone weights resolution.
+# --------------------------------------------------------------------------------------------------------------
+def _imagenet_like_state(seed: int = 11) -> dict:
+    torch.manual_seed(seed)
+    state = torchvision.models.resnet18(weights=None).state_dict()
+    state["bn1.running_mean"].uniform_(-1, 1)  # make the frozen statistics recognisable
+    return state
+
+
+def test_auto_backbone_weights_from_torch_hub_cache(tmp_path, monkeypatch, caplog):
+    state = _imagenet_like_state()
+    (tmp_path / "checkpoints").mkdir()
+    torch.save(state, tmp_path / "checkpoints" / TORCHVISION_RESNET18_FILE)
+    monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path))
+    config = tiny_config(backbone_init=None, backbone_weights="auto", norm="frozen_bn")
+    with caplog.at_level(logging.INFO, logger="causal_act.policies.act.modeling"):
+        model = make_model(config)
+    assert model.config.backbone_init == "imagenet" and model.config.norm == "frozen_bn"
+    assert len([r for r in caplog.records if "ACT backbone" in r.getMessage()]) == 1
+    assert torch.equal(model.backbone.bn1.running_mean, state["bn1.running_mean"])
+    assert torch.equal(model.backbone.layer4[0].conv1.weight, state["layer4.0.conv1.weight"])
+    assert not any(name.startswith("backbone") and "bn" in name for name, _ in model.named_parameters())
+
+
+def test_backbone_weights_from_safetensors_path_layer3(tmp_path):
+    from safetensors.torch import save_file
+
+    state = _imagenet_like_state()
+    save_file({k: v.contiguous() for k, v in state.items()}, str(tmp_path / "r18.safetensors"))
+    config = tiny_config(backbone_init=None, backbone_weights=str(tmp_path / "r18.safetensors"),
+                         norm="frozen_bn", backbone_layer="layer3")
+    model = make_model(config)
+    assert model.config.backbone_init == "imagenet"
+    assert model.feature_shape() == (64, 4, 4)
+    assert not hasattr(model.backbone, "layer4")
+    assert torch.equal(model.backbone.layer3[1].conv2.weight, state["layer3.1.conv2.weight"])
+
+
+def test_missing_backbone_weights_fall_back_to_scratch(tmp_path, monkeypatch, caplog):
+    monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path))  # empty cache
+    config = tiny_config(backbone_init=None, backbone_weights="auto", norm="frozen_bn")
+    with caplog.at_level(logging.INFO, logger="causal_act.policies.act.modeling"):
+        model = make_model(config)
+    assert model.config.backbone_init == "scratch" and model.config.norm == "group_norm"
+    lines = [r.getMessage() for r in caplog.records if "ACT backbone" in r.getMessage()]
+    assert len(lines) == 1 and "scratch" in lines[0]
+    assert isinstance(model.backbone.bn1, torch.nn.GroupNorm)
