@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from causal_act.evaluation.stats import wilson_interval
 from causal_act.utils.io import write_json_atomic
 from causal_act.utils.provenance import machine_info, package_versions
 
@@ -34,13 +35,6 @@ def run_seed(scene: str, seed: int) -> tuple[int, int]:
 _CACHE: dict = {}
 
 
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    p = k / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seeds", type=int, default=100)
@@ -59,7 +53,7 @@ def main() -> None:
             max_r = np.array([m for m, _ in results])
             final = np.array([f for _, f in results])
             k = int(np.sum(max_r == 4))
-            lo, hi = wilson(k, len(max_r))
+            lo, hi = wilson_interval(k, len(max_r))
             rows.append({
                 "scene": scene, "seeds": [seeds.start, seeds.stop - 1], "success": k, "n": len(max_r),
                 "rate": k / len(max_r), "wilson95": [round(lo, 3), round(hi, 3)],
