@@ -58,6 +58,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2)
     _add_image_args(p, default_size="120x160")
     p.set_defaults(func=cmd_quickstart)
+
+    # Later stages live in their own modules, each adding its subcommands.
+    from causal_act.cli import evaluate, train
+
+    train.add_subcommands(sub)
+    evaluate.add_subcommands(sub)
     return parser
 
 

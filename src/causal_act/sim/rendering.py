@@ -47,9 +47,27 @@ def select_gl_backend() -> str:
     return "none"
 
 
+def _preload_triton() -> None:
+    """Import triton (if installed) before Mesa's GL driver loads its LLVM.
+
+    Mesa's llvmpipe and triton (a dependency of CUDA builds of torch, imported by torchvision) each carry an
+    LLVM; once Mesa's is loaded, importing triton segfaults the process. Loading triton first is safe, and
+    cheap (~0.2 s; it does not import torch).
+    """
+    import importlib.util
+
+    if "triton" not in sys.modules and importlib.util.find_spec("triton") is not None:
+        try:
+            import triton  # noqa: F401
+        except Exception:  # a broken triton only matters to code that needs it
+            pass
+
+
 def make_renderer(model, height: int, width: int):
     """A ``mujoco.Renderer``, or one clear error saying which system package to install."""
     import mujoco
+
+    _preload_triton()
 
     if os.environ.get("MUJOCO_GL") is None and sys.platform != "darwin":
         raise RenderingUnavailable(f"No EGL or OSMesa library found. {GL_PACKAGES_HINT}")

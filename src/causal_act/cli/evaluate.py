@@ -1,0 +1,84 @@
+"""``causal-act eval`` and ``causal-act sensitivity``."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+
+def add_subcommands(sub) -> None:
+    from causal_act.cli.main import parse_hw
+
+    p = sub.add_parser("eval", help="roll a policy checkpoint out in a scene: success rates with 95% intervals")
+    p.add_argument("--ckpt", type=Path, required=True, help="run folder (uses RUN/best) or checkpoint directory")
+    p.add_argument("--scene", required=True, help="clean | distractors | randomized:K | path/to/scene.json")
+    p.add_argument("--episodes", type=int, default=50, help="episodes (one per seed)")
+    p.add_argument("--seed-start", type=int, default=300_000, help="first seed (final-eval seeds: 300000..399999)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel worker processes")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output folder (default RUN/eval/<scene>_<seed-start>_<episodes>); rerun to resume")
+    p.add_argument("--query-every", type=int, default=None,
+                   help="steps between policy queries (default: the chunk size; 1 with --temporal-ensemble)")
+    p.add_argument("--temporal-ensemble", action="store_true",
+                   help="ACT's temporal ensembling: query every step, average overlapping chunks (exp(-0.01 i))")
+    p.add_argument("--videos", type=int, default=3, help="MP4s of the first N episodes")
+    p.add_argument("--graph", default=None, help="feature mask: a .npy file of the policy's feature shape (D, H', W')")
+    p.add_argument("--allow-seed-overlap", action="store_true", help="allow seeds the training data used")
+    p.add_argument("--ood-log", type=Path, default=Path("results/ood_log.jsonl"),
+                   help="log of every evaluation in the clean (OOD test) scene")
+    p.add_argument("--why", default="unspecified", help="why the clean (OOD test) scene is evaluated (logged)")
+    p.add_argument("--image-size", type=parse_hw, default=None, metavar="HxW",
+                   help="expected image size; must match the checkpoint's training data (default: the checkpoint's)")
+    p.add_argument("--render-size", type=parse_hw, default=None, metavar="HxW",
+                   help="expected render size; must match the checkpoint's training data")
+    p.add_argument("--quality", choices=("fast", "full"), default=None,
+                   help="expected render quality; must match the checkpoint's training data")
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("sensitivity",
+                       help="how much the predicted chunk changes when a dataset's states are re-rendered without distractors")
+    p.add_argument("--ckpt", type=Path, required=True, help="run folder (uses RUN/best) or checkpoint directory")
+    p.add_argument("--data", type=Path, required=True, help="a recorded dataset in a scene with distractors")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default RUN/sensitivity/<dataset name>)")
+    p.add_argument("--every", type=int, default=20, help="use every N-th step of each episode")
+    p.add_argument("--episodes", type=int, default=None, help="use the first N episodes (default all)")
+    p.add_argument("--graph", default=None, help="feature mask: a .npy file of the policy's feature shape")
+    p.set_defaults(func=cmd_sensitivity)
+
+
+def _run_folder(ckpt: Path) -> Path:
+    """Where default outputs go: the run folder for RUN, RUN/best or RUN/last; else the checkpoint itself."""
+    return ckpt.parent if ckpt.name in ("best", "last") else ckpt
+
+
+def cmd_eval(args) -> int:
+    from causal_act.evaluation.rollout import evaluate
+    from causal_act.sim.scene import load_scene
+
+    scene = load_scene(args.scene)  # fail fast on a bad scene name or file
+    if args.episodes <= 0:
+        raise ValueError("--episodes must be positive")
+    name = Path(args.scene).stem if args.scene.endswith(".json") else scene.name.replace(":", "_")
+    out = args.out or _run_folder(args.ckpt) / "eval" / f"{name}_{args.seed_start}_{args.episodes}"
+    requested = {"image_size": args.image_size, "render_size": args.render_size, "quality": args.quality}
+    summary = evaluate(
+        args.ckpt, scene, range(args.seed_start, args.seed_start + args.episodes), out, workers=args.workers,
+        query_every=args.query_every, temporal_ensemble=args.temporal_ensemble, videos=args.videos,
+        graph=args.graph, graph_name=args.graph and Path(args.graph).name, image_pipeline=requested,
+        allow_seed_overlap=args.allow_seed_overlap, ood_log=args.ood_log, why=args.why,
+    )
+    print(f"wrote {out / 'summary.json'} ({summary['seconds_per_episode']:.1f} s per episode)")
+    return 0
+
+
+def cmd_sensitivity(args) -> int:
+    from causal_act.evaluation.sensitivity import sensitivity
+
+    out = args.out or _run_folder(args.ckpt) / "sensitivity" / args.data.name
+    s = sensitivity(args.ckpt, args.data, out, episodes=args.episodes, every=args.every, graph=args.graph,
+                    graph_name=args.graph and Path(args.graph).name)
+    print(f"{s['scene']['name']} vs clean over {s['states']} states: mean |delta action| "
+          f"{s['raw']['mean']:.4f} raw (median {s['raw']['median']:.4f}, p90 {s['raw']['p90']:.4f}), "
+          f"{s['normalized']['mean']:.4f} normalized")
+    print(f"wrote {out / 'sensitivity.json'} and {out / 'sensitivity.png'}")
+    return 0

@@ -1,0 +1,61 @@
+"""``causal-act train``: from a dataset folder to a run folder with checkpoints and metrics."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+
+def _parse_override(text: str) -> tuple[str, object]:
+    """'hidden_dim=128' -> ('hidden_dim', 128); values are JSON when they parse as JSON, else strings."""
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got '{text}'")
+    key, raw = text.split("=", 1)
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    if isinstance(value, list):
+        value = tuple(value)
+    return key.strip(), value
+
+
+def add_subcommands(sub) -> None:
+    p = sub.add_parser("train", help="train a policy on recorded demonstrations")
+    p.add_argument("--data", type=Path, required=True, help="dataset folder written by `causal-act record`")
+    p.add_argument("--out", type=Path, required=True, help="run folder (checkpoints, metrics.jsonl)")
+    p.add_argument("--policy", default="act", help="act")
+    p.add_argument("--preset", default="cpu", help="cpu | paper")
+    p.add_argument("--seed", type=int, default=0, help="training seed (model init, sampling, dropout)")
+    p.add_argument("--input-mode", choices=("image", "blind", "oracle"), default=None,
+                   help="diagnostic variants: blind = qpos only, oracle = qpos + true cube pose")
+    p.add_argument("--set", dest="overrides", type=_parse_override, action="append", default=[],
+                   metavar="KEY=VALUE", help="override a policy config field, e.g. --set hidden_dim=128")
+    p.add_argument("--steps", type=int, default=None, help="override the preset's number of steps")
+    p.add_argument("--val-every", type=int, default=None)
+    p.add_argument("--ckpt-every", type=int, default=None)
+    p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
+                   help="auto: bf16 autocast on CUDA and AVX-512 CPUs, fp32 elsewhere")
+    p.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None)
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    p.add_argument("--dry-run", action="store_true", help="print the plan and its estimated time; train nothing")
+    p.set_defaults(func=cmd_train)
+
+
+def cmd_train(args) -> int:
+    from causal_act.training.trainer import TrainConfig, train
+
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    overrides = dict(args.overrides)
+    if args.input_mode:
+        overrides["input_mode"] = args.input_mode
+    cfg = TrainConfig(
+        data=args.data, out=args.out, policy=args.policy, preset=args.preset, seed=args.seed,
+        overrides=overrides, steps=args.steps, precision=args.precision, channels_last=args.channels_last,
+        threads=args.threads, val_every=args.val_every, ckpt_every=args.ckpt_every, resume=args.resume,
+    )
+    train(cfg, dry_run=args.dry_run)
+    return 0

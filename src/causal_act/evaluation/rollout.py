@@ -1,0 +1,449 @@
+"""Evaluate a policy checkpoint in the simulator: success rates with intervals, resumable, in parallel.
+
+    summary = evaluate("runs/act", scene="clean", seeds=range(300_000, 300_050), out_dir="runs/act/eval/clean")
+
+What it guarantees:
+- The environment makes images exactly as the checkpoint's training data did (its image pipeline); a
+  different pipeline asked for by the user is an error naming both.
+- No evaluation seed is one the checkpoint was trained on (unless allowed), and seeds outside the final-eval
+  range are flagged.
+- out_dir/episodes.jsonl gets one line per finished episode; a rerun skips the seeds already there for the same
+  settings (checkpoint file, scene, graph, query mode, image pipeline), so a killed evaluation resumes.
+- out_dir/summary.json (written atomically) has the rates of touched / lifted / transferred with 95% Wilson
+  intervals and everything needed to know what was measured (checkpoint, scene, seeds, versions, machine).
+- Every evaluation in the `clean` scene, the out-of-distribution test scene, is logged with a reason to an
+  OOD log, so that how often the test scene was looked at is on record.
+
+Worker processes use the spawn start method: a GL context must not cross a fork.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from causal_act.evaluation.stats import rate_with_interval
+from causal_act.seeds import SEED_RANGES, purpose_of
+from causal_act.utils.io import append_jsonl, read_jsonl, write_json_atomic
+from causal_act.utils.provenance import git_commit, machine_info, package_versions
+
+EPISODES_FILE = "episodes.jsonl"
+SUMMARY_FILE = "summary.json"
+VIDEO_DIR = "videos"
+OOD_SCENE = "clean"  # the paper's out-of-distribution test scene
+DEFAULT_OOD_LOG = Path("results/ood_log.jsonl")
+VIDEO_FPS = 50  # the control rate: videos play in real time
+
+
+def note(message: str) -> None:
+    """A line for the user that does not break the progress bar."""
+    tqdm.write(message, file=sys.stderr)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Checkpoint, image pipeline, graph, seeds: everything checked before any episode runs.
+# ----------------------------------------------------------------------------------------------------------
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A checkpoint directory, or a run folder (whose best/ checkpoint is used)."""
+    from causal_act.policies.checkpoint import CONFIG_FILE, MODEL_FILE
+
+    path = Path(path)
+    if (path / CONFIG_FILE).exists() or (path / MODEL_FILE).exists():
+        return path
+    if (path / "best").is_dir():
+        return path / "best"
+    if not path.exists():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    raise FileNotFoundError(
+        f"{path} is neither a checkpoint directory (with {CONFIG_FILE} and {MODEL_FILE}) nor a run folder "
+        "with a best/ checkpoint"
+    )
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def checkpoint_pipeline(extra: dict, config, requested=None):
+    """The ImagePipeline to evaluate with: the one of the checkpoint's training data.
+
+    `requested` (an ImagePipeline or a dict of some of its fields, None entries ignored) is what the user asked
+    for; any field that differs from the checkpoint's is an error. A checkpoint without pipeline metadata
+    uses `requested`; for an image policy one of the two is required.
+    """
+    from causal_act.sim.env import ImagePipeline
+
+    if isinstance(requested, ImagePipeline):
+        requested = requested.to_dict()
+    requested = {k: v for k, v in (requested or {}).items() if v is not None}
+    stored = (extra.get("dataset") or {}).get("image_pipeline")
+    if stored is not None:
+        pipeline = ImagePipeline.from_dict(stored)
+        have = pipeline.to_dict()
+        diffs = [f"{k}: {_plain(v)} vs {have.get(k)}" for k, v in requested.items() if _plain(v) != have.get(k)]
+        if diffs:
+            raise ValueError(
+                f"the requested image pipeline {requested} differs from the checkpoint's training pipeline {have} "
+                f"({'; '.join(diffs)}); a policy must see images made exactly as in training"
+            )
+    elif requested:
+        pipeline = ImagePipeline(requested.get("image_size", config.image_size), requested.get("render_size"),
+                                 requested.get("quality", "fast"))
+    elif config.input_mode == "image":
+        raise ValueError(
+            "the checkpoint's metadata has no extra['dataset']['image_pipeline'], so the images its policy was "
+            "trained on are unknown; give the pipeline explicitly (image size, render size, quality)"
+        )
+    else:  # blind / oracle policies read no image: the pipeline only shapes the videos
+        pipeline = ImagePipeline(tuple(config.image_size))
+    if config.input_mode == "image" and tuple(pipeline.image_size) != tuple(config.image_size):
+        raise ValueError(f"the image pipeline makes {pipeline.image_size} images but the policy reads "
+                         f"{tuple(config.image_size)}")
+    return pipeline
+
+
+def _plain(value):
+    """Tuples -> lists, so that requested values compare with JSON-loaded ones."""
+    return list(value) if isinstance(value, tuple) else value
+
+
+def load_graph(graph) -> np.ndarray | None:
+    """None, an array, or a path to a .npy file -> float32 array."""
+    if graph is None:
+        return None
+    if isinstance(graph, (str, Path)):
+        path = Path(graph)
+        if not path.is_file():
+            raise FileNotFoundError(f"graph file not found: {path}")
+        try:
+            graph = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"graph file {path} is not a .npy array: {exc}") from None
+    if hasattr(graph, "detach"):  # a torch tensor
+        graph = graph.detach().cpu().numpy()
+    return np.asarray(graph, dtype=np.float32)
+
+
+def describe_graph(graph: np.ndarray | None, name: str | None = None) -> dict | None:
+    if graph is None:
+        return None
+    return {
+        "name": name or "array",
+        "shape": list(graph.shape),
+        "kept_fraction": round(float(graph.mean()), 6),
+        "sha256": hashlib.sha256(np.ascontiguousarray(graph).tobytes()).hexdigest()[:16],
+    }
+
+
+def check_seeds(seeds: list[int], extra: dict, allow_seed_overlap: bool) -> None:
+    """Refuse seeds the checkpoint's demonstrations used; flag seeds outside the final-eval range."""
+    if len(set(seeds)) != len(seeds):
+        raise ValueError("the evaluation seeds contain duplicates")
+    train_seeds = (extra.get("dataset") or {}).get("seeds")
+    if train_seeds is None:
+        note("warning: the checkpoint does not list its training seeds (extra['dataset']['seeds']); "
+             "train/eval seed overlap not checked")
+    else:
+        overlap = sorted(set(seeds) & {int(s) for s in train_seeds})
+        if overlap and not allow_seed_overlap:
+            raise ValueError(
+                f"{len(overlap)} evaluation seed(s) were used by the checkpoint's training data "
+                f"(e.g. {overlap[:5]}); use the eval range {SEED_RANGES['eval'][0]}..{SEED_RANGES['eval'][1] - 1} "
+                "or pass allow_seed_overlap / --allow-seed-overlap"
+            )
+        if overlap:
+            note(f"warning: {len(overlap)} evaluation seed(s) are training seeds (allowed by the caller)")
+    outside = {}
+    for s in seeds:
+        if purpose_of(s) != "eval":
+            outside[purpose_of(s)] = outside.get(purpose_of(s), 0) + 1
+    if outside:
+        lo, hi = SEED_RANGES["eval"]
+        note(f"warning: {sum(outside.values())} seed(s) lie outside the final-eval range {lo}..{hi - 1} "
+             f"(by purpose: {outside}); fine for development, not for reported results")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Episodes.
+# ----------------------------------------------------------------------------------------------------------
+def make_env(scene, pipeline):
+    """The simulator with no cameras in its observations: images are rendered only when needed."""
+    from causal_act.sim import TransferCubeEnv
+
+    return TransferCubeEnv(scene, image_size=pipeline.image_size, render_size=pipeline.render_size,
+                           render_quality=pipeline.quality, cameras=())
+
+
+def run_episode(env, runner, seed: int, video_path: str | Path | None = None) -> dict:
+    """One 400-step episode of `runner`'s policy; renders every step only when a video is written."""
+    import imageio.v2 as imageio
+
+    from causal_act.sim import constants as C
+
+    start = time.perf_counter()
+    obs, info = env.reset(seed=seed)
+    runner.reset()
+    writer = tmp_video = None
+    if video_path is not None:
+        video_path = Path(video_path)
+        video_path.parent.mkdir(parents=True, exist_ok=True)
+        tmp_video = video_path.with_name(video_path.stem + ".partial.mp4")  # renamed when complete
+        writer = imageio.get_writer(tmp_video, fps=VIDEO_FPS, macro_block_size=8)
+    total_reward = 0.0
+    try:
+        for t in range(C.EPISODE_STEPS):
+            if writer is not None:
+                frame = env.render_camera(C.TOP_CAMERA)  # one render serves the video and the policy
+                writer.append_data(frame)
+                image_fn = lambda: frame  # noqa: E731 - called within this iteration only
+            else:
+                image_fn = lambda: env.render_camera(C.TOP_CAMERA)  # noqa: E731
+            action = runner.select_action(t, obs["qpos"], image_fn, env.cube_pose)
+            obs, reward, _, _, info = env.step(action)
+            total_reward += reward
+        if writer is not None:
+            writer.append_data(env.render_camera(C.TOP_CAMERA))  # the final state
+            writer.close()
+            writer = None
+            os.replace(tmp_video, video_path)
+    finally:
+        if writer is not None:
+            writer.close()
+        if tmp_video is not None and tmp_video.exists():
+            tmp_video.unlink()
+    max_reward = int(info["max_reward"])
+    return {
+        "seed": int(seed),
+        "max_reward": max_reward,
+        "return": float(total_reward),
+        "touched": max_reward >= 1,
+        "lifted": max_reward >= 2,
+        "transferred": max_reward == C.MAX_REWARD,
+        "queries": runner.num_queries,
+        "video": None if video_path is None else str(video_path),
+        "seconds": round(time.perf_counter() - start, 3),
+    }
+
+
+# Worker processes: one environment and one loaded policy each, built once by the pool's initializer.
+_WORKER: dict = {}
+
+
+def _init_worker(ckpt_dir: str, scene, pipeline_dict: dict, runner_kwargs: dict, graph, threads: int | None):
+    import torch
+
+    from causal_act.evaluation.policy_runner import PolicyRunner
+    from causal_act.policies.checkpoint import load_checkpoint
+    from causal_act.sim.env import ImagePipeline
+
+    if threads:
+        torch.set_num_threads(threads)  # workers share the cores; oversubscribed threads stall every op
+    model, _, _ = load_checkpoint(ckpt_dir)
+    _WORKER["runner"] = PolicyRunner(model, graph=graph, **runner_kwargs)
+    _WORKER["env"] = make_env(scene, ImagePipeline.from_dict(pipeline_dict))
+
+
+def _worker_episode(seed: int, video_path: str | None) -> dict:
+    return run_episode(_WORKER["env"], _WORKER["runner"], seed, video_path)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The evaluation.
+# ----------------------------------------------------------------------------------------------------------
+def evaluate(
+    ckpt: str | Path,
+    scene,
+    seeds,
+    out_dir: str | Path,
+    workers: int = 1,
+    query_every: int | None = None,
+    temporal_ensemble: bool = False,
+    videos: int = 3,
+    graph=None,
+    graph_name: str | None = None,
+    image_pipeline=None,
+    allow_seed_overlap: bool = False,
+    ood_log: str | Path | None = DEFAULT_OOD_LOG,
+    why: str = "unspecified",
+    progress: bool = True,
+) -> dict:
+    """Run (or resume) an evaluation and return its summary (also written to out_dir/summary.json).
+
+    Args:
+        ckpt: a checkpoint directory or a run folder (its best/ checkpoint).
+        scene: a scene name (clean, distractors, randomized:K), a JSON file or a Scene.
+        seeds: the episode seeds (one episode each).
+        out_dir: where episodes.jsonl, summary.json and videos/ go.
+        workers: parallel worker processes (spawned; 1 = run here).
+        query_every / temporal_ensemble: the inference mode (see PolicyRunner).
+        videos: MP4s of the first this-many seeds.
+        graph: an optional feature mask (array or .npy path) broadcastable to (1, D, H', W'); graph_name
+            describes it in the results.
+        image_pipeline: the pipeline the caller expects (ImagePipeline or a dict of some of its fields); it must
+            match the checkpoint's.
+        allow_seed_overlap: allow seeds the checkpoint's training data used.
+        ood_log: JSONL file that records every evaluation in the clean (OOD) scene; None = do not record.
+        why: the reason for an OOD evaluation, written to ood_log.
+    """
+    from causal_act.evaluation.policy_runner import PolicyRunner
+    from causal_act.policies.checkpoint import MODEL_FILE, load_checkpoint
+    from causal_act.sim import constants as C
+    from causal_act.sim.scene import load_scene
+
+    wall_start = time.perf_counter()
+    ckpt_dir = resolve_checkpoint(ckpt)
+    model, config, extra = load_checkpoint(ckpt_dir)  # fails early, with the file named, on a bad checkpoint
+    policy_type = model.policy_type
+    scene = load_scene(scene)
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("no evaluation seeds given")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1; got {workers}")
+    check_seeds(seeds, extra, allow_seed_overlap)
+    pipeline = checkpoint_pipeline(extra, config, image_pipeline)
+    graph = load_graph(graph)
+    runner = PolicyRunner(model, query_every=query_every, temporal_ensemble=temporal_ensemble, graph=graph)
+    graph_info = describe_graph(graph, graph_name)
+    query = {"mode": "temporal_ensemble" if runner.temporal_ensemble else "chunk",
+             "query_every": runner.query_every, "chunk_size": runner.chunk_size}
+    if runner.temporal_ensemble:
+        query["ensemble_k"] = runner.ensemble_k
+
+    # What makes two evaluations the same: resuming only reuses episodes with the same key.
+    ckpt_sha = file_sha256(ckpt_dir / MODEL_FILE)[:16]
+    settings = {"ckpt_sha256": ckpt_sha, "scene": scene.to_dict(), "graph": graph_info and graph_info["sha256"],
+                "query": query, "image_pipeline": pipeline.to_dict()}
+    key = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    episodes_path = out_dir / EPISODES_FILE
+    previous = read_jsonl(episodes_path)
+    same = [r for r in previous if r.get("settings_key") == key]
+    wanted = set(seeds)
+    records = {r["seed"]: r for r in same if r.get("seed") in wanted}
+    if len(same) < len(previous):
+        note(f"note: {episodes_path} also holds episodes of other settings; they are ignored here")
+    todo = [s for s in seeds if s not in records]
+    video_seeds = set(seeds[: max(0, videos)])
+    if records:
+        note(f"resuming: {len(records)} of {len(seeds)} episodes already in {episodes_path}")
+
+    def video_for(seed: int) -> str | None:
+        return str(out_dir / VIDEO_DIR / f"seed_{seed}.mp4") if seed in video_seeds else None
+
+    def account(record: dict) -> None:
+        record.update(settings_key=key, ckpt=str(ckpt_dir), scene=scene.name)
+        append_jsonl(episodes_path, record)
+        records[record["seed"]] = record
+        bar.update(1)
+        bar.set_postfix(transferred=f"{sum(r['transferred'] for r in records.values())}/{len(records)}")
+
+    run_start = time.perf_counter()
+    bar = tqdm(total=len(todo), desc=f"eval {scene.name}", unit="ep", disable=not progress)
+    n_workers = min(workers, len(todo))
+    if n_workers <= 1:
+        env = make_env(scene, pipeline)
+        try:
+            for seed in todo:
+                account(run_episode(env, runner, seed, video_for(seed)))
+        finally:
+            env.close()
+    else:
+        del runner, model  # each worker loads its own copy
+        runner_kwargs = {"query_every": query["query_every"], "temporal_ensemble": temporal_ensemble}
+        ctx = mp.get_context("spawn")  # a GL context must not cross a fork
+        initargs = (str(ckpt_dir), scene, pipeline.to_dict(), runner_kwargs, graph, 1)
+        with ProcessPoolExecutor(n_workers, mp_context=ctx, initializer=_init_worker, initargs=initargs) as pool:
+            futures = [pool.submit(_worker_episode, seed, video_for(seed)) for seed in todo]
+            for fut in as_completed(futures):
+                account(fut.result())
+    bar.close()
+    run_seconds = time.perf_counter() - run_start
+
+    # The summary covers every requested seed, whether run now or resumed.
+    done = [records[s] for s in seeds]
+    n = len(done)
+    summary = {
+        "ckpt": str(ckpt_dir),
+        "ckpt_sha256": ckpt_sha,
+        "policy_type": policy_type,
+        "input_mode": config.input_mode,
+        "backbone_init": getattr(config, "backbone_init", None),
+        "train_step": extra.get("step"),
+        "train_seed": extra.get("train_seed"),
+        "train_data": {k: v for k, v in (extra.get("dataset") or {}).items() if k != "seeds"} or None,
+        "scene": scene.to_dict(),
+        "n": n,
+        "touched": rate_with_interval(sum(r["touched"] for r in done), n),
+        "lifted": rate_with_interval(sum(r["lifted"] for r in done), n),
+        "transferred": rate_with_interval(sum(r["transferred"] for r in done), n),
+        "mean_max_reward": float(np.mean([r["max_reward"] for r in done])),
+        "mean_return": float(np.mean([r["return"] for r in done])),
+        "seeds": {"first": min(seeds), "last": max(seeds), "count": n,
+                  "purposes": sorted({purpose_of(s) for s in seeds}), "list": seeds},
+        "query": query,
+        "graph": graph_info,
+        "image_pipeline": pipeline.to_dict(),
+        "settings_key": key,
+        "workers": workers,
+        "episodes_run_now": len(todo),
+        "episodes_resumed": n - len(todo),
+        "eval_wall_seconds": round(time.perf_counter() - wall_start, 2),
+        "wall_seconds_per_new_episode": round(run_seconds / len(todo), 3) if todo else None,
+        "seconds_per_episode": round(float(np.mean([r["seconds"] for r in done])), 3),
+        "episode_steps": C.EPISODE_STEPS,
+        "videos": sorted(r["video"] for r in done if r.get("video")),
+        "out_dir": str(out_dir),
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "commit": git_commit(),
+        "machine": machine_info(),
+        "versions": package_versions(),
+    }
+    write_json_atomic(out_dir / SUMMARY_FILE, summary)
+
+    if scene.name == OOD_SCENE and ood_log is not None:
+        if why == "unspecified":
+            note("note: evaluating in the clean (out-of-distribution test) scene without a reason; "
+                 "say why with --why so the OOD log stays meaningful")
+        append_jsonl(ood_log, {
+            "time": summary["created"], "ckpt": str(ckpt_dir), "ckpt_sha256": ckpt_sha, "scene": scene.name,
+            "seeds": {"first": min(seeds), "last": max(seeds), "count": n}, "why": why,
+            "transferred": summary["transferred"]["rate"], "episodes_run_now": len(todo), "out_dir": str(out_dir),
+        })
+    if progress:
+        print(markdown_table([summary]))
+    return summary
+
+
+def _rate_cell(entry: dict) -> str:
+    lo, hi = entry["wilson95"]
+    return f"{entry['rate']:.2f} [{lo:.2f}, {hi:.2f}]"
+
+
+def markdown_table(summaries: list[dict]) -> str:
+    """Rates with 95% Wilson intervals, one row per summary."""
+    lines = ["| ckpt | scene | query | graph | n | touched | lifted | transferred |",
+             "|---|---|---|---|---|---|---|---|"]
+    for s in summaries:
+        q = s["query"]
+        mode = "ensemble" if q["mode"] == "temporal_ensemble" else f"every {q['query_every']}"
+        graph = "-" if s["graph"] is None else s["graph"]["name"]
+        lines.append(f"| {s['ckpt']} | {s['scene']['name']} | {mode} | {graph} | {s['n']} | "
+                     f"{_rate_cell(s['touched'])} | {_rate_cell(s['lifted'])} | {_rate_cell(s['transferred'])} |")
+    return "\n".join(lines)

@@ -1,0 +1,294 @@
+"""Train a policy on recorded demonstrations.
+
+One loop for every device: Hugging Face accelerate places the model, runs DDP when launched with
+``accelerate launch`` (each process samples its own batch, so the effective batch is batch x processes), and
+applies bf16 autocast when asked. Checkpoints are safetensors + JSON: RUN/best (lowest validation loss),
+RUN/last (with optimizer and RNG state: ``--resume`` continues from it exactly), RUN/snapshots/step_N.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from causal_act.data.training_set import ChunkSampler, load_demonstrations, normalization_stats, split_episodes
+from causal_act.policies.checkpoint import load_checkpoint, save_checkpoint
+from causal_act.policies.factory import make_policy, policy_config
+from causal_act.training.presets import Schedule, schedule_preset
+from causal_act.training.state import load_training_state, save_training_state
+from causal_act.utils.io import append_jsonl, read_jsonl, write_json_atomic
+from causal_act.utils.provenance import git_commit, machine_info, package_versions
+
+log = logging.getLogger(__name__)
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+@dataclass
+class TrainConfig:
+    data: Path
+    out: Path
+    policy: str = "act"
+    preset: str = "cpu"
+    seed: int = 0
+    overrides: dict = field(default_factory=dict)  # policy config fields, e.g. {"input_mode": "blind"}
+    steps: int | None = None  # override the preset's training length
+    precision: str = "auto"  # auto: bf16 where the hardware has it (CUDA, AVX-512 CPUs), else fp32
+    channels_last: bool | None = None  # None: with bf16 on CPU (where it helped), else off
+    threads: int | None = None  # torch CPU threads (None: torch's default)
+    val_every: int | None = None
+    ckpt_every: int | None = None
+    resume: bool = False
+
+    def __post_init__(self):
+        self.data, self.out = Path(self.data), Path(self.out)
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got '{self.precision}'")
+
+
+def resolve_precision(precision: str) -> str:
+    if precision != "auto":
+        return precision
+    if torch.cuda.is_available():
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+    # bf16 matmuls are fast only with AVX-512-BF16 / AMX; on AVX2 they are emulated and ~10x slower.
+    return "bf16" if torch.backends.cpu.get_cpu_capability().startswith("AVX512") else "fp32"
+
+
+class LossModule(nn.Module):
+    """forward(batch) -> (loss, metrics): lets DDP see the loss computation as the wrapped forward."""
+
+    def __init__(self, policy: nn.Module):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, batch):
+        return self.policy.compute_loss(batch)
+
+
+class Plan:
+    """Everything a run will do, computed before any training (``--dry-run`` prints it)."""
+
+    def __init__(self, cfg: TrainConfig):
+        self.cfg = cfg
+        self.demos = load_demonstrations(cfg.data)
+        self.train_eps, self.val_eps = split_episodes(len(self.demos))
+        self.policy_config = policy_config(cfg.policy, cfg.preset, cfg.overrides)
+        pc = self.policy_config
+        if pc.input_mode == "image" and tuple(self.demos.image_shape) != tuple(pc.image_size):
+            raise ValueError(
+                f"dataset {cfg.data} stores {self.demos.image_shape[0]}x{self.demos.image_shape[1]} images but "
+                f"preset '{cfg.preset}' trains on {pc.image_size[0]}x{pc.image_size[1]}: record the data with "
+                f"--image-size {pc.image_size[0]}x{pc.image_size[1]}"
+            )
+        sched = schedule_preset(cfg.preset)
+        changes = {k: v for k, v in (("steps", cfg.steps), ("val_every", cfg.val_every),
+                                     ("ckpt_every", cfg.ckpt_every)) if v is not None}
+        self.schedule = Schedule(**{**sched.to_dict(), **changes})
+        self.total_steps = self.schedule.total_steps(len(self.train_eps), pc.batch_size)
+        self.stats = normalization_stats(self.demos, self.train_eps)
+        self.precision = resolve_precision(cfg.precision)
+        self.channels_last = cfg.channels_last if cfg.channels_last is not None else (
+            self.precision == "bf16" and not torch.cuda.is_available())
+
+    def dataset_info(self) -> dict:
+        return {"path": str(self.cfg.data), "scene": self.demos.scene, "seeds": self.demos.seeds,
+                "episodes": len(self.demos), "train_episodes": self.train_eps, "val_episodes": self.val_eps,
+                "image_pipeline": self.demos.image_pipeline}
+
+    def describe(self) -> dict:
+        pc = self.policy_config
+        return {
+            "policy": self.cfg.policy, "preset": self.cfg.preset, "seed": self.cfg.seed,
+            "data": str(self.cfg.data), "episodes": len(self.demos),
+            "train_val_episodes": [len(self.train_eps), len(self.val_eps)],
+            "steps": self.total_steps, "batch_size": pc.batch_size,
+            "epochs_equivalent": round(self.total_steps / math.ceil(len(self.train_eps) / pc.batch_size), 1),
+            "image_size": list(pc.image_size), "precision": self.precision, "channels_last": self.channels_last,
+            "schedule": self.schedule.to_dict(),
+        }
+
+
+def _build(plan: Plan, seed: int):
+    torch.manual_seed(seed)
+    model = make_policy(plan.cfg.policy, plan.policy_config)
+    model.set_normalization(plan.stats)
+    if plan.channels_last:
+        model = model.to(memory_format=torch.channels_last)
+    return model
+
+
+def train(cfg: TrainConfig, dry_run: bool = False, progress: bool = True) -> dict:
+    from accelerate import Accelerator
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    plan = Plan(cfg)
+    out = cfg.out
+    last_dir, best_dir = out / "last", out / "best"
+    if not cfg.resume and (last_dir / "config.json").exists() and not dry_run:
+        raise ValueError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+
+    accelerator = Accelerator(mixed_precision="bf16" if plan.precision == "bf16" else "no",
+                              cpu=not torch.cuda.is_available())
+    main = accelerator.is_main_process
+    model = _build(plan, cfg.seed)
+    sampler = ChunkSampler(plan.demos, plan.train_eps, plan.policy_config.chunk_size,
+                           use_images=plan.policy_config.input_mode == "image",
+                           use_cube_pose=plan.policy_config.input_mode == "oracle")
+    val_sampler = ChunkSampler(plan.demos, plan.val_eps, plan.policy_config.chunk_size,
+                               use_images=sampler.use_images, use_cube_pose=sampler.use_cube_pose)
+    val_indices = val_sampler.fixed_indices(every=20)
+    rng = np.random.default_rng([cfg.seed, accelerator.process_index])
+    optimizer = model.make_optimizer()
+    base_lrs = [g["lr"] for g in optimizer.param_groups]
+    n_params = model.num_parameters()
+    backbone_init = model.config.backbone_init
+
+    if dry_run:
+        return _dry_run(plan, model, optimizer, sampler, rng, n_params, backbone_init)
+
+    state = {"step": 0, "best_val": math.inf, "best_step": None, "train_seconds": 0.0}
+    if cfg.resume:
+        if not (last_dir / "config.json").exists():
+            raise ValueError(f"--resume: {out} has no last checkpoint to continue")
+        resumed, _, _ = load_checkpoint(last_dir)
+        model.load_state_dict(resumed.state_dict())
+        state.update(load_training_state(last_dir, optimizer, rng))
+        log.info("resuming %s at step %d", out, state["step"])
+    elif main:
+        out.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(out / "run.json", {
+            "plan": plan.describe(), "policy_config": model.config.to_dict(), "train_config": _jsonable_cfg(cfg),
+            "parameters": n_params, "backbone_init": backbone_init, "dataset": plan.dataset_info(),
+            "commit": git_commit(), "machine": machine_info(), "versions": package_versions(),
+        })
+        print(f"training {cfg.policy} ({cfg.preset}, {n_params / 1e6:.1f} M parameters, backbone {backbone_init}, "
+              f"{plan.precision}) for {plan.total_steps} steps -> {out}")
+
+    wrapped, optimizer = accelerator.prepare(LossModule(model), optimizer)
+    extra = {"train_seed": cfg.seed, "preset": cfg.preset, "dataset": plan.dataset_info(),
+             "parameters": n_params, "precision": plan.precision}
+
+    def checkpoint(directory: Path, step: int, with_state: bool) -> None:
+        if not main:
+            return
+        save_checkpoint(directory, model, extra={**extra, "step": step})
+        if with_state:
+            save_training_state(directory, optimizer, rng, {**state, "step": step})
+
+    bar = tqdm(total=plan.total_steps, initial=state["step"], desc=f"train {cfg.policy}", unit="step",
+               disable=not (progress and main), dynamic_ncols=True)
+    samples_per_step = plan.policy_config.batch_size * accelerator.num_processes
+    window_start, window_steps = time.perf_counter(), 0
+    run_start = time.perf_counter() - state["train_seconds"]
+    wrapped.train()
+    for step in range(state["step"], plan.total_steps):
+        factor = plan.schedule.lr_factor(step, plan.total_steps)
+        for group, base in zip(optimizer.param_groups, base_lrs):
+            group["lr"] = base * factor
+        batch = {k: v.to(accelerator.device) for k, v in sampler.batch(
+            sampler.sample_indices(plan.policy_config.batch_size, rng)).items()}
+        loss, metrics = wrapped(batch)
+        optimizer.zero_grad(set_to_none=True)
+        accelerator.backward(loss)
+        optimizer.step()
+        window_steps += 1
+        done = step + 1
+        bar.update(1)
+
+        if done % plan.schedule.log_every == 0 or done == plan.total_steps:
+            rate = window_steps * samples_per_step / (time.perf_counter() - window_start)
+            window_start, window_steps = time.perf_counter(), 0
+            bar.set_postfix(loss=f"{metrics['loss']:.3f}", samples_s=f"{rate:.1f}")
+            if main:
+                append_jsonl(out / "metrics.jsonl", {"step": done, **metrics, "lr": base_lrs[0] * factor,
+                                                    "samples_per_s": round(rate, 2),
+                                                    "elapsed_s": round(time.perf_counter() - run_start, 1)})
+        if done % plan.schedule.val_every == 0 or done == plan.total_steps:
+            val = validate(model, val_sampler, val_indices, accelerator)
+            wrapped.train()
+            if main:
+                append_jsonl(out / "metrics.jsonl", {"step": done, **{f"val_{k}": v for k, v in val.items()}})
+            if val["loss"] < state["best_val"]:
+                state.update(best_val=val["loss"], best_step=done)
+                checkpoint(best_dir, done, with_state=False)
+        state["train_seconds"] = time.perf_counter() - run_start
+        if done in plan.schedule.snapshot_steps:
+            checkpoint(out / "snapshots" / f"step_{done}", done, with_state=False)
+        if done % plan.schedule.ckpt_every == 0 or done == plan.total_steps:
+            state["step"] = done
+            checkpoint(last_dir, done, with_state=True)
+    bar.close()
+
+    summary = {
+        "steps": plan.total_steps, "best_val_loss": state["best_val"], "best_step": state["best_step"],
+        "train_seconds": round(state["train_seconds"], 1), "parameters": n_params, "backbone_init": backbone_init,
+        "precision": plan.precision, "processes": accelerator.num_processes,
+        "samples_per_s": _mean_rate(out / "metrics.jsonl"),
+    }
+    if main:
+        write_json_atomic(out / "summary.json", summary)
+        print(f"done: best validation loss {state['best_val']:.4f} at step {state['best_step']}; "
+              f"{summary['train_seconds'] / 60:.1f} min; {out / 'best'}")
+    return summary
+
+
+@torch.no_grad()
+def validate(model: nn.Module, sampler: ChunkSampler, indices: list, accelerator, batch_size: int = 16) -> dict:
+    """Loss on a fixed set of validation samples (z = posterior mean, no dropout): comparable across steps."""
+    model.eval()
+    totals: dict[str, float] = {}
+    count = 0
+    for i in range(0, len(indices), batch_size):
+        chunk = indices[i : i + batch_size]
+        batch = {k: v.to(accelerator.device) for k, v in sampler.batch(chunk).items()}
+        with accelerator.autocast():
+            _, metrics = model.compute_loss(batch)
+        for k, v in metrics.items():
+            totals[k] = totals.get(k, 0.0) + v * len(chunk)
+        count += len(chunk)
+    return {k: round(v / count, 6) for k, v in totals.items()}
+
+
+def _dry_run(plan, model, optimizer, sampler, rng, n_params, backbone_init) -> dict:
+    """Time two real steps on a throwaway copy of the state, print the plan and an estimate, train nothing."""
+    desc = plan.describe()
+    ctx = torch.autocast("cpu", dtype=torch.bfloat16) if plan.precision == "bf16" else contextlib.nullcontext()
+    times = []
+    model.train()
+    for _ in range(3):
+        batch = sampler.batch(sampler.sample_indices(plan.policy_config.batch_size, rng))
+        start = time.perf_counter()
+        with ctx:
+            loss, _ = model.compute_loss(batch)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        times.append(time.perf_counter() - start)
+    per_step = float(np.median(times[1:]))  # the first step pays one-off costs
+    desc.update(parameters=n_params, backbone_init=backbone_init, seconds_per_step=round(per_step, 3),
+                samples_per_s=round(plan.policy_config.batch_size / per_step, 2),
+                estimated_minutes=round(per_step * plan.total_steps / 60, 2))
+    for k, v in desc.items():
+        print(f"{k:>18}: {v}")
+    return desc
+
+
+def _jsonable_cfg(cfg: TrainConfig) -> dict:
+    d = asdict(cfg)
+    d["data"], d["out"] = str(cfg.data), str(cfg.out)
+    return d
+
+
+def _mean_rate(metrics_path: Path) -> float | None:
+    rates = [r["samples_per_s"] for r in read_jsonl(metrics_path) if "samples_per_s" in r]
+    return round(float(np.mean(rates[1:] or rates)), 2) if rates else None

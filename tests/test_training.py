@@ -1,0 +1,134 @@
+"""Training: determinism, exact resume after a kill, checkpoints, clear errors."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from causal_act.data.record import RecordConfig, record_dataset
+from causal_act.data.training_set import ChunkSampler, load_demonstrations, normalization_stats, split_episodes
+from causal_act.policies import keys as K
+from causal_act.training.trainer import TrainConfig, train
+
+from conftest import SMALL
+
+TINY = {"image_size": SMALL, "hidden_dim": 32, "n_heads": 2, "dim_feedforward": 64, "n_encoder_layers": 1,
+        "n_vae_encoder_layers": 1, "chunk_size": 20}
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train_ds")
+    record_dataset(RecordConfig(scene="distractors", episodes=2, out=out, image_size=SMALL), progress=False)
+    return out
+
+
+def _cfg(dataset, out, **kw):
+    base = dict(data=dataset, out=out, overrides=dict(TINY), steps=6, val_every=3, ckpt_every=3, threads=1)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _metrics(run):
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_samples_pad_past_the_episode_end(dataset):
+    demos = load_demonstrations(dataset)
+    sampler = ChunkSampler(demos, [0], chunk_size=20)
+    batch = sampler.batch([(0, 395), (0, 10)])
+    assert batch[K.ACTION].shape == (2, 20, 14) and batch[K.OBS_IMAGE].shape == (2, 3, *SMALL)
+    assert batch[K.ACTION_IS_PAD][0].tolist() == [False] * 5 + [True] * 15
+    assert not batch[K.ACTION_IS_PAD][1].any()
+    np.testing.assert_allclose(batch[K.ACTION][1].numpy(), demos.action[0][10:30])
+    assert (batch[K.ACTION][0, 5:] == 0).all()
+
+
+def test_split_and_stats():
+    train_eps, val_eps = split_episodes(50)
+    assert len(train_eps) == 40 and len(val_eps) == 10 and not set(train_eps) & set(val_eps)
+
+
+def test_normalization_stats_from_training_episodes_only(dataset):
+    demos = load_demonstrations(dataset)
+    stats = normalization_stats(demos, [0])
+    np.testing.assert_allclose(stats[K.OBS_QPOS]["mean"], demos.qpos[0].mean(0), rtol=1e-5, atol=1e-6)
+    assert min(stats[K.ACTION]["std"]) >= 1e-2
+
+
+def test_same_seed_same_run(dataset, tmp_path):
+    train(_cfg(dataset, tmp_path / "a"), progress=False)
+    train(_cfg(dataset, tmp_path / "b"), progress=False)
+    assert [m.get("loss") for m in _metrics(tmp_path / "a")] == [m.get("loss") for m in _metrics(tmp_path / "b")]
+    wa = load_file(tmp_path / "a" / "last" / "model.safetensors")
+    wb = load_file(tmp_path / "b" / "last" / "model.safetensors")
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert (tmp_path / "a" / "best" / "config.json").is_file()
+    meta = json.loads((tmp_path / "a" / "best" / "config.json").read_text())
+    assert meta["backbone_init"] == "scratch" and meta["extra"]["dataset"]["seeds"] == [0, 1]
+    assert meta["extra"]["dataset"]["image_pipeline"]["image_size"] == list(SMALL)
+
+
+def test_resume_after_kill_matches_uninterrupted(dataset, tmp_path, monkeypatch):
+    straight = tmp_path / "straight"
+    train(_cfg(dataset, straight), progress=False)
+
+    killed = tmp_path / "killed"
+    original = ChunkSampler.sample_indices
+    calls = {"n": 0}
+
+    def dying(self, batch_size, rng):
+        calls["n"] += 1
+        if calls["n"] == 5:  # in step 5, after the step-3 checkpoint
+            raise KeyboardInterrupt
+        return original(self, batch_size, rng)
+
+    monkeypatch.setattr(ChunkSampler, "sample_indices", dying)
+    with pytest.raises(KeyboardInterrupt):
+        train(_cfg(dataset, killed), progress=False)
+    monkeypatch.setattr(ChunkSampler, "sample_indices", original)
+    state = json.loads((killed / "last" / "trainer_state.json").read_text())
+    assert state["step"] == 3
+    with pytest.raises(ValueError, match="--resume"):
+        train(_cfg(dataset, killed), progress=False)
+    train(_cfg(dataset, killed, resume=True), progress=False)
+
+    a = load_file(straight / "last" / "model.safetensors")
+    b = load_file(killed / "last" / "model.safetensors")
+    assert all(torch.equal(a[k], b[k]) for k in a), "resumed weights differ from the uninterrupted run"
+    oa = load_file(straight / "last" / "optimizer.safetensors")
+    ob = load_file(killed / "last" / "optimizer.safetensors")
+    assert all(torch.equal(oa[k], ob[k]) for k in oa if k != "rng.torch")
+    losses_straight = [m["loss"] for m in _metrics(straight) if "loss" in m]
+    losses_resumed = [m["loss"] for m in _metrics(killed) if "loss" in m]
+    assert losses_resumed[-1] == losses_straight[-1]
+
+
+def test_dry_run_trains_nothing(dataset, tmp_path, capsys):
+    plan = train(_cfg(dataset, tmp_path / "dry"), dry_run=True, progress=False)
+    assert plan["parameters"] > 0 and plan["steps"] == 6 and plan["estimated_minutes"] > 0
+    assert not (tmp_path / "dry" / "last").exists()
+    assert "seconds_per_step" in capsys.readouterr().out
+
+
+def test_blind_and_oracle_variants_train(dataset, tmp_path):
+    for mode in ("blind", "oracle"):
+        cfg = _cfg(dataset, tmp_path / mode, steps=2, val_every=2, ckpt_every=2,
+                   overrides={**TINY, "input_mode": mode})
+        summary = train(cfg, progress=False)
+        assert np.isfinite(summary["best_val_loss"])
+
+
+def test_image_size_mismatch_is_a_clear_error(dataset, tmp_path):
+    cfg = _cfg(dataset, tmp_path / "x", overrides={**TINY, "image_size": (120, 160)})
+    with pytest.raises(ValueError, match="--image-size 120x160"):
+        train(cfg, progress=False)
+
+
+def test_unknown_option_is_a_clear_error(dataset, tmp_path):
+    with pytest.raises(ValueError, match="hidden_dimm"):
+        train(_cfg(dataset, tmp_path / "x", overrides={"hidden_dimm": 3}), progress=False)
+    with pytest.raises(ValueError, match="precision"):
+        _cfg(dataset, tmp_path / "x", precision="fp8")
