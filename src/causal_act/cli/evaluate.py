@@ -35,8 +35,8 @@ def add_subcommands(sub) -> None:
                    help="expected render quality; must match the checkpoint's training data")
     p.set_defaults(func=cmd_eval)
 
-    p = sub.add_parser("sensitivity",
-                       help="how much the predicted chunk changes when a dataset's states are re-rendered without distractors")
+    p = sub.add_parser("sensitivity", help="how much the predicted chunk changes when a dataset's states are "
+                                           "re-rendered without distractors")
     p.add_argument("--ckpt", type=Path, required=True, help="run folder (uses RUN/best) or checkpoint directory")
     p.add_argument("--data", type=Path, required=True, help="a recorded dataset in a scene with distractors")
     p.add_argument("--out", type=Path, default=None, help="output folder (default RUN/sensitivity/<dataset name>)")

@@ -48,7 +48,8 @@ class PolicyRunner:
 
     Args:
         model: a policy with `.config.chunk_size`, `.config.input_mode` and
-            `predict_chunk(batch, feature_mask=None) -> (B, S, A)` un-normalized actions.
+            `predict_chunk(batch, feature_mask=None) -> (B, S, A)` un-normalized actions. The runner does not
+            change the model's train/eval mode: call `model.eval()` first (load_checkpoint does).
         query_every: steps between queries, 1..S. Default: S for chunk playback, 1 with temporal ensembling.
         temporal_ensemble: average the overlapping chunks' predictions for each step (ACT's weights).
         graph: optional feature mask for every query (see `graph_tensor`).

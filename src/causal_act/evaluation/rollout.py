@@ -315,6 +315,9 @@ def evaluate(
     if workers < 1:
         raise ValueError(f"workers must be >= 1; got {workers}")
     check_seeds(seeds, extra, allow_seed_overlap)
+    if scene.name == OOD_SCENE and why == "unspecified":
+        note("note: evaluating in the clean (out-of-distribution test) scene without a reason; "
+             "say why (--why) so that the OOD log stays meaningful")
     pipeline = checkpoint_pipeline(extra, config, image_pipeline)
     graph = load_graph(graph)
     runner = PolicyRunner(model, query_every=query_every, temporal_ensemble=temporal_ensemble, graph=graph)
@@ -418,9 +421,6 @@ def evaluate(
     write_json_atomic(out_dir / SUMMARY_FILE, summary)
 
     if scene.name == OOD_SCENE and ood_log is not None:
-        if why == "unspecified":
-            note("note: evaluating in the clean (out-of-distribution test) scene without a reason; "
-                 "say why with --why so the OOD log stays meaningful")
         append_jsonl(ood_log, {
             "time": summary["created"], "ckpt": str(ckpt_dir), "ckpt_sha256": ckpt_sha, "scene": scene.name,
             "seeds": {"first": min(seeds), "last": max(seeds), "count": n}, "why": why,

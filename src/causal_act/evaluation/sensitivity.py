@@ -62,7 +62,7 @@ def sensitivity(ckpt, data_dir, out_dir, episodes: int | None = None, every: int
     from causal_act.data.hdf5 import DatasetError, episode_files, read_attrs, read_episode
     from causal_act.evaluation.policy_runner import graph_tensor
     from causal_act.policies.checkpoint import load_checkpoint
-    from causal_act.policies.keys import OBS_IMAGE, OBS_QPOS
+    from causal_act.policies.keys import ACTION, OBS_IMAGE, OBS_QPOS
     from causal_act.sim import constants as C
     from causal_act.sim.env import ImagePipeline
 
@@ -96,7 +96,7 @@ def sensitivity(ckpt, data_dir, out_dir, episodes: int | None = None, every: int
                          f"reads {tuple(config.image_size)}")
     graph = load_graph(graph)
     mask = None if graph is None else graph_tensor(graph, model)
-    action_std = model.action_std.detach().cpu().numpy()  # (14,)
+    action_std = np.asarray(model.get_normalization()[ACTION]["std"])  # (14,) the policy's action units
 
     env_scene, env_clean = make_env(scene, pipeline), make_env("clean", pipeline)
     rows = []
@@ -106,7 +106,8 @@ def sensitivity(ckpt, data_dir, out_dir, episodes: int | None = None, every: int
             if ep.sim_qpos is None or ep.sim_qvel is None:
                 raise DatasetError(f"{path}: no /sim/qpos and /sim/qvel, so its states cannot be re-rendered")
             if ep.sim_qpos.shape[1] != env_scene.model.nq:
-                raise DatasetError(f"{path}: /sim/qpos has {ep.sim_qpos.shape[1]} entries, the model {env_scene.model.nq}")
+                raise DatasetError(f"{path}: /sim/qpos has {ep.sim_qpos.shape[1]} entries, "
+                                   f"the model {env_scene.model.nq}")
             seed = int(ep.attrs["seed"])
             env_scene.reset(seed=seed)  # places this episode's distractors (randomized scenes draw them per seed)
             env_clean.reset(seed=seed)

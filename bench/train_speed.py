@@ -1,0 +1,127 @@
+"""Training throughput of an ACT configuration: plain fp32 eager against the fast paths, in one run.
+
+    OMP_WAIT_POLICY=PASSIVE python bench/train_speed.py [--preset cpu] [--steps 12] [--compile]
+
+Each variant builds the same model from the same seed and times optimizer steps (forward, backward, AdamW) on
+synthetic batches of the preset's shapes, after two warm-up steps. Also measured here: the FLOPs of one step
+(torch's FlopCounterMode) and this machine's fp32 / bf16 matmul peak, so the share of peak is reported.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import time
+from pathlib import Path
+
+import torch
+
+from causal_act.policies import keys as K
+from causal_act.policies.factory import make_policy, policy_config
+from causal_act.utils.io import write_json_atomic
+from causal_act.utils.provenance import machine_info, package_versions
+
+
+def synthetic_batch(cfg, batch_size: int) -> dict:
+    g = torch.Generator().manual_seed(0)
+    h, w = cfg.image_size
+    return {
+        K.OBS_QPOS: torch.randn(batch_size, 14, generator=g),
+        K.OBS_IMAGE: torch.randint(0, 256, (batch_size, 3, h, w), generator=g, dtype=torch.uint8),
+        K.ACTION: torch.randn(batch_size, cfg.chunk_size, 14, generator=g),
+        K.ACTION_IS_PAD: torch.zeros(batch_size, cfg.chunk_size, dtype=torch.bool),
+    }
+
+
+def build(policy: str, cfg, channels_last: bool):
+    torch.manual_seed(0)
+    model = make_policy(policy, cfg)
+    stats = {k: {"mean": [0.0] * 14, "std": [1.0] * 14} for k in (K.OBS_QPOS, K.ACTION)}
+    model.set_normalization(stats)
+    if channels_last:
+        model = model.to(memory_format=torch.channels_last)
+    model.train()
+    return model
+
+
+def time_steps(model, batch, steps: int, bf16: bool, compiled=None) -> float:
+    opt = model.make_optimizer()
+    loss_fn = compiled or model.compute_loss
+    ctx = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else contextlib.nullcontext
+    times = []
+    for i in range(steps + 2):
+        start = time.perf_counter()
+        with ctx():
+            loss, _ = loss_fn(batch)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if i >= 2:
+            times.append(time.perf_counter() - start)
+    times.sort()
+    return times[len(times) // 2]
+
+
+def step_flops(model, batch) -> int:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    with counter:
+        loss, _ = model.compute_loss(batch)
+        loss.backward()
+    model.zero_grad(set_to_none=True)
+    return counter.get_total_flops()
+
+
+def matmul_peak(dtype, n: int = 1024, reps: int = 10) -> float:
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    a @ b
+    start = time.perf_counter()
+    for _ in range(reps):
+        a @ b
+    return 2 * n**3 * reps / (time.perf_counter() - start) / 1e9
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--policy", default="act")
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--steps", type=int, default=12)
+    ap.add_argument("--compile", action="store_true", help="also time torch.compile (minutes of compilation)")
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args()
+    cfg = policy_config(args.policy, args.preset)
+    batch = synthetic_batch(cfg, cfg.batch_size)
+    peak32, peak16 = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
+    flops = step_flops(build(args.policy, cfg, False), batch)
+    variants = [("fp32 eager (baseline)", False, False), ("fp32 + channels_last", True, False),
+                ("bf16 autocast + channels_last", True, True)]
+    rows = []
+    for name, cl, bf16 in variants:
+        model = build(args.policy, cfg, cl)
+        sec = time_steps(model, batch, args.steps, bf16)
+        rows.append({"variant": name, "s_per_step": round(sec, 3), "samples_per_s": round(cfg.batch_size / sec, 2),
+                     "share_of_peak": round(flops / sec / 1e9 / (peak16 if bf16 else peak32), 3)})
+        print(rows[-1], flush=True)
+    if args.compile:
+        model = build(args.policy, cfg, False)
+        compiled = torch.compile(model.compute_loss)
+        sec = time_steps(model, batch, args.steps, False, compiled)
+        rows.append({"variant": "fp32 torch.compile", "s_per_step": round(sec, 3),
+                     "samples_per_s": round(cfg.batch_size / sec, 2),
+                     "share_of_peak": round(flops / sec / 1e9 / peak32, 3)})
+        print(rows[-1], flush=True)
+    base = rows[0]["samples_per_s"]
+    for r in rows:
+        r["speedup_vs_fp32_eager"] = round(r["samples_per_s"] / base, 2)
+    result = {"preset": args.preset, "policy": args.policy, "batch_size": cfg.batch_size,
+              "image_size": list(cfg.image_size), "gflop_per_step": round(flops / 1e9, 1),
+              "matmul_peak_gflops": {"fp32": round(peak32, 1), "bf16": round(peak16, 1)},
+              "cpu_capability": torch.backends.cpu.get_cpu_capability(), "threads": torch.get_num_threads(),
+              "rows": rows, "machine": machine_info(), "versions": package_versions()}
+    write_json_atomic(args.out or Path(f"bench/results/train_speed_{args.preset}.json"), result)
+    print(f"GFLOP per step {result['gflop_per_step']}; matmul peak {result['matmul_peak_gflops']}")
+
+
+if __name__ == "__main__":
+    main()
