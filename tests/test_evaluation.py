@@ -244,7 +244,7 @@ def test_cli_eval_with_workers(run_dir, tmp_path):
             "--videos", "0", "--seed-start", str(EVAL + 10), "--ood-log", str(log), "--temporal-ensemble",
             "--query-every", "50"]
     assert main(argv) == 0
-    out = run_dir / "eval" / f"clean_{EVAL + 10}_2"  # the default folder, under the run
+    out = run_dir / "eval" / f"clean_{EVAL + 10}_2_te_q50"  # the default folder, under the run
     summary = json.loads((out / "summary.json").read_text())
     assert summary["workers"] == 2 and summary["n"] == 2 and summary["query"]["mode"] == "temporal_ensemble"
     assert sorted(r["seed"] for r in read_jsonl(out / "episodes.jsonl")) == [EVAL + 10, EVAL + 11]

@@ -100,7 +100,7 @@ def test_resume_after_kill_matches_uninterrupted(dataset, tmp_path, monkeypatch)
     assert all(torch.equal(a[k], b[k]) for k in a), "resumed weights differ from the uninterrupted run"
     oa = load_file(straight / "last" / "optimizer.safetensors")
     ob = load_file(killed / "last" / "optimizer.safetensors")
-    assert all(torch.equal(oa[k], ob[k]) for k in oa if k != "rng.torch")
+    assert all(torch.equal(oa[k], ob[k]) for k in oa)
     losses_straight = [m["loss"] for m in _metrics(straight) if "loss" in m]
     losses_resumed = [m["loss"] for m in _metrics(killed) if "loss" in m]
     assert losses_resumed[-1] == losses_straight[-1]

@@ -16,7 +16,8 @@ def add_subcommands(sub) -> None:
     p.add_argument("--seed-start", type=int, default=300_000, help="first seed (final-eval seeds: 300000..399999)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel worker processes")
     p.add_argument("--out", type=Path, default=None,
-                   help="output folder (default RUN/eval/<scene>_<seed-start>_<episodes>); rerun to resume")
+                   help="output folder (default RUN/eval/<scene>_<seed-start>_<episodes>[_te][_qN][_graph-NAME]); "
+                        "rerun to resume")
     p.add_argument("--query-every", type=int, default=None,
                    help="steps between policy queries (default: the chunk size; 1 with --temporal-ensemble)")
     p.add_argument("--temporal-ensemble", action="store_true",
@@ -59,7 +60,12 @@ def cmd_eval(args) -> int:
     if args.episodes <= 0:
         raise ValueError("--episodes must be positive")
     name = Path(args.scene).stem if args.scene.endswith(".json") else scene.name.replace(":", "_")
-    out = args.out or _run_folder(args.ckpt) / "eval" / f"{name}_{args.seed_start}_{args.episodes}"
+    # The default folder names every setting that changes the result, so that runs do not share a summary.
+    folder = f"{name}_{args.seed_start}_{args.episodes}"
+    folder += "_te" if args.temporal_ensemble else ""
+    folder += f"_q{args.query_every}" if args.query_every else ""
+    folder += f"_graph-{Path(args.graph).stem}" if args.graph else ""
+    out = args.out or _run_folder(args.ckpt) / "eval" / folder
     requested = {"image_size": args.image_size, "render_size": args.render_size, "quality": args.quality}
     summary = evaluate(
         args.ckpt, scene, range(args.seed_start, args.seed_start + args.episodes), out, workers=args.workers,

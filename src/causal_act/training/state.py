@@ -1,11 +1,13 @@
-"""Optimizer and RNG state as safetensors + JSON, so that a killed run resumes exactly (no pickles)."""
+"""Optimizer state as safetensors + JSON, so that a killed run resumes exactly (no pickles).
+
+Randomness needs no saving: the trainer derives every step's random streams from (seed, rank, step).
+"""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from causal_act.utils.io import atomic_path, write_json_atomic
@@ -14,8 +16,7 @@ OPTIMIZER_FILE = "optimizer.safetensors"
 STATE_FILE = "trainer_state.json"
 
 
-def save_training_state(directory: Path, optimizer: torch.optim.Optimizer, rng: np.random.Generator,
-                        state: dict) -> None:
+def save_training_state(directory: Path, optimizer: torch.optim.Optimizer, state: dict) -> None:
     from safetensors.torch import save_file
 
     sd = optimizer.state_dict()
@@ -26,17 +27,15 @@ def save_training_state(directory: Path, optimizer: torch.optim.Optimizer, rng: 
                 tensors[f"state.{idx}.{name}"] = value.detach().cpu().contiguous()
             else:
                 scalars.setdefault(str(idx), {})[name] = value
-    tensors["rng.torch"] = torch.get_rng_state()
     with atomic_path(directory / OPTIMIZER_FILE) as tmp:
         save_file(tensors, str(tmp))
     write_json_atomic(directory / STATE_FILE, {
         **state,
         "optimizer": {"param_groups": sd["param_groups"], "scalars": scalars},
-        "rng_numpy": rng.bit_generator.state,
     })
 
 
-def load_training_state(directory: Path, optimizer: torch.optim.Optimizer, rng: np.random.Generator) -> dict:
+def load_training_state(directory: Path, optimizer: torch.optim.Optimizer) -> dict:
     from safetensors.torch import load_file
 
     path = directory / STATE_FILE
@@ -54,6 +53,4 @@ def load_training_state(directory: Path, optimizer: torch.optim.Optimizer, rng: 
     for idx, extra in opt["scalars"].items():
         entries.setdefault(int(idx), {}).update(extra)
     optimizer.load_state_dict({"state": entries, "param_groups": opt["param_groups"]})
-    torch.set_rng_state(tensors["rng.torch"])
-    rng.bit_generator.state = state.pop("rng_numpy")
     return state

@@ -147,14 +147,14 @@ def train(cfg: TrainConfig, dry_run: bool = False, progress: bool = True) -> dic
     val_sampler = ChunkSampler(plan.demos, plan.val_eps, plan.policy_config.chunk_size,
                                use_images=sampler.use_images, use_cube_pose=sampler.use_cube_pose)
     val_indices = val_sampler.fixed_indices(every=20)
-    rng = np.random.default_rng([cfg.seed, accelerator.process_index])
+    rank = accelerator.process_index
     optimizer = model.make_optimizer()
     base_lrs = [g["lr"] for g in optimizer.param_groups]
     n_params = model.num_parameters()
     backbone_init = model.config.backbone_init
 
     if dry_run:
-        return _dry_run(plan, model, optimizer, sampler, rng, n_params, backbone_init)
+        return _dry_run(plan, model, optimizer, sampler, np.random.default_rng(cfg.seed), n_params, backbone_init)
 
     state = {"step": 0, "best_val": math.inf, "best_step": None, "train_seconds": 0.0}
     if cfg.resume:
@@ -162,7 +162,7 @@ def train(cfg: TrainConfig, dry_run: bool = False, progress: bool = True) -> dic
             raise ValueError(f"--resume: {out} has no last checkpoint to continue")
         resumed, _, _ = load_checkpoint(last_dir)
         model.load_state_dict(resumed.state_dict())
-        state.update(load_training_state(last_dir, optimizer, rng))
+        state.update(load_training_state(last_dir, optimizer))
         log.info("resuming %s at step %d", out, state["step"])
     elif main:
         out.mkdir(parents=True, exist_ok=True)
@@ -183,7 +183,7 @@ def train(cfg: TrainConfig, dry_run: bool = False, progress: bool = True) -> dic
             return
         save_checkpoint(directory, model, extra={**extra, "step": step})
         if with_state:
-            save_training_state(directory, optimizer, rng, {**state, "step": step})
+            save_training_state(directory, optimizer, {**state, "step": step})
 
     bar = tqdm(total=plan.total_steps, initial=state["step"], desc=f"train {cfg.policy}", unit="step",
                disable=not (progress and main), dynamic_ncols=True)
@@ -195,6 +195,7 @@ def train(cfg: TrainConfig, dry_run: bool = False, progress: bool = True) -> dic
         factor = plan.schedule.lr_factor(step, plan.total_steps)
         for group, base in zip(optimizer.param_groups, base_lrs):
             group["lr"] = base * factor
+        rng = step_random_streams(cfg.seed, rank, step)  # samples, dropout, z and graphs of this step
         batch = {k: v.to(accelerator.device) for k, v in sampler.batch(
             sampler.sample_indices(plan.policy_config.batch_size, rng)).items()}
         loss, metrics = wrapped(batch)
@@ -240,6 +241,17 @@ def train(cfg: TrainConfig, dry_run: bool = False, progress: bool = True) -> dic
         print(f"done: best validation loss {state['best_val']:.4f} at step {state['best_step']}; "
               f"{summary['train_seconds'] / 60:.1f} min; {out / 'best'}")
     return summary
+
+
+def step_random_streams(seed: int, rank: int, step: int) -> np.random.Generator:
+    """Seed torch and return a numpy generator, both determined by (seed, rank, step) alone.
+
+    So a resumed run draws exactly what the uninterrupted one would, and DDP ranks draw different batches,
+    with no random state to save.
+    """
+    seq = np.random.SeedSequence([seed, rank, step])
+    torch.manual_seed(int(seq.generate_state(1, dtype=np.uint64)[0] % (2**63)))
+    return np.random.default_rng(seq)
 
 
 @torch.no_grad()
