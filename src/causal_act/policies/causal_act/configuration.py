@@ -1,0 +1,94 @@
+"""Configuration of the Causal-ACT policy: ACT plus the causal graph that masks its image features.
+
+`CausalACTConfig` extends `ACTConfig` with four fields (see its docstring). Presets come from
+`causal_act_preset(name)`: the ACT preset of the same name plus the graph defaults.
+
+- ``"paper"``: element graph (D x H' x W' = 512 x 15 x 20), graph tokens in the encoder, one Bernoulli(0.5)
+  graph per minibatch (what the authors' code does).
+- ``"cpu"``: PROVISIONAL. The same graph settings on ACT's cpu preset (256 x 4 x 5 features).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from causal_act.policies.act.configuration import ACTConfig, _is_number, act_preset
+from causal_act.policies.causal_act.graph import GRANULARITIES, graph_shape, parse_granularity
+
+GRAPH_ENCODINGS = ("tokens", "none")
+GRAPH_SAMPLINGS = ("per_batch", "per_sample")
+
+
+@dataclass
+class CausalACTConfig(ACTConfig):
+    """Hyperparameters of a Causal-ACT policy: all of `ACTConfig`'s, plus:
+
+    Causal graph:
+        graph_granularity: what one bit of the graph g switches off in the (D, H', W') projected feature map.
+            "element" (the paper: one bit per entry, D*H'*W' bits), "token" (one bit per spatial cell, H'*W'),
+            "channel" (one bit per feature channel, D), or "grid:RxC" (one bit per block of an R x C partition
+            of the H' x W' grid; needs R <= H', C <= W'; see `graph.py` for the split rule). Coarser graphs
+            have far fewer bits, so the targeted-intervention search can identify them from 50 episodes.
+        graph_encoding: how the model is told g (the paper's pi(a | x*g, g, ...)).
+            "tokens": g, expanded to element level, gives H'*W' extra encoder tokens: the D-bit column of g
+            at each cell goes through a Linear(D -> D); the token's position embedding is that cell's 2D sine
+            embedding plus a learned "graph token" embedding. "none": g only masks the features (an ablation).
+        graph_sampling: how training draws graphs when none is given. "per_batch" (one graph shared by the
+            minibatch, the authors' code) or "per_sample" (one per sample, de Haan et al. 2019).
+        graph_p: probability that a bit of a training graph is 1 (kept). 0.5 in the paper.
+    """
+
+    graph_granularity: str = "element"
+    graph_encoding: str = "tokens"
+    graph_sampling: str = "per_batch"
+    graph_p: float = 0.5
+
+    def validate(self) -> None:
+        super().validate()
+        if self.input_mode != "image":
+            raise ValueError(
+                f"CausalACTConfig.input_mode must be 'image' (the graph masks image features); got {self.input_mode!r}"
+            )
+        try:
+            parse_granularity(self.graph_granularity)
+            graph_shape(self.graph_granularity, self.feature_shape())
+        except ValueError as exc:
+            raise ValueError(
+                f"CausalACTConfig.graph_granularity: {exc} (valid forms: {list(GRANULARITIES)})"
+            ) from None
+        for name, choices in (("graph_encoding", GRAPH_ENCODINGS), ("graph_sampling", GRAPH_SAMPLINGS)):
+            if getattr(self, name) not in choices:
+                raise ValueError(f"CausalACTConfig.{name} must be one of {list(choices)}; got {getattr(self, name)!r}")
+        if not _is_number(self.graph_p) or not 0.0 < self.graph_p < 1.0:
+            raise ValueError(f"CausalACTConfig.graph_p must be a number in (0, 1); got {self.graph_p!r}")
+
+    def feature_shape(self) -> tuple[int, int, int]:
+        """(D, H', W') of the projected feature map that g masks."""
+        h, w = self.feature_grid()
+        return self.hidden_dim, h, w
+
+    def graph_shape(self) -> tuple[int, ...]:
+        """Shape of one compact graph at `graph_granularity`."""
+        return graph_shape(self.graph_granularity, self.feature_shape())
+
+    @classmethod
+    def from_act_config(cls, act: ACTConfig, **graph_fields: Any) -> "CausalACTConfig":
+        """A Causal-ACT config with `act`'s fields and the given graph fields (the rest take defaults)."""
+        return cls(**act.to_dict(), **graph_fields)
+
+
+_GRAPH_PRESETS: dict[str, dict[str, Any]] = {
+    # The paper / the authors' code.
+    "paper": dict(graph_granularity="element", graph_encoding="tokens", graph_sampling="per_batch", graph_p=0.5),
+    # PROVISIONAL: the paper's graph settings until a coarser granularity is chosen on development seeds.
+    "cpu": dict(graph_granularity="element", graph_encoding="tokens", graph_sampling="per_batch", graph_p=0.5),
+}
+PRESET_NAMES = tuple(_GRAPH_PRESETS)
+
+
+def causal_act_preset(name: str) -> CausalACTConfig:
+    """A fresh `CausalACTConfig`: ACT's preset `name` ("paper" or "cpu") plus that preset's graph settings."""
+    if name not in _GRAPH_PRESETS:
+        raise ValueError(f"unknown Causal-ACT preset {name!r}; valid presets are {list(PRESET_NAMES)}")
+    return CausalACTConfig.from_act_config(act_preset(name), **_GRAPH_PRESETS[name])

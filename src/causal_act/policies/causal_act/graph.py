@@ -1,0 +1,229 @@
+"""Causal graphs over ACT's projected image feature map: shapes, expansion, sampling, storage encoding.
+
+A Causal-ACT graph g is a binary array that multiplies the projected feature map x of shape (D, H', W')
+(D = hidden_dim channels over an H' x W' spatial grid). It can be stored at several granularities; the
+*compact* graph is what is sampled and searched over, the *expanded* graph is the (B or 1, D, H', W') float
+mask the model applies:
+
+=================  =====================  ===================================================================
+granularity        compact shape          meaning of one bit
+=================  =====================  ===================================================================
+``"element"``      (D, H', W')            one entry of the feature map (the paper; 153,600 bits at 480x640)
+``"token"``        (H', W')               one spatial cell, all D channels (one image token)
+``"channel"``      (D,)                   one feature channel at every cell
+``"grid:RxC"``     (R, C)                 a block of cells of an R x C partition of the H' x W' grid
+=================  =====================  ===================================================================
+
+Grid blocks. The H' rows are split into R consecutive bands as evenly as possible: row i belongs to band
+floor(i * R / H'), so band sizes differ by at most one and the larger bands come first (H'=15, R=4 gives
+4, 4, 4, 3 rows). Columns are split into C bands the same way. Every cell lies in exactly one block.
+
+All functions here are pure (no policy, no simulator). They accept torch tensors or numpy arrays and return the
+same kind, except `sample_graph` / `full_graph` which return torch tensors.
+"""
+
+from __future__ import annotations
+
+import base64
+import re
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+GRANULARITIES = ("element", "token", "channel", "grid:RxC")
+_GRID_RE = re.compile(r"^grid:(\d+)x(\d+)$")
+
+FeatureShape = tuple[int, int, int]
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Granularity and shapes.
+# ----------------------------------------------------------------------------------------------------------
+def parse_granularity(granularity: str) -> tuple[str, tuple[int, int] | None]:
+    """("element" | "token" | "channel", None) or ("grid", (R, C)). ValueError for anything else."""
+    if granularity in ("element", "token", "channel"):
+        return granularity, None
+    m = _GRID_RE.match(granularity) if isinstance(granularity, str) else None
+    if m is None:
+        raise ValueError(
+            f"graph granularity must be one of {list(GRANULARITIES)} (e.g. 'grid:3x4'); got {granularity!r}"
+        )
+    rows, cols = int(m.group(1)), int(m.group(2))
+    if rows < 1 or cols < 1:
+        raise ValueError(f"graph granularity {granularity!r}: grid rows and columns must be >= 1")
+    return "grid", (rows, cols)
+
+
+def _check_feature_shape(feature_shape: Sequence[int]) -> FeatureShape:
+    fs = tuple(int(v) for v in feature_shape)
+    if len(fs) != 3 or any(v < 1 for v in fs):
+        raise ValueError(f"feature_shape must be (D, H', W') with positive sizes; got {tuple(feature_shape)!r}")
+    return fs  # type: ignore[return-value]
+
+
+def graph_shape(granularity: str, feature_shape: Sequence[int]) -> tuple[int, ...]:
+    """Shape of the compact graph of `granularity` over a (D, H', W') feature map."""
+    d, h, w = _check_feature_shape(feature_shape)
+    kind, grid = parse_granularity(granularity)
+    if kind == "element":
+        return (d, h, w)
+    if kind == "token":
+        return (h, w)
+    if kind == "channel":
+        return (d,)
+    rows, cols = grid  # type: ignore[misc]
+    if rows > h or cols > w:
+        raise ValueError(
+            f"graph granularity {granularity!r} needs R <= H' and C <= W', but the feature grid is {h}x{w}"
+        )
+    return (rows, cols)
+
+
+def grid_band_index(n_cells: int, n_bands: int) -> np.ndarray:
+    """(n_cells,) int: the band of each cell when n_cells are split into n_bands consecutive, near-equal bands."""
+    if not 1 <= n_bands <= n_cells:
+        raise ValueError(f"cannot split {n_cells} cells into {n_bands} bands (need 1 <= bands <= cells)")
+    return (np.arange(n_cells) * n_bands) // n_cells
+
+
+def grid_block_slices(granularity: str, feature_shape: Sequence[int]) -> list[list[tuple[slice, slice]]]:
+    """For a "grid:RxC" granularity: blocks[r][c] = (row slice, column slice) of the cells block (r, c) covers."""
+    kind, grid = parse_granularity(granularity)
+    if kind != "grid":
+        raise ValueError(f"grid_block_slices needs a 'grid:RxC' granularity; got {granularity!r}")
+    _, h, w = _check_feature_shape(feature_shape)
+    graph_shape(granularity, feature_shape)  # validates R <= H', C <= W'
+    rows, cols = grid  # type: ignore[misc]
+
+    def bands(n: int, k: int) -> list[slice]:
+        idx = grid_band_index(n, k)  # non-decreasing, so each band is a contiguous run
+        return [slice(int(np.flatnonzero(idx == b)[0]), int(np.flatnonzero(idx == b)[-1]) + 1) for b in range(k)]
+
+    rs, cs = bands(h, rows), bands(w, cols)
+    return [[(r, c) for c in cs] for r in rs]
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Validation and expansion.
+# ----------------------------------------------------------------------------------------------------------
+def split_batch(g: Any, shape: Sequence[int], name: str = "graph") -> tuple[int | None, tuple[int, ...]]:
+    """Classify g's shape: `shape` (batch-shared -> None) or (B, *shape) (per-sample -> B).
+
+    ValueError naming the expected and the received shape otherwise."""
+    shape = tuple(shape)
+    got = tuple(g.shape)
+    if got == shape:
+        return None, got
+    if len(got) == len(shape) + 1 and got[1:] == shape:
+        return got[0], got
+    raise ValueError(
+        f"{name} has shape {got}; expected {shape} (one graph for the batch) or (B, {', '.join(map(str, shape))})"
+        " (one per sample)"
+    )
+
+
+def expand_graph(g: Any, granularity: str, feature_shape: Sequence[int]) -> Any:
+    """Element-level float mask (B or 1, D, H', W') of a compact graph (`shape` or (B, *shape)).
+
+    Returns a torch float tensor (on g's device; float32 unless g is already floating) for a torch input, a
+    float32 numpy array otherwise."""
+    d, h, w = _check_feature_shape(feature_shape)
+    shape = graph_shape(granularity, feature_shape)
+    is_torch = isinstance(g, Tensor)
+    if not is_torch:
+        g = np.asarray(g)
+    b, _ = split_batch(g, shape)
+    g = g[None] if b is None else g  # (B', *shape)
+    g = (g if g.is_floating_point() else g.float()) if is_torch else g.astype(np.float32)
+    kind, grid = parse_granularity(granularity)
+    if kind == "element":
+        out = g  # (B', D, H', W')
+    elif kind == "token":
+        out = g[:, None]  # (B', 1, H', W')
+    elif kind == "channel":
+        out = g[:, :, None, None]  # (B', D, 1, 1)
+    else:
+        rows, cols = grid  # type: ignore[misc]
+        ri, ci = grid_band_index(h, rows), grid_band_index(w, cols)
+        if is_torch:
+            ri_t = torch.as_tensor(ri, device=g.device)
+            ci_t = torch.as_tensor(ci, device=g.device)
+            out = g[:, ri_t[:, None], ci_t[None, :]][:, None]  # (B', 1, H', W')
+        else:
+            out = g[:, ri[:, None], ci[None, :]][:, None]  # (B', 1, H', W')
+    target = (out.shape[0], d, h, w)
+    if is_torch:
+        return out.expand(target).contiguous()  # (B', D, H', W')
+    return np.ascontiguousarray(np.broadcast_to(out, target))  # (B', D, H', W')
+
+
+def graph_to_cells(g_expanded: Any) -> Any:
+    """(H', W') fraction of the graph's entries kept in each spatial cell (over channels, and over the batch
+    if given) of an expanded (D, H', W') or (B, D, H', W') graph. For heatmaps."""
+    if g_expanded.ndim not in (3, 4):
+        raise ValueError(f"graph_to_cells expects (D, H', W') or (B, D, H', W'); got shape {tuple(g_expanded.shape)}")
+    if isinstance(g_expanded, Tensor):
+        g = g_expanded.float()
+        return g.mean(dim=tuple(range(g.ndim - 2)))  # (H', W')
+    g = np.asarray(g_expanded, dtype=np.float64)
+    return g.mean(axis=tuple(range(g.ndim - 2))).astype(np.float32)  # (H', W')
+
+
+def check_binary(g: Any, name: str = "graph") -> None:
+    """ValueError unless every entry of g is 0 or 1."""
+    arr = g.detach().cpu().numpy() if isinstance(g, Tensor) else np.asarray(g)
+    if arr.size and not np.isin(arr, (0, 1)).all():
+        bad = np.unique(arr[~np.isin(arr, (0, 1))])[:5]
+        raise ValueError(f"{name} must be binary (0/1); found values such as {bad.tolist()}")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Sampling.
+# ----------------------------------------------------------------------------------------------------------
+def sample_graph(
+    shape: Sequence[int],
+    p: float = 0.5,
+    generator: torch.Generator | None = None,
+    batch: int | None = None,
+) -> Tensor:
+    """iid Bernoulli(p) graph, float32 on the CPU: `shape`, or (batch, *shape) when `batch` is given.
+
+    generator None draws from torch's global RNG (so a training step seeded with torch.manual_seed draws the
+    same graph when it is re-run or resumed)."""
+    if not 0.0 <= p <= 1.0:
+        raise ValueError(f"sample_graph: p must be in [0, 1]; got {p!r}")
+    size = tuple(int(v) for v in shape) if batch is None else (int(batch), *map(int, shape))
+    # Draw on the CPU: the CPU generator is the one the trainer seeds and checkpoints.
+    return (torch.rand(size, generator=generator) < p).float()
+
+
+def full_graph(shape: Sequence[int], batch: int | None = None) -> Tensor:
+    """All-ones graph (keep everything), float32: `shape` or (batch, *shape)."""
+    size = tuple(int(v) for v in shape) if batch is None else (int(batch), *map(int, shape))
+    return torch.ones(size)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Compact text encoding (for JSONL traces).
+# ----------------------------------------------------------------------------------------------------------
+def pack_graph(g: Any) -> str:
+    """Bit-packed, base64 text of a binary graph (C order). 153,600 bits -> 25,600 characters."""
+    arr = g.detach().cpu().numpy() if isinstance(g, Tensor) else np.asarray(g)
+    check_binary(arr)
+    return base64.b64encode(np.packbits(arr.astype(np.uint8).ravel()).tobytes()).decode("ascii")
+
+
+def unpack_graph(text: str, shape: Sequence[int]) -> np.ndarray:
+    """Inverse of `pack_graph`: a uint8 array of `shape`."""
+    shape = tuple(int(v) for v in shape)
+    n = int(np.prod(shape))
+    try:
+        raw = np.frombuffer(base64.b64decode(text.encode("ascii"), validate=True), dtype=np.uint8)
+    except (ValueError, TypeError, AttributeError) as exc:
+        raise ValueError(f"packed graph is not valid base64: {exc}") from None
+    if raw.size != (n + 7) // 8:
+        raise ValueError(f"packed graph holds {raw.size * 8} bits; a graph of shape {shape} needs {n}")
+    return np.unpackbits(raw, count=n).reshape(shape)
