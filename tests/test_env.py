@@ -112,3 +112,15 @@ def test_full_quality_renders():
     obs, _ = env.reset(seed=0)
     assert obs["images"]["top"].std() > 1
     env.close()
+
+
+def test_missing_gl_libraries_give_one_clear_error(monkeypatch):
+    from causal_act.sim import rendering
+
+    monkeypatch.delenv("MUJOCO_GL", raising=False)
+    monkeypatch.setattr(rendering.ctypes.util, "find_library", lambda name: None)
+    monkeypatch.setattr(rendering.sys, "platform", "linux")
+    assert rendering.select_gl_backend() == "none"
+    env = TransferCubeEnv("clean", cameras=())
+    with pytest.raises(rendering.RenderingUnavailable, match="libegl1"):
+        rendering.make_renderer(env.model, 48, 64)

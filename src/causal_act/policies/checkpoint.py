@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import importlib
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
+
+from causal_act.utils.io import atomic_path
 
 MODEL_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
@@ -65,18 +65,6 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
-def _atomic_write(path: Path, write) -> None:  # noqa: ANN001 - write(tmp_path: str) -> None
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def save_checkpoint(directory: str | Path, model: nn.Module, config: Any = None, extra: dict | None = None) -> Path:
     """Write `model` (state dict) and its config + metadata to `directory` (created if needed).
 
@@ -117,13 +105,10 @@ def save_checkpoint(directory: str | Path, model: nn.Module, config: Any = None,
     except (TypeError, ValueError) as exc:
         raise ValueError(f"save_checkpoint: metadata/extra is not JSON-serialisable: {exc}") from exc
 
-    _atomic_write(directory / MODEL_FILE, lambda tmp: save_file(state, tmp, metadata={"format": "pt"}))
-
-    def write_json(tmp: str) -> None:
-        with open(tmp, "w") as f:
-            f.write(text)
-
-    _atomic_write(directory / CONFIG_FILE, write_json)
+    with atomic_path(directory / MODEL_FILE) as tmp:
+        save_file(state, str(tmp), metadata={"format": "pt"})
+    with atomic_path(directory / CONFIG_FILE) as tmp:
+        tmp.write_text(text)
     return directory
 
 

@@ -1,0 +1,200 @@
+"""Causal-ACT (Chen et al. 2025): ACT whose projected image features are multiplied by a binary causal graph g,
+and which is also given g: pi(a | x * g, g, qpos, z).
+
+How g enters the model (B = batch, D = hidden_dim, H' x W' = feature grid):
+
+1. The compact graph (any granularity, see `graph.py`) is expanded to an element-level float mask
+   (B or 1, D, H', W') and multiplied into the feature map right after ACT's 1x1 input projection
+   (ACT's `feature_mask` machinery), so a 0 bit removes that entry from every downstream computation.
+2. With ``graph_encoding="tokens"`` the expanded mask also gives H'*W' extra encoder tokens (the transformer
+   form of de Haan's [x*g, g], as in the authors' code): token (i, j) = Linear(D -> D) of the mask's D-bit
+   column at cell (i, j); its position embedding = the cell's 2D sine embedding (the same one its image token
+   has, so the model can pair a graph token with the image token it masks) + one learned "graph token"
+   embedding (so the two kinds of token are distinguishable). Coarse granularities are expanded to element
+   level first, so the architecture and parameter count do not depend on the granularity (a token graph
+   gives columns of all-0 or all-1). The decoder cross-attends to the graph tokens as to any other memory.
+   The authors instead fed the raw bit columns as the tokens and as their position embeddings; the
+   projection + cell position used here costs D*D + 2D parameters (263 k at D = 512).
+   With ``graph_encoding="none"`` g only masks (an ablation).
+
+Graph sources, in every entry point (`forward`, `compute_loss`, `predict_chunk`), at most one of:
+    graph=         the compact graph (keyword-only): `config.graph_shape()` (shared by the batch) or
+                   (B, *graph_shape) (one per sample); torch or numpy, 0/1 values.
+    feature_mask=  an already expanded element graph, broadcastable to (B, D, H', W') (what the evaluation
+                   runner passes; also the positional second argument, as in ACT).
+    batch[GRAPH]   a compact graph stored in the batch (e.g. one per sample from a data loader).
+If none is given, `compute_loss` draws one: in train mode from torch's global RNG per `graph_sampling` (so a
+seeded training step is reproducible and resumable); in eval mode (validation) one graph per sample from a
+generator with a fixed seed, so validation losses are comparable across steps. `forward` and `predict_chunk`
+require a graph; inference uses z = 0 as in ACT.
+
+`graph` is keyword-only because ACT's `compute_loss` calls `self.forward(batch, feature_mask)` positionally:
+keeping ACT's positional signature means a positional second argument always means an element-level mask.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from causal_act.policies.act.modeling import ACTPolicy
+from causal_act.policies.causal_act.configuration import CausalACTConfig
+from causal_act.policies.causal_act.graph import expand_graph, full_graph, sample_graph, split_batch
+from causal_act.policies.keys import GRAPH, OBS_QPOS
+
+# Seed of the graphs drawn for eval-mode `compute_loss` calls without a graph (validation).
+VALIDATION_GRAPH_SEED = 0
+
+
+class CausalACTPolicy(ACTPolicy):
+    """Causal-ACT policy. See the module docstring for how the graph enters the model.
+
+    Args:
+        config: a `CausalACTConfig` (input_mode must be "image").
+        load_backbone_weights: as for `ACTPolicy`.
+    """
+
+    policy_type = "causal_act"
+    config_class = CausalACTConfig
+
+    def __init__(self, config: CausalACTConfig, load_backbone_weights: bool = True) -> None:
+        if not isinstance(config, CausalACTConfig):
+            raise TypeError(f"CausalACTPolicy needs a CausalACTConfig; got {type(config).__name__}")
+        super().__init__(config, load_backbone_weights=load_backbone_weights)
+        self.config: CausalACTConfig
+        d = config.hidden_dim
+        if config.graph_encoding == "tokens":
+            self.graph_proj = nn.Linear(d, d)
+            self.graph_token_embed = nn.Embedding(1, d)
+
+    # ------------------------------------------------------------------------------------------------------
+    # Graphs.
+    # ------------------------------------------------------------------------------------------------------
+    def graph_shape(self) -> tuple[int, ...]:
+        """Shape of one compact graph at the configured granularity."""
+        return self.config.graph_shape()
+
+    def full_graph(self) -> Tensor:
+        """The all-ones compact graph (keeps every feature)."""
+        return full_graph(self.graph_shape())
+
+    def sample_graph(self, batch_size: int, generator: torch.Generator | None = None,
+                     sampling: str | None = None) -> Tensor:
+        """A random compact training graph (CPU, float32): `graph_shape` for "per_batch", (B, *graph_shape)
+        for "per_sample" (`sampling` defaults to the config's). generator None = torch's global RNG."""
+        sampling = self.config.graph_sampling if sampling is None else sampling
+        if sampling == "per_batch":
+            return sample_graph(self.graph_shape(), self.config.graph_p, generator)
+        if sampling == "per_sample":
+            return sample_graph(self.graph_shape(), self.config.graph_p, generator, batch=batch_size)
+        raise ValueError(f"sampling must be 'per_batch' or 'per_sample'; got {sampling!r}")
+
+    def expand_graph(self, graph: Any, batch_size: int | None = None) -> Tensor:
+        """Element-level float mask (1 or B, D, H', W') on the model's device of a compact graph.
+
+        batch_size: if given, a per-sample graph must have exactly this many graphs."""
+        g = graph if isinstance(graph, Tensor) else torch.as_tensor(np.asarray(graph))
+        n, _ = split_batch(g, self.graph_shape(), name=f"graph ({self.config.graph_granularity} granularity)")
+        if n is not None and batch_size is not None and n not in (1, batch_size):
+            raise ValueError(f"graph holds {n} per-sample graphs but the batch has {batch_size} samples")
+        g = g.to(self.qpos_mean.device)
+        return expand_graph(g, self.config.graph_granularity, self.feature_shape())  # (1 or B, D, H', W')
+
+    def _check_feature_mask(self, mask: Any, batch_size: int) -> Tensor:
+        m = mask if isinstance(mask, Tensor) else torch.as_tensor(np.asarray(mask))
+        full = (batch_size, *self.feature_shape())
+        try:
+            ok = m.ndim <= 4 and torch.broadcast_shapes(m.shape, full) == full
+        except RuntimeError:
+            ok = False
+        if not ok:
+            raise ValueError(
+                f"feature_mask of shape {tuple(m.shape)} does not broadcast to the feature map {full} "
+                f"(expected (1 or B, D, H', W') = (1 or {batch_size}, {', '.join(map(str, full[1:]))}))"
+            )
+        m = m.reshape((1,) * (4 - m.ndim) + tuple(m.shape))  # (B' or 1, D or 1, H' or 1, W' or 1)
+        m = m.to(device=self.qpos_mean.device, dtype=torch.float32 if not m.is_floating_point() else m.dtype)
+        # Full size so that the graph tokens always see a D-vector per cell.
+        return m.expand(m.shape[0], *full[1:])  # (B' or 1, D, H', W')
+
+    def resolve_mask(
+        self, batch: Mapping[str, Tensor], graph: Any = None, feature_mask: Any = None
+    ) -> Tensor | None:
+        """The expanded (1 or B, D, H', W') mask from whichever graph source is given, or None if none is."""
+        if OBS_QPOS not in batch:
+            raise KeyError(f"batch lacks {OBS_QPOS!r}")
+        b = batch[OBS_QPOS].shape[0]
+        sources = [name for name, v in (("graph", graph), ("feature_mask", feature_mask),
+                                        (f"batch[{GRAPH!r}]", batch.get(GRAPH))) if v is not None]
+        if len(sources) > 1:
+            raise ValueError(f"give the graph only once; got {' and '.join(sources)}")
+        if graph is None and feature_mask is None and batch.get(GRAPH) is not None:
+            graph = batch[GRAPH]
+        if graph is not None:
+            return self.expand_graph(graph, batch_size=b)
+        if feature_mask is not None:
+            return self._check_feature_mask(feature_mask, b)
+        return None
+
+    def _require_mask(self, where: str, batch, graph, feature_mask) -> Tensor:
+        mask = self.resolve_mask(batch, graph, feature_mask)
+        if mask is None:
+            raise ValueError(
+                f"CausalACTPolicy.{where} needs a causal graph: pass graph= (compact, shape {self.graph_shape()} "
+                f"at {self.config.graph_granularity!r} granularity, e.g. the searched g* or policy.full_graph()), "
+                f"feature_mask= (expanded, (1, {', '.join(map(str, self.feature_shape()))})) or batch[{GRAPH!r}]"
+            )
+        return mask
+
+    # ------------------------------------------------------------------------------------------------------
+    # Forward.
+    # ------------------------------------------------------------------------------------------------------
+    def build_encoder_input(
+        self, batch: Mapping[str, Tensor], qpos: Tensor, latent_token: Tensor, feature_mask: Tensor | None
+    ) -> tuple[Tensor, Tensor]:
+        """ACT's tokens (with the image features masked) + the H'*W' graph tokens when graph_encoding="tokens"."""
+        if feature_mask is None:
+            raise ValueError("CausalACTPolicy.build_encoder_input needs the expanded graph (feature_mask)")
+        x, pos = super().build_encoder_input(batch, qpos, latent_token, feature_mask)  # (B, N, D), (1, N, D)
+        if self.config.graph_encoding == "none":
+            return x, pos
+        cols = feature_mask.flatten(2).transpose(1, 2)  # (B' or 1, H'*W', D): the D-bit column of each cell
+        tokens = self.graph_proj(cols.float()).to(x.dtype).expand(x.shape[0], -1, -1)  # (B, H'*W', D)
+        # Same cell position as the image token it masks, plus a marker that this is a graph token.
+        graph_pos = self.image_pos + self.graph_token_embed.weight[None]  # (1, H'*W', D)
+        return torch.cat([x, tokens], dim=1), torch.cat([pos, graph_pos.to(pos.dtype)], dim=1)
+
+    def forward(
+        self, batch: Mapping[str, Tensor], feature_mask: Any = None, *, graph: Any = None
+    ) -> tuple[Tensor, tuple[Tensor | None, Tensor | None]]:
+        """ACT's forward under a graph (required; see the module docstring for the sources)."""
+        mask = self._require_mask("forward", batch, graph, feature_mask)
+        obs = {k: v for k, v in batch.items() if k != GRAPH}
+        return super().forward(obs, mask)
+
+    def compute_loss(
+        self, batch: Mapping[str, Tensor], feature_mask: Any = None, *, graph: Any = None
+    ) -> tuple[Tensor, dict[str, float]]:
+        """ACT's loss under the given graph, or under a random one when none is given (module docstring)."""
+        mask = self.resolve_mask(batch, graph, feature_mask)
+        if mask is None:
+            b = batch[OBS_QPOS].shape[0]
+            if self.training:
+                g = self.sample_graph(b)  # torch's global RNG: seeded per step by the trainer
+            else:
+                gen = torch.Generator().manual_seed(VALIDATION_GRAPH_SEED)
+                g = self.sample_graph(b, generator=gen, sampling="per_sample")  # (B, *graph_shape)
+            mask = self.expand_graph(g, batch_size=b)
+        obs = {k: v for k, v in batch.items() if k != GRAPH}
+        return super().compute_loss(obs, mask)
+
+    @torch.no_grad()
+    def predict_chunk(self, batch: Mapping[str, Tensor], feature_mask: Any = None, *, graph: Any = None) -> Tensor:
+        """Un-normalised action chunk (B, S, action_dim) under the graph (required), z = 0."""
+        mask = self._require_mask("predict_chunk", batch, graph, feature_mask)
+        obs = {k: v for k, v in batch.items() if k != GRAPH}
+        return super().predict_chunk(obs, mask)
