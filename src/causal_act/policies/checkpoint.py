@@ -31,6 +31,7 @@ FORMAT_VERSION = 1
 # policy_type -> "module:Class". Imported lazily so that this module has no dependency on any policy.
 POLICY_CLASSES: dict[str, str] = {
     "act": "causal_act.policies.act.modeling:ACTPolicy",
+    "causal_act": "causal_act.policies.causal_act.modeling:CausalACTPolicy",
 }
 
 

@@ -14,9 +14,10 @@ granularity        compact shape          meaning of one bit
 ``"grid:RxC"``     (R, C)                 a block of cells of an R x C partition of the H' x W' grid
 =================  =====================  ===================================================================
 
-Grid blocks. The H' rows are split into R consecutive bands as evenly as possible: row i belongs to band
-floor(i * R / H'), so band sizes differ by at most one and the larger bands come first (H'=15, R=4 gives
-4, 4, 4, 3 rows). Columns are split into C bands the same way. Every cell lies in exactly one block.
+Grid blocks. The H' rows are split into R consecutive bands as evenly as possible, as `numpy.array_split`
+does: the first H' mod R bands get ceil(H'/R) rows, the others floor(H'/R) (H'=15, R=4 gives 4, 4, 4, 3 rows;
+W'=20, C=6 gives 4, 4, 3, 3, 3, 3 columns). Columns are split into C bands the same way. Every cell lies in
+exactly one block.
 
 All functions here are pure (no policy, no simulator). They accept torch tensors or numpy arrays and return the
 same kind, except `sample_graph` / `full_graph` which return torch tensors.
@@ -86,7 +87,9 @@ def grid_band_index(n_cells: int, n_bands: int) -> np.ndarray:
     """(n_cells,) int: the band of each cell when n_cells are split into n_bands consecutive, near-equal bands."""
     if not 1 <= n_bands <= n_cells:
         raise ValueError(f"cannot split {n_cells} cells into {n_bands} bands (need 1 <= bands <= cells)")
-    return (np.arange(n_cells) * n_bands) // n_cells
+    base, extra = divmod(n_cells, n_bands)
+    sizes = [base + (1 if b < extra else 0) for b in range(n_bands)]  # the larger bands first
+    return np.repeat(np.arange(n_bands), sizes)
 
 
 def grid_block_slices(granularity: str, feature_shape: Sequence[int]) -> list[list[tuple[slice, slice]]]:

@@ -1,0 +1,523 @@
+"""Tests of Causal-ACT (graphs, policy, checkpoint) and of the targeted-intervention search (CPU, fast)."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from causal_act.policies.act import ACTPolicy, act_preset
+from causal_act.policies.causal_act import CausalACTConfig, CausalACTPolicy, causal_act_preset
+from causal_act.policies.causal_act.graph import (
+    expand_graph,
+    full_graph,
+    graph_shape,
+    graph_to_cells,
+    grid_block_slices,
+    pack_graph,
+    sample_graph,
+    unpack_graph,
+)
+from causal_act.policies.checkpoint import load_checkpoint, save_checkpoint
+from causal_act.policies.factory import make_policy, policy_config
+from causal_act.policies.keys import ACTION, ACTION_IS_PAD, GRAPH, OBS_IMAGE, OBS_QPOS
+from causal_act.search import TargetedInterventionSearch, load_graph, save_graph
+from causal_act.search.intervention import _loo_r2
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # Other jobs share the 2 cores: one thread avoids oversubscription stalls. Restored for other test files.
+    before = torch.get_num_threads()
+    torch.set_num_threads(int(os.environ.get("CAUSAL_ACT_TEST_THREADS", "1")))
+    yield
+    torch.set_num_threads(before)
+
+
+GRANULARITIES = ["element", "token", "channel", "grid:2x3"]
+
+
+def tiny_config(**changes) -> CausalACTConfig:
+    """96x128 images -> a 3x4 feature grid; D = 32."""
+    base = dict(
+        image_size=(96, 128),
+        backbone_weights=None,
+        backbone_init="scratch",
+        norm="group_norm",
+        hidden_dim=32,
+        n_heads=4,
+        dim_feedforward=64,
+        n_encoder_layers=1,
+        n_vae_encoder_layers=1,
+        n_decoder_layers=1,
+        chunk_size=5,
+    )
+    base.update(changes)
+    return CausalACTConfig(**base)
+
+
+def make_model(config: CausalACTConfig, seed: int = 0) -> CausalACTPolicy:
+    torch.manual_seed(seed)
+    model = CausalACTPolicy(config)
+    g = torch.Generator().manual_seed(123)
+    model.set_normalization({
+        OBS_QPOS: {"mean": torch.randn(config.state_dim, generator=g), "std": torch.rand(config.state_dim, generator=g) + 0.5},
+        ACTION: {"mean": torch.randn(config.action_dim, generator=g), "std": torch.rand(config.action_dim, generator=g) + 0.5},
+    })
+    return model
+
+
+def make_batch(config: CausalACTConfig, batch_size: int = 2, seed: int = 1) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    h, w = config.image_size
+    is_pad = torch.zeros(batch_size, config.chunk_size, dtype=torch.bool)
+    is_pad[:, -1] = True
+    return {
+        OBS_QPOS: torch.randn(batch_size, config.state_dim, generator=g),
+        OBS_IMAGE: torch.randint(0, 256, (batch_size, 3, h, w), generator=g, dtype=torch.uint8),
+        ACTION: torch.randn(batch_size, config.chunk_size, config.action_dim, generator=g),
+        ACTION_IS_PAD: is_pad,
+    }
+
+
+def obs_only(batch: dict) -> dict:
+    return {k: v for k, v in batch.items() if k not in (ACTION, ACTION_IS_PAD)}
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Graph functions.
+# --------------------------------------------------------------------------------------------------------------
+FS = (8, 5, 7)  # (D, H', W')
+
+
+def test_graph_shapes():
+    assert graph_shape("element", FS) == (8, 5, 7)
+    assert graph_shape("token", FS) == (5, 7)
+    assert graph_shape("channel", FS) == (8,)
+    assert graph_shape("grid:2x3", FS) == (2, 3)
+    assert graph_shape("grid:5x7", FS) == (5, 7)
+    with pytest.raises(ValueError, match="R <= H'.*5x7"):
+        graph_shape("grid:6x2", FS)
+    with pytest.raises(ValueError, match="granularity must be one of"):
+        graph_shape("cells", FS)
+    with pytest.raises(ValueError, match="granularity must be one of"):
+        graph_shape("grid:2by3", FS)
+
+
+@pytest.mark.parametrize("granularity", GRANULARITIES)
+def test_expand_graph_shapes_and_meaning(granularity):
+    shape = graph_shape(granularity, FS)
+    g = sample_graph(shape, generator=torch.Generator().manual_seed(0))
+    e = expand_graph(g, granularity, FS)
+    assert e.shape == (1, *FS) and e.dtype == torch.float32
+    gb = sample_graph(shape, generator=torch.Generator().manual_seed(1), batch=3)
+    eb = expand_graph(gb, granularity, FS)
+    assert eb.shape == (3, *FS)
+    # numpy in -> the same values, numpy out.
+    en = expand_graph(gb.numpy().astype(np.uint8), granularity, FS)
+    assert isinstance(en, np.ndarray) and en.dtype == np.float32
+    np.testing.assert_array_equal(en, eb.numpy())
+    # Meaning of a bit.
+    if granularity == "element":
+        torch.testing.assert_close(e[0], g)
+    elif granularity == "token":
+        torch.testing.assert_close(e[0], g[None].expand(FS))
+    elif granularity == "channel":
+        torch.testing.assert_close(e[0], g[:, None, None].expand(FS))
+    # Fraction kept per cell.
+    cells = graph_to_cells(eb)
+    assert cells.shape == FS[1:]
+    torch.testing.assert_close(cells, eb.mean(dim=(0, 1)))
+
+
+@pytest.mark.parametrize("granularity", ["grid:2x3", "grid:4x4", "grid:5x7", "grid:1x1", "grid:3x2"])
+def test_grid_blocks_cover_every_cell_exactly_once(granularity):
+    rows, cols = graph_shape(granularity, FS)
+    total = np.zeros(FS)
+    for r in range(rows):
+        for c in range(cols):
+            one_hot = np.zeros((rows, cols), dtype=np.uint8)
+            one_hot[r, c] = 1
+            block = expand_graph(one_hot, granularity, FS)[0]  # (D, H', W')
+            assert block.sum() > 0
+            rs, cs = grid_block_slices(granularity, FS)[r][c]
+            expected = np.zeros(FS)
+            expected[:, rs, cs] = 1
+            np.testing.assert_array_equal(block, expected)
+            total += block
+    np.testing.assert_array_equal(total, np.ones(FS))
+    # Near-equal bands, the larger first: 5 rows in 2 bands = 3 + 2.
+    if granularity == "grid:2x3":
+        blocks = grid_block_slices(granularity, FS)
+        assert [b[0][0] for b in blocks] == [slice(0, 3), slice(3, 5)]
+        assert [b[1] for b in blocks[0]] == [slice(0, 3), slice(3, 5), slice(5, 7)]
+
+
+def test_expand_graph_wrong_shape_names_both():
+    with pytest.raises(ValueError, match=r"\(4, 7\).*expected \(5, 7\)"):
+        expand_graph(torch.ones(4, 7), "token", FS)
+    with pytest.raises(ValueError, match=r"\(9,\).*expected \(8,\)"):
+        expand_graph(torch.ones(9), "channel", FS)
+    with pytest.raises(ValueError, match=r"\(2, 2, 3, 1\).*expected \(2, 3\)"):
+        expand_graph(np.ones((2, 2, 3, 1)), "grid:2x3", FS)
+
+
+def test_sample_graph_shapes_and_rate():
+    gen = torch.Generator().manual_seed(0)
+    g = sample_graph((50, 40), p=0.3, generator=gen)
+    assert g.shape == (50, 40) and set(g.unique().tolist()) <= {0.0, 1.0}
+    assert abs(g.mean().item() - 0.3) < 0.03
+    assert sample_graph((3, 4), batch=5).shape == (5, 3, 4)
+    assert full_graph((3, 4)).sum() == 12
+    torch.manual_seed(7)
+    a = sample_graph((6, 6))
+    torch.manual_seed(7)
+    torch.testing.assert_close(sample_graph((6, 6)), a)
+
+
+def test_pack_unpack_roundtrip():
+    g = (np.random.default_rng(0).random((7, 3, 5)) < 0.5).astype(np.uint8)
+    text = pack_graph(g)
+    np.testing.assert_array_equal(unpack_graph(text, g.shape), g)
+    with pytest.raises(ValueError, match="needs 126"):
+        unpack_graph(text, (7, 3, 6))
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Config.
+# --------------------------------------------------------------------------------------------------------------
+def test_config_validation_and_roundtrip():
+    c = tiny_config(graph_granularity="grid:2x3", graph_sampling="per_sample")
+    assert c.graph_shape() == (2, 3) and c.feature_shape() == (32, 3, 4)
+    assert CausalACTConfig.from_dict(json.loads(json.dumps(c.to_dict()))) == c
+    with pytest.raises(ValueError, match="graph_granularity.*R <= H'"):
+        tiny_config(graph_granularity="grid:4x4")
+    with pytest.raises(ValueError, match="graph_encoding"):
+        tiny_config(graph_encoding="concat")
+    with pytest.raises(ValueError, match="graph_sampling"):
+        tiny_config(graph_sampling="per_step")
+    with pytest.raises(ValueError, match="graph_p"):
+        tiny_config(graph_p=1.0)
+    with pytest.raises(ValueError, match="input_mode must be 'image'"):
+        tiny_config(input_mode="blind")
+    for name in ("paper", "cpu"):
+        p = causal_act_preset(name)
+        assert (p.graph_granularity, p.graph_encoding, p.graph_sampling, p.graph_p) == ("element", "tokens", "per_batch", 0.5)
+    assert causal_act_preset("paper").graph_shape() == (512, 15, 20)
+    with pytest.raises(ValueError, match="paper"):
+        causal_act_preset("huge")
+
+
+def test_factory_knows_causal_act():
+    c = policy_config("causal-act", "cpu", {"graph_granularity": "token"})
+    assert isinstance(c, CausalACTConfig) and c.graph_shape() == (4, 5)
+    assert policy_config("causal_act", "cpu") == causal_act_preset("cpu")
+    with pytest.raises(ValueError, match="unknown option"):
+        policy_config("act", "cpu", {"graph_granularity": "token"})
+    with pytest.raises(ValueError, match="unknown policy"):
+        policy_config("causalact", "cpu")
+    model = make_policy("causal-act", tiny_config())
+    assert isinstance(model, CausalACTPolicy) and model.policy_type == "causal_act"
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Policy.
+# --------------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("encoding", ["tokens", "none"])
+def test_masked_features_get_zero_gradient(encoding):
+    config = tiny_config(graph_encoding=encoding)
+    model = make_model(config).train()
+    batch = make_batch(config)
+    g = sample_graph(model.graph_shape(), generator=torch.Generator().manual_seed(3))
+    captured = {}
+
+    def keep_grad(module, inputs, output):
+        output.retain_grad()
+        captured["feats"] = output
+
+    handle = model.input_proj.register_forward_hook(keep_grad)
+    loss, _ = model.compute_loss(batch, graph=g)
+    loss.backward()
+    handle.remove()
+    grad = captured["feats"].grad  # (B, D, H', W')
+    mask = g.bool().expand_as(grad)
+    assert grad[~mask].abs().max() == 0
+    assert grad[mask].abs().max() > 0
+
+
+@pytest.mark.parametrize("encoding", ["none", "tokens"])
+def test_masked_out_inputs_do_not_change_the_output(encoding):
+    config = tiny_config(graph_encoding=encoding, graph_granularity="token")
+    model = make_model(config).eval()
+    obs = obs_only(make_batch(config))
+    g = torch.tensor([[1, 0, 0, 1], [0, 1, 0, 0], [1, 1, 0, 0]], dtype=torch.float32)
+    cell_mask = g.bool()[None, None]  # (1, 1, H', W')
+    base = model.predict_chunk(obs, graph=g)
+
+    def perturb(where):
+        def hook(module, inputs, output):
+            noise = 10 * torch.randn_like(output)
+            return output + noise * where.expand_as(output)
+        return hook
+
+    handle = model.input_proj.register_forward_hook(perturb(~cell_mask))
+    masked_noise = model.predict_chunk(obs, graph=g)
+    handle.remove()
+    torch.testing.assert_close(masked_noise, base, rtol=0, atol=0)
+    # Sanity: the same noise on kept cells does change the output.
+    handle = model.input_proj.register_forward_hook(perturb(cell_mask))
+    kept_noise = model.predict_chunk(obs, graph=g)
+    handle.remove()
+    assert (kept_noise - base).abs().max() > 1e-4
+
+
+def test_graph_tokens_tell_the_model_the_graph():
+    # With graph tokens, the same masked features under another graph give another output; without, the
+    # output depends on g only through the mask. All-zero features isolate the graph's own contribution.
+    g1 = torch.tensor([[1, 0, 0, 1], [0, 1, 0, 0], [1, 1, 0, 0]], dtype=torch.float32)
+    g2 = 1 - g1
+    for encoding, differs in (("tokens", True), ("none", False)):
+        model = make_model(tiny_config(graph_encoding=encoding, graph_granularity="token")).eval()
+        obs = obs_only(make_batch(model.config))
+        handle = model.input_proj.register_forward_hook(lambda m, i, o: torch.zeros_like(o))
+        a, b = model.predict_chunk(obs, graph=g1), model.predict_chunk(obs, graph=g2)
+        handle.remove()
+        assert ((a - b).abs().max() > 1e-5) == differs
+
+
+@pytest.mark.parametrize("sampling", ["per_batch", "per_sample"])
+def test_sampling_shapes(sampling):
+    model = make_model(tiny_config(graph_granularity="token", graph_sampling=sampling))
+    g = model.sample_graph(batch_size=3)
+    assert g.shape == ((3, 4) if sampling == "per_batch" else (3, 3, 4))
+    assert model.expand_graph(g, batch_size=3).shape == ((1 if sampling == "per_batch" else 3), 32, 3, 4)
+
+
+def test_training_step_samples_from_the_global_rng_and_is_deterministic():
+    config = tiny_config(graph_sampling="per_sample")
+    batch = make_batch(config, batch_size=3)
+
+    def one_step(seed):
+        model = make_model(config).train()
+        opt = model.make_optimizer()
+        torch.manual_seed(seed)
+        loss, _ = model.compute_loss(batch)
+        loss.backward()
+        opt.step()
+        return loss.detach(), [p.detach().clone() for p in model.parameters()]
+
+    loss_a, params_a = one_step(11)
+    loss_b, params_b = one_step(11)
+    loss_c, _ = one_step(12)
+    assert loss_a == loss_b and all(torch.equal(p, q) for p, q in zip(params_a, params_b))
+    assert loss_a != loss_c
+    # The graph is the first thing drawn: the same loss as sampling it by hand, then passing it.
+    model = make_model(config).train()
+    torch.manual_seed(11)
+    g = model.sample_graph(batch_size=3)
+    loss_d, _ = model.compute_loss(batch, graph=g)
+    assert loss_d.detach() == loss_a
+    # Eval mode (validation): a fixed graph per sample, the same at every call, global RNG untouched.
+    model.eval()
+    torch.manual_seed(0)
+    state = torch.get_rng_state()
+    v1, _ = model.compute_loss(batch)
+    assert torch.equal(torch.get_rng_state(), state)
+    v2, _ = model.compute_loss(batch)
+    assert v1 == v2
+
+
+def test_graph_sources_agree():
+    config = tiny_config(graph_granularity="grid:2x3")
+    model = make_model(config).eval()
+    obs = obs_only(make_batch(config))
+    g = torch.tensor([[1, 0, 1], [0, 1, 1]], dtype=torch.float32)
+    a = model.predict_chunk(obs, graph=g)
+    b = model.predict_chunk(obs, feature_mask=model.expand_graph(g))
+    c = model.predict_chunk(obs, model.expand_graph(g))  # positional = expanded mask, as for ACT
+    d = model.predict_chunk({**obs, GRAPH: g.expand(2, 2, 3)})
+    e = model.predict_chunk(obs, graph=g.numpy())
+    for x in (b, c, d, e):
+        torch.testing.assert_close(x, a)
+    # Per-sample graphs: sample i under graph i.
+    g2 = torch.stack([g, 1 - g])
+    per = model.predict_chunk(obs, graph=g2)
+    torch.testing.assert_close(per[:1], a[:1])
+    alone = model.predict_chunk({k: v[1:] for k, v in obs.items()}, graph=1 - g)
+    torch.testing.assert_close(per[1:], alone, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="only once"):
+        model.predict_chunk(obs, graph=g, feature_mask=model.expand_graph(g))
+
+
+def test_predict_chunk_without_graph_errors_clearly():
+    model = make_model(tiny_config(graph_granularity="token")).eval()
+    obs = obs_only(make_batch(model.config))
+    with pytest.raises(ValueError, match=r"predict_chunk needs a causal graph.*\(3, 4\)"):
+        model.predict_chunk(obs)
+    with pytest.raises(ValueError, match="forward needs a causal graph"):
+        model(obs)
+
+
+def test_wrong_graph_shape_errors_clearly():
+    model = make_model(tiny_config(graph_granularity="token")).eval()
+    obs = obs_only(make_batch(model.config))
+    with pytest.raises(ValueError, match=r"shape \(4, 3\).*expected \(3, 4\)"):
+        model.predict_chunk(obs, graph=torch.ones(4, 3))
+    with pytest.raises(ValueError, match=r"3 per-sample graphs but the batch has 2"):
+        model.predict_chunk(obs, graph=torch.ones(3, 3, 4))
+    with pytest.raises(ValueError, match=r"feature_mask of shape \(1, 16, 3, 4\).*\(2, 32, 3, 4\)"):
+        model.predict_chunk(obs, feature_mask=torch.ones(1, 16, 3, 4))
+
+
+def test_checkpoint_roundtrip_gives_identical_actions(tmp_path):
+    config = tiny_config(graph_granularity="grid:2x3", graph_sampling="per_sample")
+    model = make_model(config).eval()
+    obs = obs_only(make_batch(config))
+    g = torch.tensor([[1, 0, 1], [1, 1, 0]], dtype=torch.float32)
+    before = model.predict_chunk(obs, graph=g)
+    save_checkpoint(tmp_path / "ckpt", model, extra={"step": 3})
+    loaded, loaded_config, extra = load_checkpoint(tmp_path / "ckpt")
+    assert type(loaded) is CausalACTPolicy and loaded_config == model.config and extra == {"step": 3}
+    assert json.loads((tmp_path / "ckpt" / "config.json").read_text())["policy_type"] == "causal_act"
+    torch.testing.assert_close(loaded.predict_chunk(obs, graph=g), before, rtol=0, atol=0)
+
+
+def test_preset_parameter_counts():
+    paper = causal_act_preset("paper").replace(backbone_init="imagenet")  # frozen BN, as with ImageNet weights
+    model = CausalACTPolicy(paper, load_backbone_weights=False)
+    act = ACTPolicy(act_preset("paper").replace(backbone_init="imagenet"), load_backbone_weights=False)
+    n, n_act = model.num_parameters(), act.num_parameters()
+    print(f"Causal-ACT paper preset parameters: {n:,} (ACT {n_act:,} + graph tokens {n - n_act:,})")
+    assert model.feature_shape() == (512, 15, 20) and model.graph_shape() == (512, 15, 20)
+    assert n - n_act == 512 * 512 + 512 + 512  # Linear(D -> D) + the graph-token embedding
+    assert 82_000_000 <= n_act <= 86_000_000
+    cpu = CausalACTPolicy(causal_act_preset("cpu"))
+    print(f"Causal-ACT cpu preset parameters: {cpu.num_parameters():,}; graph shape {cpu.graph_shape()}")
+    assert cpu.graph_shape() == (256, 4, 5)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Search.
+# --------------------------------------------------------------------------------------------------------------
+def planted_reward(shape, positive, negative, noise=0.3, seed=0):
+    weights = np.zeros(shape)
+    for cell in positive:
+        weights[cell] = 1.0
+    for cell in negative:
+        weights[cell] = -1.0
+
+    def reward(g, episode):
+        rng = np.random.default_rng([seed, episode])
+        return float((weights * g).sum() + noise * rng.standard_normal())
+
+    return reward
+
+
+POSITIVE = [(1, 1), (1, 2), (2, 1)]
+NEGATIVE = [(0, 4), (3, 0), (3, 3)]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_search_recovers_a_planted_linear_reward(seed):
+    shape = (4, 5)  # token granularity on a 4x5 feature grid
+    search = TargetedInterventionSearch(shape, seed=seed)
+    diag = search.run(planted_reward(shape, POSITIVE, NEGATIVE, seed=seed), iterations=50)
+    best = search.best_graph()
+    assert all(best[c] == 1 for c in POSITIVE) and all(best[c] == 0 for c in NEGATIVE)
+    assert diag["iterations"] == 50 and diag["r2_loo"] > 0.5
+    assert 0.0 <= diag["best_graph_kept_fraction"] <= 1.0
+    assert diag["best_sampled_return"] == max(search.iteration_returns())
+
+
+def test_ridge_matches_primal_solution_and_brute_force_loo():
+    rng = np.random.default_rng(0)
+    x = (rng.random((12, 6)) < 0.5).astype(np.float64)
+    y = x @ rng.standard_normal(6) + 0.1 * rng.standard_normal(12)
+    search = TargetedInterventionSearch((6,), alpha=1.0)
+    for g, r in zip(x, y):
+        search.record(g.astype(np.uint8), r)
+    xc, yc = x - x.mean(0), y - y.mean()
+    w = np.linalg.solve(xc.T @ xc + np.eye(6), xc.T @ yc)
+    np.testing.assert_allclose(search.w, w, atol=1e-10)
+    np.testing.assert_allclose(search.intercept, y.mean() - x.mean(0) @ w, atol=1e-10)
+    # Leave-one-out by refitting n times.
+    errs = []
+    for i in range(12):
+        keep = np.arange(12) != i
+        xi, yi = x[keep], y[keep]
+        xic, yic = xi - xi.mean(0), yi - yi.mean()
+        wi = np.linalg.solve(xic.T @ xic + np.eye(6), xic.T @ yic)
+        errs.append(y[i] - (yi.mean() + (x[i] - xi.mean(0)) @ wi))
+    r2 = 1 - np.sum(np.square(errs)) / np.sum(np.square(y - y.mean()))
+    np.testing.assert_allclose(search.r2_loo, r2, atol=1e-10)
+    assert _loo_r2(np.zeros((2, 2)), np.array([1.0, 2.0]), 1.0) is None  # too few points
+
+
+def test_killed_search_resumes_identically(tmp_path):
+    shape = (3, 4)
+    reward = planted_reward(shape, [(0, 0)], [(2, 3)])
+    full = TargetedInterventionSearch(shape, seed=5, episodes_per_iteration=2)
+    full.run(reward, iterations=12, trace_path=tmp_path / "full.jsonl")
+
+    part = TargetedInterventionSearch(shape, seed=5, episodes_per_iteration=2)
+    part.run(reward, iterations=5, trace_path=tmp_path / "part.jsonl")  # "killed" after 5 iterations
+    with open(tmp_path / "part.jsonl", "a") as f:
+        f.write('{"type": "iteration", "iter')  # torn line of the killed write
+    resumed = TargetedInterventionSearch(shape, seed=5, episodes_per_iteration=2)
+    resumed.run(reward, iterations=12, trace_path=tmp_path / "part.jsonl")
+
+    assert (tmp_path / "part.jsonl").read_text() == (tmp_path / "full.jsonl").read_text()
+    np.testing.assert_array_equal(resumed.w, full.w)
+    np.testing.assert_array_equal(resumed.graphs(), full.graphs())
+    lines = [json.loads(s) for s in (tmp_path / "full.jsonl").read_text().splitlines()]
+    assert lines[0]["type"] == "header" and len(lines) == 13
+    assert {"iteration", "return", "running_mean", "kept_fraction", "r2_loo", "graph"} <= set(lines[-1])
+    # A trace of another search is refused.
+    with pytest.raises(ValueError, match="seed=5.*seed=6"):
+        TargetedInterventionSearch(shape, seed=6, episodes_per_iteration=2).run(
+            reward, iterations=12, trace_path=tmp_path / "full.jsonl")
+
+
+def test_save_and_load_graph(tmp_path):
+    g = (np.random.default_rng(0).random((4, 5)) < 0.5).astype(np.uint8)
+    path = save_graph(tmp_path / "g_star.npy", g, {"granularity": "token", "feature_shape": [256, 4, 5]})
+    loaded, meta = load_graph(path, expected_shape=(4, 5))
+    np.testing.assert_array_equal(loaded, g)
+    assert meta["granularity"] == "token"
+    assert json.loads(path.with_suffix(".json").read_text())["shape"] == [4, 5]
+    with pytest.raises(ValueError, match=r"has shape \(4, 5\) \(token granularity\); expected \(256, 4, 5\)"):
+        load_graph(path, expected_shape=(256, 4, 5))
+    with pytest.raises(ValueError, match="binary"):
+        save_graph(tmp_path / "bad.npy", np.full((2, 2), 0.5))
+    with pytest.raises(FileNotFoundError):
+        load_graph(tmp_path / "missing.npy")
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Through the trainer (records a 2-episode data set: ~10 s).
+# --------------------------------------------------------------------------------------------------------------
+def test_trainer_runs_causal_act_deterministically(tmp_path):
+    from safetensors.torch import load_file
+
+    from causal_act.data.record import RecordConfig, record_dataset
+    from causal_act.training.trainer import TrainConfig, train
+    from conftest import SMALL
+
+    record_dataset(RecordConfig(scene="distractors", episodes=2, out=tmp_path / "ds", image_size=SMALL), progress=False)
+    overrides = {"image_size": SMALL, "hidden_dim": 32, "n_heads": 2, "dim_feedforward": 64, "n_encoder_layers": 1,
+                 "n_vae_encoder_layers": 1, "chunk_size": 20, "graph_granularity": "token"}
+
+    def run(name):
+        cfg = TrainConfig(data=tmp_path / "ds", out=tmp_path / name, policy="causal-act", overrides=overrides,
+                          steps=4, val_every=2, ckpt_every=2, threads=1)
+        summary = train(cfg, progress=False)
+        return summary, load_file(tmp_path / name / "last" / "model.safetensors")
+
+    (sa, wa), (sb, wb) = run("a"), run("b")
+    assert np.isfinite(sa["best_val_loss"]) and sa["best_val_loss"] == sb["best_val_loss"]
+    assert "graph_proj.weight" in wa and all(torch.equal(wa[k], wb[k]) for k in wa)
+    model, config, _ = load_checkpoint(tmp_path / "a" / "best")
+    assert isinstance(model, CausalACTPolicy) and config.graph_shape() == (2, 2)
