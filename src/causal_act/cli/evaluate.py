@@ -23,7 +23,11 @@ def add_subcommands(sub) -> None:
     p.add_argument("--temporal-ensemble", action="store_true",
                    help="ACT's temporal ensembling: query every step, average overlapping chunks (exp(-0.01 i))")
     p.add_argument("--videos", type=int, default=3, help="MP4s of the first N episodes")
-    p.add_argument("--graph", default=None, help="feature mask: a .npy file of the policy's feature shape (D, H', W')")
+    p.add_argument("--graph", default=None, metavar="best|full|random[:N]|FILE.npy",
+                   help="Causal-ACT's graph (required for a causal_act policy, refused for act): best = "
+                        "RUN/graph_best.npy from `causal-act search`; full = all ones; random:N = N seeded "
+                        "Bernoulli(0.5) graphs (default 5) on the same seeds, with their mean and range; or a "
+                        ".npy file (compact graph of the policy's granularity, or an expanded (D, H', W') mask)")
     p.add_argument("--allow-seed-overlap", action="store_true", help="allow seeds the training data used")
     p.add_argument("--ood-log", type=Path, default=Path("results/ood_log.jsonl"),
                    help="log of every evaluation in the clean (OOD test) scene")
@@ -53,27 +57,50 @@ def _run_folder(ckpt: Path) -> Path:
 
 
 def cmd_eval(args) -> int:
-    from causal_act.evaluation.rollout import evaluate
+    from causal_act.evaluation.graphs import RANDOM_SUMMARY_FILE, combine_summaries, graph_tag, resolve_graphs
+    from causal_act.evaluation.rollout import evaluate, markdown_table, resolve_checkpoint
+    from causal_act.policies.checkpoint import read_checkpoint_metadata
     from causal_act.sim.scene import load_scene
+    from causal_act.utils.io import write_json_atomic
 
     scene = load_scene(args.scene)  # fail fast on a bad scene name or file
     if args.episodes <= 0:
         raise ValueError("--episodes must be positive")
+    ckpt_dir = resolve_checkpoint(args.ckpt)
+    if args.graph is None:
+        if read_checkpoint_metadata(ckpt_dir)["policy_type"] == "causal_act":
+            raise ValueError("a causal_act policy needs --graph best|full|random[:N]|FILE.npy "
+                             "(best: the graph found by `causal-act search`)")
+        graphs = [(None, None)]
+    else:
+        graphs = resolve_graphs(args.graph, ckpt_dir, _run_folder(args.ckpt))
     name = Path(args.scene).stem if args.scene.endswith(".json") else scene.name.replace(":", "_")
     # The default folder names every setting that changes the result, so that runs do not share a summary.
     folder = f"{name}_{args.seed_start}_{args.episodes}"
     folder += "_te" if args.temporal_ensemble else ""
     folder += f"_q{args.query_every}" if args.query_every else ""
-    folder += f"_graph-{Path(args.graph).stem}" if args.graph else ""
+    folder += f"_graph-{graph_tag(args.graph)}" if args.graph else ""
     out = args.out or _run_folder(args.ckpt) / "eval" / folder
     requested = {"image_size": args.image_size, "render_size": args.render_size, "quality": args.quality}
-    summary = evaluate(
-        args.ckpt, scene, range(args.seed_start, args.seed_start + args.episodes), out, workers=args.workers,
-        query_every=args.query_every, temporal_ensemble=args.temporal_ensemble, videos=args.videos,
-        graph=args.graph, graph_name=args.graph and Path(args.graph).name, image_pipeline=requested,
-        allow_seed_overlap=args.allow_seed_overlap, ood_log=args.ood_log, why=args.why,
-    )
-    print(f"wrote {out / 'summary.json'} ({summary['seconds_per_episode']:.1f} s per episode)")
+    several = len(graphs) > 1  # random:N: one subfolder per graph, the combined summary beside them
+    summaries = []
+    for graph_name, graph in graphs:
+        graph_out = out / graph_name if several else out
+        summaries.append(evaluate(
+            ckpt_dir, scene, range(args.seed_start, args.seed_start + args.episodes), graph_out,
+            workers=args.workers, query_every=args.query_every, temporal_ensemble=args.temporal_ensemble,
+            videos=args.videos, graph=graph, graph_name=graph_name, image_pipeline=requested,
+            allow_seed_overlap=args.allow_seed_overlap, ood_log=args.ood_log, why=args.why,
+        ))
+        print(f"wrote {graph_out / 'summary.json'} ({summaries[-1]['seconds_per_episode']:.1f} s per episode)")
+    if several:
+        combined = combine_summaries(summaries, [n for n, _ in graphs])
+        write_json_atomic(out / RANDOM_SUMMARY_FILE, combined)
+        print(markdown_table(summaries))
+        print(f"{len(graphs)} random graphs x {args.episodes} episodes: " + ", ".join(
+            f"{k} {combined[k]['mean']:.2f} [{combined[k]['min']:.2f}, {combined[k]['max']:.2f}]"
+            for k in ("touched", "lifted", "transferred")) + " (mean [min, max] over graphs)")
+        print(f"wrote {out / RANDOM_SUMMARY_FILE}")
     return 0
 
 

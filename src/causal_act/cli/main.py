@@ -59,10 +59,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_quickstart)
 
     # Later stages live in their own modules, each adding its subcommands.
-    from causal_act.cli import evaluate, train
+    from causal_act.cli import evaluate, search, train
 
     train.add_subcommands(sub)
     evaluate.add_subcommands(sub)
+    search.add_subcommands(sub)
     return parser
 
 

@@ -11,8 +11,9 @@ The runner knows which inputs the policy reads (image, cube pose, or only qpos),
 image as a function that renders it: an image is rendered only when the policy is queried and reads images.
 That is the main speed-up of evaluation on a CPU: with a chunk of 100, 4 renders per episode instead of 400.
 
-An optional graph (Causal-ACT's binary mask over the image features, broadcastable to (1, D, H', W')) is
-passed to every query as `feature_mask`.
+An optional graph (Causal-ACT's binary mask over the image features) is passed to every query as
+`feature_mask`. It is either a compact graph of a Causal-ACT policy's granularity (expanded here with the
+policy's own helper) or an already expanded mask broadcastable to (1, D, H', W').
 """
 
 from __future__ import annotations
@@ -29,16 +30,30 @@ ENSEMBLE_K = 0.01  # ACT's temporal-ensembling decay
 
 
 def graph_tensor(graph, model) -> torch.Tensor:
-    """A graph (numpy or torch array) as a float tensor, checked to broadcast to the model's (1, D, H', W')."""
+    """A graph (numpy or torch array) as a float mask broadcastable to the model's (1, D, H', W').
+
+    For a Causal-ACT policy a graph of its compact shape (`model.graph_shape()`) is expanded at its
+    granularity; that is checked first, since e.g. a channel graph (D,) would otherwise broadcast along W'.
+    Anything else must already broadcast to the feature map."""
     if model.config.input_mode != "image":
         raise ValueError(f"a graph masks image features, but the policy's input_mode is {model.config.input_mode!r}")
     g = torch.as_tensor(np.asarray(graph) if not isinstance(graph, torch.Tensor) else graph).float()
     want = (1, *model.feature_shape())
+    compact = tuple(model.graph_shape()) if hasattr(model, "graph_shape") else None
+    if compact is not None and tuple(g.shape) == compact:
+        from causal_act.policies.causal_act.graph import expand_graph
+
+        return expand_graph(g, model.config.graph_granularity, model.feature_shape())  # (1, D, H', W')
     try:
         ok = torch.broadcast_shapes(g.shape, want) == want
     except RuntimeError:
         ok = False
     if not ok:
+        if compact is not None:
+            raise ValueError(
+                f"graph of shape {tuple(g.shape)} fits neither this policy's compact graph shape {compact} "
+                f"({model.config.graph_granularity!r} granularity) nor its feature map {want}"
+            )
         raise ValueError(f"graph of shape {tuple(g.shape)} does not broadcast to the feature map {want} of this policy")
     return g
 

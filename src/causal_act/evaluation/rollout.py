@@ -291,8 +291,9 @@ def evaluate(
         workers: parallel worker processes (spawned; 1 = run here).
         query_every / temporal_ensemble: the inference mode (see PolicyRunner).
         videos: MP4s of the first this-many seeds.
-        graph: an optional feature mask (array or .npy path) broadcastable to (1, D, H', W'); graph_name
-            describes it in the results.
+        graph: an optional feature mask (array or .npy path): for a Causal-ACT policy a compact graph of its
+            granularity (`policy.graph_shape()`), or any mask broadcastable to (1, D, H', W'); graph_name
+            describes it in the results. A Causal-ACT policy needs one (e.g. the searched g* or all ones).
         image_pipeline: the pipeline the caller expects (ImagePipeline or a dict of some of its fields); it must
             match the checkpoint's.
         allow_seed_overlap: allow seeds the checkpoint's training data used.
@@ -320,8 +321,15 @@ def evaluate(
              "say why (--why) so that the OOD log stays meaningful")
     pipeline = checkpoint_pipeline(extra, config, image_pipeline)
     graph = load_graph(graph)
+    if graph is None and policy_type == "causal_act":
+        raise ValueError(
+            f"a causal_act policy needs a graph: its compact graph has shape {tuple(model.graph_shape())} "
+            f"({config.graph_granularity!r} granularity); pass the searched g* or an all-ones graph"
+        )
     runner = PolicyRunner(model, query_every=query_every, temporal_ensemble=temporal_ensemble, graph=graph)
     graph_info = describe_graph(graph, graph_name)
+    if graph_info is not None and policy_type == "causal_act" and tuple(graph.shape) == tuple(model.graph_shape()):
+        graph_info["granularity"] = config.graph_granularity  # a compact graph; absent for an expanded mask
     query = {"mode": "temporal_ensemble" if runner.temporal_ensemble else "chunk",
              "query_every": runner.query_every, "chunk_size": runner.chunk_size}
     if runner.temporal_ensemble:

@@ -1,0 +1,55 @@
+"""``causal-act search``: the targeted-intervention search for a Causal-ACT checkpoint's graph."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+
+def add_subcommands(sub) -> None:
+    p = sub.add_parser("search", help="search a Causal-ACT checkpoint's causal graph by targeted intervention "
+                                      "(writes RUN/graph_best.npy)")
+    p.add_argument("--ckpt", type=Path, required=True, help="run folder (uses RUN/best) or checkpoint directory")
+    p.add_argument("--scene", default=None,
+                   help="scene of the episodes (default: the checkpoint's training scene, as the authors did)")
+    p.add_argument("--iterations", type=int, default=50, help="sampled graphs (50 in the paper)")
+    p.add_argument("--episodes-per-iteration", type=int, default=1,
+                   help="episodes per sampled graph (1 in the paper); they run in parallel with --workers")
+    p.add_argument("--temperature", type=float, default=10.0, help="T in g_i ~ Bernoulli(sigmoid(w_i / T))")
+    p.add_argument("--alpha", type=float, default=1.0, help="ridge penalty of the fit of return on g")
+    p.add_argument("--seed-start", type=int, default=200_000,
+                   help="seed of episode 0; episode e uses seed-start + e (search seeds: 200000..299999)")
+    p.add_argument("--search-seed", type=int, default=0, help="seed of the graph proposals")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                   help="processes for the episodes of one iteration (iterations are sequential)")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default RUN/search_<scene>); rerun the "
+                                                          "same command to resume a killed search")
+    p.add_argument("--query-every", type=int, default=None,
+                   help="steps between policy queries (default: the chunk size; 1 with --temporal-ensemble)")
+    p.add_argument("--temporal-ensemble", action="store_true", help="ACT's temporal ensembling (as in eval)")
+    p.add_argument("--allow-test-scene", action="store_true",
+                   help="allow searching in the clean (OOD test) scene; logged to the OOD log")
+    p.add_argument("--ood-log", type=Path, default=Path("results/ood_log.jsonl"),
+                   help="log of every use of the clean (OOD test) scene")
+    p.add_argument("--why", default="unspecified", help="why the clean (OOD test) scene is used (logged)")
+    p.set_defaults(func=cmd_search)
+
+
+def cmd_search(args) -> int:
+    from causal_act.search.run import run_search
+
+    s = run_search(
+        args.ckpt, scene=args.scene, iterations=args.iterations, episodes_per_iteration=args.episodes_per_iteration,
+        temperature=args.temperature, alpha=args.alpha, seed_start=args.seed_start, search_seed=args.search_seed,
+        workers=args.workers, out_dir=args.out, query_every=args.query_every,
+        temporal_ensemble=args.temporal_ensemble, allow_test_scene=args.allow_test_scene, ood_log=args.ood_log,
+        why=args.why,
+    )
+    d = s["diagnostics"]
+    r2 = "n/a" if d["r2_loo"] is None else f"{d['r2_loo']:.3f}"
+    print(f"{s['settings']['iterations']} iterations in {s['scene']['name']}: mean return {d['mean_return']:.2f}, "
+          f"best sampled {d['best_sampled_return']:.2f} (iteration {d['best_sampled_iteration']}); "
+          f"g* keeps {d['best_graph_kept_fraction']:.1%} of {s['graph_granularity']} graph {tuple(s['graph_shape'])}; "
+          f"LOO R^2 {r2}; {d['wall_seconds']:.0f} s")
+    print(f"wrote {s['best_graph']} and {Path(s['files']['trace']).parent}/ (trace, summary, pictures)")
+    return 0

@@ -1,0 +1,119 @@
+"""Which graph(s) a Causal-ACT evaluation runs under: ``best`` | ``full`` | ``random[:N]`` | a .npy file.
+
+- ``best``: RUN/graph_best.npy, the g* of `causal-act search` (its sidecar must name the policy's granularity);
+- ``full``: all ones (nothing masked: the policy as trained minus the graph's regularisation);
+- ``random:N`` (N = 5 by default): N uniformly sampled graphs, Bernoulli(0.5) bits, graph i from seed i, so
+  every evaluation draws the same ones. They are the baseline g* has to beat: the training distribution;
+- a .npy file: a compact graph of the policy's granularity or an expanded mask (see `PolicyRunner`).
+
+`combine_summaries` turns the per-graph summaries of ``random:N`` into one: mean and range of each rate.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from causal_act.evaluation.rollout import load_graph as load_graph_array
+from causal_act.evaluation.rollout import note
+
+DEFAULT_RANDOM_GRAPHS = 5
+RANDOM_SUMMARY_FILE = "random_summary.json"
+
+
+def parse_graph_spec(spec: str) -> tuple[str, int | None]:
+    """("best" | "full" | "file", None) or ("random", N)."""
+    if spec in ("best", "full"):
+        return spec, None
+    if spec == "random" or spec.startswith("random:"):
+        raw = spec.partition(":")[2] or str(DEFAULT_RANDOM_GRAPHS)
+        try:
+            n = int(raw)
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise ValueError(f"--graph {spec!r}: random:N needs an integer N >= 1 (e.g. random:5)")
+        return "random", n
+    if not spec.endswith(".npy"):
+        raise ValueError(f"--graph {spec!r}: expected best, full, random[:N] or a .npy file")
+    return "file", None
+
+
+def graph_tag(spec: str) -> str:
+    """Short name of a spec for default folder names: best, full, random5, <file stem>."""
+    kind, n = parse_graph_spec(spec)
+    return {"random": f"random{n}", "file": Path(spec).stem}.get(kind, kind)
+
+
+def resolve_graphs(spec: str, ckpt_dir: Path, run_dir: Path) -> list[tuple[str, np.ndarray]]:
+    """(name, graph) pairs to evaluate for a --graph spec and a resolved causal_act checkpoint directory.
+
+    ValueError for a checkpoint whose policy takes no graph; FileNotFoundError for a missing file."""
+    import torch
+
+    from causal_act.evaluation.rollout import file_sha256
+    from causal_act.policies.causal_act.configuration import CausalACTConfig
+    from causal_act.policies.causal_act.graph import sample_graph
+    from causal_act.policies.checkpoint import MODEL_FILE, read_checkpoint_metadata
+    from causal_act.search.intervention import load_graph as load_saved_graph
+    from causal_act.search.run import BEST_GRAPH_FILE
+
+    kind, n = parse_graph_spec(spec)
+    meta = read_checkpoint_metadata(ckpt_dir)
+    if meta["policy_type"] != "causal_act":
+        raise ValueError(f"--graph needs a causal_act checkpoint; {ckpt_dir} holds a {meta['policy_type']!r} "
+                         "policy, which has no causal graph")
+    config = CausalACTConfig.from_dict(meta["config"])
+    shape = config.graph_shape()
+    if kind == "full":
+        return [("full", np.ones(shape, np.float32))]
+    if kind == "random":
+        # Graph i from its own seeded generator: random:3 is the first three graphs of random:5.
+        return [(f"random_{i}", sample_graph(shape, 0.5, generator=torch.Generator().manual_seed(i)).numpy())
+                for i in range(n)]
+    if kind == "file":
+        return [(Path(spec).name, load_graph_array(spec))]
+    path = run_dir / BEST_GRAPH_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"--graph best: {path} does not exist; run `causal-act search --ckpt {run_dir}` "
+                                "first (it writes the searched graph there)")
+    g, side = load_saved_graph(path)
+    if side.get("granularity") not in (None, config.graph_granularity):
+        raise ValueError(f"--graph best: {path} is a {side['granularity']!r} graph but the policy in {ckpt_dir} "
+                         f"uses {config.graph_granularity!r} graphs of shape {shape}")
+    searched = side.get("ckpt_sha256")
+    if searched is not None and searched != file_sha256(ckpt_dir / MODEL_FILE)[:16]:
+        note(f"warning: {path} was searched with another checkpoint ({side.get('checkpoint')}) than {ckpt_dir}")
+    return [("best", g.astype(np.float32))]
+
+
+def combine_summaries(summaries: list[dict], names: list[str]) -> dict:
+    """One summary for several graphs on the same seeds: each rate's mean and range (min, max) over graphs."""
+    if not summaries:
+        raise ValueError("combine_summaries: no summaries")
+    first = summaries[0]
+    if any(s["seeds"]["list"] != first["seeds"]["list"] for s in summaries):
+        raise ValueError("combine_summaries: the graphs were evaluated on different seeds")
+
+    def spread(values: list[float]) -> dict:
+        return {"mean": float(np.mean(values)), "min": float(np.min(values)), "max": float(np.max(values)),
+                "values": [float(v) for v in values]}
+
+    out = {
+        "ckpt": first["ckpt"], "ckpt_sha256": first["ckpt_sha256"], "policy_type": first["policy_type"],
+        "scene": first["scene"], "graphs": len(summaries), "episodes_per_graph": first["n"],
+        "seeds": {k: v for k, v in first["seeds"].items() if k != "list"}, "query": first["query"],
+    }
+    for key in ("touched", "lifted", "transferred"):
+        out[key] = spread([s[key]["rate"] for s in summaries])
+    out["mean_return"] = spread([s["mean_return"] for s in summaries])
+    out["per_graph"] = [
+        {"name": name, "kept_fraction": s["graph"]["kept_fraction"], "sha256": s["graph"]["sha256"],
+         "out_dir": s["out_dir"], **{k: s[k]["rate"] for k in ("touched", "lifted", "transferred")},
+         "mean_return": s["mean_return"]}
+        for name, s in zip(names, summaries)
+    ]
+    out["created"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    return out

@@ -1,0 +1,347 @@
+"""The graph search of a Causal-ACT checkpoint in the simulator (Algorithm 1, second loop).
+
+    summary = run_search("runs/causal_cpu", iterations=50)   # the training scene, search seeds 200000...
+
+`TargetedInterventionSearch` proposes the graphs and keeps the trace; this module supplies its rewards: the
+return (sum of the staged per-step rewards over the 400 steps) of an episode of the policy under the proposed
+graph, z = 0, on search seed `seed_start + episode index`. Episode e of every search is the same episode
+(same cube pose), so two searches of the same settings see the same episodes.
+
+The algorithm is sequential: each proposal depends on the fit of all earlier returns, so iterations are not
+parallelised. With `episodes_per_iteration > 1` the episodes of one iteration run in parallel in spawned
+worker processes (one checkpoint load each, for the whole search).
+
+Output, in out_dir (default RUN/search_<scene>): trace.jsonl (one line per iteration; a rerun of the same
+command resumes from it), episodes.jsonl (one line per episode run: seed, return, max reward, ...),
+search_config.json (what a resumed search must match), search_summary.json, graph_heatmap.png and
+search_curve.png. The answer g* = 1[w > 0] goes to RUN/graph_best.npy (+ .json sidecar), where
+`causal-act eval --graph best` finds it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing as mp
+import time
+from concurrent.futures import ProcessPoolExecutor
+from contextlib import ExitStack, closing
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from causal_act.evaluation.rollout import (
+    DEFAULT_OOD_LOG,
+    OOD_SCENE,
+    checkpoint_pipeline,
+    file_sha256,
+    make_env,
+    note,
+    resolve_checkpoint,
+    run_episode,
+)
+from causal_act.search.intervention import TargetedInterventionSearch, save_graph
+from causal_act.seeds import SEED_RANGES, purpose_of
+from causal_act.utils.io import append_jsonl, read_jsonl, write_json_atomic
+from causal_act.utils.provenance import git_commit, machine_info, package_versions
+
+TRACE_FILE = "trace.jsonl"
+EPISODES_FILE = "episodes.jsonl"
+CONFIG_FILE = "search_config.json"
+SUMMARY_FILE = "search_summary.json"
+HEATMAP_FILE = "graph_heatmap.png"
+CURVE_FILE = "search_curve.png"
+BEST_GRAPH_FILE = "graph_best.npy"  # in the run folder
+
+
+def run_folder(ckpt_dir: Path) -> Path:
+    """The run folder of a resolved checkpoint directory (RUN for RUN/best or RUN/last)."""
+    return ckpt_dir.parent if ckpt_dir.name in ("best", "last") else ckpt_dir
+
+
+def training_scene(extra: dict):
+    """The Scene the checkpoint's demonstrations were recorded in (from extra['dataset']['scene'])."""
+    from causal_act.sim.scene import BUILTIN_SCENES, load_scene, scene_from_dict
+
+    recorded = (extra.get("dataset") or {}).get("scene")
+    if isinstance(recorded, str):
+        recorded = {"name": recorded}
+    if not isinstance(recorded, dict) or "name" not in recorded:
+        raise ValueError("the checkpoint does not record its training scene (extra['dataset']['scene']); "
+                         "give the scene explicitly (--scene)")
+    name = recorded["name"]
+    physical = recorded.get("physical")
+    if name in BUILTIN_SCENES or name.startswith("randomized:"):
+        return load_scene(name, physical=physical)
+    # A custom scene file: rebuild it from its stored description (randomize_k is derived, not a file key).
+    return scene_from_dict({k: v for k, v in recorded.items() if k != "randomize_k"}, source="checkpoint metadata")
+
+
+def check_search_seeds(seeds: list[int], extra: dict) -> None:
+    """Search episodes must not reuse the checkpoint's demonstration seeds or the final-evaluation range."""
+    train_seeds = (extra.get("dataset") or {}).get("seeds")
+    if train_seeds is None:
+        note("warning: the checkpoint does not list its training seeds; search/train seed overlap not checked")
+    else:
+        overlap = sorted(set(seeds) & {int(s) for s in train_seeds})
+        if overlap:
+            raise ValueError(
+                f"{len(overlap)} search seed(s) were used by the checkpoint's training data (e.g. {overlap[:5]}); "
+                f"use the search range {SEED_RANGES['search'][0]}..{SEED_RANGES['search'][1] - 1}"
+            )
+    in_eval = [s for s in seeds if purpose_of(s) == "eval"]
+    if in_eval:
+        lo, hi = SEED_RANGES["eval"]
+        raise ValueError(f"{len(in_eval)} search seed(s) lie in the final-evaluation range {lo}..{hi - 1} "
+                         f"(e.g. {in_eval[:5]}); a graph chosen on them would bias the final results")
+    outside = sorted({purpose_of(s) for s in seeds} - {"search"})
+    if outside:
+        lo, hi = SEED_RANGES["search"]
+        note(f"warning: some search seeds lie outside the search range {lo}..{hi - 1} (purposes: {outside})")
+
+
+# Worker processes: one environment and one loaded policy each, built once for the whole search.
+_WORKER: dict = {}
+
+
+def _init_worker(ckpt_dir: str, scene, pipeline_dict: dict, runner_kwargs: dict, threads: int) -> None:
+    import torch
+
+    from causal_act.policies.checkpoint import load_checkpoint
+    from causal_act.sim.env import ImagePipeline
+
+    torch.set_num_threads(threads)  # workers share the cores; oversubscribed threads stall every op
+    _WORKER["model"] = load_checkpoint(ckpt_dir)[0]
+    _WORKER["env"] = make_env(scene, ImagePipeline.from_dict(pipeline_dict))
+    _WORKER["runner_kwargs"] = runner_kwargs
+
+
+def _episode(model, env, graph: np.ndarray, seed: int, runner_kwargs: dict) -> dict:
+    from causal_act.evaluation.policy_runner import PolicyRunner
+
+    return run_episode(env, PolicyRunner(model, graph=graph, **runner_kwargs), seed)
+
+
+def _worker_episode(graph: np.ndarray, seed: int) -> dict:
+    return _episode(_WORKER["model"], _WORKER["env"], graph, seed, _WORKER["runner_kwargs"])
+
+
+def run_search(
+    ckpt: str | Path,
+    scene=None,
+    iterations: int = 50,
+    episodes_per_iteration: int = 1,
+    temperature: float = 10.0,
+    alpha: float = 1.0,
+    seed_start: int = SEED_RANGES["search"][0],
+    search_seed: int = 0,
+    workers: int = 1,
+    out_dir: str | Path | None = None,
+    query_every: int | None = None,
+    temporal_ensemble: bool = False,
+    allow_test_scene: bool = False,
+    ood_log: str | Path | None = DEFAULT_OOD_LOG,
+    why: str = "unspecified",
+    progress: bool = True,
+) -> dict:
+    """Run (or resume) the search; returns the summary (also written to out_dir/search_summary.json).
+
+    Args:
+        ckpt: a Causal-ACT checkpoint directory or run folder (its best/ checkpoint).
+        scene: where the episodes run; default the checkpoint's training scene (the authors searched there).
+            The clean (OOD test) scene is refused unless allow_test_scene, and then logged to ood_log with why.
+        iterations: sampled graphs (the search resumes from and extends an existing trace).
+        episodes_per_iteration: episodes per graph, each one (g, return) pair of the fit.
+        temperature, alpha, search_seed: see `TargetedInterventionSearch`.
+        seed_start: the seed of episode 0; episode e runs on seed_start + e.
+        workers: processes for the episodes of one iteration (used only when episodes_per_iteration > 1).
+        query_every / temporal_ensemble: the inference mode (see PolicyRunner); use the final evaluation's.
+    """
+    from causal_act.evaluation.policy_runner import PolicyRunner
+    from causal_act.policies.checkpoint import MODEL_FILE, load_checkpoint
+    from causal_act.sim import constants as C
+    from causal_act.sim.scene import load_scene
+
+    wall_start = time.perf_counter()
+    ckpt_dir = resolve_checkpoint(ckpt)
+    model, config, extra = load_checkpoint(ckpt_dir)
+    if model.policy_type != "causal_act":
+        raise ValueError(f"the graph search needs a causal_act checkpoint; {ckpt_dir} holds a "
+                         f"{model.policy_type!r} policy, which takes no graph")
+    if not isinstance(iterations, int) or iterations < 1:
+        raise ValueError(f"iterations must be an int >= 1; got {iterations!r}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1; got {workers}")
+    scene = training_scene(extra) if scene is None else load_scene(scene)
+    if scene.name == OOD_SCENE and not allow_test_scene:
+        raise ValueError(f"refusing to search in {OOD_SCENE!r}, the out-of-distribution test scene: a graph "
+                         "chosen there is selected on the test set. Search in the training scene (the default), "
+                         "or pass allow_test_scene / --allow-test-scene (logged to the OOD log)")
+    search = TargetedInterventionSearch(model.graph_shape(), temperature=temperature, alpha=alpha,
+                                        episodes_per_iteration=episodes_per_iteration, seed=search_seed)
+    n_episodes = iterations * episodes_per_iteration
+    seeds = [seed_start + e for e in range(n_episodes)]
+    check_search_seeds(seeds, extra)
+    pipeline = checkpoint_pipeline(extra, config)
+    probe = PolicyRunner(model, query_every=query_every, temporal_ensemble=temporal_ensemble)  # validates the mode
+    runner_kwargs = {"query_every": probe.query_every, "temporal_ensemble": probe.temporal_ensemble}
+
+    run_dir = run_folder(ckpt_dir)
+    scene_tag = scene.name.replace(":", "_")
+    out_dir = Path(out_dir) if out_dir is not None else run_dir / f"search_{scene_tag}"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ckpt_sha = file_sha256(ckpt_dir / MODEL_FILE)[:16]
+    # Everything besides the trace header that a resumed search must share (iterations may grow).
+    settings = {"ckpt_sha256": ckpt_sha, "scene": scene.to_dict(), "seed_start": seed_start,
+                "graph_granularity": config.graph_granularity, "feature_shape": list(model.feature_shape()),
+                "query": runner_kwargs, "image_pipeline": pipeline.to_dict(), "search": search.settings()}
+    _check_or_write_settings(out_dir / CONFIG_FILE, settings)
+    if scene.name == OOD_SCENE and why == "unspecified":
+        note("note: searching in the clean (out-of-distribution test) scene without a reason; say why (--why)")
+    if scene.name == OOD_SCENE and ood_log is not None:
+        # Logged up front: a killed search has looked at the test scene too.
+        append_jsonl(ood_log, {
+            "time": datetime.now(timezone.utc).isoformat(timespec="seconds"), "kind": "graph search",
+            "ckpt": str(ckpt_dir), "ckpt_sha256": ckpt_sha, "scene": scene.name,
+            "seeds": {"first": seeds[0], "last": seeds[-1], "count": n_episodes}, "why": why, "out_dir": str(out_dir),
+        })
+
+    key = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
+    trace = out_dir / TRACE_FILE
+    episodes_path = out_dir / EPISODES_FILE
+    bar = tqdm(total=iterations, desc=f"search {scene.name}", unit="it", disable=not progress)
+    state = {"first_iteration": None, "iteration": None, "returns": []}
+
+    with ExitStack() as stack:
+        stack.callback(bar.close)
+        pool = env = None
+        n_workers = min(workers, episodes_per_iteration)
+        if n_workers > 1:
+            ctx = mp.get_context("spawn")  # a GL context must not cross a fork
+            pool = stack.enter_context(ProcessPoolExecutor(
+                n_workers, mp_context=ctx, initializer=_init_worker,
+                initargs=(str(ckpt_dir), scene, pipeline.to_dict(), runner_kwargs, 1)))
+        else:
+            env = make_env(scene, pipeline)
+            stack.callback(env.close)
+
+        def reward_fn(graph: np.ndarray, episode: int) -> float:
+            # run() asks for the episodes of an iteration one by one, with the same graph: the first call of
+            # an iteration runs all of them (in parallel with a pool) and the others read the results.
+            k, e = divmod(episode, episodes_per_iteration)
+            if e == 0:
+                if state["first_iteration"] is None:
+                    state["first_iteration"] = k
+                bar.update(k - bar.n)  # iterations recorded so far, resumed ones included
+                ep_seeds = [seed_start + k * episodes_per_iteration + i for i in range(episodes_per_iteration)]
+                if pool is not None:
+                    records = [f.result() for f in [pool.submit(_worker_episode, graph, s) for s in ep_seeds]]
+                else:
+                    records = [_episode(model, env, graph, s, runner_kwargs) for s in ep_seeds]
+                for i, rec in enumerate(records):
+                    rec.update(iteration=k, episode=k * episodes_per_iteration + i,
+                               kept_fraction=round(float(graph.mean()), 6), settings_key=key)
+                    append_jsonl(episodes_path, rec)
+                state["iteration"], state["returns"] = k, [r["return"] for r in records]
+                done = search.iteration_returns() + [float(np.mean(state["returns"]))]
+                bar.set_postfix(ret=f"{done[-1]:.0f}", mean=f"{np.mean(done):.1f}")
+            assert state["iteration"] == k, "episodes of an iteration are asked for in order"
+            return state["returns"][e]
+
+        diagnostics = search.run(reward_fn, iterations=iterations, trace_path=trace)
+        bar.update(search.iteration - bar.n)
+
+        # The picture's frame: the first search episode's scene at reset, through the checkpoint's pipeline.
+        frame_env = env if env is not None else stack.enter_context(closing(make_env(scene, pipeline)))
+        frame_env.reset(seed=seed_start)
+        frame = frame_env.render_camera(C.TOP_CAMERA)
+
+    wall = time.perf_counter() - wall_start
+    resumed = search.iteration if state["first_iteration"] is None else state["first_iteration"]
+    best = search.best_graph()
+    returns = search.iteration_returns()
+    if not np.any(search.w):
+        note("warning: every search return was the same, so w = 0 and g* = 1[w > 0] keeps nothing; "
+             "the search had no signal (does the policy ever touch the cube?)")
+    episodes = _search_episodes(episodes_path, key, search.iteration * episodes_per_iteration)
+    n_done = search.iteration * episodes_per_iteration
+    search_settings = {"iterations": search.iteration, "episodes_per_iteration": episodes_per_iteration,
+                       "temperature": temperature, "alpha": alpha, "search_seed": search_seed,
+                       "seed_start": seed_start, "seed_last": seed_start + n_done - 1,
+                       "scene": scene.name, "query": runner_kwargs}
+    diag = {"r2_loo": diagnostics["r2_loo"], "kept_fraction": diagnostics["best_graph_kept_fraction"],
+            "best_sampled_return": diagnostics["best_sampled_return"],
+            "best_sampled_iteration": diagnostics["best_sampled_iteration"],
+            "mean_return": diagnostics["mean_return"], "wall_seconds": round(wall, 2),
+            "iterations_run_now": search.iteration - resumed}
+    best_path = save_graph(run_dir / BEST_GRAPH_FILE, best, meta={
+        "granularity": config.graph_granularity, "feature_shape": list(model.feature_shape()),
+        "checkpoint": str(ckpt_dir), "ckpt_sha256": ckpt_sha, "source": str(trace),
+        "search": search_settings, "diagnostics": diag,
+    })
+
+    from causal_act.policies.causal_act.graph import expand_graph, graph_to_cells
+    from causal_act.visualize.graphs import graph_heatmap, search_curve
+
+    def cells(g):  # (H', W') fraction of the feature entries kept (or kept with probability p) per cell
+        return graph_to_cells(expand_graph(g, config.graph_granularity, model.feature_shape())[0])
+
+    graph_heatmap(out_dir / HEATMAP_FILE, frame, [cells(best), cells(search.probabilities())],
+                  [f"g* = 1[w > 0]: {best.mean():.0%} kept", f"P(keep) of the next proposal (T = {temperature:g})"],
+                  stride=config.backbone_stride, labels=["fraction kept per cell", "mean P(keep) per cell"],
+                  suptitle=f"{scene.name}, {config.graph_granularity} graph {tuple(best.shape)}, "
+                           f"{search.iteration} iterations")
+    r2 = diagnostics["r2_loo"]
+    search_curve(out_dir / CURVE_FILE, returns,
+                 title=f"search in {scene.name}: {search.iteration} iterations x {episodes_per_iteration} episode(s)"
+                       f"; LOO R^2 {'n/a' if r2 is None else f'{r2:.2f}'}")
+
+    summary = {
+        "ckpt": str(ckpt_dir),
+        "ckpt_sha256": ckpt_sha,
+        "policy_type": model.policy_type,
+        "graph_granularity": config.graph_granularity,
+        "graph_shape": list(best.shape),
+        "feature_shape": list(model.feature_shape()),
+        "scene": scene.to_dict(),
+        "settings": search_settings,
+        "diagnostics": {**diagnostics, "wall_seconds": round(wall, 2), "iterations_resumed": resumed,
+                        "iterations_run_now": search.iteration - resumed,
+                        "seconds_per_new_iteration": round(wall / (search.iteration - resumed), 3)
+                        if search.iteration > resumed else None},
+        "returns": returns,
+        "search_episodes": {k: int(sum(r[k] for r in episodes)) for k in ("touched", "lifted", "transferred")}
+        | {"n": len(episodes)},
+        "episode_steps": C.EPISODE_STEPS,
+        "best_graph": str(best_path),
+        "files": {"trace": str(trace), "episodes": str(episodes_path), "heatmap": str(out_dir / HEATMAP_FILE),
+                  "curve": str(out_dir / CURVE_FILE)},
+        "settings_key": key,
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "commit": git_commit(),
+        "machine": machine_info(),
+        "versions": package_versions(),
+    }
+    write_json_atomic(out_dir / SUMMARY_FILE, summary)
+    return summary
+
+
+def _check_or_write_settings(path: Path, settings: dict) -> None:
+    """A new search writes its settings; a resumed one must have the same (JSON-compared)."""
+    plain = json.loads(json.dumps(settings))
+    if path.exists():
+        old = json.loads(path.read_text())
+        diffs = sorted(k for k in set(old) | set(plain) if old.get(k) != plain.get(k))
+        if diffs:
+            raise ValueError(f"{path.parent} holds a search with other settings ({', '.join(diffs)} differ); "
+                             "rerun with the same settings to resume it, or choose another --out")
+    else:
+        write_json_atomic(path, plain)
+
+
+def _search_episodes(path: Path, key: str, n: int) -> list[dict]:
+    """The records of episodes 0..n-1 of this search (the last one of each, if a kill made a rerun repeat it)."""
+    by_episode = {r["episode"]: r for r in read_jsonl(path) if r.get("settings_key") == key}
+    return [by_episode[e] for e in range(n) if e in by_episode]

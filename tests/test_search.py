@@ -1,0 +1,213 @@
+"""The graph search in the simulator and evaluation under searched / full / random graphs. A tiny random
+Causal-ACT at 48x64 with token graphs (a 2x2 feature grid, 4 bits), so every episode takes about a second."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from causal_act.cli.main import main
+from causal_act.evaluation.policy_runner import PolicyRunner
+from causal_act.policies.act import ACTConfig, ACTPolicy
+from causal_act.policies.causal_act import CausalACTConfig, CausalACTPolicy, expand_graph
+from causal_act.policies.checkpoint import save_checkpoint
+from causal_act.policies.keys import ACTION, OBS_QPOS
+from causal_act.search import run as search_run
+from causal_act.search.intervention import load_graph
+from causal_act.search.run import run_search
+from causal_act.sim.env import ImagePipeline
+from causal_act.utils.io import read_jsonl
+
+from conftest import SMALL
+
+torch.set_num_threads(1)  # the machine is shared; one thread per test process
+
+TRAIN_SEEDS = [0, 1, 2]
+SEARCH = 200_000
+TINY = dict(image_size=SMALL, backbone_weights=None, backbone_init="scratch", norm="group_norm", hidden_dim=32,
+            n_heads=4, dim_feedforward=64, n_encoder_layers=1, n_vae_encoder_layers=1, n_decoder_layers=1,
+            chunk_size=100)
+
+
+def make_checkpoint(directory, policy_cls, config):
+    torch.manual_seed(0)
+    model = policy_cls(config)
+    # Small action std around a zero mean: a random policy that stays near the start pose.
+    model.set_normalization({OBS_QPOS: {"mean": torch.zeros(14), "std": torch.ones(14)},
+                             ACTION: {"mean": torch.zeros(14), "std": torch.full((14,), 0.05)}})
+    extra = {"dataset": {"path": "data/fake", "scene": {"name": "distractors"}, "seeds": TRAIN_SEEDS,
+                         "episodes": len(TRAIN_SEEDS), "image_pipeline": ImagePipeline(SMALL).to_dict()},
+             "step": 7, "train_seed": 3}
+    save_checkpoint(directory, model, extra=extra)
+    return directory
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    run = tmp_path_factory.mktemp("causal_run")
+    make_checkpoint(run / "best", CausalACTPolicy, CausalACTConfig(**TINY, graph_granularity="token"))
+    return run
+
+
+@pytest.fixture(scope="module")
+def searched(run_dir):
+    """An uninterrupted 3-iteration search: (summary, out dir)."""
+    out = run_dir / "search_full"
+    return run_search(run_dir, iterations=3, out_dir=out, ood_log=None, progress=False), out
+
+
+class Killed(BaseException):
+    """Stands for a kill: not an Exception, so nothing on the way catches it."""
+
+
+def iteration_lines(trace):
+    return [{k: line[k] for k in ("iteration", "returns", "graph", "r2_loo")}
+            for line in read_jsonl(trace) if line["type"] == "iteration"]
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Compact graphs in the runner.
+# --------------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("granularity", ["token", "channel"])
+def test_runner_expands_compact_graphs(granularity):
+    model = CausalACTPolicy(CausalACTConfig(**TINY, graph_granularity=granularity)).eval()
+    shape = model.graph_shape()
+    g = (torch.arange(int(np.prod(shape))).reshape(shape) % 2).float()
+    want = expand_graph(g, granularity, model.feature_shape())  # (1, D, H', W')
+    # A channel graph (D,) would also broadcast along W' if taken as an expanded mask: compact comes first.
+    assert torch.equal(PolicyRunner(model, graph=g.numpy()).graph, want)
+    assert torch.equal(PolicyRunner(model, graph=want[0]).graph, want[0])  # an expanded mask still works
+    with pytest.raises(ValueError, match=r"\(3, 3\).*compact graph shape.*feature map"):
+        PolicyRunner(model, graph=np.ones((3, 3)))
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The search.
+# --------------------------------------------------------------------------------------------------------------
+def test_search_end_to_end(run_dir, searched):
+    summary, out = searched
+    lines = read_jsonl(out / "trace.jsonl")
+    assert lines[0]["type"] == "header" and lines[0]["graph_shape"] == [2, 2]
+    its = lines[1:]
+    assert [line["iteration"] for line in its] == [0, 1, 2]
+    for line in its:
+        assert {"return", "running_mean", "kept_fraction", "r2_loo"} <= set(line)
+    episodes = read_jsonl(out / "episodes.jsonl")
+    assert [r["seed"] for r in episodes] == [SEARCH, SEARCH + 1, SEARCH + 2]
+    assert [r["return"] for r in episodes] == [line["return"] for line in its] == summary["returns"]
+
+    g, meta = load_graph(run_dir / "graph_best.npy", expected_shape=(2, 2))
+    assert meta["granularity"] == "token" and meta["feature_shape"] == [32, 2, 2]
+    assert meta["search"]["iterations"] == 3 and meta["search"]["temperature"] == 10.0
+    assert {"r2_loo", "kept_fraction", "best_sampled_return", "wall_seconds"} <= set(meta["diagnostics"])
+    assert meta["diagnostics"]["kept_fraction"] == g.mean()
+    on_disk = json.loads((out / "search_summary.json").read_text())
+    assert on_disk["diagnostics"]["iterations"] == 3 and on_disk["search_episodes"]["n"] == 3
+    assert on_disk["scene"]["name"] == "distractors"  # the checkpoint's training scene by default
+    for png in ("graph_heatmap.png", "search_curve.png"):
+        assert (out / png).stat().st_size > 5000
+
+
+def test_killed_search_resumes_to_the_same_result(run_dir, searched, tmp_path, monkeypatch):
+    summary, full_out = searched
+    best = np.load(run_dir / "graph_best.npy")
+    out = tmp_path / "killed"
+    real = search_run._episode
+    calls = []
+
+    def dies_on_third_episode(*args):
+        calls.append(1)
+        if len(calls) == 3:
+            raise Killed  # a kill in the middle of iteration 2
+        return real(*args)
+
+    monkeypatch.setattr(search_run, "_episode", dies_on_third_episode)
+    with pytest.raises(Killed):
+        run_search(run_dir, iterations=3, out_dir=out, ood_log=None, progress=False)
+    monkeypatch.setattr(search_run, "_episode", real)
+    assert len(iteration_lines(out / "trace.jsonl")) == 2
+    with open(out / "trace.jsonl", "a") as f:
+        f.write('{"type": "iteration", "iter')  # and a torn last line, as from a kill mid-write
+
+    # Rerunning the same command continues the trace.
+    assert main(["search", "--ckpt", str(run_dir), "--iterations", "3", "--out", str(out), "--workers", "1"]) == 0
+    resumed = json.loads((out / "search_summary.json").read_text())
+    assert resumed["diagnostics"]["iterations_resumed"] == 2 and resumed["diagnostics"]["iterations_run_now"] == 1
+    assert iteration_lines(out / "trace.jsonl") == iteration_lines(full_out / "trace.jsonl")
+    assert resumed["returns"] == summary["returns"]
+    np.testing.assert_array_equal(np.load(run_dir / "graph_best.npy"), best)
+
+    # Other settings in the same folder are refused rather than mixed.
+    with pytest.raises(ValueError, match="seed_start"):
+        run_search(run_dir, iterations=3, out_dir=out, seed_start=SEARCH + 50, ood_log=None, progress=False)
+
+
+def test_search_refusals(run_dir, tmp_path, capsys):
+    assert main(["search", "--ckpt", str(run_dir), "--scene", "clean", "--out", str(tmp_path / "c")]) == 2
+    assert "refusing to search in 'clean'" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="training data"):
+        run_search(run_dir, iterations=2, seed_start=1, out_dir=tmp_path / "s", progress=False)
+    with pytest.raises(ValueError, match="final-evaluation range"):
+        run_search(run_dir, iterations=2, seed_start=300_000, out_dir=tmp_path / "s", progress=False)
+    act = make_checkpoint(tmp_path / "act", ACTPolicy, ACTConfig(**TINY))
+    with pytest.raises(ValueError, match="needs a causal_act checkpoint"):
+        run_search(act, iterations=1, out_dir=tmp_path / "a", progress=False)
+
+    # With the flag it runs, and the use of the test scene is logged (in its own run: it writes graph_best.npy).
+    log = tmp_path / "ood.jsonl"
+    other = make_checkpoint(tmp_path / "other", CausalACTPolicy, CausalACTConfig(**TINY, graph_granularity="token"))
+    assert main(["search", "--ckpt", str(other), "--scene", "clean", "--allow-test-scene", "--iterations", "1",
+                 "--out", str(tmp_path / "c"), "--ood-log", str(log), "--why", "unit test"]) == 0
+    (line,) = read_jsonl(log)
+    assert line["scene"] == "clean" and line["why"] == "unit test" and line["kind"] == "graph search"
+
+
+# --------------------------------------------------------------------------------------------------------------
+# eval --graph.
+# --------------------------------------------------------------------------------------------------------------
+def eval_argv(ckpt, out, graph):
+    return ["eval", "--ckpt", str(ckpt), "--scene", "distractors", "--episodes", "1", "--videos", "0",
+            "--workers", "1", "--out", str(out), "--graph", graph]
+
+
+def test_eval_full_random_best(run_dir, searched, tmp_path):
+    assert main(eval_argv(run_dir, tmp_path / "full", "full")) == 0
+    s = json.loads((tmp_path / "full" / "summary.json").read_text())
+    assert s["graph"]["name"] == "full" and s["graph"]["kept_fraction"] == 1 and s["graph"]["granularity"] == "token"
+
+    assert main(eval_argv(run_dir, tmp_path / "rand", "random:2")) == 0
+    per = [json.loads((tmp_path / "rand" / f"random_{i}" / "summary.json").read_text()) for i in range(2)]
+    assert per[0]["seeds"]["list"] == per[1]["seeds"]["list"] and per[0]["graph"]["sha256"] != per[1]["graph"]["sha256"]
+    combined = json.loads((tmp_path / "rand" / "random_summary.json").read_text())
+    assert combined["graphs"] == 2 and combined["episodes_per_graph"] == 1
+    for key in ("touched", "lifted", "transferred"):
+        rates = [p[key]["rate"] for p in per]
+        assert combined[key] == {"mean": np.mean(rates), "min": min(rates), "max": max(rates), "values": rates}
+
+    assert main(eval_argv(run_dir, tmp_path / "best", "best")) == 0
+    s = json.loads((tmp_path / "best" / "summary.json").read_text())
+    assert s["graph"]["name"] == "best" and s["graph"]["shape"] == [2, 2]
+
+
+def test_eval_graph_errors(run_dir, tmp_path, capsys):
+    np.save(tmp_path / "wrong.npy", np.ones((3, 3), np.float32))
+    assert main(eval_argv(run_dir, tmp_path / "w", str(tmp_path / "wrong.npy"))) == 2
+    err = capsys.readouterr().err
+    assert "(3, 3)" in err and "(2, 2)" in err  # the graph's shape and the policy's
+
+    act = make_checkpoint(tmp_path / "act", ACTPolicy, ACTConfig(**TINY))
+    assert main(eval_argv(act, tmp_path / "a", "full")) == 2
+    assert "needs a causal_act checkpoint" in capsys.readouterr().err
+
+    fresh = make_checkpoint(tmp_path / "fresh" / "best", CausalACTPolicy,
+                            CausalACTConfig(**TINY, graph_granularity="token")).parent
+    assert main(eval_argv(fresh, tmp_path / "b", "best")) == 2
+    assert "causal-act search" in capsys.readouterr().err
+    assert main(eval_argv(fresh, tmp_path / "b", "random:0")) == 2
+    assert "N >= 1" in capsys.readouterr().err
+    argv = eval_argv(fresh, tmp_path / "n", "full")[:-2]  # no --graph at all
+    assert main(argv) == 2
+    assert "needs --graph" in capsys.readouterr().err
