@@ -114,6 +114,7 @@ def test_full_quality_renders():
     env.close()
 
 
+@pytest.mark.filterwarnings("ignore:mujoco was imported before causal_act")
 def test_missing_gl_libraries_give_one_clear_error(monkeypatch):
     from causal_act.sim import rendering
 
