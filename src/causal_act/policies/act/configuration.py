@@ -286,33 +286,19 @@ def _paper_preset() -> ACTConfig:
 
 
 def _cpu_preset() -> ACTConfig:
-    # PROVISIONAL: a scaled-down configuration that trains at ~20 samples/s on 2 CPU cores (bf16 autocast +
-    # channels_last). Image size, widths, learning rates and beta are placeholders to be tuned.
-    return ACTConfig(
+    # PROVISIONAL until chosen on development seeds (README, "Choosing the cpu preset"): the paper's model
+    # scaled down to train in about an hour on 2 CPU cores, with a from-scratch backbone (no ImageNet weights
+    # can be downloaded on such machines) and therefore GroupNorm.
+    return _paper_preset().replace(
         image_size=(120, 160),
-        backbone_layer="layer4",
         backbone_weights=None,
         backbone_init="scratch",
         norm="group_norm",
         hidden_dim=256,
-        n_heads=8,
         dim_feedforward=1024,
-        n_encoder_layers=4,
-        n_vae_encoder_layers=4,
         n_decoder_layers=1,
-        use_all_decoder_layers=False,
-        dropout=0.1,
-        pre_norm=False,
-        use_vae=True,
-        latent_dim=32,
-        kl_weight=10.0,
-        chunk_size=100,
-        loss="l1",
         lr=1e-4,
         lr_backbone=1e-4,
-        weight_decay=1e-4,
-        betas=(0.9, 0.999),
-        batch_size=8,
     )
 
 
