@@ -122,17 +122,13 @@ def _plain(value):
 
 
 def load_graph(graph) -> np.ndarray | None:
-    """None, an array, or a path to a .npy file -> float32 array."""
+    """None, an array, or a path to a .npy graph file (read by the search's reader) -> float32 array."""
     if graph is None:
         return None
     if isinstance(graph, (str, Path)):
-        path = Path(graph)
-        if not path.is_file():
-            raise FileNotFoundError(f"graph file not found: {path}")
-        try:
-            graph = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"graph file {path} is not a .npy array: {exc}") from None
+        from causal_act.search.intervention import load_graph as read_graph_file
+
+        graph, _ = read_graph_file(graph)
     if hasattr(graph, "detach"):  # a torch tensor
         graph = graph.detach().cpu().numpy()
     return np.asarray(graph, dtype=np.float32)
