@@ -36,6 +36,8 @@ def add_subcommands(sub) -> None:
     p.add_argument("--steps", type=int, default=None, help="override the preset's number of steps")
     p.add_argument("--val-every", type=int, default=None)
     p.add_argument("--ckpt-every", type=int, default=None)
+    p.add_argument("--snapshots", type=int, nargs="+", default=None, metavar="STEP",
+                   help="steps at which to keep a copy of the weights (default: the preset's)")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
                    help="auto: bf16 autocast on CUDA and AVX-512 CPUs, fp32 elsewhere")
     p.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None)
@@ -55,7 +57,8 @@ def cmd_train(args) -> int:
     cfg = TrainConfig(
         data=args.data, out=args.out, policy=args.policy, preset=args.preset, seed=args.seed,
         overrides=overrides, steps=args.steps, precision=args.precision, channels_last=args.channels_last,
-        threads=args.threads, val_every=args.val_every, ckpt_every=args.ckpt_every, resume=args.resume,
+        threads=args.threads, val_every=args.val_every, ckpt_every=args.ckpt_every,
+        snapshot_steps=tuple(args.snapshots) if args.snapshots else None, resume=args.resume,
     )
     train(cfg, dry_run=args.dry_run)
     return 0

@@ -46,6 +46,7 @@ class TrainConfig:
     threads: int | None = None  # torch CPU threads (None: torch's default)
     val_every: int | None = None
     ckpt_every: int | None = None
+    snapshot_steps: tuple[int, ...] | None = None  # override the preset's snapshot steps (learning curves)
     resume: bool = False
 
     def __post_init__(self):
@@ -91,7 +92,8 @@ class Plan:
             )
         sched = schedule_preset(cfg.preset)
         changes = {k: v for k, v in (("steps", cfg.steps), ("val_every", cfg.val_every),
-                                     ("ckpt_every", cfg.ckpt_every)) if v is not None}
+                                     ("ckpt_every", cfg.ckpt_every),
+                                     ("snapshot_steps", cfg.snapshot_steps)) if v is not None}
         self.schedule = Schedule(**{**sched.to_dict(), **changes})
         self.total_steps = self.schedule.total_steps(len(self.train_eps), pc.batch_size)
         self.stats = normalization_stats(self.demos, self.train_eps)

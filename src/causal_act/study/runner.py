@@ -1,0 +1,249 @@
+"""Run the needed stages of a study in dependency order, independent ones in parallel.
+
+Each job runs in a spawned process (a GL context must not cross a fork) with ``cores // jobs`` torch threads
+and OMP_WAIT_POLICY=PASSIVE (spinning OpenMP threads made a shared 2-core machine ~5x slower). With ``gpus``,
+each training job gets one GPU of its own through CUDA_VISIBLE_DEVICES (in a fresh process, so CUDA sees only
+that one). A failed stage is reported and skips its dependents; the tables are still rebuilt, with its rows
+shown as missing. Every stage's result records its wall time.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import sys
+import time
+import traceback
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, ThreadPoolExecutor, wait
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+from causal_act.seeds import SEED_RANGES
+from causal_act.study.plan import (
+    STUDY_FILE,
+    Stage,
+    StudyConfig,
+    format_duration,
+    format_plan,
+    needed_stages,
+    plan_stages,
+)
+from causal_act.utils.io import write_json_atomic
+from causal_act.utils.provenance import git_commit, machine_info, package_versions
+
+POOLS = ("process", "thread", "inline")  # thread / inline run in this process (tests, fake stages)
+OMP_ENV = {"OMP_WAIT_POLICY": "PASSIVE"}
+
+
+def log_line(line: str) -> None:
+    print(line, flush=True, file=sys.stdout)
+
+
+@dataclass
+class StudyRun:
+    """What one invocation did."""
+
+    ran: list[str] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)
+    skipped: list[str] = field(default_factory=list)
+    wall_seconds: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return not self.failed and not self.skipped
+
+
+def execute_stage(stage: dict, threads: int, env: dict[str, str]) -> dict:
+    """Run one stage (in a worker process or here); returns its result with wall time."""
+    os.environ.update(env)
+    from causal_act.study.stages import EXECUTORS
+
+    start = time.perf_counter()
+    started = _now()
+    result = EXECUTORS[stage["kind"]](stage["params"], threads)
+    return {"stage": stage["name"], "kind": stage["kind"], "params": stage["params"], "result": result,
+            "wall_seconds": round(time.perf_counter() - start, 2), "started": started, "finished": _now(),
+            "threads": threads, "env": env}
+
+
+def run_study(cfg: StudyConfig, jobs: int = 1, pool: str = "process", gpus: tuple[str, ...] = (),
+              log=log_line) -> StudyRun:
+    """Plan ``cfg``, record the study's provenance in OUT/study.json, and run what is needed."""
+    stages = plan_stages(cfg)
+    todo = needed_stages(stages)
+    log(format_plan(stages))
+    started = _now()
+    report = run_stages(todo, jobs=jobs, pool=pool, gpus=gpus, log=log)
+    write_study_json(cfg, {"started": started, "finished": _now(), "wall_seconds": report.wall_seconds,
+                           "jobs": jobs, "gpus": list(gpus), "stages_run": report.ran,
+                           "failed": report.failed, "skipped": report.skipped})
+    return report
+
+
+def run_stages(todo: list[Stage], jobs: int = 1, pool: str = "process", gpus: tuple[str, ...] = (),
+               log=log_line) -> StudyRun:
+    """Run ``todo`` (topologically ordered) respecting the dependencies among them."""
+    if pool not in POOLS:
+        raise ValueError(f"pool must be one of {POOLS}; got {pool!r}")
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1; got {jobs}")
+    os.environ.update(OMP_ENV)  # inherited by spawned workers, before they import torch
+    threads = max(1, (os.cpu_count() or 1) // jobs)
+    names = {s.name for s in todo}
+    waiting = {s.name: s for s in todo}
+    report = StudyRun()
+    settled: set[str] = set()
+    free_gpus = list(gpus)
+    running: dict[Future, tuple[Stage, str | None, float]] = {}
+    wall_start = time.perf_counter()
+    executor = _executor(pool if jobs > 1 else "inline", jobs, bool(gpus))
+
+    def ready(s: Stage) -> bool:
+        deps = [d for d in s.deps if d in names]
+        if s.kind == "tables":  # built from whatever rows exist, once everything else is settled
+            return len(settled) == len(names) - 1
+        return all(d in settled for d in deps)
+
+    def finish(stage: Stage, record: dict | None, error: str | None) -> None:
+        settled.add(stage.name)
+        if error is not None:
+            report.failed[stage.name] = error
+            log(f"[{_clock()}] FAILED {stage.name}: {error.strip().splitlines()[-1]}")
+            for dependent in _dependents(stage.name, waiting.values()):
+                waiting.pop(dependent.name, None)
+                settled.add(dependent.name)
+                report.skipped.append(dependent.name)
+                log(f"[{_clock()}] skip {dependent.name} (needs {stage.name})")
+            return
+        write_json_atomic(stage.result, {**record, "commit": git_commit(), "machine": machine_info()})
+        report.ran.append(stage.name)
+        log(f"[{_clock()}] done {stage.name} in {format_duration(record['wall_seconds'])} "
+            f"({len(settled)}/{len(names)})")
+
+    try:
+        while waiting or running:
+            for s in [s for s in waiting.values() if ready(s)]:
+                if len(running) >= jobs:
+                    break
+                gpu = None
+                if s.kind == "train" and gpus:
+                    if not free_gpus:
+                        continue
+                    gpu = free_gpus.pop(0)
+                env = {} if gpu is None else {"CUDA_VISIBLE_DEVICES": gpu}
+                del waiting[s.name]
+                log(f"[{_clock()}] start {s.name} (est. {format_duration(s.cost_s)}"
+                    f"{'' if gpu is None else f', GPU {gpu}'})")
+                if executor is None:
+                    record, error = _call(s, threads, env)
+                    finish(s, record, error)
+                    continue
+                running[executor.submit(execute_stage, s.to_dict(), threads, env)] = (s, gpu, time.perf_counter())
+            if not running:
+                if waiting and not any(ready(s) for s in waiting.values()):
+                    raise RuntimeError(f"stages cannot start (missing dependencies?): {sorted(waiting)}")
+                continue
+            finished, _ = wait(list(running), return_when=FIRST_COMPLETED)
+            for fut in finished:
+                stage, gpu, _ = running.pop(fut)
+                if gpu is not None:
+                    free_gpus.append(gpu)
+                try:
+                    finish(stage, fut.result(), None)
+                except BaseException as exc:  # noqa: BLE001 - a failed stage must not stop the others
+                    if isinstance(exc, KeyboardInterrupt):
+                        raise
+                    finish(stage, None, "".join(traceback.format_exception(exc)))
+    finally:
+        if executor is not None:
+            executor.shutdown(wait=True, cancel_futures=True)
+    report.wall_seconds = round(time.perf_counter() - wall_start, 2)
+    return report
+
+
+def write_study_json(cfg: StudyConfig, session: dict) -> dict:
+    """OUT/study.json: the protocol (seeds of every purpose, preset, backbone) and one entry per session."""
+    path = cfg.out / STUDY_FILE
+    previous = _read_json(path).get("sessions", [])
+    search_first, search_last = cfg.search_seeds()
+    eval_seeds = cfg.eval_seeds()
+    doc = {
+        "preset": cfg.preset,
+        "config": cfg.describe(),
+        "seeds": {
+            "train": list(cfg.train_seeds),
+            "data": {"first": cfg.data_seeds()[0], "last": cfg.data_seeds()[1], "range": SEED_RANGES["data"]},
+            "dev": {"range": SEED_RANGES["dev"], "used": "none in the study (choices are made before it)"},
+            "search": {"first": search_first, "last": search_last, "range": SEED_RANGES["search"]},
+            "eval": {"first": eval_seeds[0], "last": eval_seeds[-1], "range": SEED_RANGES["eval"]},
+        },
+        "backbone_init": _backbone_init(cfg),
+        "commit": git_commit(),
+        "machine": {**machine_info(), "gpus": _gpus()},
+        "versions": package_versions(),
+        "sessions": previous + [{**session, "commit": git_commit(), "machine": machine_info()}],
+        "total_session_wall_seconds": round(sum(s["wall_seconds"] for s in previous) + session["wall_seconds"], 1),
+    }
+    write_json_atomic(path, doc)
+    return doc
+
+
+def _backbone_init(cfg: StudyConfig) -> str | None:
+    from causal_act.policies.act.modeling import resolve_backbone
+    from causal_act.policies.factory import policy_config
+
+    return resolve_backbone(policy_config("act", cfg.preset, cfg.overrides)).backbone_init
+
+
+def _gpus() -> list[str]:
+    import torch
+
+    return [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())]
+
+
+def _executor(pool: str, jobs: int, fresh_process: bool):
+    if pool == "inline":
+        return None
+    if pool == "thread":
+        return ThreadPoolExecutor(jobs)
+    # A fresh process per GPU job, so that CUDA_VISIBLE_DEVICES applies before CUDA starts.
+    return ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn"),
+                               max_tasks_per_child=1 if fresh_process else None)
+
+
+def _call(stage: Stage, threads: int, env: dict) -> tuple[dict | None, str | None]:
+    try:
+        return execute_stage(stage.to_dict(), threads, env), None
+    except Exception as exc:  # noqa: BLE001 - a failed stage must not stop the others
+        return None, "".join(traceback.format_exception(exc))
+
+
+def _dependents(name: str, stages) -> list[Stage]:
+    """Stages (among ``stages``) that need ``name`` directly or indirectly, except the tables."""
+    stages = list(stages)
+    out: list[Stage] = []
+    frontier = {name}
+    while frontier:
+        nxt = {s.name for s in stages if s.kind != "tables" and frontier & set(s.deps) and s not in out}
+        out += [s for s in stages if s.name in nxt and s not in out]
+        frontier = nxt
+    return out
+
+
+def _read_json(path: Path) -> dict:
+    import json
+
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def _clock() -> str:
+    return datetime.now().strftime("%H:%M:%S")
+

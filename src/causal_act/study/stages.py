@@ -1,0 +1,132 @@
+"""What each kind of stage does: thin calls of the project's own recorder, trainer, search and evaluation.
+
+Each executor takes the stage's parameters and a CPU thread budget and returns its small result (the runner
+adds wall time and provenance and writes it to OUT/stages/). Big outputs go under WORK; the small ones a
+table or a later session needs (graphs, evaluation summaries, the OOD log) go under OUT.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import Callable
+
+from causal_act.utils.io import atomic_path, write_json_atomic
+
+RATES = ("touched", "lifted", "transferred")
+
+
+def run_record(p: dict, threads: int) -> dict:
+    from dataclasses import asdict
+
+    from causal_act.data.record import RecordConfig, record_dataset
+
+    summary = record_dataset(RecordConfig(
+        scene=p["scene"], episodes=p["episodes"], out=Path(p["data"]), seed_start=p["seed_start"],
+        image_size=tuple(p["image_size"]), render_size=tuple(p["render_size"]), quality=p["quality"],
+        workers=max(1, threads)), progress=False)
+    if summary.episodes < p["episodes"]:
+        raise RuntimeError(f"{p['data']}: only {summary.episodes} of {p['episodes']} episodes recorded")
+    return asdict(summary)
+
+
+def run_train(p: dict, threads: int) -> dict:
+    from causal_act.training.trainer import TrainConfig, train
+
+    run = Path(p["run"])
+    resume = (run / "last" / "config.json").exists()  # a killed (or finished) run continues from RUN/last
+    summary = train(TrainConfig(data=Path(p["data"]), out=run, policy=p["policy"], preset=p["preset"],
+                                seed=p["seed"], overrides=dict(p["overrides"]), steps=p["steps"],
+                                threads=max(1, threads), resume=resume), progress=False)
+    return {**summary, "resumed": resume, "run": str(run)}
+
+
+def run_search_stage(p: dict, threads: int) -> dict:
+    from causal_act.search.run import BEST_GRAPH_FILE, run_search
+
+    _set_threads(threads)
+    run = Path(p["run"])
+    summary = run_search(run, iterations=p["iterations"], seed_start=p["seed_start"], out_dir=p["search_dir"],
+                         ood_log=p["ood_log"], why="study graph search (training scene)", progress=False)
+    _copy_graph(run / BEST_GRAPH_FILE, Path(p["graph"]))
+    keep = ("ckpt_sha256", "graph_granularity", "graph_shape", "settings", "diagnostics", "returns",
+            "search_episodes")
+    return {k: summary[k] for k in keep} | {"graph": p["graph"]}
+
+
+def run_eval(p: dict, threads: int) -> dict:
+    """One table cell source: the rates of one model in one scene (for random:N, pooled over the N graphs)."""
+    from causal_act.evaluation.graphs import RANDOM_SUMMARY_FILE, combine_summaries, resolve_graphs
+    from causal_act.evaluation.rollout import evaluate, resolve_checkpoint
+    from causal_act.search.run import BEST_GRAPH_FILE
+
+    _set_threads(threads)
+    run = Path(p["run"])
+    ckpt = resolve_checkpoint(run)
+    if p.get("graph_file"):  # the committed copy of the searched graph: evals rerun without the search
+        _copy_graph(Path(p["graph_file"]), run / BEST_GRAPH_FILE)
+    graphs = resolve_graphs(p["graph_spec"], ckpt, run) if p["graph_spec"] else [(None, None)]
+    first, last = p["seeds"]
+    out = Path(p["eval_dir"])
+    summaries = [
+        evaluate(ckpt, p["scene"], range(first, last + 1), out / name if len(graphs) > 1 else out,
+                 workers=max(1, threads), videos=0, graph=graph, graph_name=name, ood_log=p["ood_log"],
+                 why=p["why"], progress=False)
+        for name, graph in graphs
+    ]
+    if len(graphs) > 1:
+        write_json_atomic(out / RANDOM_SUMMARY_FILE, combine_summaries(summaries, [n for n, _ in graphs]))
+    first_summary = summaries[0]
+    record = {
+        "method": p["method"], "train_seed": p["train_seed"], "split": p["split"], "scene": p["scene"],
+        "graph": p["graph_spec"], "graphs": len(graphs), "episodes": first_summary["n"],
+        "seeds": {k: first_summary["seeds"][k] for k in ("first", "last", "count")},
+        **{k: _pooled([s[k] for s in summaries]) for k in RATES},
+        "per_graph": [{"name": n, **{k: s[k]["rate"] for k in RATES}} for (n, _), s in zip(graphs, summaries)]
+        if len(graphs) > 1 else None,
+        "ckpt_sha256": first_summary["ckpt_sha256"], "backbone_init": first_summary["backbone_init"],
+        "train_step": first_summary["train_step"], "query": first_summary["query"],
+        "image_pipeline": first_summary["image_pipeline"],
+        "eval_wall_seconds": round(sum(s["eval_wall_seconds"] for s in summaries), 2),
+        "commit": first_summary["commit"], "machine": first_summary["machine"],
+        "versions": first_summary["versions"],
+    }
+    write_json_atomic(p["file"], record)
+    return {"file": p["file"], **{k: record[k]["rate"] for k in RATES}}
+
+
+def run_tables_stage(p: dict, threads: int) -> dict:
+    from causal_act.study.tables import write_tables
+
+    return write_tables(Path(p["out"]), p["rows"], preset=p["preset"])
+
+
+EXECUTORS: dict[str, Callable[[dict, int], dict]] = {
+    "record": run_record, "train": run_train, "search": run_search_stage, "eval": run_eval,
+    "tables": run_tables_stage,
+}
+
+
+def _pooled(rates: list[dict]) -> dict:
+    """Successes and episodes summed over graphs; the rate is then the mean over graphs (equal episodes)."""
+    k, n = sum(r["successes"] for r in rates), sum(r["n"] for r in rates)
+    return {"rate": k / n, "successes": k, "n": n}
+
+
+def _copy_graph(src: Path, dst: Path) -> None:
+    """A saved graph with its .json sidecar (skipped when already identical)."""
+    for a, b in ((src, dst), (src.with_suffix(".json"), dst.with_suffix(".json"))):
+        if not a.exists():
+            if a.suffix == ".npy":
+                raise FileNotFoundError(f"searched graph {a} does not exist")
+            continue
+        if b.exists() and b.read_bytes() == a.read_bytes():
+            continue
+        with atomic_path(b) as tmp:
+            shutil.copyfile(a, tmp)
+
+
+def _set_threads(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(max(1, threads))

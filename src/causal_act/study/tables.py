@@ -1,0 +1,225 @@
+"""Tables 1 and 2 of the paper from the study's evaluation files: markdown, CSV, JSON and bar charts.
+
+A cell is the mean over training seeds of that seed's rate, with two intervals: a 95% t-interval over the
+training seeds (the seed-to-seed spread the paper's claims are about; n/a with one seed) and the pooled 95%
+Wilson interval over all episodes of all seeds (the episode-level noise alone). The paper's numbers (3 seeds x
+50 episodes) sit in the row under ours. A row whose evaluations are missing is shown with what is missing.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from pathlib import Path
+
+from causal_act.evaluation.stats import wilson_interval
+from causal_act.study.plan import METHOD_NAMES, STAGES_DIR, TABLE1_METHODS
+from causal_act.utils.io import atomic_path, write_json_atomic
+
+METRICS = ("touched", "lifted", "transfer")  # the paper's column names
+EVAL_KEYS = {"touched": "touched", "lifted": "lifted", "transfer": "transferred"}  # in evaluation summaries
+SPLITS = ("ood", "id")
+SPLIT_TITLES = {"ood": "OOD (clean)", "id": "ID (training scene)"}
+PAPER_SEEDS, PAPER_EPISODES = 3, 50
+# Tables 1 and 2 of the paper: (touched, lifted, transfer); ID only for ACT and Causal-ACT.
+PAPER: dict[str, dict[str, tuple[float, float, float]]] = {
+    "ACT": {"ood": (0.87, 0.54, 0.23), "id": (0.99, 0.96, 0.89)},
+    "Causal-ACT": {"ood": (0.88, 0.84, 0.82), "id": (0.96, 0.96, 0.96)},
+    "ACT + DR (k=inf)": {"ood": (0.75, 0.59, 0.34)},
+    "ACT + DR (k=6)": {"ood": (0.87, 0.70, 0.48)},
+    "ACT + DR (k=3)": {"ood": (0.98, 0.91, 0.61)},
+    "ACT + DR (k=0)": {"ood": (1.00, 0.98, 0.91)},
+    "Causal-ACT (random graph)": {"ood": (0.91, 0.82, 0.48)},
+    "Causal-ACT (full graph)": {"ood": (0.10, 0.08, 0.02)},
+}
+# Two-sided 95% Student-t quantiles t_{0.975, df} for df = 1..30 (beyond: the normal 1.96).
+T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
+        2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
+        2.045, 2.042)
+Z975 = 1.96
+NOISE_NOTE = ("Cells: mean over training seeds, t[...] = 95% t-interval over training seeds (n/a with one "
+              "seed), W[...] = pooled 95% Wilson interval over all episodes (episode-level noise only).")
+
+
+def t_interval(values: list[float]) -> list[float] | None:
+    """95% t-interval of the mean of ``values`` (clipped to [0, 1]); None for fewer than two values."""
+    n = len(values)
+    if n < 2:
+        return None
+    mean = sum(values) / n
+    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+    q = T975[n - 2] if n - 1 <= len(T975) else Z975
+    half = q * sd / math.sqrt(n)
+    return [round(max(0.0, mean - half), 4), round(min(1.0, mean + half), 4)]
+
+
+def cell(evals: list[dict], metric: str) -> dict:
+    """One table cell from the evaluation records of one method and split (one per training seed)."""
+    key = EVAL_KEYS[metric]
+    rates = [e[key]["rate"] for e in evals]
+    k, n = sum(e[key]["successes"] for e in evals), sum(e[key]["n"] for e in evals)
+    lo, hi = wilson_interval(k, n)
+    return {"mean": round(sum(rates) / len(rates), 4), "seed_t95": t_interval(rates),
+            "pooled_wilson95": [round(lo, 4), round(hi, 4)], "successes": k, "episodes": n,
+            "per_seed": {str(e["train_seed"]): e[key]["rate"] for e in evals}}
+
+
+def build_rows(rows: list[dict], methods=METHOD_NAMES, splits=SPLITS) -> list[dict]:
+    """Table rows from the planned evaluation files (``rows``: method, train_seed, split, file)."""
+    out = []
+    for method in methods:
+        planned = [r for r in rows if r["method"] == method]
+        row: dict = {"method": method, "seeds": [], "missing": []}
+        for split in splits:
+            wanted = [r for r in planned if r["split"] == split]
+            if not wanted:
+                continue
+            found = []
+            for r in wanted:
+                path = Path(r["file"])
+                if path.is_file():
+                    found.append(json.loads(path.read_text()))
+                else:
+                    row["missing"].append({"train_seed": r["train_seed"], "split": split})
+            if found:
+                cells = {m: cell(found, m) for m in METRICS}
+                row[split] = {m: c["mean"] for m, c in cells.items()}
+                row[f"{split}_intervals"] = cells
+                row[f"{split}_seeds"] = [e["train_seed"] for e in found]
+                row[f"{split}_episodes_per_seed"] = sorted({e["episodes"] for e in found})
+            else:
+                row[split] = None
+        row["seeds"] = sorted({s for split in splits for s in row.get(f"{split}_seeds", [])})
+        paper = PAPER.get(method, {})
+        row["paper"] = {split: dict(zip(METRICS, paper[split])) for split in splits if split in paper}
+        out.append(row)
+    return out
+
+
+def _fmt(row: dict, split: str, metric: str) -> str:
+    cells = row.get(f"{split}_intervals")
+    if not cells:
+        return "missing"
+    c = cells[metric]
+    t = "n/a" if c["seed_t95"] is None else f"[{c['seed_t95'][0]:.2f}, {c['seed_t95'][1]:.2f}]"
+    w = c["pooled_wilson95"]
+    return f"**{c['mean']:.2f}** t{t} W[{w[0]:.2f}, {w[1]:.2f}]"
+
+
+def markdown(rows: list[dict], splits: tuple[str, ...], title: str) -> str:
+    head = ["method", "seeds x episodes"] + [f"{s.upper()} {m}" for s in splits for m in METRICS]
+    lines = [f"### {title}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for row in rows:
+        eps = sorted({e for s in splits for e in row.get(f"{s}_episodes_per_seed", [])})
+        size = f"{len(row['seeds'])} x {'/'.join(map(str, eps)) or '0'}"
+        lines.append("| " + " | ".join([row["method"], size] + [_fmt(row, s, m) for s in splits for m in METRICS])
+                     + " |")
+        paper = row["paper"]
+        lines.append("| " + " | ".join([f"*paper*", f"{PAPER_SEEDS} x {PAPER_EPISODES}"] + [
+            f"{paper[s][m]:.2f}" if s in paper else "" for s in splits for m in METRICS]) + " |")
+    lines += ["", NOISE_NOTE]
+    missing = [f"{r['method']}: " + ", ".join(f"seed {m['train_seed']} {m['split'].upper()}" for m in r["missing"])
+               for r in rows if r["missing"]]
+    if missing:
+        lines += ["", "Missing evaluations (not yet run): " + "; ".join(missing) + "."]
+    return "\n".join(lines) + "\n"
+
+
+def csv_text(rows: list[dict], splits: tuple[str, ...]) -> str:
+    """Long format: one line per (method, source, split, metric)."""
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["method", "source", "split", "metric", "mean", "seed_t95_lo", "seed_t95_hi", "wilson95_lo",
+                "wilson95_hi", "train_seeds", "episodes"])
+    for row in rows:
+        for split in splits:
+            for m in METRICS:
+                c = (row.get(f"{split}_intervals") or {}).get(m)
+                if c is None:
+                    w.writerow([row["method"], "ours", split, m, "", "", "", "", "", "", ""])
+                else:
+                    t = c["seed_t95"] or ["", ""]
+                    w.writerow([row["method"], "ours", split, m, c["mean"], t[0], t[1], *c["pooled_wilson95"],
+                                " ".join(map(str, row[f"{split}_seeds"])), c["episodes"]])
+                if split in row["paper"]:
+                    w.writerow([row["method"], "paper", split, m, row["paper"][split][m], "", "", "", "",
+                                PAPER_SEEDS, PAPER_SEEDS * PAPER_EPISODES])
+    return buf.getvalue()
+
+
+def bar_chart(path: Path, rows: list[dict], splits: tuple[str, ...], title: str) -> None:
+    """Ours as bars with the pooled Wilson interval (and the seed interval as a thick line), the paper as x."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, axes = plt.subplots(1, len(splits), figsize=(max(6, 1.6 * len(rows)) * len(splits), 4), squeeze=False)
+    width = 0.8 / len(METRICS)
+    colors = ("#9ecae1", "#4292c6", "#08519c")
+    for ax, split in zip(axes[0], splits):
+        shown = [r for r in rows if split in r["paper"] or r.get(f"{split}_intervals")]
+        x = np.arange(len(shown))
+        for j, (m, color) in enumerate(zip(METRICS, colors)):
+            xs = x + (j - 1) * width
+            for xi, row in zip(xs, shown):
+                c = (row.get(f"{split}_intervals") or {}).get(m)
+                if c is not None:
+                    lo, hi = c["pooled_wilson95"]
+                    ax.bar(xi, c["mean"], width, color=color, label=m if xi == xs[0] else None)
+                    ax.errorbar(xi, c["mean"], yerr=[[c["mean"] - lo], [hi - c["mean"]]], color="k", capsize=2, lw=0.8)
+                    if c["seed_t95"] is not None:
+                        ax.vlines(xi, *c["seed_t95"], color="tab:orange", lw=3, alpha=0.8)
+                if split in row["paper"]:
+                    ax.plot(xi, row["paper"][split][m], "kx", ms=7, label="paper" if (j, xi) == (0, xs[0]) else None)
+        ax.set_xticks(x, [r["method"].replace(" (", "\n(") for r in shown], fontsize=8)
+        ax.set_ylim(0, 1.05)
+        ax.set_ylabel("success rate")
+        ax.set_title(SPLIT_TITLES[split])
+        ax.legend(fontsize=7, loc="upper right")
+    fig.suptitle(title + " (bars: ours with pooled Wilson 95%; orange: t-interval over seeds; x: paper)", fontsize=9)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+
+
+def stage_times(out: Path) -> list[dict]:
+    """Wall time of every finished stage (from OUT/stages/*.json)."""
+    times = []
+    for path in sorted((out / STAGES_DIR).glob("*.json")):
+        rec = json.loads(path.read_text())
+        times.append({"stage": rec.get("stage", path.stem), "kind": rec.get("kind"),
+                      "wall_seconds": rec.get("wall_seconds"), "finished": rec.get("finished")})
+    return times
+
+
+def write_tables(out: Path, rows: list[dict], preset: str) -> dict:
+    """Write table1/table2 (.md, .csv, .json, .png) and stage_times.csv under ``out``; returns their rows."""
+    out = Path(out)
+    written = []
+    result = {}
+    for name, methods, splits, title in (
+        ("table1", TABLE1_METHODS, ("ood", "id"), f"Table 1 ({preset} preset): ACT and Causal-ACT"),
+        ("table2", METHOD_NAMES, ("ood",), f"Table 2 ({preset} preset): out-of-distribution success, all methods"),
+    ):
+        table = build_rows(rows, methods, splits)
+        for suffix, text in ((".md", markdown(table, splits, title)), (".csv", csv_text(table, splits))):
+            with atomic_path(out / f"{name}{suffix}") as tmp:
+                tmp.write_text(text)
+        write_json_atomic(out / f"{name}.json", {"preset": preset, "note": NOISE_NOTE, "rows": table})
+        bar_chart(out / f"{name}.png", table, splits, title)
+        written += [str(out / f"{name}{s}") for s in (".md", ".csv", ".json", ".png")]
+        result[name] = table
+    times = stage_times(out)
+    with atomic_path(out / "stage_times.csv") as tmp:
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=["stage", "kind", "wall_seconds", "finished"])
+            w.writeheader()
+            w.writerows(times)
+    written.append(str(out / "stage_times.csv"))
+    return {"files": written, "rows_with_missing_evals": [r["method"] for t in result.values() for r in t
+                                                          if r["missing"]]}
