@@ -51,19 +51,18 @@ def build_parser() -> argparse.ArgumentParser:
     _add_image_args(p)
     p.set_defaults(func=cmd_show)
 
-    p = sub.add_parser("quickstart", help="the pipeline at a small size: record demonstrations, picture the scenes")
+    p = sub.add_parser("quickstart", help="the whole study at a tiny size (~10 min on 2 cores): prints its Table 1")
     p.add_argument("--out", type=Path, default=Path("outputs/quickstart"))
-    p.add_argument("--episodes", type=int, default=3)
-    p.add_argument("--workers", type=int, default=2)
-    _add_image_args(p, default_size="120x160")
+    p.add_argument("--jobs", type=int, default=2, help="stages run in parallel")
     p.set_defaults(func=cmd_quickstart)
 
     # Later stages live in their own modules, each adding its subcommands.
-    from causal_act.cli import evaluate, search, train
+    from causal_act.cli import evaluate, reproduce, search, train
 
     train.add_subcommands(sub)
     evaluate.add_subcommands(sub)
     search.add_subcommands(sub)
+    reproduce.add_subcommands(sub)
     return parser
 
 
@@ -123,24 +122,21 @@ def cmd_show(args) -> int:
 
 
 def cmd_quickstart(args) -> int:
-    from causal_act.data.record import RecordConfig, record_dataset
-    from causal_act.visualize.scenes import scene_overview, scene_video
+    from causal_act.cli.reproduce import finish_report
+    from causal_act.study.plan import QUICKSTART_STUDY, StudyConfig
+    from causal_act.study.runner import run_study
+    from causal_act.visualize.scenes import scene_overview
 
     out: Path = args.out
-    print(f"1/3 scene overview -> {out / 'scenes.png'}")
-    scene_overview(out / "scenes.png", image_size=(240, 320), quality=args.quality)
-    print(f"2/3 recording {args.episodes} scripted demonstrations in the training scene -> {out / 'data'}")
-    summary = record_dataset(RecordConfig(
-        scene="distractors", episodes=args.episodes, out=out / "data", image_size=args.image_size,
-        render_size=args.render_size, quality=args.quality, workers=args.workers,
-    ))
-    print(f"    expert success {summary.succeeded}/{summary.attempted}; "
-          f"{(summary.mean_episode_bytes or 0) / 1e6:.1f} MB per episode; {summary.seconds:.0f} s")
-    print(f"3/3 video of the scripted expert -> {out / 'expert_distractors.mp4'}")
-    result = scene_video("distractors", out / "expert_distractors.mp4", image_size=(240, 320), quality=args.quality)
-    print(f"    expert reached reward {result['max_reward']} of 4")
-    print(f"done: look at {out / 'scenes.png'} and {out / 'expert_distractors.mp4'}")
-    return 0
+    print(f"1/2 scene overview -> {out / 'scenes.png'}")
+    scene_overview(out / "scenes.png", image_size=(240, 320))
+    cfg = StudyConfig(**QUICKSTART_STUDY, out=out / "results", work=out / "work")
+    print(f"2/2 a tiny study (record, train, search, evaluate, tables) -> {cfg.out}")
+    report = run_study(cfg, jobs=args.jobs)
+    status = finish_report(cfg, report)
+    print("NOTE: a tiny study (a few demonstrations, a few training steps, a few evaluation episodes): its numbers "
+          "are noise and say nothing about the methods. `causal-act reproduce --preset cpu` runs the real one.")
+    return status
 
 
 if __name__ == "__main__":

@@ -344,8 +344,8 @@ def format_plan(stages: list[Stage]) -> str:
             todo += s.cost_s
         lines.append(f"{s.name:<{width}}  {format_duration(s.cost_s):>10}  {st}")
     n = sum(1 for s in stages if status[s.name] in (NEEDED, RERUN))
-    lines.append(f"{n} of {len(stages)} stages to run, about {format_duration(todo)} of single-job work "
-                 f"(estimates from the 2-core CPU benchmarks; divide by --jobs for an upper bound on the speed-up)")
+    lines.append(f"{n} of {len(stages)} stages to run, about {format_duration(todo)} of work, one job at a time "
+                 f"(estimated from the benchmarks of the 2-core CPU machine)")
     return "\n".join(lines)
 
 
@@ -355,3 +355,10 @@ def format_duration(seconds: float) -> str:
     if seconds < 7200:
         return f"{seconds / 60:.0f} min"
     return f"{seconds / 3600:.1f} h"
+
+
+# The quickstart's study: every kind of stage, small enough for ~10 minutes on 2 CPU cores. Its numbers are noise.
+QUICKSTART_STUDY = dict(
+    preset="cpu", train_seeds=(0,), episodes=3, eval_episodes=5, steps=100, search_iterations=5, random_graphs=2,
+    methods=("ACT", "Causal-ACT", "ACT + DR (k=0)", "Causal-ACT (random graph)", "Causal-ACT (full graph)"),
+)

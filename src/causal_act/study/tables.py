@@ -117,7 +117,7 @@ def markdown(rows: list[dict], splits: tuple[str, ...], title: str) -> str:
         lines.append("| " + " | ".join([row["method"], size] + [_fmt(row, s, m) for s in splits for m in METRICS])
                      + " |")
         paper = row["paper"]
-        lines.append("| " + " | ".join([f"*paper*", f"{PAPER_SEEDS} x {PAPER_EPISODES}"] + [
+        lines.append("| " + " | ".join(["*paper*", f"{PAPER_SEEDS} x {PAPER_EPISODES}"] + [
             f"{paper[s][m]:.2f}" if s in paper else "" for s in splits for m in METRICS]) + " |")
     lines += ["", NOISE_NOTE]
     missing = [f"{r['method']}: " + ", ".join(f"seed {m['train_seed']} {m['split'].upper()}" for m in r["missing"])

@@ -1,0 +1,86 @@
+"""``causal-act reproduce``: the study behind the paper's Tables 1 and 2, as a resumable job graph."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_subcommands(sub) -> None:
+    from causal_act.study.plan import (
+        DEFAULT_EPISODES,
+        DEFAULT_EVAL_EPISODES,
+        DEFAULT_RANDOM_GRAPHS,
+        DEFAULT_SEARCH_ITERATIONS,
+        METHODS,
+        TRAIN_SECONDS_PER_STEP,
+    )
+
+    aliases = ", ".join(f"{m.alias} = {m.name!r}" for m in METHODS)
+    p = sub.add_parser(
+        "reproduce", help="run (or resume) the study of the paper's Tables 1 and 2",
+        description="Record, train, search and evaluate everything Tables 1 and 2 need, then write the tables. "
+                    "Rerun the same command to resume: finished stages (OUT/stages/*.json) are skipped.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--preset", default="cpu", choices=sorted(TRAIN_SECONDS_PER_STEP))
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], metavar="SEED", help="training seeds")
+    p.add_argument("--out", type=Path, default=None,
+                   help="small, committed outputs: tables, stage results, graphs, eval summaries, OOD log "
+                        "(default results/<preset>)")
+    p.add_argument("--work", type=Path, default=None,
+                   help="big outputs: datasets, checkpoints, rollouts (default outputs/study_<preset>)")
+    p.add_argument("--jobs", type=int, default=1, help="stages run in parallel (each gets cores / jobs threads)")
+    p.add_argument("--gpus", nargs="+", default=(), metavar="ID",
+                   help="GPU ids: each training job gets one of them via CUDA_VISIBLE_DEVICES")
+    p.add_argument("--only", nargs="+", default=None, metavar="METHOD",
+                   help=f"rows to run (default all), by name or alias: {aliases}")
+    p.add_argument("--dry-run", action="store_true", help="print the plan (done / needed, estimated cost) only")
+    p.add_argument("--episodes", type=int, default=DEFAULT_EPISODES, help="demonstrations per dataset")
+    p.add_argument("--eval-episodes", type=int, default=DEFAULT_EVAL_EPISODES,
+                   help="evaluation episodes per row and scene (seeds 300000..)")
+    p.add_argument("--steps", type=int, default=None, help="override the preset's training steps (tiny studies)")
+    p.add_argument("--search-iterations", type=int, default=DEFAULT_SEARCH_ITERATIONS)
+    p.add_argument("--random-graphs", type=int, default=DEFAULT_RANDOM_GRAPHS,
+                   help="graphs of the random-graph ablation")
+    p.set_defaults(func=cmd_reproduce)
+
+
+def study_config(args):
+    from causal_act.study.plan import METHOD_NAMES, StudyConfig, method_by_name
+
+    methods = METHOD_NAMES if args.only is None else tuple(dict.fromkeys(method_by_name(m).name for m in args.only))
+    return StudyConfig(
+        preset=args.preset, train_seeds=tuple(args.seeds), out=args.out or Path("results") / args.preset,
+        work=args.work or Path("outputs") / f"study_{args.preset}", episodes=args.episodes,
+        eval_episodes=args.eval_episodes, search_iterations=args.search_iterations,
+        random_graphs=args.random_graphs, steps=args.steps, methods=methods,
+    )
+
+
+def cmd_reproduce(args) -> int:
+    from causal_act.study.plan import format_plan, plan_stages
+    from causal_act.study.runner import run_study
+
+    if args.jobs < 1:
+        raise ValueError(f"--jobs must be >= 1; got {args.jobs}")
+    cfg = study_config(args)
+    if args.dry_run:
+        print(format_plan(plan_stages(cfg)))
+        return 0
+    report = run_study(cfg, jobs=args.jobs, gpus=tuple(args.gpus))
+    return finish_report(cfg, report)
+
+
+def finish_report(cfg, report) -> int:
+    """Print Table 1 and what failed; exit status 1 if any stage failed."""
+    from causal_act.study.plan import format_duration
+
+    table = cfg.out / "table1.md"
+    if table.is_file():
+        print(table.read_text())
+    print(f"{len(report.ran)} stages run in {format_duration(report.wall_seconds)}; tables in {cfg.out}")
+    for name, error in report.failed.items():
+        print(f"FAILED {name}: {error.strip().splitlines()[-1]}")
+    if report.skipped:
+        print(f"skipped (a dependency failed): {', '.join(report.skipped)}")
+    return 0 if report.ok else 1
