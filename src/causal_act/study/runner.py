@@ -68,13 +68,13 @@ def execute_stage(stage: dict, threads: int, env: dict[str, str]) -> dict:
 
 
 def run_study(cfg: StudyConfig, jobs: int = 1, pool: str = "process", gpus: tuple[str, ...] = (),
-              log=log_line) -> StudyRun:
+              threads: int | None = None, log=log_line) -> StudyRun:
     """Plan ``cfg``, record the study's provenance in OUT/study.json, and run what is needed."""
     stages = plan_stages(cfg)
     todo = needed_stages(stages)
     log(format_plan(stages))
     started = _now()
-    report = run_stages(todo, jobs=jobs, pool=pool, gpus=gpus, log=log)
+    report = run_stages(todo, jobs=jobs, pool=pool, gpus=gpus, threads=threads, log=log)
     write_study_json(cfg, {"started": started, "finished": _now(), "wall_seconds": report.wall_seconds,
                            "jobs": jobs, "gpus": list(gpus), "stages_run": report.ran,
                            "failed": report.failed, "skipped": report.skipped})
@@ -82,14 +82,16 @@ def run_study(cfg: StudyConfig, jobs: int = 1, pool: str = "process", gpus: tupl
 
 
 def run_stages(todo: list[Stage], jobs: int = 1, pool: str = "process", gpus: tuple[str, ...] = (),
-               log=log_line) -> StudyRun:
-    """Run ``todo`` (topologically ordered) respecting the dependencies among them."""
+               threads: int | None = None, log=log_line) -> StudyRun:
+    """Run ``todo`` (topologically ordered) respecting the dependencies among them.
+
+    threads: CPU threads (and worker processes) per job; default cores // jobs."""
     if pool not in POOLS:
         raise ValueError(f"pool must be one of {POOLS}; got {pool!r}")
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1; got {jobs}")
     os.environ.update(OMP_ENV)  # inherited by spawned workers, before they import torch
-    threads = max(1, (os.cpu_count() or 1) // jobs)
+    threads = threads or max(1, (os.cpu_count() or 1) // jobs)
     names = {s.name for s in todo}
     waiting = {s.name: s for s in todo}
     report = StudyRun()

@@ -1,0 +1,348 @@
+"""The study runner: job graph, make-like planning, resuming, parallel scheduling, tables, the CLI, and a tiny
+study end to end through the real recorder, trainer, search and evaluation (~1 minute on 2 cores)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from causal_act.cli.main import main
+from causal_act.study import plan as P
+from causal_act.study import stages as S
+from causal_act.study.plan import (
+    DONE,
+    NEEDED,
+    NOT_NEEDED,
+    RERUN,
+    StudyConfig,
+    build_plan,
+    needed_stages,
+    plan_stages,
+    plan_status,
+)
+from causal_act.study.runner import run_stages, run_study
+from causal_act.study.tables import t_interval, write_tables
+from causal_act.utils.io import read_jsonl
+
+from conftest import SMALL
+from test_training import TINY
+
+FIXTURES = Path(__file__).parent / "fixtures" / "study"
+EVAL0 = 300_000
+QUIET = dict(log=lambda line: None)
+
+
+def _cfg(tmp_path, **kw) -> StudyConfig:
+    base = dict(preset="cpu", train_seeds=(0, 1), out=tmp_path / "out", work=tmp_path / "work", episodes=4,
+                eval_episodes=3, search_iterations=2)
+    return StudyConfig(**{**base, **kw})
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The job graph.
+# --------------------------------------------------------------------------------------------------------------
+def test_plan_has_every_stage_of_both_tables(tmp_path):
+    stages = build_plan("cpu", [0, 1], tmp_path / "out", tmp_path / "work", episodes=50, eval_episodes=200)
+    kinds = {k: [s for s in stages if s.kind == k] for k in P.KINDS}
+    assert sorted(s.params["scene"] for s in kinds["record"]) == sorted(
+        ["distractors", "randomized:inf", "randomized:6", "randomized:3", "randomized:0"])
+    assert all(s.params["episodes"] == 50 for s in kinds["record"])
+    assert all(s.params["image_size"] == (120, 160) and s.params["render_size"] == (480, 640)
+               for s in kinds["record"])  # the cpu preset: 120x160, area-downsampled from the camera's 480x640
+    assert len(kinds["train"]) == 6 * 2 and len(kinds["search"]) == 2 and len(kinds["tables"]) == 1
+    # ACT, Causal-ACT and 4 DR rows have ID + OOD, the two ablations OOD only: 2 x (6 x 2 + 2) evaluations.
+    evals = kinds["eval"]
+    assert len(evals) == 28
+    assert {s.params["method"] for s in evals} == set(P.METHOD_NAMES) == {
+        "ACT", "Causal-ACT", "ACT + DR (k=inf)", "ACT + DR (k=6)", "ACT + DR (k=3)", "ACT + DR (k=0)",
+        "Causal-ACT (random graph)", "Causal-ACT (full graph)"}
+    assert {tuple(s.params["seeds"]) for s in evals} == {(EVAL0, EVAL0 + 199)}  # paired: one seed range
+    assert {s.params["scene"] for s in evals if s.params["split"] == "ood"} == {"clean"}
+    assert {s.params["scene"] for s in evals if s.params["method"] == "ACT + DR (k=3)" and s.params["split"] == "id"} \
+        == {"randomized:3"}
+    assert all(s.params["seed_start"] == 200_000 and s.params["iterations"] == 50 for s in kinds["search"])
+    # Datasets are shared by all training seeds; dependencies come first.
+    names = [s.name for s in stages]
+    assert all(names.index(d) < names.index(s.name) for s in stages for d in s.deps)
+    by = {s.name: s for s in stages}
+    assert by["train-act_s0"].deps == by["train-act_s1"].deps == ("record-distractors",)
+    assert set(by["eval-causal_s1-id"].deps) == {"train-causal_s1", "search-causal_s1"}
+    assert by["eval-random_s0-ood"].params["graph_spec"] == "random:5"
+    assert all(s.params["ood_log"] == str(tmp_path / "out" / "ood_log.jsonl") for s in evals)
+    assert all(Path(s.result).parent == tmp_path / "out" / "stages" for s in stages)
+
+
+def test_only_plans_what_the_rows_need(tmp_path):
+    stages = plan_stages(_cfg(tmp_path, methods=("full", "ACT + DR (k=3)"), train_seeds=(0,)))
+    assert [s.name for s in stages] == ["record-distractors", "train-causal_s0", "eval-full_s0-ood",
+                                        "record-randomized_3", "train-dr3_s0", "eval-dr3_s0-id", "eval-dr3_s0-ood",
+                                        "tables"]
+    with pytest.raises(ValueError, match="unknown method 'nope'.*dr0"):
+        _cfg(tmp_path, methods=("nope",))
+
+
+# Fake stages: instant, and writing exactly the outputs the real ones do.
+def _fake_record(p, threads):
+    Path(p["data"]).mkdir(parents=True, exist_ok=True)
+    for i in range(p["episodes"]):
+        (Path(p["data"]) / f"episode_{i}.hdf5").write_bytes(b"")
+    return {"episodes": p["episodes"]}
+
+
+def _fake_train(p, threads):
+    run = Path(p["run"])
+    (run / "best").mkdir(parents=True, exist_ok=True)
+    (run / "best" / "config.json").write_text("{}")
+    (run / "summary.json").write_text("{}")
+    return {"run": p["run"]}
+
+
+def _fake_search(p, threads):
+    Path(p["graph"]).parent.mkdir(parents=True, exist_ok=True)
+    np.save(p["graph"], np.ones(4, np.uint8))
+    return {"graph": p["graph"]}
+
+
+def _fake_eval(p, threads):
+    n = p["seeds"][1] - p["seeds"][0] + 1
+    rate = {"rate": 0.5, "successes": n // 2, "n": n}
+    rec = {"method": p["method"], "train_seed": p["train_seed"], "split": p["split"], "episodes": n,
+           **{k: dict(rate) for k in S.RATES}}
+    Path(p["file"]).parent.mkdir(parents=True, exist_ok=True)
+    Path(p["file"]).write_text(json.dumps(rec))
+    return {"file": p["file"]}
+
+
+@pytest.fixture
+def fake_stages(monkeypatch):
+    """Replace the stage executors by fakes; returns the list of stage kinds+models they were called for."""
+    calls = []
+
+    def logged(kind, fn):
+        def wrapper(p, threads):
+            calls.append((kind, p.get("model") or p.get("file") or p.get("scene")))
+            return fn(p, threads)
+        return wrapper
+
+    for kind, fn in (("record", _fake_record), ("train", _fake_train), ("search", _fake_search),
+                     ("eval", _fake_eval)):
+        monkeypatch.setitem(S.EXECUTORS, kind, logged(kind, fn))
+    return calls
+
+
+def test_rerun_skips_finished_stages_and_a_fresh_clone_retrains_only_what_a_missing_row_needs(tmp_path, fake_stages):
+    cfg = _cfg(tmp_path, methods=("ACT", "Causal-ACT"))
+    report = run_study(cfg, pool="inline", **QUIET)
+    assert report.ok and len(report.ran) == len(plan_stages(cfg))  # 1 record, 4 trains, 2 searches, 8 evals
+    assert (cfg.out / "table1.md").is_file() and (cfg.out / "study.json").is_file()
+    stage = json.loads((cfg.out / "stages" / "train-act_s0.json").read_text())
+    assert stage["wall_seconds"] >= 0 and {"commit", "machine", "started", "finished"} <= set(stage)
+
+    # A rerun only rebuilds the tables.
+    fake_stages.clear()
+    assert [s.name for s in needed_stages(plan_stages(cfg))] == ["tables"]
+    run_study(cfg, pool="inline", **QUIET)
+    assert fake_stages == []
+
+    # A fresh clone: OUT is there (committed), WORK is not. Nothing needs retraining...
+    shutil.rmtree(cfg.work)
+    status = plan_status(plan_stages(cfg))
+    assert status["train-act_s0"] == DONE and status["record-distractors"] == DONE and status["tables"] == NEEDED
+    # ... until a row is missing: its eval runs, its model is retrained (its checkpoint is gone), and its dataset
+    # re-recorded; the other models and the search (its graph is in OUT/graphs) stay untouched.
+    for name in ("eval-causal_s1-ood",):
+        (cfg.out / "stages" / f"{name}.json").unlink()
+    status = plan_status(plan_stages(cfg))
+    assert status["eval-causal_s1-ood"] == NEEDED
+    assert status["train-causal_s1"] == RERUN and status["record-distractors"] == RERUN
+    assert status["search-causal_s1"] == DONE and status["train-act_s0"] == DONE
+    run_study(cfg, pool="inline", **QUIET)
+    assert fake_stages == [("record", "distractors"), ("train", "causal_s1"),
+                           ("eval", str(cfg.out / "evals" / "causal_s1_ood.json"))]
+
+
+def test_a_stage_not_done_is_not_needed_when_its_dependents_are(tmp_path, fake_stages):
+    cfg = _cfg(tmp_path, methods=("ACT",), train_seeds=(0,))
+    run_study(cfg, pool="inline", **QUIET)
+    (cfg.out / "stages" / "train-act_s0.json").unlink()  # e.g. lost; both evaluations are done
+    assert plan_status(plan_stages(cfg))["train-act_s0"] == NOT_NEEDED
+
+
+def test_failed_stage_skips_its_dependents_and_the_tables_show_the_row_missing(tmp_path, fake_stages, monkeypatch):
+    def broken(p, threads):
+        if p["model"] == "act_s1":
+            raise RuntimeError("out of memory (simulated)")
+        return _fake_train(p, threads)
+
+    monkeypatch.setitem(S.EXECUTORS, "train", broken)
+    cfg = _cfg(tmp_path, methods=("ACT",))
+    report = run_study(cfg, pool="inline", **QUIET)
+    assert list(report.failed) == ["train-act_s1"] and "simulated" in report.failed["train-act_s1"]
+    assert sorted(report.skipped) == ["eval-act_s1-id", "eval-act_s1-ood"]
+    table = json.loads((cfg.out / "table1.json").read_text())["rows"][0]
+    assert table["method"] == "ACT" and table["seeds"] == [0]
+    assert {(m["train_seed"], m["split"]) for m in table["missing"]} == {(1, "id"), (1, "ood")}
+    assert "seed 1 OOD" in (cfg.out / "table1.md").read_text()
+    # Fixed and rerun: only the failed part runs.
+    monkeypatch.setitem(S.EXECUTORS, "train", _fake_train)
+    assert [s.name for s in needed_stages(plan_stages(cfg))] == ["train-act_s1", "eval-act_s1-id",
+                                                                 "eval-act_s1-ood", "tables"]
+
+
+def test_independent_stages_run_in_parallel_and_after_their_dependencies(tmp_path, fake_stages, monkeypatch):
+    lock, state = threading.Lock(), {"now": 0, "peak": 0}
+    finished: list[str] = []
+
+    def slow(fn):
+        def run(p, threads):
+            with lock:
+                state["now"] += 1
+                state["peak"] = max(state["peak"], state["now"])
+            time.sleep(0.05)
+            out = fn(p, threads)
+            with lock:
+                state["now"] -= 1
+                finished.append(p.get("model") or p.get("file") or p.get("scene"))
+            return out
+        return run
+
+    for kind, fn in (("record", _fake_record), ("train", _fake_train), ("eval", _fake_eval)):
+        monkeypatch.setitem(S.EXECUTORS, kind, slow(fn))
+    cfg = _cfg(tmp_path, methods=("ACT",), train_seeds=(0, 1, 2))
+    stages = plan_stages(cfg)
+    report = run_stages(needed_stages(stages), jobs=2, pool="thread", threads=1, **QUIET)
+    assert report.ok and state["peak"] == 2  # the three trainings (and six evals) overlap two at a time
+    assert finished[0] == "distractors"  # every training waited for the dataset
+    for seed in (0, 1, 2):
+        assert finished.index(f"act_s{seed}") < finished.index(str(cfg.out / "evals" / f"act_s{seed}_ood.json"))
+
+
+def test_training_stage_resumes_a_partial_run(tmp_path, monkeypatch):
+    import causal_act.training.trainer as trainer
+
+    seen = []
+    monkeypatch.setattr(trainer, "train", lambda cfg, progress=True: seen.append(cfg.resume) or {"steps": 1})
+    params = {"run": str(tmp_path / "run"), "data": str(tmp_path / "data"), "policy": "act", "preset": "cpu",
+              "seed": 0, "overrides": {}, "steps": 5}
+    assert S.run_train(params, 1)["resumed"] is False
+    (tmp_path / "run" / "last").mkdir(parents=True)
+    (tmp_path / "run" / "last" / "config.json").write_text("{}")  # what a killed run leaves behind
+    assert S.run_train(params, 1)["resumed"] is True and seen == [False, True]
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Tables from fixed evaluation records.
+# --------------------------------------------------------------------------------------------------------------
+def test_tables_from_fixtures(tmp_path):
+    cfg = _cfg(tmp_path)
+    (cfg.out / "evals").mkdir(parents=True)
+    for f in FIXTURES.glob("*.json"):
+        shutil.copy(f, cfg.out / "evals" / f.name)
+    tables = next(s for s in plan_stages(cfg) if s.kind == "tables")
+    write_tables(cfg.out, tables.params["rows"], preset="cpu")
+
+    t1 = json.loads((cfg.out / "table1.json").read_text())["rows"]
+    assert [r["method"] for r in t1] == ["ACT", "Causal-ACT"]
+    act, causal = t1
+    assert act["seeds"] == [0, 1] and act["missing"] == []
+    assert act["ood"] == {"touched": 0.85, "lifted": 0.55, "transfer": 0.25}
+    assert act["id"] == {"touched": 1.0, "lifted": 0.975, "transfer": 0.85}
+    cell = act["ood_intervals"]["transfer"]
+    assert cell["successes"] == 10 and cell["episodes"] == 40 and cell["per_seed"] == {"0": 0.2, "1": 0.3}
+    assert cell["seed_t95"] == [0.0, 0.8853]  # 0.25 +- 12.706 * 0.0707 / sqrt(2), clipped at 0
+    assert cell["pooled_wilson95"] == [0.1419, 0.4019]
+    assert act["paper"]["ood"]["transfer"] == 0.23 and act["paper"]["id"]["transfer"] == 0.89
+    assert causal["seeds"] == [0] and causal["ood_intervals"]["transfer"]["seed_t95"] is None  # one seed: n/a
+    assert {(m["train_seed"], m["split"]) for m in causal["missing"]} == {(1, "ood"), (1, "id")}
+
+    t2 = json.loads((cfg.out / "table2.json").read_text())["rows"]
+    assert [r["method"] for r in t2] == list(P.METHOD_NAMES) and all("id" not in r for r in t2)
+    full = next(r for r in t2 if r["method"] == "Causal-ACT (full graph)")
+    assert full["ood"] == {"touched": 0.1, "lifted": 0.05, "transfer": 0.0}
+    assert next(r for r in t2 if r["method"] == "ACT + DR (k=0)")["ood"] is None  # no evaluation: shown missing
+
+    md = (cfg.out / "table1.md").read_text()
+    assert "| ACT | 2 x 20 | **0.85** t[" in md and "| *paper* | 3 x 50 | 0.87 | 0.54 | 0.23 | 0.99" in md
+    assert "Causal-ACT: seed 1 OOD, seed 1 ID" in md
+    assert "| ACT + DR (k=0) | 0 x 0 | missing | missing | missing |" in (cfg.out / "table2.md").read_text()
+    csv_lines = (cfg.out / "table2.csv").read_text().splitlines()
+    assert csv_lines[0].startswith("method,source,split,metric,mean")
+    assert len(csv_lines) == 1 + 8 * 3 * 2  # ours + paper for every method and metric
+    for name in ("table1.png", "table2.png"):
+        assert (cfg.out / name).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_t_interval():
+    assert t_interval([0.5]) is None
+    lo, hi = t_interval([0.4, 0.5, 0.6])
+    assert lo == pytest.approx(0.5 - 4.303 * 0.1 / 3**0.5, abs=1e-4) and hi == pytest.approx(1 - lo, abs=1e-4)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The command line.
+# --------------------------------------------------------------------------------------------------------------
+def test_reproduce_dry_run_and_errors(tmp_path, capsys):
+    argv = ["reproduce", "--out", str(tmp_path / "out"), "--work", str(tmp_path / "work"), "--seeds", "0",
+            "--only", "act", "Causal-ACT", "--episodes", "4", "--eval-episodes", "2", "--dry-run"]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "train-causal_s0" in out and "search-causal_s0" in out and "dr0" not in out
+    assert "9 of 9 stages to run" in out
+    assert not (tmp_path / "out").exists()  # a dry run writes nothing
+
+    assert main(argv[:-1][:10] + ["nope", "--dry-run"]) == 2
+    assert "unknown method 'nope'" in capsys.readouterr().err
+    assert main(["reproduce", "--jobs", "0", "--dry-run"]) == 2
+    assert "--jobs must be >= 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["reproduce", "--preset", "gpu"])
+    assert "invalid choice: 'gpu'" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------------------------------------------
+# A tiny study end to end through the real stages.
+# --------------------------------------------------------------------------------------------------------------
+def test_tiny_study_end_to_end(tmp_path):
+    cfg = StudyConfig(preset="cpu", train_seeds=(0,), out=tmp_path / "out", work=tmp_path / "work", episodes=2,
+                      eval_episodes=1, search_iterations=2, random_graphs=2, steps=2, overrides=dict(TINY),
+                      pipeline={"image_size": SMALL, "render_size": SMALL, "quality": "fast"},
+                      methods=("ACT", "Causal-ACT", "ACT + DR (k=0)", "Causal-ACT (random graph)",
+                               "Causal-ACT (full graph)"))
+    report = run_study(cfg, pool="inline", threads=1, **QUIET)
+    assert report.ok, report.failed
+    out = cfg.out
+    t1 = json.loads((out / "table1.json").read_text())["rows"]
+    assert [r["method"] for r in t1] == ["ACT", "Causal-ACT"] and all(r["seeds"] == [0] for r in t1)
+    assert all(set(r["ood"]) == {"touched", "lifted", "transfer"} and r["id"] is not None for r in t1)
+    t2 = {r["method"]: r for r in json.loads((out / "table2.json").read_text())["rows"]}
+    assert t2["Causal-ACT (random graph)"]["ood_intervals"]["transfer"]["episodes"] == 2  # 2 graphs x 1 episode
+    assert t2["ACT + DR (k=6)"]["ood"] is None
+    # Every clean-scene evaluation is in the OOD log with its reason: ACT, Causal-ACT, DR, 2 random graphs, full.
+    log = read_jsonl(out / "ood_log.jsonl")
+    assert len(log) == 6 and all(r["scene"] == "clean" and r["why"].startswith("study cpu: final OOD row")
+                                 for r in log)
+    assert (out / "graphs" / "causal_s0.npy").is_file() and (out / "graphs" / "causal_s0.json").is_file()
+    dr_id = json.loads((out / "evals" / "dr0_s0_id.json").read_text())
+    assert dr_id["scene"] == "randomized:0" and dr_id["seeds"] == {"first": EVAL0, "last": EVAL0, "count": 1}
+    study = json.loads((out / "study.json").read_text())
+    assert study["seeds"]["eval"]["first"] == EVAL0 and study["seeds"]["search"]["first"] == 200_000
+    assert study["backbone_init"] == "scratch" and study["sessions"][0]["wall_seconds"] > 0
+    assert all(json.loads(p.read_text())["wall_seconds"] >= 0 for p in (out / "stages").glob("*.json"))
+
+    # Rerun: nothing but the tables.
+    assert [s.name for s in needed_stages(plan_stages(cfg))] == ["tables"]
+    # A lost training result and evaluation: the training continues from RUN/last (finished: nothing to redo),
+    # the evaluation resumes from its episodes.jsonl, and the row is back.
+    for name in ("train-act_s0", "eval-act_s0-ood"):
+        (out / "stages" / f"{name}.json").unlink()
+    (out / "evals" / "act_s0_ood.json").unlink()
+    report = run_study(cfg, pool="inline", threads=1, **QUIET)
+    assert report.ran == ["train-act_s0", "eval-act_s0-ood", "tables"]
+    assert json.loads((out / "stages" / "train-act_s0.json").read_text())["result"]["resumed"] is True
+    assert len(read_jsonl(out / "ood_log.jsonl")) == 7
