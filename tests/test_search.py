@@ -4,6 +4,7 @@ Causal-ACT at 48x64 with token graphs (a 2x2 feature grid, 4 bits), so every epi
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -163,6 +164,23 @@ def test_search_refusals(run_dir, tmp_path, capsys):
                  "--out", str(tmp_path / "c"), "--ood-log", str(log), "--why", "unit test"]) == 0
     (line,) = read_jsonl(log)
     assert line["scene"] == "clean" and line["why"] == "unit test" and line["kind"] == "graph search"
+
+
+def test_coarse_search_space_on_an_element_policy(tmp_path):
+    run = make_checkpoint(tmp_path / "elem", CausalACTPolicy, CausalACTConfig(**TINY, graph_granularity="element"))
+    summary = run_search(run, iterations=2, granularity="token", ood_log=None, progress=False)
+    assert summary["search_granularity"] == "token" and summary["graph_shape"] == [2, 2]
+    assert Path(summary["files"]["trace"]).parent.name == "search_distractors_token"
+    # Saved at the policy's element level, so `eval --graph FILE` takes it as is; the 2x2 search graph beside.
+    g, meta = load_graph(run / "graph_best_token.npy", expected_shape=(32, 2, 2))
+    compact = np.array(meta["search_graph"], dtype=np.uint8)
+    np.testing.assert_array_equal(g, np.broadcast_to(compact[None], (32, 2, 2)))
+    assert not (run / "graph_best.npy").exists()  # the default search's file is left alone
+    token_run = make_checkpoint(tmp_path / "tok", CausalACTPolicy, CausalACTConfig(**TINY, graph_granularity="token"))
+    with pytest.raises(ValueError, match="needs an 'element' policy"):
+        run_search(token_run, iterations=1, granularity="channel", ood_log=None, progress=False)
+    with pytest.raises(ValueError, match="--granularity 'grid:5x5'"):
+        run_search(run, iterations=1, granularity="grid:5x5", ood_log=None, progress=False)
 
 
 # --------------------------------------------------------------------------------------------------------------

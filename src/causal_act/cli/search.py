@@ -31,6 +31,9 @@ def add_subcommands(sub) -> None:
                    help="allow searching in the clean (OOD test) scene; logged to the OOD log")
     p.add_argument("--ood-log", type=Path, default=Path("results/ood_log.jsonl"),
                    help="log of every use of the clean (OOD test) scene")
+    p.add_argument("--granularity", default=None,
+                   help="search space if not the policy's own (only for an element policy): token, channel or "
+                        "grid:RxC; writes RUN/graph_best_<granularity>.npy (use it with eval --graph FILE)")
     p.add_argument("--why", default="unspecified", help="why the clean (OOD test) scene is used (logged)")
     p.set_defaults(func=cmd_search)
 
@@ -43,13 +46,13 @@ def cmd_search(args) -> int:
         temperature=args.temperature, alpha=args.alpha, seed_start=args.seed_start, search_seed=args.search_seed,
         workers=args.workers, out_dir=args.out, query_every=args.query_every,
         temporal_ensemble=args.temporal_ensemble, allow_test_scene=args.allow_test_scene, ood_log=args.ood_log,
-        why=args.why,
+        why=args.why, granularity=args.granularity,
     )
     d = s["diagnostics"]
     r2 = "n/a" if d["r2_loo"] is None else f"{d['r2_loo']:.3f}"
     print(f"{s['settings']['iterations']} iterations in {s['scene']['name']}: mean return {d['mean_return']:.2f}, "
           f"best sampled {d['best_sampled_return']:.2f} (iteration {d['best_sampled_iteration']}); "
-          f"g* keeps {d['best_graph_kept_fraction']:.1%} of {s['graph_granularity']} graph {tuple(s['graph_shape'])}; "
+          f"g* keeps {d['best_graph_kept_fraction']:.1%} of {s['search_granularity']} graph {tuple(s['graph_shape'])}; "
           f"LOO R^2 {r2}; {d['wall_seconds']:.0f} s")
     print(f"wrote {s['best_graph']} and {Path(s['files']['trace']).parent}/ (trace, summary, pictures)")
     return 0

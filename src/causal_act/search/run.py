@@ -144,6 +144,7 @@ def run_search(
     allow_test_scene: bool = False,
     ood_log: str | Path | None = DEFAULT_OOD_LOG,
     why: str = "unspecified",
+    granularity: str | None = None,
     progress: bool = True,
 ) -> dict:
     """Run (or resume) the search; returns the summary (also written to out_dir/search_summary.json).
@@ -158,8 +159,13 @@ def run_search(
         seed_start: the seed of episode 0; episode e runs on seed_start + e.
         workers: processes for the episodes of one iteration (used only when episodes_per_iteration > 1).
         query_every / temporal_ensemble: the inference mode (see PolicyRunner); use the final evaluation's.
+        granularity: the search space, if not the policy's own granularity. Only for an `element` policy, whose
+            input any coarser graph expands to (token, channel, grid:RxC): a few bits are identifiable from 50
+            episodes where D*H'*W' bits are not. The best graph is then saved expanded to element level, as
+            `graph_best_<granularity>.npy`, beside the default search's `graph_best.npy`.
     """
     from causal_act.evaluation.policy_runner import PolicyRunner
+    from causal_act.policies.causal_act.graph import expand_graph, graph_shape, graph_to_cells
     from causal_act.policies.checkpoint import MODEL_FILE, load_checkpoint
     from causal_act.sim import constants as C
     from causal_act.sim.scene import load_scene
@@ -179,7 +185,9 @@ def run_search(
         raise ValueError(f"refusing to search in {OOD_SCENE!r}, the out-of-distribution test scene: a graph "
                          "chosen there is selected on the test set. Search in the training scene (the default), "
                          "or pass allow_test_scene / --allow-test-scene (logged to the OOD log)")
-    search = TargetedInterventionSearch(model.graph_shape(), temperature=temperature, alpha=alpha,
+    search_granularity, to_policy_graph = _search_space(config, granularity)
+    search_shape = graph_shape(search_granularity, model.feature_shape())
+    search = TargetedInterventionSearch(search_shape, temperature=temperature, alpha=alpha,
                                         episodes_per_iteration=episodes_per_iteration, seed=search_seed)
     n_episodes = iterations * episodes_per_iteration
     seeds = [seed_start + e for e in range(n_episodes)]
@@ -190,13 +198,14 @@ def run_search(
 
     run_dir = run_folder(ckpt_dir)
     scene_tag = scene.name.replace(":", "_")
-    out_dir = Path(out_dir) if out_dir is not None else run_dir / f"search_{scene_tag}"
+    space_tag = "" if search_granularity == config.graph_granularity else "_" + _granularity_tag(search_granularity)
+    out_dir = Path(out_dir) if out_dir is not None else run_dir / f"search_{scene_tag}{space_tag}"
     out_dir.mkdir(parents=True, exist_ok=True)
     ckpt_sha = file_sha256(ckpt_dir / MODEL_FILE)[:16]
     # Everything besides the trace header that a resumed search must share (iterations may grow).
     settings = {"ckpt_sha256": ckpt_sha, "scene": scene.to_dict(), "seed_start": seed_start,
-                "graph_granularity": config.graph_granularity, "feature_shape": list(model.feature_shape()),
-                "query": runner_kwargs, "image_pipeline": pipeline.to_dict(), "search": search.settings()}
+                "graph_granularity": config.graph_granularity, "search_granularity": search_granularity,
+                "feature_shape": list(model.feature_shape()), "query": runner_kwargs, "image_pipeline": pipeline.to_dict(), "search": search.settings()}
     _check_or_write_settings(out_dir / CONFIG_FILE, settings)
     if scene.name == OOD_SCENE and why == "unspecified":
         note("note: searching in the clean (out-of-distribution test) scene without a reason; say why (--why)")
@@ -236,10 +245,11 @@ def run_search(
                     state["first_iteration"] = k
                 bar.update(k - bar.n)  # iterations recorded so far, resumed ones included
                 ep_seeds = [seed_start + k * episodes_per_iteration + i for i in range(episodes_per_iteration)]
+                policy_graph = to_policy_graph(graph)
                 if pool is not None:
-                    records = [f.result() for f in [pool.submit(_worker_episode, graph, s) for s in ep_seeds]]
+                    records = [f.result() for f in [pool.submit(_worker_episode, policy_graph, s) for s in ep_seeds]]
                 else:
-                    records = [_episode(model, env, graph, s, runner_kwargs) for s in ep_seeds]
+                    records = [_episode(model, env, policy_graph, s, runner_kwargs) for s in ep_seeds]
                 for i, rec in enumerate(records):
                     rec.update(iteration=k, episode=k * episodes_per_iteration + i,
                                kept_fraction=round(float(graph.mean()), 6), settings_key=key)
@@ -276,22 +286,24 @@ def run_search(
             "best_sampled_iteration": diagnostics["best_sampled_iteration"],
             "mean_return": diagnostics["mean_return"], "wall_seconds": round(wall, 2),
             "iterations_run_now": search.iteration - resumed}
-    best_path = save_graph(run_dir / BEST_GRAPH_FILE, best, meta={
-        "granularity": config.graph_granularity, "feature_shape": list(model.feature_shape()),
+    best_file = BEST_GRAPH_FILE if not space_tag else f"graph_best{space_tag}.npy"
+    best_path = save_graph(run_dir / best_file, to_policy_graph(best), meta={
+        "granularity": config.graph_granularity, "search_granularity": search_granularity,
+        "search_graph": best.astype(np.uint8).tolist() if best.size <= 4096 else None,
+        "feature_shape": list(model.feature_shape()),
         "checkpoint": str(ckpt_dir), "ckpt_sha256": ckpt_sha, "source": str(trace),
         "search": search_settings, "diagnostics": diag,
     })
 
-    from causal_act.policies.causal_act.graph import expand_graph, graph_to_cells
     from causal_act.visualize.graphs import graph_heatmap, search_curve
 
     def cells(g):  # (H', W') fraction of the feature entries kept (or kept with probability p) per cell
-        return graph_to_cells(expand_graph(g, config.graph_granularity, model.feature_shape())[0])
+        return graph_to_cells(expand_graph(g, search_granularity, model.feature_shape())[0])
 
     graph_heatmap(out_dir / HEATMAP_FILE, frame, [cells(best), cells(search.probabilities())],
                   [f"g* = 1[w > 0]: {best.mean():.0%} kept", f"P(keep) of the next proposal (T = {temperature:g})"],
                   stride=config.backbone_stride, labels=["fraction kept per cell", "mean P(keep) per cell"],
-                  suptitle=f"{scene.name}, {config.graph_granularity} graph {tuple(best.shape)}, "
+                  suptitle=f"{scene.name}, {search_granularity} graph {tuple(best.shape)}, "
                            f"{search.iteration} iterations")
     r2 = diagnostics["r2_loo"]
     search_curve(out_dir / CURVE_FILE, returns,
@@ -303,6 +315,7 @@ def run_search(
         "ckpt_sha256": ckpt_sha,
         "policy_type": model.policy_type,
         "graph_granularity": config.graph_granularity,
+        "search_granularity": search_granularity,
         "graph_shape": list(best.shape),
         "feature_shape": list(model.feature_shape()),
         "scene": scene.to_dict(),
@@ -326,6 +339,28 @@ def run_search(
     }
     write_json_atomic(out_dir / SUMMARY_FILE, summary)
     return summary
+
+
+def _search_space(config, granularity: str | None):
+    """(search granularity, function from a search graph to the policy's compact graph)."""
+    from causal_act.policies.causal_act.graph import expand_graph, graph_shape
+
+    own = config.graph_granularity
+    if granularity is None or granularity == own:
+        return own, lambda g: g
+    if own != "element":
+        raise ValueError(f"--granularity {granularity!r}: a search space other than the policy's own needs an "
+                         f"'element' policy (any graph expands to it); this policy uses {own!r} graphs")
+    feature_shape = config.feature_shape()
+    try:
+        graph_shape(granularity, feature_shape)
+    except ValueError as exc:
+        raise ValueError(f"--granularity {granularity!r}: {exc}") from None
+    return granularity, lambda g: expand_graph(g, granularity, feature_shape)[0]  # (D, H', W')
+
+
+def _granularity_tag(granularity: str) -> str:
+    return granularity.replace(":", "")
 
 
 def _check_or_write_settings(path: Path, settings: dict) -> None:
