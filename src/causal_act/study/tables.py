@@ -103,7 +103,7 @@ def _fmt(row: dict, split: str, metric: str) -> str:
     if not cells:
         return "missing"
     c = cells[metric]
-    t = "n/a" if c["seed_t95"] is None else f"[{c['seed_t95'][0]:.2f}, {c['seed_t95'][1]:.2f}]"
+    t = "[n/a]" if c["seed_t95"] is None else f"[{c['seed_t95'][0]:.2f}, {c['seed_t95'][1]:.2f}]"
     w = c["pooled_wilson95"]
     return f"**{c['mean']:.2f}** t{t} W[{w[0]:.2f}, {w[1]:.2f}]"
 
@@ -175,6 +175,9 @@ def bar_chart(path: Path, rows: list[dict], splits: tuple[str, ...], title: str)
                         ax.vlines(xi, *c["seed_t95"], color="tab:orange", lw=3, alpha=0.8)
                 if split in row["paper"]:
                     ax.plot(xi, row["paper"][split][m], "kx", ms=7, label="paper" if (j, xi) == (0, xs[0]) else None)
+        for xi, row in zip(x, shown):
+            if not row.get(f"{split}_intervals"):
+                ax.text(xi, 0.02, "missing", ha="center", va="bottom", fontsize=8, color="tab:red")
         ax.set_xticks(x, [r["method"].replace(" (", "\n(") for r in shown], fontsize=8)
         ax.set_ylim(0, 1.05)
         ax.set_ylabel("success rate")
