@@ -83,7 +83,7 @@ def test_cpu_preset_shapes():
     config = act_preset("cpu")
     model = make_model(config)
     print(f"cpu preset parameters: {model.num_parameters():,}")
-    assert model.feature_shape() == (256, 4, 5)
+    assert model.feature_shape() == (256, 8, 10)  # layer3: stride 16 on 120 x 160
     batch = make_batch(config, batch_size=2)
     actions, (mu, logvar) = model(batch)
     assert actions.shape == (2, 100, 14)

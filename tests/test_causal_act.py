@@ -213,7 +213,7 @@ def test_config_validation_and_roundtrip():
 
 def test_factory_knows_causal_act():
     c = policy_config("causal-act", "cpu", {"graph_granularity": "token"})
-    assert isinstance(c, CausalACTConfig) and c.graph_shape() == (4, 5)
+    assert isinstance(c, CausalACTConfig) and c.graph_shape() == (8, 10)
     assert policy_config("causal_act", "cpu") == causal_act_preset("cpu")
     with pytest.raises(ValueError, match="unknown option"):
         policy_config("act", "cpu", {"graph_granularity": "token"})
@@ -396,7 +396,7 @@ def test_preset_parameter_counts():
     assert 82_000_000 <= n_act <= 86_000_000
     cpu = CausalACTPolicy(causal_act_preset("cpu"))
     print(f"Causal-ACT cpu preset parameters: {cpu.num_parameters():,}; graph shape {cpu.graph_shape()}")
-    assert cpu.graph_shape() == (256, 4, 5)
+    assert cpu.graph_shape() == (256, 8, 10)
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -56,7 +56,7 @@ class Schedule:
 SCHEDULES = {
     # The paper / ACT: 2000 epochs, constant learning rate.
     "paper": Schedule(epochs=2000, lr_schedule="constant", val_every=500, ckpt_every=500),
-    # PROVISIONAL until chosen on development seeds (see README): fits in an hour on 2 cores.
+    # Chosen on development seeds with the cpu model (README, "Choosing the cpu preset"): under an hour on 2 cores.
     "cpu": Schedule(steps=3000, lr_schedule="cosine", warmup_steps=100, min_lr_ratio=0.05,
                     val_every=250, ckpt_every=250, snapshot_steps=(1000, 2000)),
 }

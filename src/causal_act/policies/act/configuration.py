@@ -7,7 +7,7 @@ checkpoint's config.json fully describes how to rebuild the model.
 Two presets are provided by `act_preset`:
 
 - ``"paper"``: Table 3 of the Causal-ACT paper (the ACT defaults): ~84 M parameters, 480x640 images.
-- ``"cpu"``: a scaled-down provisional configuration that trains at a useful speed on 2 CPU cores.
+- ``"cpu"``: the scaled-down configuration chosen on development seeds; trains in under an hour on 2 CPU cores.
 """
 
 from __future__ import annotations
@@ -286,16 +286,19 @@ def _paper_preset() -> ACTConfig:
 
 
 def _cpu_preset() -> ACTConfig:
-    # PROVISIONAL until chosen on development seeds (README, "Choosing the cpu preset"): the paper's model
-    # scaled down to train in about an hour on 2 CPU cores, with a from-scratch backbone (no ImageNet weights
-    # can be downloaded on such machines) and therefore GroupNorm.
+    # Chosen on development seeds of `distractors` (README, "Choosing the cpu preset"; candidate B): the paper's
+    # model scaled down to train in under an hour on 2 CPU cores, with a from-scratch backbone (no ImageNet
+    # weights can be downloaded on such machines) and therefore GroupNorm. layer3 gives an 8 x 10 feature grid
+    # at 120 x 160 (layer4's 4 x 5 is too coarse for the graph); 2 CVAE-encoder layers pay for its 80 tokens.
     return _paper_preset().replace(
         image_size=(120, 160),
+        backbone_layer="layer3",
         backbone_weights=None,
         backbone_init="scratch",
         norm="group_norm",
         hidden_dim=256,
         dim_feedforward=1024,
+        n_vae_encoder_layers=2,
         n_decoder_layers=1,
         lr=1e-4,
         lr_backbone=1e-4,

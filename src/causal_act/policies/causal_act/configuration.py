@@ -5,7 +5,8 @@
 
 - ``"paper"``: element graph (D x H' x W' = 512 x 15 x 20), graph tokens in the encoder, one Bernoulli(0.5)
   graph per minibatch (what the authors' code does).
-- ``"cpu"``: PROVISIONAL. The same graph settings on ACT's cpu preset (256 x 4 x 5 features).
+- ``"cpu"``: the same graph settings on ACT's cpu preset (256 x 8 x 10 features); no other encoding or
+  sampling has been compared on development seeds yet, so the paper's stay.
 """
 
 from __future__ import annotations
@@ -81,7 +82,7 @@ class CausalACTConfig(ACTConfig):
 _GRAPH_PRESETS: dict[str, dict[str, Any]] = {
     # The paper / the authors' code.
     "paper": dict(graph_granularity="element", graph_encoding="tokens", graph_sampling="per_batch", graph_p=0.5),
-    # PROVISIONAL: the paper's graph settings until a coarser granularity is chosen on development seeds.
+    # The paper's graph settings: nothing else has been compared on development seeds yet.
     "cpu": dict(graph_granularity="element", graph_encoding="tokens", graph_sampling="per_batch", graph_p=0.5),
 }
 PRESET_NAMES = tuple(_GRAPH_PRESETS)
