@@ -1,6 +1,9 @@
 """Training throughput of an ACT configuration: plain fp32 eager against the fast paths, in one run.
 
-    OMP_WAIT_POLICY=PASSIVE python bench/train_speed.py [--preset cpu] [--steps 12] [--compile]
+    OMP_WAIT_POLICY=PASSIVE python bench/train_speed.py [--preset cpu] [--steps 12] [--compile] [--set KEY=VALUE]
+
+`--set` changes config fields, e.g. the configuration LeRobot's ACT was measured at (REFERENCE.md):
+`--set backbone_layer=layer4 --set n_vae_encoder_layers=4 --tag lerobot_config`.
 
 Each variant builds the same model from the same seed and times optimizer steps (forward, backward, AdamW) on
 synthetic batches of the preset's shapes, after two warm-up steps. Also measured here: the FLOPs of one step
@@ -11,11 +14,13 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import resource
 import time
 from pathlib import Path
 
 import torch
 
+from causal_act.cli.train import _parse_override
 from causal_act.policies import keys as K
 from causal_act.policies.factory import make_policy, policy_config
 from causal_act.utils.io import write_json_atomic
@@ -88,9 +93,12 @@ def main() -> None:
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--steps", type=int, default=12)
     ap.add_argument("--compile", action="store_true", help="also time torch.compile (minutes of compilation)")
+    ap.add_argument("--set", dest="overrides", type=_parse_override, action="append", default=[],
+                    metavar="KEY=VALUE", help="override a policy config field")
+    ap.add_argument("--tag", default=None, help="suffix of the result file name")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
-    cfg = policy_config(args.policy, args.preset)
+    cfg = policy_config(args.policy, args.preset, dict(args.overrides))
     batch = synthetic_batch(cfg, cfg.batch_size)
     peak32, peak16 = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
     flops = step_flops(build(args.policy, cfg, False), batch)
@@ -118,8 +126,11 @@ def main() -> None:
               "image_size": list(cfg.image_size), "gflop_per_step": round(flops / 1e9, 1),
               "matmul_peak_gflops": {"fp32": round(peak32, 1), "bf16": round(peak16, 1)},
               "cpu_capability": torch.backends.cpu.get_cpu_capability(), "threads": torch.get_num_threads(),
+              "overrides": dict(args.overrides), "parameters": build(args.policy, cfg, False).num_parameters(),
+              "peak_rss_gib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2),
               "rows": rows, "machine": machine_info(), "versions": package_versions()}
-    write_json_atomic(args.out or Path(f"bench/results/train_speed_{args.preset}.json"), result)
+    tag = f"_{args.tag}" if args.tag else ""
+    write_json_atomic(args.out or Path(f"bench/results/train_speed_{args.preset}{tag}.json"), result)
     print(f"GFLOP per step {result['gflop_per_step']}; matmul peak {result['matmul_peak_gflops']}")
 
 
