@@ -520,4 +520,4 @@ def test_trainer_runs_causal_act_deterministically(tmp_path):
     assert np.isfinite(sa["best_val_loss"]) and sa["best_val_loss"] == sb["best_val_loss"]
     assert "graph_proj.weight" in wa and all(torch.equal(wa[k], wb[k]) for k in wa)
     model, config, _ = load_checkpoint(tmp_path / "a" / "best")
-    assert isinstance(model, CausalACTPolicy) and config.graph_shape() == (2, 2)
+    assert isinstance(model, CausalACTPolicy) and config.graph_shape() == config.feature_grid() == (3, 4)  # layer3: stride 16
