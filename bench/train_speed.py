@@ -20,7 +20,7 @@ from pathlib import Path
 
 import torch
 
-from causal_act.cli.train import _parse_override
+from causal_act.cli.train import parse_override
 from causal_act.policies import keys as K
 from causal_act.policies.factory import make_policy, policy_config
 from causal_act.utils.io import write_json_atomic
@@ -93,7 +93,7 @@ def main() -> None:
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--steps", type=int, default=12)
     ap.add_argument("--compile", action="store_true", help="also time torch.compile (minutes of compilation)")
-    ap.add_argument("--set", dest="overrides", type=_parse_override, action="append", default=[],
+    ap.add_argument("--set", dest="overrides", type=parse_override, action="append", default=[],
                     metavar="KEY=VALUE", help="override a policy config field")
     ap.add_argument("--tag", default=None, help="suffix of the result file name")
     ap.add_argument("--out", type=Path, default=None)
@@ -101,7 +101,8 @@ def main() -> None:
     cfg = policy_config(args.policy, args.preset, dict(args.overrides))
     batch = synthetic_batch(cfg, cfg.batch_size)
     peak32, peak16 = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
-    flops = step_flops(build(args.policy, cfg, False), batch)
+    reference = build(args.policy, cfg, False)
+    flops = step_flops(reference, batch)
     variants = [("fp32 eager (baseline)", False, False), ("fp32 + channels_last", True, False),
                 ("bf16 autocast + channels_last", True, True)]
     rows = []
@@ -126,7 +127,7 @@ def main() -> None:
               "image_size": list(cfg.image_size), "gflop_per_step": round(flops / 1e9, 1),
               "matmul_peak_gflops": {"fp32": round(peak32, 1), "bf16": round(peak16, 1)},
               "cpu_capability": torch.backends.cpu.get_cpu_capability(), "threads": torch.get_num_threads(),
-              "overrides": dict(args.overrides), "parameters": build(args.policy, cfg, False).num_parameters(),
+              "overrides": dict(args.overrides), "parameters": reference.num_parameters(),
               "peak_rss_gib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2),
               "rows": rows, "machine": machine_info(), "versions": package_versions()}
     tag = f"_{args.tag}" if args.tag else ""

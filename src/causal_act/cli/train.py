@@ -8,7 +8,7 @@ import logging
 from pathlib import Path
 
 
-def _parse_override(text: str) -> tuple[str, object]:
+def parse_override(text: str) -> tuple[str, object]:
     """'hidden_dim=128' -> ('hidden_dim', 128); values are JSON when they parse as JSON, else strings."""
     if "=" not in text:
         raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got '{text}'")
@@ -31,7 +31,7 @@ def add_subcommands(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="training seed (model init, sampling, dropout)")
     p.add_argument("--input-mode", choices=("image", "blind", "oracle"), default=None,
                    help="diagnostic variants: blind = qpos only, oracle = qpos + true cube pose")
-    p.add_argument("--set", dest="overrides", type=_parse_override, action="append", default=[],
+    p.add_argument("--set", dest="overrides", type=parse_override, action="append", default=[],
                    metavar="KEY=VALUE", help="override a policy config field, e.g. --set hidden_dim=128")
     p.add_argument("--steps", type=int, default=None, help="override the preset's number of steps")
     p.add_argument("--val-every", type=int, default=None)
