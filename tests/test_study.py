@@ -346,3 +346,21 @@ def test_tiny_study_end_to_end(tmp_path):
     assert report.ran == ["train-act_s0", "eval-act_s0-ood", "tables"]
     assert json.loads((out / "stages" / "train-act_s0.json").read_text())["result"]["resumed"] is True
     assert len(read_jsonl(out / "ood_log.jsonl")) == 7
+
+
+def test_tiny_study_through_ray_tasks(tmp_path):
+    """The same stages as Ray tasks (a local Ray cluster here; a real one with --ray-address): same rows."""
+    pytest.importorskip("ray", reason="the ray extra is not installed")  # setup.sh installs it with the tests
+    cfg = StudyConfig(preset="cpu", train_seeds=(0,), out=tmp_path / "out", work=tmp_path / "work", episodes=2,
+                      eval_episodes=1, search_iterations=2, steps=2, overrides=dict(TINY),
+                      pipeline={"image_size": SMALL, "render_size": SMALL, "quality": "fast"}, methods=("ACT",))
+    report = run_study(cfg, jobs=2, pool="ray", threads=1, **QUIET)
+    assert report.ok, report.failed
+    assert report.ran[-1] == "tables" and {"train-act_s0", "eval-act_s0-id", "eval-act_s0-ood"} <= set(report.ran)
+    row = json.loads((cfg.out / "table1.json").read_text())["rows"][0]
+    assert row["method"] == "ACT" and row["seeds"] == [0] and row["id"] is not None and row["ood"] is not None
+    study = json.loads((cfg.out / "study.json").read_text())
+    assert study["sessions"][-1]["pool"] == "ray"
+    assert [s.name for s in needed_stages(plan_stages(cfg))] == ["tables"]  # resumable as with local processes
+    with pytest.raises(ValueError, match="Ray assigns the GPUs"):
+        run_stages([], pool="ray", gpus=("0",), **QUIET)

@@ -31,7 +31,14 @@ def add_subcommands(sub) -> None:
                    help="big outputs: datasets, checkpoints, rollouts (default outputs/study_<preset>)")
     p.add_argument("--jobs", type=int, default=1, help="stages run in parallel (each gets cores / jobs threads)")
     p.add_argument("--gpus", nargs="+", default=(), metavar="ID",
-                   help="GPU ids: each training job gets one of them via CUDA_VISIBLE_DEVICES")
+                   help="GPU ids: each training job gets one of them via CUDA_VISIBLE_DEVICES (local backend)")
+    p.add_argument("--backend", choices=("local", "ray"), default="local",
+                   help="local: stages run as processes of this machine; ray: stages are Ray tasks on the "
+                        "cluster at --ray-address (trainings get one GPU each; needs a shared file system)")
+    p.add_argument("--ray-address", default=None,
+                   help="Ray cluster to join, e.g. 'auto' on a cluster node (default: start a local one)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="CPU threads per stage (default: cores / jobs, the cluster's with --backend ray)")
     p.add_argument("--only", nargs="+", default=None, metavar="METHOD",
                    help=f"rows to run (default all), by name or alias: {aliases}")
     p.add_argument("--dry-run", action="store_true", help="print the plan (done / needed, estimated cost) only")
@@ -67,7 +74,10 @@ def cmd_reproduce(args) -> int:
     if args.dry_run:
         print(format_plan(plan_stages(cfg)))
         return 0
-    report = run_study(cfg, jobs=args.jobs, gpus=tuple(args.gpus))
+    if args.backend == "ray" and args.gpus:
+        raise ValueError("--gpus is for the local backend; with --backend ray, Ray assigns the GPUs")
+    report = run_study(cfg, jobs=args.jobs, gpus=tuple(args.gpus), threads=args.threads,
+                       pool="ray" if args.backend == "ray" else "process", ray_address=args.ray_address)
     return finish_report(cfg, report)
 
 

@@ -3,7 +3,8 @@
 Each job runs in a spawned process (a GL context must not cross a fork) with ``cores // jobs`` torch threads
 and OMP_WAIT_POLICY=PASSIVE (spinning OpenMP threads made a shared 2-core machine ~5x slower). With ``gpus``,
 each training job gets one GPU of its own through CUDA_VISIBLE_DEVICES (in a fresh process, so CUDA sees only
-that one). A failed stage is reported and skips its dependents; the tables are still rebuilt, with its rows
+that one). With ``pool="ray"`` the stages are Ray tasks instead (`ray_pool.py`): a cluster's scheduler places
+them and gives each training a GPU. A failed stage is reported and skips its dependents; the tables are still rebuilt, with its rows
 shown as missing. Every stage's result records its wall time.
 """
 
@@ -32,7 +33,7 @@ from causal_act.study.plan import (
 from causal_act.utils.io import write_json_atomic
 from causal_act.utils.provenance import git_commit, machine_info, package_versions
 
-POOLS = ("process", "thread", "inline")  # thread / inline run in this process (tests, fake stages)
+POOLS = ("process", "thread", "inline", "ray")  # thread / inline run in this process (tests, fake stages)
 OMP_ENV = {"OMP_WAIT_POLICY": "PASSIVE"}
 
 
@@ -68,30 +69,40 @@ def execute_stage(stage: dict, threads: int, env: dict[str, str]) -> dict:
 
 
 def run_study(cfg: StudyConfig, jobs: int = 1, pool: str = "process", gpus: tuple[str, ...] = (),
-              threads: int | None = None, log=log_line) -> StudyRun:
+              threads: int | None = None, ray_address: str | None = None, log=log_line) -> StudyRun:
     """Plan ``cfg``, record the study's provenance in OUT/study.json, and run what is needed."""
     stages = plan_stages(cfg)
     todo = needed_stages(stages)
     log(format_plan(stages))
     started = _now()
-    report = run_stages(todo, jobs=jobs, pool=pool, gpus=gpus, threads=threads, log=log)
+    report = run_stages(todo, jobs=jobs, pool=pool, gpus=gpus, threads=threads, ray_address=ray_address, log=log)
     write_study_json(cfg, {"started": started, "finished": _now(), "wall_seconds": report.wall_seconds,
-                           "jobs": jobs, "gpus": list(gpus), "stages_run": report.ran,
+                           "jobs": jobs, "gpus": list(gpus), "pool": pool, "stages_run": report.ran,
                            "failed": report.failed, "skipped": report.skipped})
     return report
 
 
 def run_stages(todo: list[Stage], jobs: int = 1, pool: str = "process", gpus: tuple[str, ...] = (),
-               threads: int | None = None, log=log_line) -> StudyRun:
+               threads: int | None = None, ray_address: str | None = None, log=log_line) -> StudyRun:
     """Run ``todo`` (topologically ordered) respecting the dependencies among them.
 
-    threads: CPU threads (and worker processes) per job; default cores // jobs."""
+    threads: CPU threads (and worker processes) per job; default cores // jobs (the cluster's with Ray).
+    ray_address: the Ray cluster of ``pool="ray"`` (None starts a local one)."""
     if pool not in POOLS:
         raise ValueError(f"pool must be one of {POOLS}; got {pool!r}")
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1; got {jobs}")
+    if pool == "ray" and gpus:
+        raise ValueError("with the ray pool, Ray assigns the GPUs: do not pass gpus")
     os.environ.update(OMP_ENV)  # inherited by spawned workers, before they import torch
-    threads = threads or max(1, (os.cpu_count() or 1) // jobs)
+    if pool == "ray":
+        from causal_act.study.ray_pool import RayPool
+
+        executor = RayPool(ray_address, env=OMP_ENV)
+        threads = threads or max(1, executor.cluster_cpus() // jobs)
+    else:
+        executor = _executor(pool if jobs > 1 else "inline", jobs, bool(gpus))
+        threads = threads or max(1, (os.cpu_count() or 1) // jobs)
     names = {s.name for s in todo}
     waiting = {s.name: s for s in todo}
     report = StudyRun()
@@ -99,7 +110,6 @@ def run_stages(todo: list[Stage], jobs: int = 1, pool: str = "process", gpus: tu
     free_gpus = list(gpus)
     running: dict[Future, tuple[Stage, str | None, float]] = {}
     wall_start = time.perf_counter()
-    executor = _executor(pool if jobs > 1 else "inline", jobs, bool(gpus))
 
     def ready(s: Stage) -> bool:
         deps = [d for d in s.deps if d in names]
@@ -141,7 +151,9 @@ def run_stages(todo: list[Stage], jobs: int = 1, pool: str = "process", gpus: tu
                     record, error = _call(s, threads, env)
                     finish(s, record, error)
                     continue
-                running[executor.submit(execute_stage, s.to_dict(), threads, env)] = (s, gpu, time.perf_counter())
+                args = (s.to_dict(), threads, env)
+                future = executor.submit(*args) if pool == "ray" else executor.submit(execute_stage, *args)
+                running[future] = (s, gpu, time.perf_counter())
             if not running:
                 if waiting and not any(ready(s) for s in waiting.values()):
                     raise RuntimeError(f"stages cannot start (missing dependencies?): {sorted(waiting)}")
