@@ -6,7 +6,8 @@ The training's validation loss is measured under random graphs (one per sample, 
 A rollout runs under ONE fixed graph (g*, a random graph, or all ones). This script measures the loss on the
 same validation samples (the run's held-out episodes, every 20th step, z = posterior mean) under each of
 those graphs, so a gap between open-loop loss and closed-loop success can be told apart from a graph the
-policy cannot use. The training's validation also lets the CVAE encoder see the target chunk (z = posterior
+policy cannot use; and the same on the reach alone (chunks starting in the episode's first quarter, where
+the cube's position decides where the arm goes). The training's validation also lets the CVAE encoder see the target chunk (z = posterior
 mean); rollouts use z = 0, so the L1 at z = 0 is reported too (whole chunk and its first 25 steps). An ACT
 checkpoint gets the same numbers without graphs, for comparison.
 Writes results/cpu/diagnostics/graph_val_loss_<run name>.json.
@@ -95,13 +96,17 @@ def main() -> None:
         except FileNotFoundError as exc:
             print(f"skip {spec}: {exc}")
     graphs += [(str(p), np.load(p)) for p in args.graph]
+    # The reach: chunks that start in the first quarter of the episode, where the cube's position decides
+    # where the arm goes (a policy that ignores the image can only guess it).
+    reach = [(e, t) for e in val.episodes for t in range(0, len(demos.action[e]) // 4 + 1, 25)]
     rows = []
     for name, g in graphs:
         row = {"graph": name, "kept": None if g is None else round(float(np.mean(g)), 4),
-               **losses(model, val, indices, g, causal)}
+               **losses(model, val, indices, g, causal),
+               **{f"reach_{k}": v for k, v in losses(model, val, reach, g, causal).items() if k.startswith("l1_z0")}}
         rows.append(row)
         print(row, flush=True)
-    result = {"run": str(args.run), "checkpoint": str(ckpt), "samples": len(indices),
+    result = {"run": str(args.run), "checkpoint": str(ckpt), "samples": len(indices), "reach_samples": len(reach),
               "val_episodes": run_info["dataset"]["val_episodes"], "granularity": getattr(config, "graph_granularity", None),
               "rows": rows, "commit": git_commit(), "machine": machine_info()}
     out = args.out or Path("results/cpu/diagnostics") / f"graph_val_loss_{args.run.name}.json"

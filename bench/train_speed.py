@@ -1,6 +1,6 @@
 """Training throughput of an ACT configuration: plain fp32 eager against the fast paths, in one run.
 
-    OMP_WAIT_POLICY=PASSIVE python bench/train_speed.py [--preset cpu] [--steps 12] [--compile] [--set KEY=VALUE]
+    python bench/train_speed.py [--preset cpu] [--steps 12] [--compile] [--set KEY=VALUE]
 
 `--set` changes config fields, e.g. the configuration LeRobot's ACT was measured at (REFERENCE.md):
 `--set backbone_layer=layer4 --set n_vae_encoder_layers=4 --tag lerobot_config`.
@@ -8,12 +8,15 @@
 Each variant builds the same model from the same seed and times optimizer steps (forward, backward, AdamW) on
 synthetic batches of the preset's shapes, after two warm-up steps. Also measured here: the FLOPs of one step
 (torch's FlopCounterMode) and this machine's fp32 / bf16 matmul peak, so the share of peak is reported.
+Run it alone: OMP_WAIT_POLICY=PASSIVE (right for several jobs sharing the cores) made one training 1.36x slower
+here (bench/results/train_speed_cpu_omp_passive.json).
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import resource
 import time
 from pathlib import Path
@@ -127,6 +130,7 @@ def main() -> None:
               "image_size": list(cfg.image_size), "gflop_per_step": round(flops / 1e9, 1),
               "matmul_peak_gflops": {"fp32": round(peak32, 1), "bf16": round(peak16, 1)},
               "cpu_capability": torch.backends.cpu.get_cpu_capability(), "threads": torch.get_num_threads(),
+              "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default (unset)"),
               "overrides": dict(args.overrides), "parameters": reference.num_parameters(),
               "peak_rss_gib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2),
               "rows": rows, "machine": machine_info(), "versions": package_versions()}

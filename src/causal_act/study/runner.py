@@ -1,7 +1,8 @@
 """Run the needed stages of a study in dependency order, independent ones in parallel.
 
-Each job runs in a spawned process (a GL context must not cross a fork) with ``cores // jobs`` torch threads
-and OMP_WAIT_POLICY=PASSIVE (spinning OpenMP threads made a shared 2-core machine ~5x slower). With ``gpus``,
+Each job runs in a spawned process (a GL context must not cross a fork) with ``cores // jobs`` torch threads;
+with more than one job, OMP_WAIT_POLICY=PASSIVE (spinning OpenMP threads made a shared 2-core machine ~5x
+slower), while one job alone keeps OpenMP's default (PASSIVE made a lone training 1.36x slower). With ``gpus``,
 each training job gets one GPU of its own through CUDA_VISIBLE_DEVICES (in a fresh process, so CUDA sees only
 that one). With ``pool="ray"`` the stages are Ray tasks instead (`ray_pool.py`): a cluster's scheduler places
 them and gives each training a GPU. A failed stage is reported and skips its dependents; the tables are still rebuilt, with its rows
@@ -34,7 +35,7 @@ from causal_act.utils.io import write_json_atomic
 from causal_act.utils.provenance import git_commit, machine_info, package_versions
 
 POOLS = ("process", "thread", "inline", "ray")  # thread / inline run in this process (tests, fake stages)
-OMP_ENV = {"OMP_WAIT_POLICY": "PASSIVE"}
+OMP_SHARED_ENV = {"OMP_WAIT_POLICY": "PASSIVE"}  # for jobs that share the cores
 
 
 def log_line(line: str) -> None:
@@ -94,11 +95,12 @@ def run_stages(todo: list[Stage], jobs: int = 1, pool: str = "process", gpus: tu
         raise ValueError(f"jobs must be >= 1; got {jobs}")
     if pool == "ray" and gpus:
         raise ValueError("with the ray pool, Ray assigns the GPUs: do not pass gpus")
-    os.environ.update(OMP_ENV)  # inherited by spawned workers, before they import torch
+    omp_env = OMP_SHARED_ENV if jobs > 1 else {}
+    os.environ.update(omp_env)  # inherited by spawned workers, before they import torch
     if pool == "ray":
         from causal_act.study.ray_pool import RayPool
 
-        executor = RayPool(ray_address, env=OMP_ENV)
+        executor = RayPool(ray_address, env=OMP_SHARED_ENV)  # a node runs several tasks at once
         threads = threads or max(1, executor.cluster_cpus() // jobs)
     else:
         executor = _executor(pool if jobs > 1 else "inline", jobs, bool(gpus))
