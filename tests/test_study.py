@@ -16,6 +16,7 @@ from causal_act.cli.main import main
 from causal_act.study import plan as P
 from causal_act.study import stages as S
 from causal_act.study.plan import (
+    CHANGED,
     DONE,
     NEEDED,
     NOT_NEEDED,
@@ -165,6 +166,48 @@ def test_rerun_skips_finished_stages_and_a_fresh_clone_retrains_only_what_a_miss
     run_study(cfg, pool="inline", **QUIET)
     assert fake_stages == [("record", "distractors"), ("train", "causal_s1"),
                            ("eval", str(cfg.out / "evals" / "causal_s1_ood.json"))]
+
+
+def test_a_changed_preset_reruns_its_models_and_everything_downstream(tmp_path, fake_stages, monkeypatch):
+    from causal_act.policies.causal_act import configuration as C
+
+    cfg = _cfg(tmp_path, methods=("ACT", "Causal-ACT"), train_seeds=(0,))
+    run_study(cfg, pool="inline", **QUIET)
+    # A result written before the resolved config was a parameter: matched through the run's own run.json.
+    stage_file = cfg.out / "stages" / "train-act_s0.json"
+    legacy = json.loads(stage_file.read_text())
+    trained = {k: legacy["params"].pop(k) for k in ("policy_config", "schedule")}
+    stage_file.write_text(json.dumps(legacy))
+    run_json = Path(legacy["params"]["run"]) / "run.json"
+    run_json.write_text(json.dumps({"policy_config": trained["policy_config"],
+                                    "plan": {"schedule": trained["schedule"]}}))
+    assert [s.name for s in needed_stages(plan_stages(cfg))] == ["tables"]
+
+    # Causal-ACT's cpu preset changes: its training, search and evaluations rerun; ACT's stay done.
+    monkeypatch.setitem(C._GRAPH_PRESETS, "cpu", {**C._GRAPH_PRESETS["cpu"], "graph_granularity": "token"})
+    status = plan_status(plan_stages(cfg))
+    assert status["train-causal_s0"] == status["search-causal_s0"] == status["eval-causal_s0-id"] == CHANGED
+    assert status["train-act_s0"] == status["eval-act_s0-ood"] == DONE and status["record-distractors"] == DONE
+    fake_stages.clear()
+    run_study(cfg, pool="inline", **QUIET)
+    assert [c for c in fake_stages if c[0] != "eval"] == [("train", "causal_s0"), ("search", "causal_s0")]
+    assert len([c for c in fake_stages if c[0] == "eval"]) == 2
+    params = json.loads((cfg.out / "stages" / "train-causal_s0.json").read_text())["params"]
+    assert params["policy_config"]["graph_granularity"] == "token"
+    assert [s.name for s in needed_stages(plan_stages(cfg))] == ["tables"]
+
+
+def test_a_superseded_training_is_moved_aside_not_deleted(tmp_path):
+    run = tmp_path / "runs" / "causal_s0"
+    (run / "last").mkdir(parents=True)
+    (run / "last" / "config.json").write_text("{}")
+    (run / "run.json").write_text(json.dumps({"policy_config": {"graph_granularity": "element"}}))
+    assert S._trained_other_config(run, {"graph_granularity": "token"})
+    assert not S._trained_other_config(run, {"graph_granularity": "element"})
+    S._supersede(run)
+    assert not run.exists()
+    (old,) = (tmp_path / "runs").glob("causal_s0.superseded-*")
+    assert (old / "last" / "config.json").is_file()
 
 
 def test_a_stage_not_done_is_not_needed_when_its_dependents_are(tmp_path, fake_stages):

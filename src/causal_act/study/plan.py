@@ -1,6 +1,9 @@
 """The study's job graph: every stage the paper's two tables need, and which of them must run now.
 
-A stage is *done* when its small result JSON exists under OUT/stages/ (committed with the results). Planning
+A stage is *done* when its small result JSON exists under OUT/stages/ (committed with the results) and was
+made with the parameters the stage has now. A training's parameters include the fully resolved policy
+config and schedule, so changing a preset makes its trainings *changed*, and with them every stage downstream
+(searches, evaluations): they rerun, and the superseded run folders are moved aside, never deleted. Planning
 is make-like and goes backwards from the tables: a stage is needed when a needed stage depends on it and it is
 not done, or is done but its outputs are gone (a fresh clone has OUT but not the datasets and checkpoints
 under WORK). So a finished evaluation never retrains its model, and a missing one retrains only what it reads.
@@ -9,6 +12,7 @@ under WORK). So a finished evaluation never retrains its model, and a missing on
 from __future__ import annotations
 
 import glob
+import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -117,6 +121,18 @@ class Stage:
     def is_done(self) -> bool:
         return Path(self.result).is_file()
 
+    def is_changed(self) -> bool:
+        """Done, but with other parameters than the stage has now (JSON-compared)."""
+        if not self.is_done():
+            return False
+        try:
+            old = json.loads(Path(self.result).read_text()).get("params", {})
+        except (OSError, ValueError):
+            return True
+        if self.kind == "train":
+            old = _with_trained_config(old)
+        return old != json.loads(json.dumps(self.params))
+
     def outputs_ready(self) -> bool:
         """Whether what dependents read is on disk."""
         if self.kind == "record":
@@ -201,6 +217,27 @@ def build_plan(preset: str, train_seeds, out, work, episodes: int = DEFAULT_EPIS
                                    episodes=episodes, eval_episodes=eval_episodes, **options))
 
 
+def trained_config(policy: str, preset: str, overrides: dict) -> dict:
+    """What a training stage trains, fully resolved: a change of preset shows up as changed parameters."""
+    from causal_act.policies.factory import policy_config
+    from causal_act.training.presets import schedule_preset
+
+    return json.loads(json.dumps({"policy_config": policy_config(policy, preset, overrides).to_dict(),
+                                  "schedule": schedule_preset(preset).to_dict()}))
+
+
+def _with_trained_config(params: dict) -> dict:
+    """A training result from before the resolved config was part of the parameters: take it from the run's
+    own run.json (what it really trained), so an unchanged preset does not retrain it."""
+    if "policy_config" in params:
+        return params
+    try:
+        run = json.loads((Path(params["run"]) / "run.json").read_text())
+        return {**params, "policy_config": run["policy_config"], "schedule": run["plan"]["schedule"]}
+    except (OSError, ValueError, KeyError):
+        return params
+
+
 def model_name(model: str, seed: int) -> str:
     return f"{model}_s{seed}"
 
@@ -237,7 +274,7 @@ def plan_stages(cfg: StudyConfig) -> list[Stage]:
         return add(f"train-{name}", "train",
                    {"model": name, "policy": model.policy, "preset": preset, "seed": seed, "steps": cfg.steps,
                     "data": str(work / "data" / scene_tag(model.scene)), "run": str(run),
-                    "overrides": dict(cfg.overrides)},
+                    "overrides": dict(cfg.overrides), **trained_config(model.policy, preset, cfg.overrides)},
                    deps=[record(model.scene)], cost=TRAIN_SECONDS_PER_STEP[preset] * steps,
                    outputs=[run / "best" / "config.json", run / "summary.json"])
 
@@ -303,20 +340,28 @@ def _topological(stages: list[Stage]) -> list[Stage]:
 DONE = "done"
 NEEDED = "needed"
 RERUN = "rerun (outputs missing)"
+CHANGED = "rerun (parameters changed)"
 NOT_NEEDED = "not needed (its dependents are done)"
 
 
 def plan_status(stages: list[Stage]) -> dict[str, str]:
-    """Backwards from the tables: each stage's status (DONE, NEEDED, RERUN or NOT_NEEDED)."""
+    """Backwards from the tables: each stage's status (DONE, NEEDED, RERUN, CHANGED or NOT_NEEDED)."""
     dependents: dict[str, list[str]] = {s.name: [] for s in stages}
     for s in stages:
         for d in s.deps:
             dependents[d].append(s.name)
+    # Forwards first: a changed stage makes everything downstream of it changed too.
+    changed: set[str] = set()
+    for s in stages:
+        if s.kind != "tables" and s.is_done() and (s.is_changed() or changed & set(s.deps)):
+            changed.add(s.name)
     status: dict[str, str] = {}
     for s in reversed(stages):  # dependents come later in topological order: they are decided first
-        done = s.is_done()
-        wanted = s.kind == "tables" or any(status[t] in (NEEDED, RERUN) for t in dependents[s.name])
-        if not wanted:
+        done = s.is_done() and s.name not in changed
+        wanted = s.kind == "tables" or any(status[t] in TO_RUN for t in dependents[s.name])
+        if s.name in changed:  # its result is stale, whatever needs it now
+            status[s.name] = CHANGED
+        elif not wanted:
             status[s.name] = DONE if done else NOT_NEEDED
         elif s.kind == "tables" or not done:  # the tables are rebuilt on every run: they are cheap
             status[s.name] = NEEDED
@@ -327,9 +372,12 @@ def plan_status(stages: list[Stage]) -> dict[str, str]:
     return status
 
 
+TO_RUN = (NEEDED, RERUN, CHANGED)
+
+
 def needed_stages(stages: list[Stage]) -> list[Stage]:
     status = plan_status(stages)
-    return [s for s in stages if status[s.name] in (NEEDED, RERUN)]
+    return [s for s in stages if status[s.name] in TO_RUN]
 
 
 def format_plan(stages: list[Stage]) -> str:
@@ -340,10 +388,10 @@ def format_plan(stages: list[Stage]) -> str:
     todo = 0.0
     for s in stages:
         st = status[s.name]
-        if st in (NEEDED, RERUN):
+        if st in TO_RUN:
             todo += s.cost_s
         lines.append(f"{s.name:<{width}}  {format_duration(s.cost_s):>10}  {st}")
-    n = sum(1 for s in stages if status[s.name] in (NEEDED, RERUN))
+    n = sum(1 for s in stages if status[s.name] in TO_RUN)
     lines.append(f"{n} of {len(stages)} stages to run, about {format_duration(todo)} of work, one job at a time "
                  f"(estimated from the benchmarks of the 2-core CPU machine)")
     return "\n".join(lines)

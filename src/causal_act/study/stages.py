@@ -34,6 +34,8 @@ def run_train(p: dict, threads: int) -> dict:
     from causal_act.training.trainer import TrainConfig, train
 
     run = Path(p["run"])
+    if "policy_config" in p and _trained_other_config(run, p["policy_config"]):
+        _supersede(run)  # the preset changed: train anew, keep the old run beside
     resume = (run / "last" / "config.json").exists()  # a killed (or finished) run continues from RUN/last
     summary = train(TrainConfig(data=Path(p["data"]), out=run, policy=p["policy"], preset=p["preset"],
                                 seed=p["seed"], overrides=dict(p["overrides"]), steps=p["steps"],
@@ -46,6 +48,7 @@ def run_search_stage(p: dict, threads: int) -> dict:
 
     _set_threads(threads)
     run = Path(p["run"])
+    _supersede_search_of_another_model(Path(p["search_dir"]), run)
     summary = run_search(run, iterations=p["iterations"], seed_start=p["seed_start"], out_dir=p["search_dir"],
                          ood_log=p["ood_log"], why="study graph search (training scene)", progress=False)
     _copy_graph(run / BEST_GRAPH_FILE, Path(p["graph"]))
@@ -105,6 +108,41 @@ EXECUTORS: dict[str, Callable[[dict, int], dict]] = {
     "record": run_record, "train": run_train, "search": run_search_stage, "eval": run_eval,
     "tables": run_tables_stage,
 }
+
+
+def _trained_other_config(run: Path, policy_config: dict) -> bool:
+    import json
+
+    try:
+        trained = json.loads((run / "run.json").read_text())["policy_config"]
+    except (OSError, ValueError, KeyError):
+        return False
+    return trained != policy_config
+
+
+def _supersede_search_of_another_model(search_dir: Path, run: Path) -> None:
+    """A search folder left by a model since retrained (another checkpoint) is moved aside."""
+    import json
+
+    from causal_act.evaluation.rollout import file_sha256, resolve_checkpoint
+    from causal_act.policies.checkpoint import MODEL_FILE
+    from causal_act.search.run import CONFIG_FILE
+
+    try:
+        searched = json.loads((search_dir / CONFIG_FILE).read_text())["ckpt_sha256"]
+    except (OSError, ValueError, KeyError):
+        return
+    if searched != file_sha256(resolve_checkpoint(run) / MODEL_FILE)[:16]:
+        _supersede(search_dir)
+
+
+def _supersede(path: Path) -> None:
+    """Move a stale output folder aside (never delete results): PATH -> PATH.superseded-<UTC time>."""
+    from datetime import datetime, timezone
+
+    if path.exists():
+        stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        path.rename(path.with_name(f"{path.name}.superseded-{stamp}"))
 
 
 def _pooled(rates: list[dict]) -> dict:
