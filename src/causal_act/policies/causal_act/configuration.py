@@ -5,8 +5,9 @@
 
 - ``"paper"``: element graph (D x H' x W' = 512 x 15 x 20), graph tokens in the encoder, one Bernoulli(0.5)
   graph per minibatch (what the authors' code does).
-- ``"cpu"``: the same graph settings on ACT's cpu preset (256 x 8 x 10 features); no other encoding or
-  sampling has been compared on development seeds yet, so the paper's stay.
+- ``"cpu"``: the same graph settings on ACT's cpu preset (256 x 8 x 10 features). Token graphs were trained
+  and compared on development seeds (README, "Why Causal-ACT fails at cpu scale"): no better (transfer 0.00
+  for both, lifted 0.20 vs 0.16, the same validation loss), so the paper's element graphs stay.
 """
 
 from __future__ import annotations
@@ -82,7 +83,7 @@ class CausalACTConfig(ACTConfig):
 _GRAPH_PRESETS: dict[str, dict[str, Any]] = {
     # The paper / the authors' code.
     "paper": dict(graph_granularity="element", graph_encoding="tokens", graph_sampling="per_batch", graph_p=0.5),
-    # The paper's graph settings: nothing else has been compared on development seeds yet.
+    # The paper's graph settings: token graphs were no better on development seeds (README).
     "cpu": dict(graph_granularity="element", graph_encoding="tokens", graph_sampling="per_batch", graph_p=0.5),
 }
 PRESET_NAMES = tuple(_GRAPH_PRESETS)
