@@ -201,7 +201,8 @@ def test_a_superseded_training_is_moved_aside_not_deleted(tmp_path):
     run = tmp_path / "runs" / "causal_s0"
     (run / "last").mkdir(parents=True)
     (run / "last" / "config.json").write_text("{}")
-    (run / "run.json").write_text(json.dumps({"policy_config": {"graph_granularity": "element"}}))
+    (run / "run.json").write_text(json.dumps({"policy_config": {"graph_granularity": "element"},
+                                              "plan": {"schedule": {"steps": 3000}}}))
     assert S._trained_other_config(run, {"graph_granularity": "token"})
     assert not S._trained_other_config(run, {"graph_granularity": "element"})
     S._supersede(run)

@@ -226,16 +226,21 @@ def trained_config(policy: str, preset: str, overrides: dict) -> dict:
                                   "schedule": schedule_preset(preset).to_dict()}))
 
 
+def run_trained_config(run: Path) -> dict | None:
+    """What a run folder really trained (from its run.json), in `trained_config`'s form; None if unknown."""
+    try:
+        info = json.loads((Path(run) / "run.json").read_text())
+        return {"policy_config": info["policy_config"], "schedule": info["plan"]["schedule"]}
+    except (OSError, ValueError, KeyError):
+        return None
+
+
 def _with_trained_config(params: dict) -> dict:
     """A training result from before the resolved config was part of the parameters: take it from the run's
-    own run.json (what it really trained), so an unchanged preset does not retrain it."""
+    own run.json, so an unchanged preset does not retrain it."""
     if "policy_config" in params:
         return params
-    try:
-        run = json.loads((Path(params["run"]) / "run.json").read_text())
-        return {**params, "policy_config": run["policy_config"], "schedule": run["plan"]["schedule"]}
-    except (OSError, ValueError, KeyError):
-        return params
+    return {**params, **(run_trained_config(params["run"]) or {})}
 
 
 def model_name(model: str, seed: int) -> str:

@@ -13,13 +13,12 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import Future
+from typing import Callable
 
 
-def _execute_in(cwd: str, stage: dict, threads: int, env: dict) -> dict:
+def _execute_in(cwd: str, fn: Callable, stage: dict, threads: int, env: dict) -> dict:
     os.chdir(cwd)  # stage paths are relative to the driver's directory
-    from causal_act.study.runner import execute_stage
-
-    return execute_stage(stage, threads, env)
+    return fn(stage, threads, env)
 
 
 class RayPool:
@@ -49,11 +48,12 @@ class RayPool:
     def cluster_gpus(self) -> int:
         return int(self._ray.cluster_resources().get("GPU", 0))
 
-    def submit(self, stage: dict, threads: int, env: dict) -> Future:
+    def submit(self, fn: Callable, stage: dict, threads: int, env: dict) -> Future:
+        """``fn(stage, threads, env)`` as a Ray task, with the stage's resources."""
         training = stage["kind"] == "train"
         task = self._fresh_task if training else self._task
         options = {"num_cpus": threads, "num_gpus": 1 if training and self.cluster_gpus() else 0}
-        return task.options(**options).remote(self._cwd, stage, threads, env).future()
+        return task.options(**options).remote(self._cwd, fn, stage, threads, env).future()
 
     def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
         if self._owns_cluster:

@@ -95,8 +95,8 @@ def run_stages(todo: list[Stage], jobs: int = 1, pool: str = "process", gpus: tu
         raise ValueError(f"jobs must be >= 1; got {jobs}")
     if pool == "ray" and gpus:
         raise ValueError("with the ray pool, Ray assigns the GPUs: do not pass gpus")
-    omp_env = OMP_SHARED_ENV if jobs > 1 else {}
-    os.environ.update(omp_env)  # inherited by spawned workers, before they import torch
+    if jobs > 1:
+        os.environ.update(OMP_SHARED_ENV)  # inherited by spawned workers, before they import torch
     if pool == "ray":
         from causal_act.study.ray_pool import RayPool
 
@@ -153,9 +153,7 @@ def run_stages(todo: list[Stage], jobs: int = 1, pool: str = "process", gpus: tu
                     record, error = _call(s, threads, env)
                     finish(s, record, error)
                     continue
-                args = (s.to_dict(), threads, env)
-                future = executor.submit(*args) if pool == "ray" else executor.submit(execute_stage, *args)
-                running[future] = (s, gpu, time.perf_counter())
+                running[executor.submit(execute_stage, s.to_dict(), threads, env)] = (s, gpu, time.perf_counter())
             if not running:
                 if waiting and not any(ready(s) for s in waiting.values()):
                     raise RuntimeError(f"stages cannot start (missing dependencies?): {sorted(waiting)}")

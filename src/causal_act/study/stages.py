@@ -111,13 +111,10 @@ EXECUTORS: dict[str, Callable[[dict, int], dict]] = {
 
 
 def _trained_other_config(run: Path, policy_config: dict) -> bool:
-    import json
+    from causal_act.study.plan import run_trained_config
 
-    try:
-        trained = json.loads((run / "run.json").read_text())["policy_config"]
-    except (OSError, ValueError, KeyError):
-        return False
-    return trained != policy_config
+    trained = run_trained_config(run)
+    return trained is not None and trained["policy_config"] != policy_config
 
 
 def _supersede_search_of_another_model(search_dir: Path, run: Path) -> None:
