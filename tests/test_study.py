@@ -322,6 +322,47 @@ def test_tables_from_fixtures(tmp_path):
         assert (cfg.out / name).read_bytes()[:4] == b"\x89PNG"
 
 
+def test_findings_from_fixtures(tmp_path):
+    cfg = _cfg(tmp_path)
+    (cfg.out / "evals").mkdir(parents=True)
+    for f in FIXTURES.glob("*.json"):
+        shutil.copy(f, cfg.out / "evals" / f.name)
+    tables = next(s for s in plan_stages(cfg) if s.kind == "tables")
+    write_tables(cfg.out, tables.params["rows"], preset="cpu")
+    found = {f["key"]: f for f in json.loads((cfg.out / "findings.json").read_text())["findings"]}
+
+    drop = found["act_drop"]  # ID 0.9 / 0.8 against OOD 0.2 / 0.3 over seeds 0 and 1
+    assert drop["ours"] == pytest.approx(0.6) and drop["paper"] == pytest.approx(0.66)
+    assert drop["per_seed"] == [0.7, 0.5] and drop["paired_seeds"] == [0, 1]
+    assert drop["seed_t95"] == pytest.approx([0.6 - 12.706 * 0.1, 1.0], abs=1e-3)  # clipped at +1
+    assert drop["episode95"][0] > 0  # the episodes alone would say it holds; two seeds do not
+    assert drop["verdict"] == "not shown"
+    assert found["causal_closes_drop"]["verdict"] == "not testable"  # it presupposes the drop
+    gain = found["causal_closes_drop"]  # Causal-ACT has seed 0 only: paired on it, episode interval
+    assert gain["paired_seeds"] == [0] and gain["per_seed"] == [0.55] and gain["seed_t95"] is None
+    assert found["searched_above_random"]["verdict"] == "not testable"  # no random-graph evaluation
+    assert found["dr_improves_as_k_falls"]["ours"] is None and found["dr_improves_as_k_falls"]["note"] == "no DR row"
+    full = found["full_graph_near_zero"]  # 0 of 20: Wilson upper 0.161 > 0.10
+    assert full["ours"] == 0.0 and full["verdict"] == "not shown"
+    md = (cfg.out / "findings.md").read_text()
+    assert "| ACT's OOD transfer is well below its ID transfer | ACT ID - ACT OOD > 0 | +0.66 | +0.600 | 0 1 |" in md
+
+
+def test_verdict_rules_and_newcombe_interval():
+    from causal_act.evaluation.stats import newcombe_difference
+    from causal_act.study.findings import verdict
+
+    # Newcombe (1998), Statistics in Medicine 17:873, example (a): 56/70 - 48/80, method 10 gives [0.0524, 0.3339].
+    assert newcombe_difference(56, 70, 48, 80) == pytest.approx((0.0524, 0.3339), abs=1e-4)
+    episodes_only = {"seed_t95": None, "episode95": [0.05, 0.3]}
+    assert verdict(episodes_only, 0.0) == "holds" and verdict(episodes_only, 0.1) == "not shown"
+    assert verdict(episodes_only, 0.4) == "contradicted" and verdict(None, 0.0) == "not testable"
+    seeds_first = {"seed_t95": [-0.1, 0.2], "episode95": [0.05, 0.3]}  # the seed interval decides
+    assert verdict(seeds_first, 0.0) == "not shown"
+    assert verdict({"seed_t95": None, "episode95": [0.0, 0.08]}, 0.1, above=False) == "holds"  # below 0.1
+    assert verdict({"seed_t95": None, "episode95": [0.12, 0.3]}, 0.1, above=False) == "contradicted"
+
+
 def test_t_interval():
     assert t_interval([0.5]) is None
     lo, hi = t_interval([0.4, 0.5, 0.6])

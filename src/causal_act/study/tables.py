@@ -11,10 +11,10 @@ from __future__ import annotations
 import csv
 import io
 import json
-import math
 from pathlib import Path
 
-from causal_act.evaluation.stats import wilson_interval
+from causal_act.evaluation.stats import t_interval, wilson_interval
+from causal_act.study.findings import findings_markdown, judge_findings
 from causal_act.study.plan import METHOD_NAMES, STAGES_DIR, TABLE1_METHODS
 from causal_act.utils.io import atomic_path, write_json_atomic
 
@@ -34,25 +34,8 @@ PAPER: dict[str, dict[str, tuple[float, float, float]]] = {
     "Causal-ACT (random graph)": {"ood": (0.91, 0.82, 0.48)},
     "Causal-ACT (full graph)": {"ood": (0.10, 0.08, 0.02)},
 }
-# Two-sided 95% Student-t quantiles t_{0.975, df} for df = 1..30 (beyond: the normal 1.96).
-T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
-        2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
-        2.045, 2.042)
-Z975 = 1.96
 NOISE_NOTE = ("Cells: mean over training seeds, t[...] = 95% t-interval over training seeds (n/a with one "
               "seed), W[...] = pooled 95% Wilson interval over all episodes (episode-level noise only).")
-
-
-def t_interval(values: list[float]) -> list[float] | None:
-    """95% t-interval of the mean of ``values`` (clipped to [0, 1]); None for fewer than two values."""
-    n = len(values)
-    if n < 2:
-        return None
-    mean = sum(values) / n
-    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
-    q = T975[n - 2] if n - 1 <= len(T975) else Z975
-    half = q * sd / math.sqrt(n)
-    return [round(max(0.0, mean - half), 4), round(min(1.0, mean + half), 4)]
 
 
 def cell(evals: list[dict], metric: str) -> dict:
@@ -201,7 +184,7 @@ def stage_times(out: Path) -> list[dict]:
 
 
 def write_tables(out: Path, rows: list[dict], preset: str) -> dict:
-    """Write table1/table2 (.md, .csv, .json, .png) and stage_times.csv under ``out``; returns their rows."""
+    """Write table1/table2 (.md, .csv, .json, .png), findings (.md, .json) and stage_times.csv under ``out``."""
     out = Path(out)
     written = []
     result = {}
@@ -217,6 +200,11 @@ def write_tables(out: Path, rows: list[dict], preset: str) -> dict:
         bar_chart(out / f"{name}.png", table, splits, title)
         written += [str(out / f"{name}{s}") for s in (".md", ".csv", ".json", ".png")]
         result[name] = table
+    findings = judge_findings(build_rows(rows, METHOD_NAMES, SPLITS))
+    with atomic_path(out / "findings.md") as tmp:
+        tmp.write_text(findings_markdown(findings, preset))
+    write_json_atomic(out / "findings.json", {"preset": preset, "findings": findings})
+    written += [str(out / "findings.md"), str(out / "findings.json")]
     times = stage_times(out)
     with atomic_path(out / "stage_times.csv") as tmp:
         with open(tmp, "w", newline="") as f:

@@ -1,0 +1,161 @@
+"""The paper's five findings, tested on the study's table rows, whatever comes out.
+
+Each finding is one difference of transfer rates (or one rate), with the paper's value beside ours and two
+95% intervals: over training seeds (a t-interval of the per-seed differences, paired by training seed; needs
+two seeds) and over episodes (Newcombe's interval of the difference of the pooled rates; the rows share their
+evaluation seeds, so treating them as independent only widens it). The verdict rules are fixed here, before
+any data, and use the seed interval when there is one (the paper's claims are about training seeds), else the
+episode interval:
+
+- ``holds``: the interval lies on the finding's side of its threshold;
+- ``contradicted``: it lies wholly on the other side;
+- ``not shown``: it straddles the threshold;
+- ``not testable``: a row is missing, or the finding presupposes another that is not shown.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from causal_act.evaluation.stats import newcombe_difference, t_interval, wilson_interval
+
+ACT, CAUSAL, RANDOM, FULL = "ACT", "Causal-ACT", "Causal-ACT (random graph)", "Causal-ACT (full graph)"
+DR_ROWS = ("ACT + DR (k=inf)", "ACT + DR (k=6)", "ACT + DR (k=3)", "ACT + DR (k=0)")  # K falling
+METRIC = "transfer"
+# "Close to the best DR": Causal-ACT at most this far below it (the paper's gap is 0.82 vs 0.91 = 0.09).
+CLOSE_MARGIN = 0.15
+# "Near zero": the full graph's transfer rate at most this (the paper's is 0.02).
+NEAR_ZERO = 0.10
+# "Most of the drop": the fraction of ACT's drop that Causal-ACT closes (the paper's: 0.59 of 0.66).
+MOST = 0.5
+
+
+@dataclass(frozen=True)
+class Term:
+    """One side of a difference: a table row's transfer rate in a split."""
+
+    method: str
+    split: str = "ood"
+
+    def label(self) -> str:
+        return f"{self.method} {self.split.upper()}"
+
+
+def _cell(rows: dict[str, dict], term: Term) -> dict | None:
+    return ((rows.get(term.method) or {}).get(f"{term.split}_intervals") or {}).get(METRIC)
+
+
+def _paper(rows: dict[str, dict], term: Term) -> float | None:
+    return ((rows.get(term.method) or {}).get("paper") or {}).get(term.split, {}).get(METRIC)
+
+
+def difference(rows: dict[str, dict], a: Term, b: Term) -> dict | None:
+    """a - b: mean over seeds, the seed t-interval of paired per-seed differences, the episode interval."""
+    ca, cb = _cell(rows, a), _cell(rows, b)
+    if ca is None or cb is None:
+        return None
+    paired = sorted(set(ca["per_seed"]) & set(cb["per_seed"]), key=int)
+    per_seed = [ca["per_seed"][s] - cb["per_seed"][s] for s in paired]
+    episode = newcombe_difference(ca["successes"], ca["episodes"], cb["successes"], cb["episodes"])
+    pa, pb = _paper(rows, a), _paper(rows, b)
+    return {"kind": "difference", "ours": round(ca["mean"] - cb["mean"], 4), "paper": None if pa is None or pb is None else round(pa - pb, 4),
+            "paired_seeds": [int(s) for s in paired], "per_seed": [round(d, 4) for d in per_seed],
+            "seed_t95": t_interval(per_seed, bounds=(-1.0, 1.0)),
+            "episode95": [round(episode[0], 4), round(episode[1], 4)]}
+
+
+def rate(rows: dict[str, dict], a: Term) -> dict | None:
+    c = _cell(rows, a)
+    if c is None:
+        return None
+    lo, hi = wilson_interval(c["successes"], c["episodes"])
+    return {"kind": "rate", "ours": c["mean"], "paper": _paper(rows, a), "paired_seeds": sorted(int(s) for s in c["per_seed"]),
+            "per_seed": list(c["per_seed"].values()), "seed_t95": c["seed_t95"], "episode95": [round(lo, 4), round(hi, 4)]}
+
+
+def verdict(stat: dict | None, threshold: float, above: bool = True) -> str:
+    """Where the stat's interval lies against ``threshold`` (``above``: the finding says greater)."""
+    if stat is None:
+        return "not testable"
+    lo, hi = stat["seed_t95"] or stat["episode95"]
+    if not above:
+        lo, hi, threshold = -hi, -lo, -threshold
+    if lo > threshold:
+        return "holds"
+    if hi < threshold:
+        return "contradicted"
+    return "not shown"
+
+
+def judge_findings(table_rows: list[dict]) -> list[dict]:
+    """The paper's findings on rows from ``tables.build_rows`` (both splits), each with its verdict."""
+    rows = {r["method"]: r for r in table_rows}
+    findings = []
+
+    def add(key: str, claim: str, test: str, stat: dict | None, result: str, note: str = "") -> dict:
+        f = {"key": key, "claim": claim, "test": test, **(stat or {"ours": None}), "verdict": result}
+        if note:
+            f["note"] = note
+        findings.append(f)
+        return f
+
+    drop = difference(rows, Term(ACT, "id"), Term(ACT, "ood"))
+    f1 = add("act_drop", "ACT's OOD transfer is well below its ID transfer",
+             "ACT ID - ACT OOD > 0", drop, verdict(drop, 0.0))
+
+    gain = difference(rows, Term(CAUSAL), Term(ACT))
+    closes = "not testable" if f1["verdict"] != "holds" else verdict(gain, MOST * drop["ours"])
+    add("causal_closes_drop", "Causal-ACT closes most of ACT's drop",
+        f"Causal-ACT OOD - ACT OOD > {MOST} x ACT's drop", gain, closes,
+        "" if f1["verdict"] == "holds" else "ACT's drop is not shown, so there is no drop to close")
+
+    present = [m for m in DR_ROWS if _cell(rows, Term(m)) is not None]
+    best_dr = max(present, key=lambda m: _cell(rows, Term(m))["mean"]) if present else None
+    vs_dr = difference(rows, Term(CAUSAL), Term(best_dr)) if best_dr else None
+    add("causal_near_best_dr", "Causal-ACT is close to the best DR",
+        f"Causal-ACT OOD - best DR OOD > -{CLOSE_MARGIN}", vs_dr, verdict(vs_dr, -CLOSE_MARGIN),
+        f"best DR row by mean: {best_dr}" if best_dr else "no DR row")
+
+    trend = difference(rows, Term(DR_ROWS[-1]), Term(DR_ROWS[0]))
+    means = {m: _cell(rows, Term(m))["mean"] for m in present}
+    ordered = [means[m] for m in DR_ROWS if m in means]
+    monotone = all(x <= y for x, y in zip(ordered, ordered[1:]))
+    add("dr_improves_as_k_falls", "DR improves as K falls",
+        "DR k=0 OOD - DR k=inf OOD > 0", trend, verdict(trend, 0.0),
+        f"means as K falls ({', '.join(m.split('(')[1][:-1] for m in means)}): "
+        + ", ".join(f"{v:.3f}" for v in ordered) + (" (non-decreasing)" if monotone else " (not monotone)")
+        if present else "no DR row")
+
+    searched = difference(rows, Term(CAUSAL), Term(RANDOM))
+    add("searched_above_random", "The searched graph beats random graphs",
+        "Causal-ACT OOD - random-graph OOD > 0", searched, verdict(searched, 0.0))
+
+    full = rate(rows, Term(FULL))
+    vs_full = difference(rows, Term(CAUSAL), Term(FULL))
+    add("full_graph_near_zero", "The full graph is near zero",
+        f"full-graph OOD transfer < {NEAR_ZERO}", full, verdict(full, NEAR_ZERO, above=False),
+        "" if vs_full is None else f"searched minus full: {vs_full['ours']:+.3f} "
+        f"(episode 95% [{vs_full['episode95'][0]:+.3f}, {vs_full['episode95'][1]:+.3f}])")
+    return findings
+
+
+def findings_markdown(findings: list[dict], preset: str) -> str:
+    lines = [f"### The paper's findings, tested ({preset} preset, OOD = `clean`, transfer rate)", "",
+             "| finding | test | paper | ours | seeds | seed 95% | episode 95% | verdict |",
+             "|---|---|---|---|---|---|---|---|"]
+
+    for f in findings:
+        sign = "+" if f.get("kind") == "difference" else ""  # differences carry their sign, rates do not
+
+        def iv(v: list[float] | None) -> str:
+            return "n/a" if v is None else f"[{v[0]:{sign}.2f}, {v[1]:{sign}.2f}]"
+
+        ours = "missing" if f["ours"] is None else f"{f['ours']:{sign}.3f}"
+        paper = "" if f.get("paper") is None else f"{f['paper']:{sign}.2f}"
+        seeds = " ".join(map(str, f.get("paired_seeds", []))) or "-"
+        lines.append(f"| {f['claim']} | {f['test']} | {paper} | {ours} | {seeds} | {iv(f.get('seed_t95'))} | "
+                     f"{iv(f.get('episode95'))} | **{f['verdict']}** |")
+    lines += [""] + [f"- {f['claim']}: {f['note']}." for f in findings if f.get("note")]
+    lines += ["", "Verdicts use the seed interval when two or more training seeds are paired, else the episode "
+              "interval; rules in `causal_act/study/findings.py`."]
+    return "\n".join(lines) + "\n"
