@@ -82,12 +82,12 @@ def cmd_reproduce(args) -> int:
 
 
 def finish_report(cfg, report) -> int:
-    """Print Table 1 and what failed; exit status 1 if any stage failed."""
+    """Print Table 1, the findings and what failed; exit status 1 if any stage failed."""
     from causal_act.study.plan import format_duration
 
-    table = cfg.out / "table1.md"
-    if table.is_file():
-        print(table.read_text())
+    for name in ("table1.md", "findings.md"):
+        if (cfg.out / name).is_file():
+            print((cfg.out / name).read_text())
     print(f"{len(report.ran)} stages run in {format_duration(report.wall_seconds)}; tables in {cfg.out}")
     for name, error in report.failed.items():
         print(f"FAILED {name}: {error.strip().splitlines()[-1]}")
