@@ -408,6 +408,7 @@ def test_tiny_study_end_to_end(tmp_path):
     t2 = {r["method"]: r for r in json.loads((out / "table2.json").read_text())["rows"]}
     assert t2["Causal-ACT (random graph)"]["ood_intervals"]["transfer"]["episodes"] == 2  # 2 graphs x 1 episode
     assert t2["ACT + DR (k=6)"]["ood"] is None
+    assert "| train | 3 |" in (out / "stage_times.md").read_text()  # ACT, Causal-ACT, DR (k=0)
     findings = json.loads((out / "findings.json").read_text())["findings"]
     assert len(findings) == 6 and all(f["verdict"] in ("holds", "contradicted", "not shown", "not testable")
                                       for f in findings)

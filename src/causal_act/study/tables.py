@@ -15,7 +15,7 @@ from pathlib import Path
 
 from causal_act.evaluation.stats import t_interval, wilson_interval
 from causal_act.study.findings import findings_markdown, judge_findings
-from causal_act.study.plan import METHOD_NAMES, STAGES_DIR, TABLE1_METHODS
+from causal_act.study.plan import KINDS, METHOD_NAMES, STAGES_DIR, TABLE1_METHODS, format_duration
 from causal_act.utils.io import atomic_path, write_json_atomic
 
 METRICS = ("touched", "lifted", "transfer")  # the paper's column names
@@ -183,6 +183,19 @@ def stage_times(out: Path) -> list[dict]:
     return times
 
 
+def stage_times_markdown(times: list[dict]) -> str:
+    """Wall time per kind of stage: how many, the total, the longest (what to expect when rerunning)."""
+    lines = ["| stage kind | stages | total wall time | longest |", "|---|---|---|---|"]
+    total = 0.0
+    for kind in KINDS:
+        walls = [t["wall_seconds"] or 0.0 for t in times if t["kind"] == kind]
+        if walls:
+            total += sum(walls)
+            lines.append(f"| {kind} | {len(walls)} | {format_duration(sum(walls))} | {format_duration(max(walls))} |")
+    lines.append(f"| all | {len(times)} | {format_duration(total)} | |")
+    return "\n".join(lines) + "\n"
+
+
 def write_tables(out: Path, rows: list[dict], preset: str) -> dict:
     """Write table1/table2 (.md, .csv, .json, .png), findings (.md, .json) and stage_times.csv under ``out``."""
     out = Path(out)
@@ -211,6 +224,8 @@ def write_tables(out: Path, rows: list[dict], preset: str) -> dict:
             w = csv.DictWriter(f, fieldnames=["stage", "kind", "wall_seconds", "finished"])
             w.writeheader()
             w.writerows(times)
-    written.append(str(out / "stage_times.csv"))
+    with atomic_path(out / "stage_times.md") as tmp:
+        tmp.write_text(stage_times_markdown(times))
+    written += [str(out / "stage_times.csv"), str(out / "stage_times.md")]
     return {"files": written, "rows_with_missing_evals": [r["method"] for t in result.values() for r in t
                                                           if r["missing"]]}
