@@ -21,6 +21,7 @@ from causal_act.evaluation.stats import newcombe_difference, t_interval, wilson_
 
 ACT, CAUSAL, RANDOM, FULL = "ACT", "Causal-ACT", "Causal-ACT (random graph)", "Causal-ACT (full graph)"
 DR_ROWS = ("ACT + DR (k=inf)", "ACT + DR (k=6)", "ACT + DR (k=3)", "ACT + DR (k=0)")  # K falling
+BEST_DR = "ACT + DR (k=0)"  # the paper's best DR row
 METRIC = "transfer"
 # "Close to the best DR": Causal-ACT at most this far below it (the paper's gap is 0.82 vs 0.91 = 0.09).
 CLOSE_MARGIN = 0.15
@@ -109,12 +110,12 @@ def judge_findings(table_rows: list[dict]) -> list[dict]:
         f"Causal-ACT OOD - ACT OOD > {MOST} x ACT's drop", gain, closes,
         "" if f1["verdict"] == "holds" else "ACT's drop is not shown, so there is no drop to close")
 
-    present = [m for m in DR_ROWS if _cell(rows, Term(m)) is not None]
-    best_dr = max(present, key=lambda m: _cell(rows, Term(m))["mean"]) if present else None
-    vs_dr = difference(rows, Term(CAUSAL), Term(best_dr)) if best_dr else None
+    # The best DR is the paper's (k=0), fixed in advance: picking ours by its OOD rate would select on `clean`.
+    vs_dr = difference(rows, Term(CAUSAL), Term(BEST_DR))
     add("causal_near_best_dr", "Causal-ACT is close to the best DR",
-        f"Causal-ACT OOD - best DR OOD > -{CLOSE_MARGIN}", vs_dr, verdict(vs_dr, -CLOSE_MARGIN),
-        f"best DR row by mean: {best_dr}" if best_dr else "no DR row")
+        f"Causal-ACT OOD - {BEST_DR} OOD > -{CLOSE_MARGIN}", vs_dr, verdict(vs_dr, -CLOSE_MARGIN))
+
+    present = [m for m in DR_ROWS if _cell(rows, Term(m)) is not None]
 
     trend = difference(rows, Term(DR_ROWS[-1]), Term(DR_ROWS[0]))
     means = {m: _cell(rows, Term(m))["mean"] for m in present}
