@@ -1,11 +1,11 @@
-"""The paper's five findings, tested on the study's table rows, whatever comes out.
+"""The paper's findings, tested on the study's table rows, whatever comes out.
 
-Each finding is one difference of transfer rates (or one rate), with the paper's value beside ours and two
-95% intervals: over training seeds (a t-interval of the per-seed differences, paired by training seed; needs
-two seeds) and over episodes (Newcombe's interval of the difference of the pooled rates; the rows share their
-evaluation seeds, so treating them as independent only widens it). The verdict rules are fixed here, before
-any data, and use the seed interval when there is one (the paper's claims are about training seeds), else the
-episode interval:
+Each finding is one difference of transfer rates (or one rate) on the training seeds both rows have, with the
+paper's value beside ours and two 95% intervals: over training seeds (a t-interval of the per-seed
+differences, paired by training seed; needs two seeds) and over episodes (Newcombe's interval of the
+difference of the pooled rates; the rows share their evaluation seeds, and outcomes on a shared seed tend to
+agree, so treating them as independent widens it). The verdict rules are fixed here, before any data, and use
+the seed interval when there is one (the paper's claims are about training seeds), else the episode interval:
 
 - ``holds``: the interval lies on the finding's side of its threshold;
 - ``contradicted``: it lies wholly on the other side;
@@ -51,15 +51,19 @@ def _paper(rows: dict[str, dict], term: Term) -> float | None:
 
 
 def difference(rows: dict[str, dict], a: Term, b: Term) -> dict | None:
-    """a - b: mean over seeds, the seed t-interval of paired per-seed differences, the episode interval."""
+    """a - b on the training seeds both rows have: the mean of the per-seed differences, their t-interval, and
+    the episode interval of the pooled rates over those seeds. None when a row is missing or no seed is shared."""
     ca, cb = _cell(rows, a), _cell(rows, b)
     if ca is None or cb is None:
         return None
     paired = sorted(set(ca["per_seed"]) & set(cb["per_seed"]), key=int)
+    if not paired:
+        return None
     per_seed = [ca["per_seed"][s] - cb["per_seed"][s] for s in paired]
-    episode = newcombe_difference(ca["successes"], ca["episodes"], cb["successes"], cb["episodes"])
+    (ka, na), (kb, nb) = ([sum(c["per_seed_counts"][s][i] for s in paired) for i in (0, 1)] for c in (ca, cb))
+    episode = newcombe_difference(ka, na, kb, nb)
     pa, pb = _paper(rows, a), _paper(rows, b)
-    return {"kind": "difference", "ours": round(ca["mean"] - cb["mean"], 4), "paper": None if pa is None or pb is None else round(pa - pb, 4),
+    return {"kind": "difference", "ours": round(sum(per_seed) / len(per_seed), 4), "paper": None if pa is None or pb is None else round(pa - pb, 4),
             "paired_seeds": [int(s) for s in paired], "per_seed": [round(d, 4) for d in per_seed],
             "seed_t95": t_interval(per_seed, bounds=(-1.0, 1.0)),
             "episode95": [round(episode[0], 4), round(episode[1], 4)]}

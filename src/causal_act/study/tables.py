@@ -46,7 +46,8 @@ def cell(evals: list[dict], metric: str) -> dict:
     lo, hi = wilson_interval(k, n)
     return {"mean": round(sum(rates) / len(rates), 4), "seed_t95": t_interval(rates),
             "pooled_wilson95": [round(lo, 4), round(hi, 4)], "successes": k, "episodes": n,
-            "per_seed": {str(e["train_seed"]): e[key]["rate"] for e in evals}}
+            "per_seed": {str(e["train_seed"]): e[key]["rate"] for e in evals},
+            "per_seed_counts": {str(e["train_seed"]): [e[key]["successes"], e[key]["n"]] for e in evals}}
 
 
 def build_rows(rows: list[dict], methods=METHOD_NAMES, splits=SPLITS) -> list[dict]:
