@@ -283,13 +283,19 @@ def test_training_stage_resumes_a_partial_run(tmp_path, monkeypatch):
 # --------------------------------------------------------------------------------------------------------------
 # Tables from fixed evaluation records.
 # --------------------------------------------------------------------------------------------------------------
-def test_tables_from_fixtures(tmp_path):
+def _tables_from_fixtures(tmp_path):
+    """The tables stage of a 2-seed study, run on the fixed evaluation records in tests/fixtures/study."""
     cfg = _cfg(tmp_path)
     (cfg.out / "evals").mkdir(parents=True)
     for f in FIXTURES.glob("*.json"):
         shutil.copy(f, cfg.out / "evals" / f.name)
     tables = next(s for s in plan_stages(cfg) if s.kind == "tables")
     write_tables(cfg.out, tables.params["rows"], preset="cpu")
+    return cfg
+
+
+def test_tables_from_fixtures(tmp_path):
+    cfg = _tables_from_fixtures(tmp_path)
 
     t1 = json.loads((cfg.out / "table1.json").read_text())["rows"]
     assert [r["method"] for r in t1] == ["ACT", "Causal-ACT"]
@@ -323,12 +329,7 @@ def test_tables_from_fixtures(tmp_path):
 
 
 def test_findings_from_fixtures(tmp_path):
-    cfg = _cfg(tmp_path)
-    (cfg.out / "evals").mkdir(parents=True)
-    for f in FIXTURES.glob("*.json"):
-        shutil.copy(f, cfg.out / "evals" / f.name)
-    tables = next(s for s in plan_stages(cfg) if s.kind == "tables")
-    write_tables(cfg.out, tables.params["rows"], preset="cpu")
+    cfg = _tables_from_fixtures(tmp_path)
     found = {f["key"]: f for f in json.loads((cfg.out / "findings.json").read_text())["findings"]}
 
     drop = found["act_drop"]  # ID 0.9 / 0.8 against OOD 0.2 / 0.3 over seeds 0 and 1
