@@ -38,9 +38,6 @@ class Term:
     method: str
     split: str = "ood"
 
-    def label(self) -> str:
-        return f"{self.method} {self.split.upper()}"
-
 
 def _cell(rows: dict[str, dict], term: Term) -> dict | None:
     return ((rows.get(term.method) or {}).get(f"{term.split}_intervals") or {}).get(METRIC)
@@ -63,7 +60,8 @@ def difference(rows: dict[str, dict], a: Term, b: Term) -> dict | None:
     (ka, na), (kb, nb) = ([sum(c["per_seed_counts"][s][i] for s in paired) for i in (0, 1)] for c in (ca, cb))
     episode = newcombe_difference(ka, na, kb, nb)
     pa, pb = _paper(rows, a), _paper(rows, b)
-    return {"kind": "difference", "ours": round(sum(per_seed) / len(per_seed), 4), "paper": None if pa is None or pb is None else round(pa - pb, 4),
+    return {"kind": "difference", "ours": round(sum(per_seed) / len(per_seed), 4),
+            "paper": None if pa is None or pb is None else round(pa - pb, 4),
             "paired_seeds": [int(s) for s in paired], "per_seed": [round(d, 4) for d in per_seed],
             "seed_t95": t_interval(per_seed, bounds=(-1.0, 1.0)),
             "episode95": [round(episode[0], 4), round(episode[1], 4)]}
@@ -74,8 +72,9 @@ def rate(rows: dict[str, dict], a: Term) -> dict | None:
     if c is None:
         return None
     lo, hi = wilson_interval(c["successes"], c["episodes"])
-    return {"kind": "rate", "ours": c["mean"], "paper": _paper(rows, a), "paired_seeds": sorted(int(s) for s in c["per_seed"]),
-            "per_seed": list(c["per_seed"].values()), "seed_t95": c["seed_t95"], "episode95": [round(lo, 4), round(hi, 4)]}
+    return {"kind": "rate", "ours": c["mean"], "paper": _paper(rows, a),
+            "paired_seeds": sorted(int(s) for s in c["per_seed"]), "per_seed": list(c["per_seed"].values()),
+            "seed_t95": c["seed_t95"], "episode95": [round(lo, 4), round(hi, 4)]}
 
 
 def verdict(stat: dict | None, threshold: float, above: bool = True) -> str:
@@ -119,17 +118,15 @@ def judge_findings(table_rows: list[dict]) -> list[dict]:
     add("causal_near_best_dr", "Causal-ACT is close to the best DR",
         f"Causal-ACT OOD - {BEST_DR} OOD > -{CLOSE_MARGIN}", vs_dr, verdict(vs_dr, -CLOSE_MARGIN))
 
-    present = [m for m in DR_ROWS if _cell(rows, Term(m)) is not None]
-
     trend = difference(rows, Term(DR_ROWS[-1]), Term(DR_ROWS[0]))
-    means = {m: _cell(rows, Term(m))["mean"] for m in present}
-    ordered = [means[m] for m in DR_ROWS if m in means]
+    means = {m: _cell(rows, Term(m))["mean"] for m in DR_ROWS if _cell(rows, Term(m)) is not None}  # K falling
+    ordered = list(means.values())
     monotone = all(x <= y for x, y in zip(ordered, ordered[1:]))
     add("dr_improves_as_k_falls", "DR improves as K falls",
         "DR k=0 OOD - DR k=inf OOD > 0", trend, verdict(trend, 0.0),
         f"means as K falls ({', '.join(m.split('(')[1][:-1] for m in means)}): "
         + ", ".join(f"{v:.3f}" for v in ordered) + (" (non-decreasing)" if monotone else " (not monotone)")
-        if present else "no DR row")
+        if means else "no DR row")
 
     searched = difference(rows, Term(CAUSAL), Term(RANDOM))
     add("searched_above_random", "The searched graph beats random graphs",
