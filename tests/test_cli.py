@@ -1,7 +1,10 @@
-"""The command line: record and show, and clear errors for bad options."""
+"""The command line: record and show, --help everywhere, and clear errors for bad options."""
 
+import argparse
 import subprocess
 import sys
+
+import pytest
 
 from causal_act.cli.main import main
 
@@ -30,3 +33,25 @@ def test_bad_option_is_a_clear_error():
     result = subprocess.run([sys.executable, "-m", "causal_act.cli.main", "record", "--image-size", "12by3"],
                             capture_output=True, text=True)
     assert result.returncode == 2 and "HxW" in result.stderr
+
+
+def _subcommands():
+    from causal_act.cli.main import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return sorted(sub.choices)
+
+
+def test_help_works_for_the_top_level_and_every_subcommand(capsys):
+    commands = _subcommands()
+    assert {"record", "train", "eval", "search", "reproduce"} <= set(commands)
+    for argv in [[]] + [[c] for c in commands]:
+        with pytest.raises(SystemExit) as exit_:
+            main(argv + ["--help"])
+        out = capsys.readouterr().out
+        assert exit_.value.code == 0, argv
+        assert out.startswith("usage: causal-act"), argv
+    # The top level lists every subcommand with its help text, '%' included.
+    main_help = subprocess.run([sys.executable, "-m", "causal_act.cli.main", "--help"], capture_output=True, text=True)
+    assert main_help.returncode == 0, main_help.stderr
+    assert all(c in main_help.stdout for c in commands) and "95% intervals" in " ".join(main_help.stdout.split())

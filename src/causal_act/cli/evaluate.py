@@ -9,7 +9,7 @@ from pathlib import Path
 def add_subcommands(sub) -> None:
     from causal_act.cli.main import parse_hw
 
-    p = sub.add_parser("eval", help="roll a policy checkpoint out in a scene: success rates with 95% intervals")
+    p = sub.add_parser("eval", help="roll a policy checkpoint out in a scene: success rates with 95%% intervals")
     p.add_argument("--ckpt", type=Path, required=True, help="run folder (uses RUN/best) or checkpoint directory")
     p.add_argument("--scene", required=True, help="clean | distractors | randomized:K | path/to/scene.json")
     p.add_argument("--episodes", type=int, default=50, help="episodes (one per seed)")
