@@ -1,5 +1,8 @@
 """The gymnasium environment on every scene."""
 
+import subprocess
+import sys
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -125,3 +128,23 @@ def test_missing_gl_libraries_give_one_clear_error(monkeypatch):
     env = TransferCubeEnv("clean", cameras=())
     with pytest.raises(rendering.RenderingUnavailable, match="libegl1"):
         rendering.make_renderer(env.model, 48, 64)
+
+
+def test_import_causal_act_registers_the_env_cheaply():
+    """As gymnasium packages do: `import causal_act` registers the env, without torch, MuJoCo or a GL context;
+    gym.make then imports the simulation and builds a working env."""
+    code = (
+        "import sys, gymnasium, causal_act\n"
+        "assert causal_act.ENV_ID in gymnasium.envs.registry, 'not registered'\n"
+        "heavy = sorted(m for m in ('torch', 'mujoco', 'causal_act.sim') if m in sys.modules)\n"
+        "assert not heavy, heavy\n"
+        "env = gymnasium.make(causal_act.ENV_ID, scene='clean', image_size=(24, 32))\n"
+        "obs, info = env.reset(seed=0)\n"
+        "assert obs['images']['top'].shape == (24, 32, 3) and env.spec.max_episode_steps == 400\n"
+        "assert 'torch' not in sys.modules\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    from causal_act.sim import constants as C
+
+    assert gym.spec(ENV_ID).max_episode_steps == C.EPISODE_STEPS

@@ -1,3 +1,22 @@
-"""causal-act: Causal-ACT on the simulated ALOHA cube-transfer task."""
+"""causal-act: Causal-ACT on the simulated ALOHA cube-transfer task.
+
+Importing the package registers the gymnasium environment ``causal_act/TransferCube-v0`` (as gym-aloha does),
+cheaply: the entry point is a string, so neither MuJoCo nor torch is imported, and no GL context is made, until
+``gym.make``.
+"""
 
 __version__ = "0.1.0"
+
+ENV_ID = "causal_act/TransferCube-v0"
+_EPISODE_STEPS = 400  # causal_act.sim.constants.EPISODE_STEPS (not imported: causal_act.sim imports mujoco)
+
+
+def register_env() -> None:
+    """Register ``ENV_ID`` with gymnasium (idempotent)."""
+    from gymnasium.envs.registration import register, registry
+
+    if ENV_ID not in registry:
+        register(id=ENV_ID, entry_point="causal_act.sim.env:TransferCubeEnv", max_episode_steps=_EPISODE_STEPS)
+
+
+register_env()

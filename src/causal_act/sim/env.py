@@ -17,12 +17,12 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from causal_act import ENV_ID, register_env  # noqa: F401  (registered on `import causal_act`; re-exported here)
 from causal_act.sim import constants as C
 from causal_act.sim.model import build_model, place_distractors
 from causal_act.sim.rendering import make_renderer
 from causal_act.sim.scene import Scene, load_scene
 
-ENV_ID = "causal_act/TransferCube-v0"
 DOWNSAMPLE_METHODS = ("area", "none")
 _OPEN_ENVS: "weakref.WeakSet[TransferCubeEnv]" = weakref.WeakSet()
 
@@ -294,8 +294,3 @@ def action_to_ctrl(action: np.ndarray) -> np.ndarray:
     left = C.unnormalize_gripper(action[6])
     right = C.unnormalize_gripper(action[13])
     return np.concatenate([action[0:6], [left, -left], action[7:13], [right, -right]])
-
-
-def register_env() -> None:
-    if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point="causal_act.sim.env:TransferCubeEnv", max_episode_steps=C.EPISODE_STEPS)
