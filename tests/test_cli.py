@@ -55,3 +55,34 @@ def test_help_works_for_the_top_level_and_every_subcommand(capsys):
     main_help = subprocess.run([sys.executable, "-m", "causal_act.cli.main", "--help"], capture_output=True, text=True)
     assert main_help.returncode == 0, main_help.stderr
     assert all(c in main_help.stdout for c in commands) and "95% intervals" in " ".join(main_help.stdout.split())
+
+
+def test_record_preset_records_what_the_preset_trains_on(tmp_path, monkeypatch, capsys):
+    from causal_act.data import record
+    from causal_act.policies.factory import policy_config
+
+    class Recorded(Exception):
+        """Stops the command once it has built its RecordConfig: nothing is rendered."""
+
+    seen = []
+
+    def fake_record(cfg):
+        seen.append(cfg)
+        raise Recorded
+
+    monkeypatch.setattr(record, "record_dataset", fake_record)
+    for preset in ("cpu", "paper"):
+        with pytest.raises(Recorded):
+            main(["record", "--scene", "distractors", "--episodes", "1", "--out", str(tmp_path), "--preset", preset])
+        size = tuple(policy_config("act", preset).image_size)
+        cfg = seen[-1]
+        assert tuple(cfg.image_size) == size, preset
+        # Rendered at the camera's 480 x 640 and area-downsampled by an integer factor, as the study records.
+        factor = 480 // size[0]
+        assert tuple(cfg.render_size) == (size[0] * factor, size[1] * factor) == (480, 640), preset
+    with pytest.raises(Recorded):  # without --preset: the paper's camera size, rendered as stored
+        main(["record", "--scene", "clean", "--episodes", "1", "--out", str(tmp_path)])
+    assert tuple(seen[-1].image_size) == (480, 640) and seen[-1].render_size is None
+    assert main(["record", "--scene", "clean", "--episodes", "1", "--out", str(tmp_path), "--preset", "cpu",
+                 "--image-size", "24x32"]) == 2
+    assert "not both" in capsys.readouterr().err

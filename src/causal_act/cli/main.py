@@ -40,7 +40,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--physical", action="store_true", help="distractors collide (default: visual only)")
     p.add_argument("--keep-failed", action="store_true", help="also keep episodes that did not reach reward 4")
     _add_image_args(p)
-    p.set_defaults(func=cmd_record)
+    p.add_argument("--preset", default=None, metavar="NAME",
+                   help="record what preset NAME (cpu | paper) trains on: its image size, rendered at the camera's "
+                        "480x640 and area-downsampled; in place of --image-size / --render-size")
+    p.set_defaults(func=cmd_record, image_size=None)  # None: --image-size not given (480x640 unless --preset)
 
     p = sub.add_parser("show", help="write a PNG of a scene (and an MP4 of a scripted episode)")
     p.add_argument("--scene", default="all", help="a scene name or file, or 'all' for an overview")
@@ -85,9 +88,17 @@ def cmd_record(args) -> int:
     load_scene(args.scene)  # fail fast on a bad scene name or file
     if args.episodes <= 0:
         raise ValueError("--episodes must be positive")
+    image_size, render_size = args.image_size or parse_hw("480x640"), args.render_size
+    if args.preset is not None:
+        if args.image_size is not None or args.render_size is not None:
+            raise ValueError("--preset sets the image size: give --preset or --image-size / --render-size, not both")
+        from causal_act.study.plan import recording_pipeline  # the study's rule: the preset's size, from 480x640
+
+        pipeline = recording_pipeline(args.preset)
+        image_size, render_size = pipeline["image_size"], pipeline["render_size"]
     cfg = RecordConfig(
         scene=args.scene, episodes=args.episodes, out=args.out, seed_start=args.seed_start,
-        image_size=args.image_size, render_size=args.render_size, quality=args.quality,
+        image_size=image_size, render_size=render_size, quality=args.quality,
         physical=args.physical, keep_failed=args.keep_failed, workers=args.workers,
     )
     summary = record_dataset(cfg)
