@@ -47,7 +47,8 @@ class ImagePipeline:
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
         rs = self.image_size if self.render_size is None else tuple(int(v) for v in self.render_size)
         object.__setattr__(self, "render_size", rs)
-        if rs[0] % self.image_size[0] or rs[1] % self.image_size[1] or rs[0] // self.image_size[0] != rs[1] // self.image_size[1]:
+        h, w = self.image_size[0], self.image_size[1]
+        if rs[0] % h or rs[1] % w or rs[0] // h != rs[1] // w:
             raise ValueError(
                 f"render_size {rs} must be the same integer multiple of image_size {self.image_size} in H and W"
             )
