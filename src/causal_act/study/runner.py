@@ -5,8 +5,8 @@ with more than one job, OMP_WAIT_POLICY=PASSIVE (spinning OpenMP threads made a 
 slower), while one job alone keeps OpenMP's default (PASSIVE made a lone training 1.36x slower). With ``gpus``,
 each training job gets one GPU of its own through CUDA_VISIBLE_DEVICES (in a fresh process, so CUDA sees only
 that one). With ``pool="ray"`` the stages are Ray tasks instead (`ray_pool.py`): a cluster's scheduler places
-them and gives each training a GPU. A failed stage is reported and skips its dependents; the tables are still rebuilt, with its rows
-shown as missing. Every stage's result records its wall time.
+them and gives each training a GPU. A failed stage is reported and skips its dependents; the tables are still
+rebuilt, with its rows shown as missing. Every stage's result records its wall time.
 """
 
 from __future__ import annotations
