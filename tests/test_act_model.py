@@ -43,8 +43,10 @@ def tiny_config(**changes) -> ACTConfig:
 def random_stats(config: ACTConfig, seed: int = 123) -> dict:
     g = torch.Generator().manual_seed(seed)
     stats = {
-        OBS_QPOS: {"mean": torch.randn(config.state_dim, generator=g), "std": torch.rand(config.state_dim, generator=g) + 0.5},
-        ACTION: {"mean": torch.randn(config.action_dim, generator=g), "std": torch.rand(config.action_dim, generator=g) + 0.5},
+        OBS_QPOS: {"mean": torch.randn(config.state_dim, generator=g),
+                   "std": torch.rand(config.state_dim, generator=g) + 0.5},
+        ACTION: {"mean": torch.randn(config.action_dim, generator=g),
+                 "std": torch.rand(config.action_dim, generator=g) + 0.5},
     }
     if config.input_mode == "oracle":
         stats[OBS_CUBE_POSE] = {"mean": torch.zeros(7), "std": torch.full((7,), 0.05)}

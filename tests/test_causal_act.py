@@ -64,8 +64,10 @@ def make_model(config: CausalACTConfig, seed: int = 0) -> CausalACTPolicy:
     model = CausalACTPolicy(config)
     g = torch.Generator().manual_seed(123)
     model.set_normalization({
-        OBS_QPOS: {"mean": torch.randn(config.state_dim, generator=g), "std": torch.rand(config.state_dim, generator=g) + 0.5},
-        ACTION: {"mean": torch.randn(config.action_dim, generator=g), "std": torch.rand(config.action_dim, generator=g) + 0.5},
+        OBS_QPOS: {"mean": torch.randn(config.state_dim, generator=g),
+                   "std": torch.rand(config.state_dim, generator=g) + 0.5},
+        ACTION: {"mean": torch.randn(config.action_dim, generator=g),
+                 "std": torch.rand(config.action_dim, generator=g) + 0.5},
     })
     return model
 
@@ -205,7 +207,8 @@ def test_config_validation_and_roundtrip():
         tiny_config(input_mode="blind")
     for name in ("paper", "cpu"):
         p = causal_act_preset(name)
-        assert (p.graph_granularity, p.graph_encoding, p.graph_sampling, p.graph_p) == ("element", "tokens", "per_batch", 0.5)
+        assert (p.graph_granularity, p.graph_encoding, p.graph_sampling, p.graph_p) == (
+            "element", "tokens", "per_batch", 0.5)
     assert causal_act_preset("paper").graph_shape() == (512, 15, 20)
     with pytest.raises(ValueError, match="paper"):
         causal_act_preset("huge")
@@ -504,6 +507,7 @@ def test_trainer_runs_causal_act_deterministically(tmp_path):
 
     from causal_act.data.record import RecordConfig, record_dataset
     from causal_act.training.trainer import TrainConfig, train
+
     from conftest import SMALL
 
     record_dataset(RecordConfig(scene="distractors", episodes=2, out=tmp_path / "ds", image_size=SMALL), progress=False)
@@ -520,4 +524,5 @@ def test_trainer_runs_causal_act_deterministically(tmp_path):
     assert np.isfinite(sa["best_val_loss"]) and sa["best_val_loss"] == sb["best_val_loss"]
     assert "graph_proj.weight" in wa and all(torch.equal(wa[k], wb[k]) for k in wa)
     model, config, _ = load_checkpoint(tmp_path / "a" / "best")
-    assert isinstance(model, CausalACTPolicy) and config.graph_shape() == config.feature_grid() == (3, 4)  # layer3: stride 16
+    # layer3: stride 16
+    assert isinstance(model, CausalACTPolicy) and config.graph_shape() == config.feature_grid() == (3, 4)

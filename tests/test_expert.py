@@ -36,7 +36,8 @@ def test_no_robot_distractor_contact_in_physical_mode(expert, scene):
     seeds = range(100) if scene == "distractors" else range(20)
     for seed in seeds:
         contacts = []
-        _, q_phys, _, _ = run_expert(physical, expert, seed, on_step=lambda e, t: contacts.append(e.robot_distractor_contacts()))
+        _, q_phys, _, _ = run_expert(physical, expert, seed,
+                                     on_step=lambda e, t: contacts.append(e.robot_distractor_contacts()))
         assert sum(contacts) == 0, f"seed {seed}: robot touched a distractor"
         if seed < 5:
             _, q_clean, _, _ = run_expert(clean, expert, seed)
