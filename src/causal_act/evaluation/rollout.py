@@ -21,11 +21,10 @@ from __future__ import annotations
 
 import hashlib
 import json
-import multiprocessing as mp
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -34,8 +33,9 @@ from tqdm import tqdm
 
 from causal_act.evaluation.stats import rate_with_interval
 from causal_act.seeds import SEED_RANGES, purpose_of
-from causal_act.utils.io import append_jsonl, read_jsonl, write_json_atomic
+from causal_act.utils.io import append_jsonl, file_sha256, read_jsonl, write_json_atomic
 from causal_act.utils.provenance import git_commit, machine_info, package_versions
+from causal_act.utils.workers import worker_pool
 
 EPISODES_FILE = "episodes.jsonl"
 SUMMARY_FILE = "summary.json"
@@ -68,14 +68,6 @@ def resolve_checkpoint(path: str | Path) -> Path:
         f"{path} is neither a checkpoint directory (with {CONFIG_FILE} and {MODEL_FILE}) nor a run folder "
         "with a best/ checkpoint"
     )
-
-
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def checkpoint_pipeline(extra: dict, config, requested=None):
@@ -374,9 +366,8 @@ def evaluate(
     else:
         del runner, model  # each worker loads its own copy
         runner_kwargs = {"query_every": query["query_every"], "temporal_ensemble": temporal_ensemble}
-        ctx = mp.get_context("spawn")  # a GL context must not cross a fork
         initargs = (str(ckpt_dir), scene, pipeline.to_dict(), runner_kwargs, graph, 1)
-        with ProcessPoolExecutor(n_workers, mp_context=ctx, initializer=_init_worker, initargs=initargs) as pool:
+        with worker_pool(n_workers, _init_worker, initargs) as pool:  # spawned; they end if this process dies
             futures = [pool.submit(_worker_episode, seed, video_for(seed)) for seed in todo]
             for fut in as_completed(futures):
                 account(fut.result())

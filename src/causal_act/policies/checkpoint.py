@@ -2,10 +2,12 @@
 
     <dir>/model.safetensors   the state dict (parameters and persistent buffers, incl. normalisation stats)
     <dir>/config.json         {"format_version", "policy_type", "config", "backbone_init", "normalization",
-                               "image_pipeline", "extra"}
+                               "image_pipeline", "extra", "weights_sha256"}
 
 No pickles are written or read. Both files are written to a temporary file in the same directory and moved into
-place with os.replace, so a crash never leaves a half-written file under the final name.
+place with os.replace, so a crash never leaves a half-written file under the final name. config.json holds the
+SHA-256 of model.safetensors: loading refuses weights changed or damaged since (and non-finite weights), and a
+config.json with a top-level key it does not know. Checkpoints saved before the checksum existed still load.
 
 A policy class usable here has: class attributes `policy_type` (str) and `config_class` (with to_dict /
 from_dict), a constructor `(config, load_backbone_weights: bool)`, `.config` and `get_normalization()`.
@@ -22,11 +24,14 @@ from typing import Any
 import torch
 from torch import nn
 
-from causal_act.utils.io import atomic_path
+from causal_act.utils.io import atomic_path, file_sha256
 
 MODEL_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
 FORMAT_VERSION = 1
+WEIGHTS_SHA256 = "weights_sha256"
+META_KEYS = ("format_version", "policy_type", "config", "backbone_init", "normalization", "image_pipeline", "extra",
+             WEIGHTS_SHA256)
 
 # policy_type -> "module:Class". Imported lazily so that this module has no dependency on any policy.
 POLICY_CLASSES: dict[str, str] = {
@@ -102,12 +107,14 @@ def save_checkpoint(directory: str | Path, model: nn.Module, config: Any = None,
         "extra": _jsonable(extra or {}),
     }
     try:
-        text = json.dumps(meta, indent=2, allow_nan=False)
+        json.dumps(meta, allow_nan=False)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"save_checkpoint: metadata/extra is not JSON-serialisable: {exc}") from exc
 
     with atomic_path(directory / MODEL_FILE) as tmp:
         save_file(state, str(tmp), metadata={"format": "pt"})
+        meta[WEIGHTS_SHA256] = file_sha256(tmp)
+    text = json.dumps(meta, indent=2, allow_nan=False)
     with atomic_path(directory / CONFIG_FILE) as tmp:
         tmp.write_text(text)
     return directory
@@ -125,6 +132,10 @@ def read_checkpoint_metadata(directory: str | Path) -> dict[str, Any]:
     for key in ("policy_type", "config"):
         if not isinstance(meta, dict) or key not in meta:
             raise CheckpointError(f"checkpoint file {path} lacks the key {key!r}")
+    unknown = sorted(set(meta) - set(META_KEYS))
+    if unknown:
+        raise CheckpointError(f"checkpoint file {path}: unknown top-level key(s) {unknown}; "
+                              f"allowed: {list(META_KEYS)}")
     return meta
 
 
@@ -145,10 +156,21 @@ def load_checkpoint(directory: str | Path, map_location: str | torch.device = "c
     model_path = directory / MODEL_FILE
     if not model_path.is_file():
         raise CheckpointError(f"checkpoint file {model_path} is missing")
+    expected_sha = meta.get(WEIGHTS_SHA256)
+    if expected_sha is not None and file_sha256(model_path) != expected_sha:
+        raise CheckpointError(
+            f"checkpoint file {model_path} does not match the checksum '{WEIGHTS_SHA256}' in {config_path}: "
+            "the weights were changed or damaged after saving (or the two files come from different checkpoints)"
+        )
     try:
         state = load_file(str(model_path), device="cpu")
     except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
         raise CheckpointError(f"checkpoint file {model_path} is corrupt: {exc}") from exc
+    for key, tensor in state.items():
+        if tensor.is_floating_point() and not torch.isfinite(tensor).all():
+            bad = int((~torch.isfinite(tensor)).sum())
+            raise CheckpointError(f"checkpoint file {model_path}: key {key!r} holds {bad} non-finite value(s) "
+                                  "(NaN or Inf); a diverged or damaged model cannot be used")
 
     model = policy_cls(config, load_backbone_weights=False)
     expected = model.state_dict()

@@ -1,6 +1,7 @@
 """Optimizer state as safetensors + JSON, so that a killed run resumes exactly (no pickles).
 
 Randomness needs no saving: the trainer derives every step's random streams from (seed, rank, step).
+trainer_state.json holds the SHA-256 of optimizer.safetensors, checked on load.
 """
 
 from __future__ import annotations
@@ -10,10 +11,11 @@ from pathlib import Path
 
 import torch
 
-from causal_act.utils.io import atomic_path, write_json_atomic
+from causal_act.utils.io import atomic_path, file_sha256, write_json_atomic
 
 OPTIMIZER_FILE = "optimizer.safetensors"
 STATE_FILE = "trainer_state.json"
+OPTIMIZER_SHA256 = "optimizer_sha256"
 
 
 def save_training_state(directory: Path, optimizer: torch.optim.Optimizer, state: dict) -> None:
@@ -29,9 +31,11 @@ def save_training_state(directory: Path, optimizer: torch.optim.Optimizer, state
                 scalars.setdefault(str(idx), {})[name] = value
     with atomic_path(directory / OPTIMIZER_FILE) as tmp:
         save_file(tensors, str(tmp))
+        checksum = file_sha256(tmp)
     write_json_atomic(directory / STATE_FILE, {
         **state,
         "optimizer": {"param_groups": sd["param_groups"], "scalars": scalars},
+        OPTIMIZER_SHA256: checksum,
     })
 
 
@@ -41,6 +45,10 @@ def load_training_state(directory: Path, optimizer: torch.optim.Optimizer) -> di
     path = directory / STATE_FILE
     try:
         state = json.loads(path.read_text())
+        expected = state.pop(OPTIMIZER_SHA256, None)
+        if expected is not None and file_sha256(directory / OPTIMIZER_FILE) != expected:
+            raise ValueError(f"{directory / OPTIMIZER_FILE} does not match the checksum '{OPTIMIZER_SHA256}' in "
+                             f"{path} (changed or damaged after saving)")
         tensors = load_file(str(directory / OPTIMIZER_FILE))
     except (OSError, ValueError) as exc:
         raise RuntimeError(f"cannot resume from {directory}: {exc}") from exc

@@ -1,13 +1,16 @@
-"""Atomic file writes: a killed process never leaves a partial file under the final name."""
+"""Atomic file writes: a killed process never leaves a partial file (or folder) under the final name."""
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
+import shutil
 from pathlib import Path
 
 TMP_SUFFIX = ".partial"
+OLD_SUFFIX = ".old"  # a complete folder being replaced, kept until its successor is in place
 
 
 @contextlib.contextmanager
@@ -24,6 +27,54 @@ def atomic_path(path: str | Path):
             tmp.unlink()
 
 
+@contextlib.contextmanager
+def atomic_dir(path: str | Path):
+    """Yield an empty temporary folder beside ``path``; on success it replaces ``path`` as a whole.
+
+    The previous ``path`` is kept (as ``path.old``) until the new folder is in place, so a kill at any point
+    leaves either the old folder, the new one, or (between the two renames) ``path.old`` with no ``path``,
+    which `recover_dir` moves back. Leftovers of an earlier kill are cleaned up first.
+    """
+    path = Path(path)
+    recover_dir(path)
+    tmp, old = _sibling(path, TMP_SUFFIX), _sibling(path, OLD_SUFFIX)
+    tmp.mkdir(parents=True)
+    try:
+        yield tmp
+        if path.exists():
+            os.replace(path, old)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def recover_dir(path: str | Path) -> None:
+    """Undo what a kill inside `atomic_dir` left: restore ``path.old`` if ``path`` is gone, drop partial folders."""
+    path = Path(path)
+    tmp, old = _sibling(path, TMP_SUFFIX), _sibling(path, OLD_SUFFIX)
+    if old.is_dir():
+        if path.exists():
+            shutil.rmtree(old)
+        else:
+            os.replace(old, path)
+    if tmp.is_dir():
+        shutil.rmtree(tmp)
+
+
+def _sibling(path: Path, suffix: str) -> Path:
+    return path.with_name(path.name + suffix)
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def write_json_atomic(path: str | Path, obj) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(obj, indent=2, default=_jsonable) + "\n")
@@ -36,6 +87,12 @@ def append_jsonl(path: str | Path, record: dict) -> None:
     with open(path, "a") as f:
         f.write(json.dumps(record, default=_jsonable) + "\n")
         f.flush()
+
+
+def rewrite_jsonl(path: str | Path, records: list[dict]) -> None:
+    """Replace a JSONL file's lines by ``records`` (atomically: a kill leaves the old file or the new one)."""
+    with atomic_path(path) as tmp:
+        tmp.write_text("".join(json.dumps(r, default=_jsonable) + "\n" for r in records))
 
 
 def read_jsonl(path: str | Path) -> list[dict]:
