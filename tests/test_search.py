@@ -55,9 +55,11 @@ def run_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def searched(run_dir):
-    """An uninterrupted 3-iteration search: (summary, out dir)."""
-    out = run_dir / "search_full"
-    return run_search(run_dir, iterations=3, out_dir=out, ood_log=None, progress=False), out
+    """An uninterrupted 3-iteration search with the default outputs (RUN/search_<scene>, RUN/graph_best.npy)."""
+    summary = run_search(run_dir, iterations=3, ood_log=None, progress=False)
+    out = Path(summary["files"]["trace"]).parent
+    assert out == run_dir / "search_distractors" and Path(summary["best_graph"]) == run_dir / "graph_best.npy"
+    return summary, out
 
 
 class Killed(BaseException):
@@ -115,6 +117,7 @@ def test_search_end_to_end(run_dir, searched):
 def test_killed_search_resumes_to_the_same_result(run_dir, searched, tmp_path, monkeypatch):
     summary, full_out = searched
     best = np.load(run_dir / "graph_best.npy")
+    untouched = (run_dir / "graph_best.npy").stat().st_mtime_ns
     out = tmp_path / "killed"
     real = search_run._episode
     calls = []
@@ -139,7 +142,10 @@ def test_killed_search_resumes_to_the_same_result(run_dir, searched, tmp_path, m
     assert resumed["diagnostics"]["iterations_resumed"] == 2 and resumed["diagnostics"]["iterations_run_now"] == 1
     assert iteration_lines(out / "trace.jsonl") == iteration_lines(full_out / "trace.jsonl")
     assert resumed["returns"] == summary["returns"]
-    np.testing.assert_array_equal(np.load(run_dir / "graph_best.npy"), best)
+    # --out is where everything goes, the best graph included; RUN is left alone.
+    np.testing.assert_array_equal(np.load(out / "graph_best.npy"), best)
+    assert resumed["best_graph"] == str(out / "graph_best.npy")
+    assert (run_dir / "graph_best.npy").stat().st_mtime_ns == untouched
 
     # Other settings in the same folder are refused rather than mixed.
     with pytest.raises(ValueError, match="seed_start"):

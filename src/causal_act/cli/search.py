@@ -8,7 +8,7 @@ from pathlib import Path
 
 def add_subcommands(sub) -> None:
     p = sub.add_parser("search", help="search a Causal-ACT checkpoint's causal graph by targeted intervention "
-                                      "(writes RUN/graph_best.npy)")
+                                      "(writes RUN/graph_best.npy, or OUT/graph_best.npy with --out)")
     p.add_argument("--ckpt", type=Path, required=True, help="run folder (uses RUN/best) or checkpoint directory")
     p.add_argument("--scene", default=None,
                    help="scene of the episodes (default: the checkpoint's training scene, as the authors did)")
@@ -22,8 +22,9 @@ def add_subcommands(sub) -> None:
     p.add_argument("--search-seed", type=int, default=0, help="seed of the graph proposals")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                    help="processes for the episodes of one iteration (iterations are sequential)")
-    p.add_argument("--out", type=Path, default=None, help="output folder (default RUN/search_<scene>); rerun the "
-                                                          "same command to resume a killed search")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output folder for everything, the best graph included (default RUN/search_<scene>, with "
+                        "the graph in RUN); rerun the same command to resume a killed search")
     p.add_argument("--query-every", type=int, default=None,
                    help="steps between policy queries (default: the chunk size; 1 with --temporal-ensemble)")
     p.add_argument("--temporal-ensemble", action="store_true", help="ACT's temporal ensembling (as in eval)")
@@ -33,7 +34,8 @@ def add_subcommands(sub) -> None:
                    help="log of every use of the clean (OOD test) scene")
     p.add_argument("--granularity", default=None,
                    help="search space if not the policy's own (only for an element policy): token, channel or "
-                        "grid:RxC; writes RUN/graph_best_<granularity>.npy (use it with eval --graph FILE)")
+                        "grid:RxC; writes graph_best_<granularity>.npy (in RUN or --out; use it with eval "
+                        "--graph FILE)")
     p.add_argument("--why", default="unspecified", help="why the clean (OOD test) scene is used (logged)")
     p.set_defaults(func=cmd_search)
 

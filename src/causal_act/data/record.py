@@ -7,9 +7,8 @@ is how a rerun knows what is done, and what the success rate was.
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -20,6 +19,7 @@ from causal_act.data.hdf5 import DatasetError, Episode, read_attrs, write_episod
 from causal_act.sim import constants as C
 from causal_act.utils.io import append_jsonl, read_jsonl
 from causal_act.utils.provenance import package_versions
+from causal_act.utils.workers import worker_pool
 
 LOG_NAME = "recording.jsonl"
 
@@ -203,8 +203,7 @@ def record_dataset(cfg: RecordConfig, progress: bool = True) -> RecordSummary:
                 break
             account(record_one(env_kwargs, seed, path_for(seed), cfg.keep_failed))
     else:
-        ctx = mp.get_context("spawn")  # a GL context and MuJoCo renderer never cross a fork
-        with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=ctx) as pool:
+        with worker_pool(cfg.workers) as pool:  # spawned (no GL context crosses a fork); they end if we die
             pending = set()
             exhausted = False
             while kept < cfg.episodes and not (exhausted and not pending):

@@ -15,16 +15,15 @@ Output, in out_dir (default RUN/search_<scene>): trace.jsonl (one line per itera
 command resumes from it), episodes.jsonl (one line per episode run: seed, return, max reward, ...),
 search_config.json (what a resumed search must match), search_summary.json, graph_heatmap.png and
 search_curve.png. The answer g* = 1[w > 0] goes to RUN/graph_best.npy (+ .json sidecar), where
-`causal-act eval --graph best` finds it.
+`causal-act eval --graph best` finds it; with an explicit out_dir (``--out``) everything, the graph included,
+goes there and RUN is left alone (``eval --graph OUT/graph_best.npy`` then).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import multiprocessing as mp
 import time
-from concurrent.futures import ProcessPoolExecutor
 from contextlib import ExitStack, closing
 from datetime import datetime, timezone
 from pathlib import Path
@@ -46,6 +45,7 @@ from causal_act.search.intervention import TargetedInterventionSearch, save_grap
 from causal_act.seeds import SEED_RANGES, purpose_of
 from causal_act.utils.io import append_jsonl, read_jsonl, write_json_atomic
 from causal_act.utils.provenance import git_commit, machine_info, package_versions
+from causal_act.utils.workers import worker_pool
 
 TRACE_FILE = "trace.jsonl"
 EPISODES_FILE = "episodes.jsonl"
@@ -163,6 +163,8 @@ def run_search(
             input any coarser graph expands to (token, channel, grid:RxC): a few bits are identifiable from 50
             episodes where D*H'*W' bits are not. The best graph is then saved expanded to element level, as
             `graph_best_<granularity>.npy`, beside the default search's `graph_best.npy`.
+        out_dir: where everything goes, the best graph included; default RUN/search_<scene>, with the best graph
+            in RUN (where `eval --graph best` looks).
     """
     from causal_act.evaluation.policy_runner import PolicyRunner
     from causal_act.policies.causal_act.graph import expand_graph, graph_shape, graph_to_cells
@@ -199,6 +201,7 @@ def run_search(
     run_dir = run_folder(ckpt_dir)
     scene_tag = scene.name.replace(":", "_")
     space_tag = "" if search_granularity == config.graph_granularity else "_" + _granularity_tag(search_granularity)
+    explicit_out = out_dir
     out_dir = Path(out_dir) if out_dir is not None else run_dir / f"search_{scene_tag}{space_tag}"
     out_dir.mkdir(parents=True, exist_ok=True)
     ckpt_sha = file_sha256(ckpt_dir / MODEL_FILE)[:16]
@@ -228,10 +231,8 @@ def run_search(
         pool = env = None
         n_workers = min(workers, episodes_per_iteration)
         if n_workers > 1:
-            ctx = mp.get_context("spawn")  # a GL context must not cross a fork
-            pool = stack.enter_context(ProcessPoolExecutor(
-                n_workers, mp_context=ctx, initializer=_init_worker,
-                initargs=(str(ckpt_dir), scene, pipeline.to_dict(), runner_kwargs, 1)))
+            pool = stack.enter_context(worker_pool(  # spawned; they end if this process dies
+                n_workers, _init_worker, (str(ckpt_dir), scene, pipeline.to_dict(), runner_kwargs, 1)))
         else:
             env = make_env(scene, pipeline)
             stack.callback(env.close)
@@ -287,7 +288,8 @@ def run_search(
             "mean_return": diagnostics["mean_return"], "wall_seconds": round(wall, 2),
             "iterations_run_now": search.iteration - resumed}
     best_file = BEST_GRAPH_FILE if not space_tag else f"graph_best{space_tag}.npy"
-    best_path = save_graph(run_dir / best_file, to_policy_graph(best), meta={
+    graph_dir = run_dir if explicit_out is None else out_dir  # --out: everything goes there
+    best_path = save_graph(graph_dir / best_file, to_policy_graph(best), meta={
         "granularity": config.graph_granularity, "search_granularity": search_granularity,
         "search_graph": best.astype(np.uint8).tolist() if best.size <= 4096 else None,
         "feature_shape": list(model.feature_shape()),

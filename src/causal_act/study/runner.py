@@ -11,12 +11,11 @@ rebuilt, with its rows shown as missing. Every stage's result records its wall t
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
 import sys
 import time
 import traceback
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, ThreadPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -33,6 +32,7 @@ from causal_act.study.plan import (
 )
 from causal_act.utils.io import write_json_atomic
 from causal_act.utils.provenance import git_commit, machine_info, package_versions
+from causal_act.utils.workers import worker_pool
 
 POOLS = ("process", "thread", "inline", "ray")  # thread / inline run in this process (tests, fake stages)
 OMP_SHARED_ENV = {"OMP_WAIT_POLICY": "PASSIVE"}  # for jobs that share the cores
@@ -222,8 +222,8 @@ def _executor(pool: str, jobs: int, fresh_process: bool):
     if pool == "thread":
         return ThreadPoolExecutor(jobs)
     # A fresh process per GPU job, so that CUDA_VISIBLE_DEVICES applies before CUDA starts.
-    return ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn"),
-                               max_tasks_per_child=1 if fresh_process else None)
+    # Spawned; they end if this process dies.
+    return worker_pool(jobs, max_tasks_per_child=1 if fresh_process else None)
 
 
 def _call(stage: Stage, threads: int, env: dict) -> tuple[dict | None, str | None]:

@@ -11,7 +11,7 @@ import shutil
 from pathlib import Path
 from typing import Callable
 
-from causal_act.utils.io import atomic_path, write_json_atomic
+from causal_act.utils.io import atomic_path, recover_dir, write_json_atomic
 
 RATES = ("touched", "lifted", "transferred")
 
@@ -36,6 +36,7 @@ def run_train(p: dict, threads: int) -> dict:
     run = Path(p["run"])
     if "policy_config" in p and _trained_other_config(run, p["policy_config"]):
         _supersede(run)  # the preset changed: train anew, keep the old run beside
+    recover_dir(run / "last")  # a kill while RUN/last was being replaced: the previous set comes back
     resume = (run / "last" / "config.json").exists()  # a killed (or finished) run continues from RUN/last
     summary = train(TrainConfig(data=Path(p["data"]), out=run, policy=p["policy"], preset=p["preset"],
                                 seed=p["seed"], overrides=dict(p["overrides"]), steps=p["steps"],
@@ -44,14 +45,14 @@ def run_train(p: dict, threads: int) -> dict:
 
 
 def run_search_stage(p: dict, threads: int) -> dict:
-    from causal_act.search.run import BEST_GRAPH_FILE, run_search
+    from causal_act.search.run import run_search
 
     _set_threads(threads)
     run = Path(p["run"])
     _supersede_search_of_another_model(Path(p["search_dir"]), run)
     summary = run_search(run, iterations=p["iterations"], seed_start=p["seed_start"], out_dir=p["search_dir"],
                          ood_log=p["ood_log"], why="study graph search (training scene)", progress=False)
-    _copy_graph(run / BEST_GRAPH_FILE, Path(p["graph"]))
+    _copy_graph(Path(summary["best_graph"]), Path(p["graph"]))  # written to search_dir (the --out)
     keep = ("ckpt_sha256", "graph_granularity", "graph_shape", "settings", "diagnostics", "returns",
             "search_episodes")
     return {k: summary[k] for k in keep} | {"graph": p["graph"]}
