@@ -79,14 +79,14 @@ _JSON_ATTRS = ("scene", "distractors", "image_pipeline", "versions", "expert", "
 
 def read_attrs(path: str | Path) -> dict:
     """Attributes only (fast): used to resume recordings and to check seed overlaps."""
-    with _open(path) as f:
+    with open_episode(path) as f:
         return _decode_attrs(path, f)
 
 
 def read_episode(path: str | Path, cameras: tuple[str, ...] | None = None, load_images: bool = True) -> Episode:
     """Read and validate one episode (ours or ACT's). ``cameras=None`` loads every camera present."""
     path = Path(path)
-    with _open(path) as f:
+    with open_episode(path) as f:
         for key in (QPOS, QVEL, ACTION):
             if key not in f:
                 raise DatasetError(f"{path}: missing key '{key}'")
@@ -95,6 +95,7 @@ def read_episode(path: str | Path, cameras: tuple[str, ...] | None = None, load_
         for key, arr, width in ((QPOS, qpos, STATE_DIM), (QVEL, qvel, STATE_DIM), (ACTION, action, ACTION_DIM)):
             if arr.ndim != 2 or arr.shape != (steps, width):
                 raise DatasetError(f"{path}: key '{key}' has shape {arr.shape}, expected ({steps}, {width})")
+            _check_finite(path, key, arr)
         images = {}
         if load_images:
             present = list(f[IMAGES].keys()) if IMAGES in f else []
@@ -113,6 +114,8 @@ def read_episode(path: str | Path, cameras: tuple[str, ...] | None = None, load_
         for key in (CUBE_POSE, SIM_QPOS, SIM_QVEL):
             if optional[key] is not None and len(optional[key]) != steps:
                 raise DatasetError(f"{path}: key '{key}' has {len(optional[key])} steps, expected {steps}")
+        if optional[CUBE_POSE] is not None:
+            _check_finite(path, CUBE_POSE, optional[CUBE_POSE])
         attrs = _decode_attrs(path, f)
     return Episode(qpos, qvel, action, images, optional[CUBE_POSE], optional[SIM_QPOS], optional[SIM_QVEL], attrs)
 
@@ -126,7 +129,8 @@ def episode_files(directory: str | Path) -> list[Path]:
     return sorted(files, key=lambda p: int(p.stem.split("_")[-1]))
 
 
-def _open(path: str | Path) -> h5py.File:
+def open_episode(path: str | Path) -> h5py.File:
+    """The episode file opened for reading; a DatasetError naming the file if it is missing or not HDF5."""
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: file not found")
@@ -141,6 +145,18 @@ def _read(path: Path, f: h5py.File, key: str) -> np.ndarray:
         return f[key][()]
     except (OSError, KeyError, ValueError) as exc:
         raise DatasetError(f"{path}: key '{key}' cannot be read (truncated or corrupt?): {exc}") from None
+
+
+def _check_finite(path: Path, key: str, arr: np.ndarray) -> None:
+    """Numbers only, and no NaN or Inf: one would silently poison the normalization, the losses or a rollout."""
+    if arr.dtype.kind not in "fiu":
+        raise DatasetError(f"{path}: key '{key}' holds {arr.dtype} values, expected numbers")
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        first = np.argwhere(bad)[0]
+        where = f"step {int(first[0])}" + (f", column {int(first[1])}" if len(first) > 1 else "")
+        raise DatasetError(f"{path}: key '{key}' holds {int(bad.sum())} non-finite value(s) (NaN or Inf), "
+                           f"the first at {where}")
 
 
 def _decode_attrs(path, f: h5py.File) -> dict:

@@ -11,11 +11,10 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import h5py
 import numpy as np
 import torch
 
-from causal_act.data.hdf5 import IMAGES, DatasetError, episode_files, read_episode
+from causal_act.data.hdf5 import IMAGES, DatasetError, episode_files, open_episode, read_episode
 from causal_act.policies import keys as K
 
 STD_FLOOR = 1e-2  # ACT clips the normalization std here so constant joints do not blow up
@@ -53,8 +52,13 @@ class Demonstrations:
             return self.images[episode][t]
         handle = self._handles.get(episode)
         if handle is None:
-            handle = self._handles[episode] = h5py.File(self.files[episode], "r")
-        return handle[f"{IMAGES}/{self.camera}"][t]
+            handle = self._handles[episode] = open_episode(self.files[episode])
+        key = f"{IMAGES}/{self.camera}"
+        try:
+            return handle[key][t]
+        except (OSError, KeyError, ValueError) as exc:
+            raise DatasetError(f"{self.files[episode]}: key '{key}' frame {t} cannot be read "
+                               f"(truncated or corrupt?): {exc}") from None
 
 
 def load_demonstrations(directory: str | Path, camera: str = "top", load_images: bool = True,
@@ -70,7 +74,7 @@ def load_demonstrations(directory: str | Path, camera: str = "top", load_images:
     for path in files:
         ep = read_episode(path, cameras=(camera,) if (load_images and in_memory) else (), load_images=bool(load_images and in_memory))
         if load_images and not in_memory:
-            with h5py.File(path, "r") as f:
+            with open_episode(path) as f:
                 key = f"{IMAGES}/{camera}"
                 if key not in f:
                     raise DatasetError(f"{path}: missing key '{key}'")
@@ -98,7 +102,7 @@ def load_demonstrations(directory: str | Path, camera: str = "top", load_images:
 def _fits_in_memory(files: list[Path], camera: str) -> bool:
     total = 0
     for path in files:
-        with h5py.File(path, "r") as f:
+        with open_episode(path) as f:  # the reader's error, naming the file, for a truncated or foreign file
             key = f"{IMAGES}/{camera}"
             if key in f:
                 total += int(np.prod(f[key].shape))

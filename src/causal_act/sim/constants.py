@@ -35,6 +35,10 @@ CUBE_Y_RANGE = (0.4, 0.6)
 CUBE_SPAWN_Z = 0.05  # dropped onto the table at reset, as ACT does
 CUBE_RGBA = (1.0, 0.0, 0.0, 1.0)
 
+# The table top (z = 0) of gym-aloha's tabletop mesh, metres in the world frame; objects must rest inside it.
+TABLE_X_RANGE = (-0.6096, 0.6096)
+TABLE_Y_RANGE = (0.219, 0.981)
+
 # MuJoCo names in gym-aloha's bimanual_viperx_transfer_cube.xml
 CUBE_GEOM = "red_box"
 CUBE_JOINT = "red_box_joint"

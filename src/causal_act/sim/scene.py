@@ -11,13 +11,14 @@ from __future__ import annotations
 import colorsys
 import json
 import math
+import warnings
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
-from causal_act.sim.constants import CUBE_HALF_SIZE, CUBE_X_RANGE, CUBE_Y_RANGE
+from causal_act.sim.constants import CUBE_HALF_SIZE, CUBE_X_RANGE, CUBE_Y_RANGE, TABLE_X_RANGE, TABLE_Y_RANGE
 
 MAX_RANDOM_DISTRACTORS = 6
 
@@ -30,6 +31,11 @@ ALLOWED_REGIONS: tuple[tuple[tuple[float, float], tuple[float, float]], ...] = (
 )
 MIN_GAP = 0.01  # metres of free table between any two cubes
 MIN_HUE_DISTANCE_FROM_RED = 60.0  # degrees
+MAX_DISTRACTOR_SIZE = 0.2  # metres (edge length)
+
+
+class SceneWarning(UserWarning):
+    """A scene file breaks a rule the built-in scenes follow: allowed (a deliberate shift), but said."""
 
 
 @dataclass(frozen=True)
@@ -142,6 +148,12 @@ def in_allowed_region(d: Distractor) -> bool:
     return any(x0 <= d.pos[0] <= x1 and y0 <= d.pos[1] <= y1 for (x0, x1), (y0, y1) in ALLOWED_REGIONS)
 
 
+def on_table(d: Distractor) -> bool:
+    """Does the distractor's whole footprint rest on the table top?"""
+    return (TABLE_X_RANGE[0] <= d.pos[0] - d.half_size and d.pos[0] + d.half_size <= TABLE_X_RANGE[1]
+            and TABLE_Y_RANGE[0] <= d.pos[1] - d.half_size and d.pos[1] + d.half_size <= TABLE_Y_RANGE[1])
+
+
 def hue_distance_from_red(rgba) -> float:
     hue, _, _ = colorsys.rgb_to_hsv(*rgba[:3])
     degrees = hue * 360.0
@@ -167,7 +179,7 @@ def load_scene(spec: "str | Path | Scene", physical: bool | None = None) -> Scen
             scene = _randomized_scene(text)
         elif text in BUILTIN_SCENES:
             with resources.files("causal_act.scenes").joinpath(f"{text}.json").open() as f:
-                scene = scene_from_dict(json.load(f), source=f"built-in scene '{text}'")
+                scene = scene_from_dict(json.load(f), source=f"built-in scene '{text}'", strict=True)
         elif text.endswith((".json", ".JSON")) or Path(text).is_file():
             scene = load_scene_file(Path(text))
         else:
@@ -204,8 +216,14 @@ def load_scene_file(path: Path) -> Scene:
     return scene_from_dict(data, source=str(path))
 
 
-def scene_from_dict(data: dict, source: str) -> Scene:
-    """Parse and validate a scene description; errors name the source and the key."""
+def scene_from_dict(data: dict, source: str, strict: bool = False) -> Scene:
+    """Parse and validate a scene description; errors name the source, the distractor's index and the field.
+
+    Refused: what cannot be simulated (a distractor off the table, on the target cube's sampling square or
+    overlapping another one) and malformed values. A rule only the built-in scenes follow (centres in the two
+    strips of ALLOWED_REGIONS, hues >= 60 degrees from red, 1 cm between cubes) is a SceneWarning naming the rule,
+    so that a deliberate shift (a red distractor, say) stays possible; ``strict`` makes it an error.
+    """
     if not isinstance(data, dict):
         raise ValueError(f"{source}: a scene file holds a JSON object")
     unknown = set(data) - _SCENE_KEYS
@@ -213,44 +231,101 @@ def scene_from_dict(data: dict, source: str) -> Scene:
         raise ValueError(f"{source}: unknown key(s) {sorted(unknown)}; allowed: {sorted(_SCENE_KEYS)}")
     if "name" not in data:
         raise ValueError(f"{source}: missing key 'name'")
-    distractors = []
-    for i, item in enumerate(data.get("distractors", [])):
-        where = f"{source}: distractors[{i}]"
-        unknown = set(item) - _DISTRACTOR_KEYS
-        if unknown:
-            raise ValueError(f"{where}: unknown key(s) {sorted(unknown)}; allowed: {sorted(_DISTRACTOR_KEYS)}")
-        if "pos" not in item or len(item["pos"]) != 2:
-            raise ValueError(f"{where}: 'pos' must be [x, y] in metres")
-        color = item.get("rgba", item.get("color", [0.0, 0.0, 1.0]))
-        if len(color) not in (3, 4) or not all(0.0 <= c <= 1.0 for c in color):
-            raise ValueError(f"{where}: 'color' must be [r, g, b] or [r, g, b, a] in [0, 1]")
-        size = float(item.get("size", 2 * CUBE_HALF_SIZE))
-        if not 0.0 < size <= 0.2:
-            raise ValueError(f"{where}: 'size' (edge length in metres) must be in (0, 0.2]")
-        d = Distractor(
-            pos=(float(item["pos"][0]), float(item["pos"][1])),
-            size=size,
-            rgba=tuple(float(c) for c in color) + ((1.0,) if len(color) == 3 else ()),
-        )
-        if overlaps_target_area(d):
-            raise ValueError(f"{where}: at {d.pos} it overlaps the target cube's sampling square")
+    if not isinstance(data["name"], str) or not data["name"]:
+        raise ValueError(f"{source}: 'name' must be a non-empty string, got {data['name']!r}")
+    if not isinstance(data.get("description", ""), str):
+        raise ValueError(f"{source}: 'description' must be a string, got {data['description']!r}")
+    if not isinstance(data.get("physical", False), bool):
+        raise ValueError(f"{source}: 'physical' must be true or false, got {data['physical']!r}")
+    items = data.get("distractors", [])
+    if not isinstance(items, list):
+        raise ValueError(f"{source}: 'distractors' must be a list of objects "
+                         f"(each with 'pos' and optionally 'size' and 'color'), got {items!r}")
+    distractors: list[Distractor] = []
+    for i, item in enumerate(items):
+        d = _parse_distractor(item, f"{source}: distractors[{i}]")
+        _check_placement(d, i, distractors, f"{source}: distractors[{i}]", strict)
         distractors.append(d)
     return Scene(
-        name=str(data["name"]),
+        name=data["name"],
         distractors=tuple(distractors),
-        physical=bool(data.get("physical", False)),
-        description=str(data.get("description", "")),
+        physical=data.get("physical", False),
+        description=data.get("description", ""),
     )
+
+
+def _parse_distractor(item, where: str) -> Distractor:
+    if not isinstance(item, dict):
+        raise ValueError(f"{where}: a distractor is an object such as {{\"pos\": [x, y]}}, got {item!r}")
+    unknown = set(item) - _DISTRACTOR_KEYS
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {sorted(unknown)}; allowed: {sorted(_DISTRACTOR_KEYS)}")
+    if "color" in item and "rgba" in item:
+        raise ValueError(f"{where}: give 'color' or 'rgba', not both")
+    if "pos" not in item:
+        raise ValueError(f"{where}: missing key 'pos' ([x, y] in metres)")
+    pos = _numbers(item["pos"], (2,), f"{where}: 'pos' must be [x, y] in metres")
+    color_key = "rgba" if "rgba" in item else "color"
+    color = _numbers(item.get(color_key, [0.0, 0.0, 1.0]), (3, 4),
+                     f"{where}: '{color_key}' must be [r, g, b] or [r, g, b, a] in [0, 1]")
+    if not all(0.0 <= c <= 1.0 for c in color):
+        raise ValueError(f"{where}: '{color_key}' must be [r, g, b] or [r, g, b, a] in [0, 1], got {item[color_key]}")
+    size_text = f"{where}: 'size' (edge length in metres) must be a number in (0, {MAX_DISTRACTOR_SIZE}]"
+    (size,) = _numbers([item.get("size", 2 * CUBE_HALF_SIZE)], (1,), size_text)
+    if not 0.0 < size <= MAX_DISTRACTOR_SIZE:
+        raise ValueError(f"{size_text}, got {size}")
+    return Distractor(pos=(pos[0], pos[1]), size=size, rgba=color + ((1.0,) if len(color) == 3 else ()))
+
+
+def _numbers(value, lengths: tuple[int, ...], message: str) -> tuple[float, ...]:
+    """A list of finite JSON numbers (not booleans) of one of ``lengths``, as floats; else ValueError(message)."""
+    if (not isinstance(value, list) or len(value) not in lengths
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)):
+        raise ValueError(f"{message}, got {value!r}")
+    return tuple(float(v) for v in value)
+
+
+def _check_placement(d: Distractor, index: int, placed: list[Distractor], where: str, strict: bool) -> None:
+    at = f"at {list(d.pos)} (size {d.size:g})"
+    if not on_table(d):
+        raise ValueError(f"{where}: {at} it is off the table, whose top spans x {list(TABLE_X_RANGE)}, "
+                         f"y {list(TABLE_Y_RANGE)} (the whole cube must rest on it)")
+    if overlaps_target_area(d):
+        raise ValueError(f"{where}: {at} it overlaps the target cube's sampling square "
+                         f"(x {list(CUBE_X_RANGE)}, y {list(CUBE_Y_RANGE)})")
+    for j, other in enumerate(placed):
+        if boxes_overlap(d, other, gap=0.0):
+            raise ValueError(f"{where}: {at} it overlaps distractors[{j}] at {list(other.pos)}")
+    broken = []
+    if not in_allowed_region(d):
+        strips = " or ".join(f"x {list(x)}, y {list(y)}" for x, y in ALLOWED_REGIONS)
+        broken.append(f"{at} it lies outside the strips of the built-in scenes ({strips}), where the arms may "
+                      "sweep through it")
+    _, saturation, _ = colorsys.rgb_to_hsv(*d.rgba[:3])
+    if saturation >= 0.2 and hue_distance_from_red(d.rgba) < MIN_HUE_DISTANCE_FROM_RED:
+        broken.append(f"its color's hue is {hue_distance_from_red(d.rgba):.0f} degrees from the target's red; the "
+                      f"built-in scenes keep >= {MIN_HUE_DISTANCE_FROM_RED:g} degrees")
+    for j, other in enumerate(placed):
+        if boxes_overlap(d, other):
+            broken.append(f"it is less than {MIN_GAP * 100:g} cm from distractors[{j}]; the built-in scenes keep "
+                          f"{MIN_GAP * 100:g} cm between cubes")
+    for rule in broken:
+        if strict:
+            raise ValueError(f"{where}: {rule}")
+        warnings.warn(f"{where}: {rule} (allowed in a scene file, as a deliberate shift)", SceneWarning,
+                      stacklevel=3)
 
 
 __all__ = [
     "ALLOWED_REGIONS",
     "Distractor",
     "Scene",
+    "SceneWarning",
     "boxes_overlap",
     "count_probabilities",
     "hue_distance_from_red",
     "in_allowed_region",
     "load_scene",
+    "on_table",
     "overlaps_target_area",
 ]
