@@ -21,11 +21,11 @@ from torch import nn
 from tqdm import tqdm
 
 from causal_act.data.training_set import ChunkSampler, load_demonstrations, normalization_stats, split_episodes
-from causal_act.policies.checkpoint import load_checkpoint, save_checkpoint
+from causal_act.policies.checkpoint import WEIGHTS_SHA256, load_checkpoint, read_checkpoint_metadata, save_checkpoint
 from causal_act.policies.factory import make_policy, policy_config
 from causal_act.training.presets import Schedule, schedule_preset
 from causal_act.training.state import load_training_state, save_training_state
-from causal_act.utils.io import append_jsonl, read_jsonl, write_json_atomic
+from causal_act.utils.io import append_jsonl, atomic_dir, read_jsonl, recover_dir, rewrite_jsonl, write_json_atomic
 from causal_act.utils.provenance import git_commit, machine_info, package_versions
 
 log = logging.getLogger(__name__)
@@ -136,6 +136,8 @@ def train(cfg: TrainConfig, dry_run: bool = False, progress: bool = True) -> dic
     plan = Plan(cfg)
     out = cfg.out
     last_dir, best_dir = out / "last", out / "best"
+    for directory in (last_dir, best_dir):
+        recover_dir(directory)  # a kill while a checkpoint set was being replaced: the previous set comes back
     if not cfg.resume and (last_dir / "config.json").exists() and not dry_run:
         raise ValueError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
 
@@ -162,12 +164,16 @@ def train(cfg: TrainConfig, dry_run: bool = False, progress: bool = True) -> dic
     if cfg.resume:
         if not (last_dir / "config.json").exists():
             raise ValueError(f"--resume: {out} has no last checkpoint to continue")
-        resumed, _, _ = load_checkpoint(last_dir)
+        resumed, _, resumed_extra = load_checkpoint(last_dir)
         model.load_state_dict(resumed.state_dict())
         state.update(load_training_state(last_dir, optimizer))
+        check_checkpoint_set(last_dir, state["step"], state.pop(WEIGHTS_SHA256, None), resumed_extra, cfg)
+        if main:  # lines logged after the checkpoint are logged again by the resumed run
+            rewrite_jsonl(out / "metrics.jsonl", metrics_until(read_jsonl(out / "metrics.jsonl"), state["step"]))
         log.info("resuming %s at step %d", out, state["step"])
     elif main:
         out.mkdir(parents=True, exist_ok=True)
+        (out / "metrics.jsonl").unlink(missing_ok=True)  # the lines of an attempt killed before its first checkpoint
         write_json_atomic(out / "run.json", {
             "plan": plan.describe(), "policy_config": model.config.to_dict(), "train_config": _jsonable_cfg(cfg),
             "parameters": n_params, "backbone_init": backbone_init, "dataset": plan.dataset_info(),
@@ -183,9 +189,11 @@ def train(cfg: TrainConfig, dry_run: bool = False, progress: bool = True) -> dic
     def checkpoint(directory: Path, step: int, with_state: bool) -> None:
         if not main:
             return
-        save_checkpoint(directory, model, extra={**extra, "step": step})
-        if with_state:
-            save_training_state(directory, optimizer, {**state, "step": step})
+        with atomic_dir(directory) as tmp:  # the set appears whole, replacing the previous one, or not at all
+            save_checkpoint(tmp, model, extra={**extra, "step": step})
+            if with_state:
+                weights = read_checkpoint_metadata(tmp)[WEIGHTS_SHA256]
+                save_training_state(tmp, optimizer, {**state, "step": step, WEIGHTS_SHA256: weights})
 
     bar = tqdm(total=plan.total_steps, initial=state["step"], desc=f"train {cfg.policy}", unit="step",
                disable=not (progress and main), dynamic_ncols=True)
@@ -243,6 +251,32 @@ def train(cfg: TrainConfig, dry_run: bool = False, progress: bool = True) -> dic
         print(f"done: best validation loss {state['best_val']:.4f} at step {state['best_step']}; "
               f"{summary['train_seconds'] / 60:.1f} min; {out / 'best'}")
     return summary
+
+
+def check_checkpoint_set(directory: Path, step: int, weights_sha: str | None, extra: dict, cfg: TrainConfig) -> None:
+    """Refuse to resume from a checkpoint set whose files disagree, or that another command wrote."""
+    state_file, config_file = directory / "trainer_state.json", directory / "config.json"
+    problems = []
+    if extra.get("step") != step:
+        problems.append(f"{state_file} is at step {step} but {config_file} (extra.step) at step {extra.get('step')}")
+    meta_sha = read_checkpoint_metadata(directory).get(WEIGHTS_SHA256)
+    if weights_sha is not None and meta_sha is not None and weights_sha != meta_sha:
+        problems.append(f"{state_file} was saved with other weights than {directory / 'model.safetensors'}")
+    for key, want in (("train_seed", cfg.seed), ("preset", cfg.preset)):
+        if key in extra and extra[key] != want:
+            problems.append(f"{config_file} was trained with {key} {extra[key]!r}, this command asks for {want!r}")
+    if problems:
+        raise ValueError(f"cannot resume from {directory}: " + "; ".join(problems) +
+                         ". Its files do not form one checkpoint of this run: start a new run (another --out)")
+
+
+def metrics_until(records: list[dict], step: int) -> list[dict]:
+    """The metrics lines up to ``step``, one per step and kind (training / validation), the last one logged."""
+    kept: dict[tuple, dict] = {}
+    for r in records:
+        if isinstance(r.get("step"), int) and r["step"] <= step:
+            kept[(r["step"], any(k.startswith("val_") for k in r))] = r
+    return list(kept.values())
 
 
 def step_random_streams(seed: int, rank: int, step: int) -> np.random.Generator:

@@ -1,0 +1,484 @@
+"""Nothing lost, nothing silently wrong: kills at any point of a checkpoint write, workers that outlive their
+parent, damaged and non-finite data, damaged checkpoints, scene files that cannot be simulated (issue 13).
+
+The training runs here are tiny blind policies on small synthetic episodes (a few milliseconds per step)."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import safetensors.torch
+import torch
+from safetensors.torch import load_file
+
+from causal_act.cli.main import main
+from causal_act.data.hdf5 import DatasetError, Episode, write_episode
+from causal_act.data.training_set import load_demonstrations, split_episodes
+from causal_act.policies.act import ACTConfig, ACTPolicy
+from causal_act.policies.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from causal_act.policies.keys import ACTION, OBS_QPOS
+from causal_act.sim.env import ImagePipeline
+from causal_act.sim.scene import SceneWarning, load_scene
+from causal_act.training.trainer import TrainConfig, train
+from causal_act.utils.io import read_jsonl
+
+from conftest import SMALL
+
+torch.set_num_threads(1)  # the machine is shared; one thread per test process
+
+BLIND = {"input_mode": "blind", "hidden_dim": 32, "n_heads": 2, "dim_feedforward": 64, "n_encoder_layers": 1,
+         "n_vae_encoder_layers": 1, "chunk_size": 10}
+STEPS = 30
+
+
+def _episode(seed: int, steps: int = STEPS) -> Episode:
+    rng = np.random.default_rng(seed)
+    return Episode(qpos=rng.normal(size=(steps, 14)), qvel=rng.normal(size=(steps, 14)),
+                   action=rng.normal(size=(steps, 14)),
+                   images={"top": rng.integers(0, 255, (steps, *SMALL, 3), dtype=np.uint8)},
+                   attrs={"seed": seed, "scene": {"name": "distractors"}, "success": True})
+
+
+def _dataset(folder: Path, episodes: int = 3) -> Path:
+    for i in range(episodes):
+        write_episode(folder / f"episode_{i}.hdf5", _episode(i))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return _dataset(tmp_path_factory.mktemp("robust_ds"))
+
+
+def _cfg(data, out, **kw):
+    base = dict(data=data, out=out, overrides=dict(BLIND), steps=6, val_every=3, ckpt_every=3, threads=1,
+                snapshot_steps=(3,), precision="fp32")
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _same_tensors(a: Path, b: Path) -> bool:
+    ta, tb = load_file(a), load_file(b)
+    return ta.keys() == tb.keys() and all(torch.equal(ta[k], tb[k]) for k in ta)
+
+
+def _losses(run: Path) -> list[tuple]:
+    """(step, kind, loss) of every metrics line, timings left out."""
+    return [(r["step"], "val" if "val_loss" in r else "train", r.get("val_loss", r.get("loss")))
+            for r in read_jsonl(run / "metrics.jsonl")]
+
+
+# --------------------------------------------------------------------------------------------------------------
+# 1. A checkpoint set appears whole or not at all; a kill at any point of its writing resumes exactly or refuses.
+# --------------------------------------------------------------------------------------------------------------
+def test_kill_at_every_point_of_a_checkpoint_write_resumes_exactly_or_refuses(dataset, tmp_path, monkeypatch):
+    straight = tmp_path / "straight"
+    train(_cfg(dataset, straight), progress=False)
+
+    # Record what a SIGKILL would leave on disk after every file operation inside the run folder: the run is
+    # copied after each write, rename and removal (and, for a write, once more with that file torn in half).
+    run, snaps = tmp_path / "run", []
+
+    def snapshot(torn: Path | None = None) -> None:
+        dst = tmp_path / "snaps" / f"{len(snaps):03d}"
+        shutil.copytree(run, dst, symlinks=True)
+        if torn is not None:
+            copy = dst / torn.relative_to(run)
+            copy.write_bytes(copy.read_bytes()[: copy.stat().st_size // 2])
+        snaps.append(dst)
+
+    def inside(path) -> bool:
+        return Path(path).resolve().is_relative_to(run.resolve())
+
+    def after(op, path_of, torn_variant=False):
+        def wrapped(*args, **kwargs):
+            result = op(*args, **kwargs)
+            path = Path(path_of(args))
+            if inside(path):
+                snapshot()
+                if torn_variant and path.is_file() and path.stat().st_size > 1:
+                    snapshot(torn=path)
+            return result
+        return wrapped
+
+    monkeypatch.setattr(os, "replace", after(os.replace, lambda a: a[1]))
+    monkeypatch.setattr(shutil, "rmtree", after(shutil.rmtree, lambda a: a[0]))
+    monkeypatch.setattr(Path, "write_text", after(Path.write_text, lambda a: a[0], torn_variant=True))
+    monkeypatch.setattr(safetensors.torch, "save_file", after(safetensors.torch.save_file, lambda a: a[1],
+                                                              torn_variant=True))
+    train(_cfg(dataset, run), progress=False)
+    monkeypatch.undo()
+    assert _same_tensors(run / "last" / "model.safetensors", straight / "last" / "model.safetensors")
+    assert len(snaps) > 30  # every checkpoint set (best, snapshot, last at step 3; best, last at step 6) and more
+
+    outcomes = {"resumed": 0, "refused": 0}
+    for snap in snaps:
+        try:
+            train(_cfg(dataset, snap, resume=True), progress=False)
+            outcomes["resumed"] += 1
+        except ValueError as exc:  # nothing to resume yet: a clear refusal, and a fresh start works
+            assert "has no last checkpoint to continue" in str(exc), (snap, exc)
+            train(_cfg(dataset, snap), progress=False)
+            outcomes["refused"] += 1
+        for part in ("last/model.safetensors", "last/optimizer.safetensors", "best/model.safetensors",
+                     "snapshots/step_3/model.safetensors"):
+            assert _same_tensors(snap / part, straight / part), f"{snap}: {part} differs from the uninterrupted run"
+        assert _losses(snap) == _losses(straight), f"{snap}: metrics.jsonl differs from the uninterrupted run"
+        assert not list(snap.rglob("*.partial")) and not list(snap.rglob("*.old")), snap
+    assert outcomes["resumed"] > 10 and outcomes["refused"] > 0, outcomes
+
+
+def test_resume_refuses_a_set_whose_parts_disagree(dataset, tmp_path):
+    early, late = tmp_path / "early", tmp_path / "late"
+    train(_cfg(dataset, early, steps=3), progress=False)
+    train(_cfg(dataset, late), progress=False)
+    # What the old writer left after a kill between its files: the state of step 3 beside the weights of step 6.
+    for name in ("trainer_state.json", "optimizer.safetensors"):
+        shutil.copyfile(early / "last" / name, late / "last" / name)
+    with pytest.raises(ValueError, match=r"trainer_state.json is at step 3 but .*config.json \(extra.step\) at "
+                                         r"step 6.*other weights"):
+        train(_cfg(dataset, late, steps=9, resume=True), progress=False)
+    # A damaged optimizer file is refused too, and so is a resume with another training seed.
+    train(_cfg(dataset, late / "b"), progress=False)
+    opt = late / "b" / "last" / "optimizer.safetensors"
+    damaged = bytearray(opt.read_bytes())
+    damaged[-1] ^= 0xFF
+    opt.write_bytes(bytes(damaged))
+    with pytest.raises(RuntimeError, match="optimizer.safetensors does not match the checksum"):
+        train(_cfg(dataset, late / "b", steps=9, resume=True), progress=False)
+    with pytest.raises(ValueError, match="train_seed 0, this command asks for 1"):
+        train(_cfg(dataset, early, steps=9, seed=1, resume=True), progress=False)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# 3. metrics.jsonl keeps one line per step and kind across a kill and a resume.
+# --------------------------------------------------------------------------------------------------------------
+def test_metrics_one_line_per_step_after_resume(dataset, tmp_path, monkeypatch):
+    from causal_act.data.training_set import ChunkSampler
+
+    kw = dict(val_every=2, ckpt_every=3, snapshot_steps=())
+    straight, killed = tmp_path / "straight", tmp_path / "killed"
+    train(_cfg(dataset, straight, **kw), progress=False)
+    original, calls = ChunkSampler.sample_indices, {"n": 0}
+
+    def dying(self, batch_size, rng):
+        calls["n"] += 1
+        if calls["n"] == 5:  # in step 5: the step-4 validation line is logged, the last checkpoint is of step 3
+            raise KeyboardInterrupt
+        return original(self, batch_size, rng)
+
+    monkeypatch.setattr(ChunkSampler, "sample_indices", dying)
+    with pytest.raises(KeyboardInterrupt):
+        train(_cfg(dataset, killed, **kw), progress=False)
+    monkeypatch.setattr(ChunkSampler, "sample_indices", original)
+    assert (4, "val") in [(s, k) for s, k, _ in _losses(killed)]
+    train(_cfg(dataset, killed, resume=True, **kw), progress=False)
+    lines = _losses(killed)
+    assert len({(s, k) for s, k, _ in lines}) == len(lines), f"repeated lines: {lines}"
+    assert lines == _losses(straight)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# 2. Spawned workers end when their parent is killed (eval, record and search use the same pool).
+# --------------------------------------------------------------------------------------------------------------
+def _children(pid: int) -> list[int]:
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                out.append(int(entry.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"  # a zombie has ended (nobody may reap it in a container)
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""
+
+
+def _kill_parent_and_check_children(cmd: list[str], spawned: int, cwd: Path, wait_s: float = 240) -> None:
+    parent = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                              env={**os.environ, "OMP_NUM_THREADS": "1"})
+    try:
+        deadline = time.monotonic() + wait_s
+        while True:
+            kids = [p for p in _children(parent.pid) if "multiprocessing" in _cmdline(p)]
+            workers = [p for p in kids if "spawn_main" in _cmdline(p)]
+            if len(workers) >= spawned and len(kids) > len(workers):  # and the resource tracker
+                break
+            if parent.poll() is not None or time.monotonic() > deadline:
+                raise AssertionError(f"{cmd} started {len(workers)} of {spawned} workers: "
+                                     f"{parent.stderr.read().decode()[-2000:] if parent.poll() is not None else ''}")
+            time.sleep(0.2)
+        time.sleep(1.0)  # let them get into their work
+    finally:
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+    deadline = time.monotonic() + 10
+    while any(_alive(p) for p in kids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    left = [f"{p}: {_cmdline(p)[:120]}" for p in kids if _alive(p)]
+    for p in kids:  # never leave them behind, whatever the outcome
+        if _alive(p):
+            os.kill(p, signal.SIGKILL)
+    assert not left, f"still running 10 s after their parent was killed: {left}"
+
+
+def test_pool_workers_end_with_their_parent(tmp_path):
+    script = tmp_path / "parent.py"
+    script.write_text(textwrap.dedent("""
+        import time
+        from causal_act.utils.workers import worker_pool
+
+        if __name__ == "__main__":
+            pool = worker_pool(2)
+            for _ in range(2):
+                pool.submit(time.sleep, 600)
+            time.sleep(600)
+    """))
+    _kill_parent_and_check_children([sys.executable, str(script)], 2, tmp_path, wait_s=60)
+
+
+def test_watchdog_alone_ends_an_orphan(tmp_path):
+    """Where the kernel's parent-death signal is missing, the watchdog thread ends the orphan."""
+    child = tmp_path / "child.py"
+    child.write_text(textwrap.dedent("""
+        import os, sys, threading, time
+        from causal_act.utils import workers
+
+        threading.Thread(target=workers._watch, args=(os.getppid(),), daemon=True).start()
+        print("armed", flush=True)
+        time.sleep(600)
+    """))
+    parent = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import subprocess, sys, time
+        p = subprocess.Popen([sys.executable, {str(child)!r}], stdout=subprocess.PIPE)
+        p.stdout.readline()
+        print(p.pid, flush=True)
+        time.sleep(600)
+    """)], stdout=subprocess.PIPE)
+    orphan = int(parent.stdout.readline())
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+    deadline = time.monotonic() + 10
+    while _alive(orphan) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    alive = _alive(orphan)
+    if alive:
+        os.kill(orphan, signal.SIGKILL)
+    assert not alive, "the orphan outlived its parent by 10 s"
+
+
+TINY_IMAGE = dict(image_size=SMALL, backbone_weights=None, backbone_init="scratch", norm="group_norm",
+                  hidden_dim=32, n_heads=4, dim_feedforward=64, n_encoder_layers=1, n_vae_encoder_layers=1,
+                  n_decoder_layers=1, chunk_size=100)
+
+
+def _checkpoint(directory: Path, policy: str = "act") -> Path:
+    if policy == "act":
+        model = ACTPolicy(ACTConfig(**TINY_IMAGE))
+    else:
+        from causal_act.policies.causal_act import CausalACTConfig, CausalACTPolicy
+
+        model = CausalACTPolicy(CausalACTConfig(**TINY_IMAGE, graph_granularity="token"))
+    model.set_normalization({OBS_QPOS: {"mean": torch.zeros(14), "std": torch.ones(14)},
+                             ACTION: {"mean": torch.zeros(14), "std": torch.full((14,), 0.05)}})
+    extra = {"dataset": {"scene": {"name": "distractors"}, "seeds": [0, 1, 2],
+                         "image_pipeline": ImagePipeline(SMALL).to_dict()}, "step": 7, "train_seed": 3}
+    return save_checkpoint(directory, model, extra=extra)
+
+
+@pytest.mark.parametrize("command", ["record", "eval", "search"])
+def test_killed_command_leaves_no_workers(command, tmp_path):
+    cli = [sys.executable, "-m", "causal_act.cli.main"]
+    if command == "record":
+        args = ["record", "--scene", "distractors", "--episodes", "4", "--workers", "2", "--image-size", "48x64",
+                "--out", str(tmp_path / "data")]
+    elif command == "eval":
+        args = ["eval", "--ckpt", str(_checkpoint(tmp_path / "act")), "--scene", "distractors", "--episodes", "4",
+                "--workers", "2", "--videos", "0", "--out", str(tmp_path / "eval")]
+    else:
+        args = ["search", "--ckpt", str(_checkpoint(tmp_path / "causal", "causal_act")), "--iterations", "2",
+                "--episodes-per-iteration", "2", "--workers", "2", "--out", str(tmp_path / "search")]
+    _kill_parent_and_check_children(cli + args, 2, tmp_path)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# 4-5. Damaged and non-finite data: the reader's error, naming the file and the key, comes first.
+# --------------------------------------------------------------------------------------------------------------
+def test_truncated_episode_in_train_names_the_file(tmp_path, capsys):
+    data = _dataset(tmp_path / "data")
+    bad = data / "episode_1.hdf5"
+    bad.write_bytes(bad.read_bytes()[: bad.stat().st_size // 3])
+    with pytest.raises(DatasetError, match=re.escape(f"{bad}: not a readable HDF5 file")):
+        load_demonstrations(data)
+    with pytest.raises(DatasetError, match=re.escape(str(bad))):
+        load_demonstrations(data, in_memory=False)
+    assert main(["train", "--data", str(data), "--out", str(tmp_path / "run"), "--steps", "2"]) == 2
+    err = capsys.readouterr().err
+    assert str(bad) in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("key, value, held_out", [
+    ("action", np.nan, True), ("action", np.inf, False), ("qpos", -np.inf, False), ("qpos", np.nan, True),
+    ("qvel", np.nan, False),
+])
+def test_non_finite_values_are_refused_with_file_and_key(tmp_path, key, value, held_out):
+    data = _dataset(tmp_path / "data")
+    _, val = split_episodes(3)
+    index = val[0] if held_out else next(i for i in range(3) if i not in val)
+    ep = _episode(index)
+    getattr(ep, key)[7, 2] = value
+    path = data / f"episode_{index}.hdf5"
+    write_episode(path, ep)
+    h5key = {"action": "/action"}.get(key, f"/observations/{key}")
+    message = f"{path}: key '{h5key}' holds 1 non-finite value(s) (NaN or Inf), the first at step 7, column 2"
+    with pytest.raises(DatasetError, match=re.escape(message)):
+        train(_cfg(data, tmp_path / "run"), progress=False)
+    assert not (tmp_path / "run").exists()
+
+
+# --------------------------------------------------------------------------------------------------------------
+# 6. Checkpoints: a checksum of the weights, finite weights, no unknown top-level keys.
+# --------------------------------------------------------------------------------------------------------------
+def _small_model() -> ACTPolicy:
+    model = ACTPolicy(ACTConfig(**BLIND))
+    model.set_normalization({OBS_QPOS: {"mean": torch.zeros(14), "std": torch.ones(14)},
+                             ACTION: {"mean": torch.zeros(14), "std": torch.ones(14)}})
+    return model
+
+
+def _small_checkpoint(directory: Path) -> Path:
+    return save_checkpoint(directory, _small_model(), extra={"step": 1})
+
+
+def test_overwritten_weights_are_refused(tmp_path):
+    ckpt = _small_checkpoint(tmp_path / "ckpt")
+    load_checkpoint(ckpt)  # intact: loads
+    weights = ckpt / "model.safetensors"
+    data = bytearray(weights.read_bytes())
+    data[len(data) // 2 : len(data) // 2 + 4096] = os.urandom(4096)  # inside the tensors: the header still parses
+    weights.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match=re.escape(f"{weights} does not match the checksum 'weights_sha256'")):
+        load_checkpoint(ckpt)
+    assert main(["eval", "--ckpt", str(ckpt), "--scene", "distractors", "--episodes", "1", "--workers", "1"]) == 2
+
+
+def test_non_finite_weights_are_refused(tmp_path):
+    model = _small_model()
+    with torch.no_grad():
+        next(model.parameters()).view(-1)[0] = float("nan")
+    ckpt = save_checkpoint(tmp_path / "nan", model, extra={"step": 1})  # a diverged model, checksum and all
+    with pytest.raises(CheckpointError, match=r"model.safetensors: key .* holds 1 non-finite value\(s\)"):
+        load_checkpoint(ckpt)
+
+
+def test_unknown_top_level_key_is_refused_and_old_checkpoints_load(tmp_path):
+    ckpt = _small_checkpoint(tmp_path / "ckpt")
+    config = ckpt / "config.json"
+    meta = json.loads(config.read_text())
+    config.write_text(json.dumps({**meta, "extr": {"step": 2}}))
+    with pytest.raises(CheckpointError, match=r"config.json: unknown top-level key\(s\) \['extr'\]"):
+        load_checkpoint(ckpt)
+    del meta["weights_sha256"]  # as written before the checksum existed
+    config.write_text(json.dumps(meta))
+    _, _, extra = load_checkpoint(ckpt)
+    assert extra == {"step": 1}
+
+
+# --------------------------------------------------------------------------------------------------------------
+# 7. Scene files: refuse what cannot be simulated, warn about a deliberate break of a built-in rule.
+# --------------------------------------------------------------------------------------------------------------
+def _scene_file(tmp_path, distractors, **top) -> Path:
+    path = tmp_path / "scene.json"
+    path.write_text(json.dumps({"name": "mine", "distractors": distractors, **top}))
+    return path
+
+
+@pytest.mark.parametrize("distractors, top, message", [
+    ([{"pos": [5, 5]}], {}, r"distractors\[0\]: at \[5.0, 5.0\] \(size 0.04\) it is off the table"),
+    ([{"pos": [0.6, 0.8]}], {}, r"distractors\[0\]: .* it is off the table"),  # the centre is on, an edge is not
+    ([{"pos": [0.1, 0.5]}], {}, r"distractors\[0\]: .* overlaps the target cube's sampling square"),
+    ([{"pos": [0.3, 0.8]}, {"pos": [0.33, 0.8]}], {}, r"distractors\[1\]: .* overlaps distractors\[0\]"),
+    ([{"pos": [-0.2, 0.8], "color": "red"}], {}, r"distractors\[0\]: 'color' must be \[r, g, b\]"),
+    ([{"pos": [-0.2, 0.8], "color": [1, 0, 2]}], {}, r"distractors\[0\]: 'color' must be .* in \[0, 1\]"),
+    ([{"pos": ["a", 0]}], {}, r"distractors\[0\]: 'pos' must be \[x, y\] in metres, got \['a', 0\]"),
+    ([{"pos": [float("nan"), 0.8]}], {}, r"distractors\[0\]: 'pos' must be \[x, y\]"),
+    ([{"pos": [-0.2, 0.8], "size": "big"}], {}, r"distractors\[0\]: 'size' .* must be a number"),
+    ([{"pos": [-0.2, 0.8], "size": 0}], {}, r"distractors\[0\]: 'size' .* in \(0, 0.2\], got 0.0"),
+    ([{"pos": [-0.2, 0.8], "color": [0, 0, 1], "rgba": [0, 0, 1, 1]}], {}, r"distractors\[0\]: give 'color' or"),
+    ([{"size": 0.04}], {}, r"distractors\[0\]: missing key 'pos'"),
+    (["cube"], {}, r"distractors\[0\]: a distractor is an object"),
+    (5, {}, r"'distractors' must be a list of objects"),
+    ([], {"physical": "no"}, r"'physical' must be true or false"),
+    ([], {"name": 3}, r"'name' must be a non-empty string"),
+])
+def test_scene_file_that_cannot_be_used_names_file_index_and_field(tmp_path, distractors, top, message):
+    path = _scene_file(tmp_path, distractors, **top)
+    with pytest.raises(ValueError, match=message) as err:
+        load_scene(str(path))
+    assert str(path) in str(err.value)
+
+
+@pytest.mark.parametrize("distractor, rule", [
+    ({"pos": [-0.2, 0.8], "color": [1, 0.1, 0.1]}, r"hue is \d+ degrees from the target's red; the built-in"),
+    ({"pos": [-0.5, 0.5]}, "outside the strips of the built-in scenes"),
+])
+def test_deliberate_shift_is_allowed_with_a_warning(tmp_path, distractor, rule):
+    path = _scene_file(tmp_path, [distractor])
+    with pytest.warns(SceneWarning, match=rule) as caught:
+        scene = load_scene(str(path))
+    assert str(path) in str(caught[0].message) and "distractors[0]" in str(caught[0].message)
+    assert len(scene.distractors) == 1
+
+
+def test_close_distractors_warn_and_built_in_scenes_pass_strictly(tmp_path):
+    path = _scene_file(tmp_path, [{"pos": [0.3, 0.8]}, {"pos": [0.345, 0.8]}])  # 5 mm apart
+    with pytest.warns(SceneWarning, match=r"distractors\[1\]: it is less than 1 cm from distractors\[0\]"):
+        load_scene(str(path))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the shipped scenes follow every rule
+        assert len(load_scene("distractors").distractors) == 6 and load_scene("clean").distractors == ()
+
+
+def test_table_bounds_match_the_model():
+    import mujoco
+
+    from causal_act.sim import constants as C
+    from causal_act.sim.model import build_model
+
+    model = build_model(None).model
+    table = model.geom(C.TABLE_GEOM)
+    mesh = model.geom_dataid[table.id]
+    verts = model.mesh_vert[model.mesh_vertadr[mesh] : model.mesh_vertadr[mesh] + model.mesh_vertnum[mesh]]
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    world = verts @ data.geom_xmat[table.id].reshape(3, 3).T + data.geom_xpos[table.id]
+    np.testing.assert_allclose(world[:, :2].min(0), [C.TABLE_X_RANGE[0], C.TABLE_Y_RANGE[0]], atol=1e-3)
+    np.testing.assert_allclose(world[:, :2].max(0), [C.TABLE_X_RANGE[1], C.TABLE_Y_RANGE[1]], atol=1e-3)
+    assert abs(world[:, 2].max()) < 1e-3  # the table top is at z = 0
