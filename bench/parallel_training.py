@@ -35,7 +35,7 @@ def worker(args) -> None:
 
     torch.set_num_threads(args.threads)
     cfg = policy_config("act", args.preset, {})
-    bf16 = resolve_precision("auto") == "bf16"
+    bf16 = resolve_precision("auto")[0] == "bf16"
     model = build("act", cfg, channels_last=bf16)
     opt = model.make_optimizer()
     batch = synthetic_batch(cfg, cfg.batch_size)

@@ -39,7 +39,7 @@ def add_subcommands(sub) -> None:
     p.add_argument("--snapshots", type=int, nargs="+", default=None, metavar="STEP",
                    help="steps at which to keep a copy of the weights (default: the preset's)")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
-                   help="auto: bf16 autocast on CUDA and AVX-512 CPUs, fp32 elsewhere")
+                   help="auto: bf16 autocast on CUDA, and on CPUs where a matmul probe finds bf16 faster; else fp32")
     p.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")

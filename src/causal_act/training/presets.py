@@ -56,9 +56,12 @@ class Schedule:
 SCHEDULES = {
     # The paper / ACT: 2000 epochs, constant learning rate.
     "paper": Schedule(epochs=2000, lr_schedule="constant", val_every=500, ckpt_every=500),
-    # Chosen on development seeds with the cpu model (README, "Choosing the cpu preset"): under an hour on 2 cores.
-    "cpu": Schedule(steps=3000, lr_schedule="cosine", warmup_steps=100, min_lr_ratio=0.05,
-                    val_every=250, ckpt_every=250, snapshot_steps=(1000, 2000)),
+    # The cpu preset (docs/cpu_preset.md): 6000 steps of the 4.6x cheaper model, snapshots for the learning curve.
+    "cpu": Schedule(steps=6000, lr_schedule="cosine", warmup_steps=500, min_lr_ratio=0.05,
+                    val_every=500, ckpt_every=250, snapshot_steps=(1500, 3000, 4500)),
+    # The first cpu preset, chosen on development seeds with its model (docs/cpu_preset.md); results/cpu-3k.
+    "cpu-3k": Schedule(steps=3000, lr_schedule="cosine", warmup_steps=100, min_lr_ratio=0.05,
+                       val_every=250, ckpt_every=250, snapshot_steps=(1000, 2000)),
 }
 
 

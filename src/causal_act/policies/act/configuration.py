@@ -4,10 +4,13 @@
 dataclass that validates itself on construction and round-trips through JSON (`to_dict` / `from_dict`), so a
 checkpoint's config.json fully describes how to rebuild the model.
 
-Two presets are provided by `act_preset`:
+Three presets are provided by `act_preset`:
 
 - ``"paper"``: Table 3 of the Causal-ACT paper (the ACT defaults): ~84 M parameters, 480x640 images.
-- ``"cpu"``: the scaled-down configuration chosen on development seeds; trains in under an hour on 2 CPU cores.
+- ``"cpu"``: the scaled-down configuration chosen on development seeds of the training scene
+  (docs/cpu_preset.md): a 1.4 M-parameter model whose step is 4.6x cheaper than cpu-3k's.
+- ``"cpu-3k"``: the first cpu preset (3000 steps of an 8.7 M-parameter model), kept so that the study in
+  results/cpu-3k reproduces; its policies did not learn the task.
 """
 
 from __future__ import annotations
@@ -18,7 +21,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 # Valid values of the enumerated fields.
-BACKBONES = ("resnet18",)
+# resnet10: torchvision's ResNet with one BasicBlock per stage (half of ResNet-18's convolutions; no ImageNet weights)
+BACKBONES = ("resnet18", "resnet10")
 BACKBONE_LAYERS = ("layer3", "layer4")
 BACKBONE_INITS = ("imagenet", "scratch")
 NORMS = ("frozen_bn", "group_norm")
@@ -43,7 +47,10 @@ class ACTConfig:
         action_dim: size of one action (14, joint-position targets).
 
     Vision backbone:
-        backbone: torchvision architecture name; only "resnet18".
+        backbone: "resnet18" (ACT) or "resnet10" (torchvision's ResNet with one BasicBlock per stage instead of
+            two: about half the convolution cost; trains from scratch only, as no ImageNet weights exist for it).
+        backbone_width: channels of the first stage (64 in every torchvision ResNet); the stages have
+            (w, 2w, 4w, 8w). ImageNet weights need 64 and resnet18; a narrower backbone trains from scratch.
         backbone_layer: last ResNet stage kept. "layer4" (ACT; stride 32, 512 channels, 15x20 at 480x640) or
             "layer3" (stride 16, 256 channels: a finer feature grid).
         backbone_weights: where ImageNet weights come from: a path to a torchvision resnet18 state dict
@@ -94,6 +101,7 @@ class ACTConfig:
     # Vision backbone.
     backbone: str = "resnet18"
     backbone_layer: str = "layer4"
+    backbone_width: int = 64
     backbone_weights: str | None = BACKBONE_WEIGHTS_AUTO
     backbone_init: str | None = None
     norm: str = "frozen_bn"
@@ -186,6 +194,12 @@ class ACTConfig:
             if not _is_number(b) or not 0.0 <= b < 1.0:
                 raise ValueError(f"ACTConfig.betas[{i}] must be in [0, 1); got {b!r}")
 
+        _check_int("backbone_width", self.backbone_width, minimum=8)
+        if self.backbone_width % 8 != 0:
+            raise ValueError(f"ACTConfig.backbone_width must be a multiple of 8 (GroupNorm groups); got {self.backbone_width}")
+        if (self.backbone != "resnet18" or self.backbone_width != 64) and self.backbone_init == "imagenet":
+            raise ValueError(f"ACTConfig.backbone={self.backbone!r} at width {self.backbone_width} has no ImageNet weights; "
+                             "use backbone_init='scratch'")
         # The backbone's initialisation decides its normalisation layers (see the class docstring).
         if self.backbone_init == "imagenet" and self.norm != "frozen_bn":
             raise ValueError(
@@ -207,8 +221,8 @@ class ACTConfig:
 
     @property
     def backbone_channels(self) -> int:
-        """Channels of the ResNet-18 stage the backbone ends at."""
-        return {"layer3": 256, "layer4": 512}[self.backbone_layer]
+        """Channels of the ResNet stage the backbone ends at (256 / 512 for layer3 / layer4 at width 64)."""
+        return self.backbone_width * {"layer3": 4, "layer4": 8}[self.backbone_layer]
 
     @property
     def backbone_stride(self) -> int:
@@ -285,11 +299,11 @@ def _paper_preset() -> ACTConfig:
     )
 
 
-def _cpu_preset() -> ACTConfig:
-    # Chosen on development seeds of `distractors` (README, "Choosing the cpu preset"; candidate B): the paper's
-    # model scaled down to train in under an hour on 2 CPU cores, with a from-scratch backbone (no ImageNet
-    # weights can be downloaded on such machines) and therefore GroupNorm. layer3 gives an 8 x 10 feature grid
-    # at 120 x 160 (layer4's 4 x 5 is too coarse for the graph); 2 CVAE-encoder layers pay for its 80 tokens.
+def _cpu_3k_preset() -> ACTConfig:
+    # The first cpu preset (candidate B of docs/cpu_preset.md, frozen at commit 023a064; the study in
+    # results/cpu-3k): the paper's model scaled down, with a from-scratch backbone (no ImageNet weights can be
+    # downloaded on such machines) and therefore GroupNorm. layer3 gives an 8 x 10 feature grid at 120 x 160;
+    # 2 CVAE-encoder layers pay for its 80 tokens. Its policies did not learn the task (ID transfer 0.17).
     return _paper_preset().replace(
         image_size=(120, 160),
         backbone_layer="layer3",
@@ -305,12 +319,29 @@ def _cpu_preset() -> ACTConfig:
     )
 
 
-_PRESETS = {"paper": _paper_preset, "cpu": _cpu_preset}
+def _cpu_preset() -> ACTConfig:
+    # A step 4.6x cheaper than cpu-3k's (bench/train_speed.py), so that a 2-core CPU affords several times
+    # more steps (docs/cpu_preset.md): a ResNet-10 at width 32 (torchvision's BasicBlocks, one per stage) to
+    # layer3 (128 channels, the same 8 x 10 grid at 120 x 160), a 128-wide transformer with 2 encoder layers,
+    # and 50-step chunks (the policy looks again at t = 250, after the right arm reaches the hand-over point).
+    return _cpu_3k_preset().replace(
+        backbone="resnet10",
+        backbone_width=32,
+        hidden_dim=128,
+        dim_feedforward=512,
+        n_encoder_layers=2,
+        chunk_size=50,
+        lr=2e-4,
+        lr_backbone=2e-4,
+    )
+
+
+_PRESETS = {"paper": _paper_preset, "cpu": _cpu_preset, "cpu-3k": _cpu_3k_preset}
 PRESET_NAMES = tuple(_PRESETS)
 
 
 def act_preset(name: str) -> ACTConfig:
-    """A fresh `ACTConfig` for a named preset ("paper" or "cpu")."""
+    """A fresh `ACTConfig` for a named preset ("paper", "cpu" or "cpu-3k")."""
     try:
         return _PRESETS[name]()
     except (KeyError, TypeError):

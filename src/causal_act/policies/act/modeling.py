@@ -150,26 +150,54 @@ def _group_norm(num_channels: int, max_groups: int = 32) -> nn.GroupNorm:
     return nn.GroupNorm(groups, num_channels)
 
 
+class _ResNetAtWidth(torchvision.models.ResNet):
+    """torchvision's ResNet with BasicBlocks and first-stage width w (torchvision fixes w = 64)."""
+
+    def __init__(self, blocks: list[int], width: int, norm_layer) -> None:
+        super().__init__(torchvision.models.resnet.BasicBlock, blocks, norm_layer=norm_layer)
+        # Rebuild the stem and stages at the new width, then rerun torchvision's initialisation on them.
+        self.inplanes = width
+        self.conv1 = nn.Conv2d(3, width, kernel_size=7, stride=2, padding=3, bias=False)
+        self.bn1 = norm_layer(width)
+        self.layer1 = self._make_layer(torchvision.models.resnet.BasicBlock, width, blocks[0])
+        for i, name in enumerate(("layer2", "layer3", "layer4"), start=1):
+            setattr(self, name, self._make_layer(torchvision.models.resnet.BasicBlock, width * 2**i, blocks[i],
+                                                 stride=2))
+        self.fc = nn.Identity()
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(m, (nn.BatchNorm2d, nn.GroupNorm)):
+                nn.init.constant_(m.weight, 1)
+                nn.init.constant_(m.bias, 0)
+
+
 class ResNetBackbone(nn.Module):
-    """torchvision ResNet-18 (weights=None) truncated after `last_layer`; submodule names match torchvision."""
+    """A torchvision ResNet (BasicBlocks) truncated after `backbone_layer`; submodule names match torchvision.
+
+    resnet18 at width 64 is torchvision's resnet18 (ImageNet weights load into it); other depths or widths are
+    assembled from torchvision's own BasicBlock the way `torchvision.models.ResNet` does it, with stage widths
+    (w, 2w, 4w, 8w) for `backbone_width` w.
+    """
 
     def __init__(self, config: ACTConfig) -> None:
         super().__init__()
         norm_layer = FrozenBatchNorm2d if config.norm == "frozen_bn" else _group_norm
-        resnet = torchvision.models.resnet18(weights=None, norm_layer=norm_layer)
         self.stage_names = ["layer1", "layer2", "layer3", "layer4"][
             : ["layer1", "layer2", "layer3", "layer4"].index(config.backbone_layer) + 1
         ]
-        self.conv1 = resnet.conv1
-        self.bn1 = resnet.bn1
-        self.relu = resnet.relu
-        self.maxpool = resnet.maxpool
+        w, blocks = config.backbone_width, {"resnet18": [2] * 4, "resnet10": [1] * 4}[config.backbone]
+        if (config.backbone, w) == ("resnet18", 64):
+            resnet = torchvision.models.resnet18(weights=None, norm_layer=norm_layer)
+        else:  # torchvision's ResNet at another width: its own BasicBlock and initialisation
+            resnet = _ResNetAtWidth(blocks, w, norm_layer)
+        self.conv1, self.bn1, self.relu, self.maxpool = resnet.conv1, resnet.bn1, resnet.relu, resnet.maxpool
         for name in self.stage_names:
             setattr(self, name, getattr(resnet, name))
         self.out_channels = config.backbone_channels
 
     def forward(self, x: Tensor) -> Tensor:
-        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))  # (B, 64, H/4, W/4)
+        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))  # (B, w, H/4, W/4)
         for name in self.stage_names:
             x = getattr(self, name)(x)
         return x  # (B, C, H/stride, W/stride)
@@ -491,11 +519,14 @@ class ACTPolicy(nn.Module):
         return groups
 
     def make_optimizer(self) -> torch.optim.AdamW:
+        # fused: one kernel for all parameters instead of a Python loop over tensors (15% of a cpu step),
+        # deterministic, so a resumed run still matches an uninterrupted one bit for bit.
         return torch.optim.AdamW(
             self.optim_param_groups(),
             lr=self.config.lr,
             betas=self.config.betas,
             weight_decay=self.config.weight_decay,
+            fused=True,
         )
 
     # ------------------------------------------------------------------------------------------------------

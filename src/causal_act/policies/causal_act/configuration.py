@@ -5,9 +5,10 @@
 
 - ``"paper"``: element graph (D x H' x W' = 512 x 15 x 20), graph tokens in the encoder, one Bernoulli(0.5)
   graph per minibatch (what the authors' code does).
-- ``"cpu"``: the same graph settings on ACT's cpu preset (256 x 8 x 10 features). Token graphs were trained
-  and compared on development seeds (README, "Why Causal-ACT fails at cpu scale"): no better (transfer 0.00
-  for both, lifted 0.20 vs 0.16, the same validation loss), so the paper's element graphs stay.
+- ``"cpu"``: the paper's graph settings on ACT's cpu preset (128 x 8 x 10 features).
+- ``"cpu-3k"``: the same on the first cpu preset (256 x 8 x 10). Token graphs were trained and compared there on
+  development seeds (docs, "Why Causal-ACT fails at cpu scale"): no better (transfer 0.00 for both, lifted
+  0.20 vs 0.16, the same validation loss), so the paper's element graphs stay.
 """
 
 from __future__ import annotations
@@ -85,12 +86,13 @@ _GRAPH_PRESETS: dict[str, dict[str, Any]] = {
     "paper": dict(graph_granularity="element", graph_encoding="tokens", graph_sampling="per_batch", graph_p=0.5),
     # The paper's graph settings: token graphs were no better on development seeds (README).
     "cpu": dict(graph_granularity="element", graph_encoding="tokens", graph_sampling="per_batch", graph_p=0.5),
+    "cpu-3k": dict(graph_granularity="element", graph_encoding="tokens", graph_sampling="per_batch", graph_p=0.5),
 }
 PRESET_NAMES = tuple(_GRAPH_PRESETS)
 
 
 def causal_act_preset(name: str) -> CausalACTConfig:
-    """A fresh `CausalACTConfig`: ACT's preset `name` ("paper" or "cpu") plus that preset's graph settings."""
+    """A fresh `CausalACTConfig`: ACT's preset `name` ("paper", "cpu", "cpu-3k") plus its graph settings."""
     if name not in _GRAPH_PRESETS:
         raise ValueError(f"unknown Causal-ACT preset {name!r}; valid presets are {list(PRESET_NAMES)}")
     return CausalACTConfig.from_act_config(act_preset(name), **_GRAPH_PRESETS[name])
