@@ -12,7 +12,7 @@ import torch
 import torchvision
 
 from causal_act.policies.act import ACTConfig, ACTPolicy, act_preset
-from causal_act.policies.act.modeling import TORCHVISION_RESNET18_FILE
+from causal_act.policies.act.modeling import TORCHVISION_RESNET18_FILE, ResNetBackbone, _group_norm
 from causal_act.policies.checkpoint import CONFIG_FILE, MODEL_FILE, CheckpointError, load_checkpoint, save_checkpoint
 from causal_act.policies.keys import ACTION, ACTION_IS_PAD, OBS_CUBE_POSE, OBS_IMAGE, OBS_QPOS
 
@@ -81,20 +81,21 @@ def make_batch(config: ACTConfig, batch_size: int = 2, seed: int = 1, n_pad: int
 # --------------------------------------------------------------------------------------------------------------
 # Shapes and presets.
 # --------------------------------------------------------------------------------------------------------------
-def test_cpu_preset_shapes():
-    config = act_preset("cpu")
+@pytest.mark.parametrize("preset, features, chunk_size", [("cpu", (128, 8, 10), 50), ("cpu-3k", (256, 8, 10), 100)])
+def test_cpu_preset_shapes(preset, features, chunk_size):
+    config = act_preset(preset)
     model = make_model(config)
-    print(f"cpu preset parameters: {model.num_parameters():,}")
-    assert model.feature_shape() == (256, 8, 10)  # layer3: stride 16 on 120 x 160
+    print(f"{preset} preset parameters: {model.num_parameters():,}")
+    assert model.feature_shape() == features  # layer3: stride 16 on 120 x 160
     batch = make_batch(config, batch_size=2)
     actions, (mu, logvar) = model(batch)
-    assert actions.shape == (2, 100, 14)
+    assert actions.shape == (2, chunk_size, 14)
     assert mu.shape == logvar.shape == (2, 32)
     loss, info = model.compute_loss(batch)
     assert set(info) == {"l1", "kl", "loss"} and torch.isfinite(loss)
     model.eval()
     chunk = model.predict_chunk(batch)
-    assert chunk.shape == (2, 100, 14) and chunk.dtype == torch.float32
+    assert chunk.shape == (2, chunk_size, 14) and chunk.dtype == torch.float32
     # predict_chunk = un-normalised forward without actions (z = 0).
     obs = {k: v for k, v in batch.items() if k not in (ACTION, ACTION_IS_PAD)}
     with torch.no_grad():
@@ -125,7 +126,7 @@ def test_paper_preset_parameter_count_and_one_step():
 
 def test_presets_and_unknown_preset():
     assert act_preset("paper").lr == 1e-5 and act_preset("paper").chunk_size == 100
-    assert act_preset("cpu").image_size == (120, 160)
+    assert act_preset("cpu").image_size == act_preset("cpu-3k").image_size == (120, 160)
     with pytest.raises(ValueError, match="paper.*cpu|cpu.*paper"):
         act_preset("huge")
 
@@ -456,3 +457,37 @@ def test_missing_backbone_weights_fall_back_to_scratch(tmp_path, monkeypatch, ca
     lines = [r.getMessage() for r in caplog.records if "ACT backbone" in r.getMessage()]
     assert len(lines) == 1 and "scratch" in lines[0]
     assert isinstance(model.backbone.bn1, torch.nn.GroupNorm)
+
+
+def test_cpu_3k_preset_is_the_first_cpu_preset():
+    """cpu-3k keeps the configuration its study (results/cpu-3k) was trained with, and torchvision's resnet18."""
+    config = act_preset("cpu-3k")
+    assert (config.backbone, config.backbone_width, config.backbone_layer) == ("resnet18", 64, "layer3")
+    assert (config.hidden_dim, config.dim_feedforward, config.n_encoder_layers, config.n_vae_encoder_layers,
+            config.n_decoder_layers, config.chunk_size, config.lr) == (256, 1024, 4, 2, 1, 100, 1e-4)
+    torch.manual_seed(0)
+    ours = ResNetBackbone(config)
+    torch.manual_seed(0)
+    reference = torchvision.models.resnet18(weights=None, norm_layer=_group_norm)
+    for name, tensor in ours.state_dict().items():
+        assert torch.equal(tensor, reference.state_dict()[name]), name  # same modules, same initialisation
+
+
+@pytest.mark.parametrize("backbone, width", [("resnet10", 32), ("resnet10", 64), ("resnet18", 32)])
+def test_backbone_depth_and_width(backbone, width):
+    config = tiny_config(backbone=backbone, backbone_width=width, backbone_layer="layer3")
+    model = make_model(config)
+    blocks = {"resnet10": 1, "resnet18": 2}[backbone]
+    assert len(model.backbone.layer3) == blocks and model.backbone.conv1.out_channels == width
+    assert model.feature_shape()[0] == config.hidden_dim and config.backbone_channels == 4 * width
+    feats = model.backbone(torch.randn(2, 3, *config.image_size))
+    assert feats.shape[1] == 4 * width and tuple(feats.shape[2:]) == config.feature_grid()
+
+
+def test_backbone_width_validation():
+    with pytest.raises(ValueError, match="backbone_width"):
+        tiny_config(backbone_width=12)
+    with pytest.raises(ValueError, match="no ImageNet weights"):
+        tiny_config(backbone="resnet10", backbone_init="imagenet", norm="frozen_bn")
+    with pytest.raises(ValueError, match="backbone"):
+        tiny_config(backbone="resnet34")

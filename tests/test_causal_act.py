@@ -397,9 +397,10 @@ def test_preset_parameter_counts():
     assert model.feature_shape() == (512, 15, 20) and model.graph_shape() == (512, 15, 20)
     assert n - n_act == 512 * 512 + 512 + 512  # Linear(D -> D) + the graph-token embedding
     assert 82_000_000 <= n_act <= 86_000_000
-    cpu = CausalACTPolicy(causal_act_preset("cpu"))
-    print(f"Causal-ACT cpu preset parameters: {cpu.num_parameters():,}; graph shape {cpu.graph_shape()}")
-    assert cpu.graph_shape() == (256, 8, 10)
+    for preset, shape in (("cpu", (128, 8, 10)), ("cpu-3k", (256, 8, 10))):
+        cpu = CausalACTPolicy(causal_act_preset(preset))
+        print(f"Causal-ACT {preset} preset parameters: {cpu.num_parameters():,}; graph shape {cpu.graph_shape()}")
+        assert cpu.graph_shape() == shape
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -110,7 +110,28 @@ def test_dry_run_trains_nothing(dataset, tmp_path, capsys):
     plan = train(_cfg(dataset, tmp_path / "dry"), dry_run=True, progress=False)
     assert plan["parameters"] > 0 and plan["steps"] == 6 and plan["estimated_minutes"] > 0
     assert not (tmp_path / "dry" / "last").exists()
-    assert "seconds_per_step" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "seconds_per_step" in printed and "precision_reason" in printed
+    assert plan["precision"] in ("fp32", "bf16") and plan["precision_reason"]
+
+
+@pytest.mark.parametrize("speedup, expected", [(0.28, "fp32"), (1.1, "fp32"), (2.4, "bf16")])
+def test_auto_precision_follows_the_measured_bf16_speedup(monkeypatch, speedup, expected):
+    """On a CPU, auto picks bf16 only where the matmul probe finds it clearly faster (not from ISA flags)."""
+    from causal_act.training import trainer
+
+    monkeypatch.setattr(trainer.torch.cuda, "is_available", lambda: False)
+    monkeypatch.setattr(trainer, "cpu_bf16_speedup", lambda: speedup)
+    precision, why = trainer.resolve_precision("auto")
+    assert precision == expected and f"{speedup:.2f}"[:3] in why
+    assert trainer.resolve_precision("fp32") == ("fp32", "asked for")
+
+
+def test_bf16_probe_measures_a_ratio():
+    from causal_act.training.trainer import cpu_bf16_speedup
+
+    ratio = cpu_bf16_speedup.__wrapped__(n=64, reps=2)
+    assert 0.0 < ratio < 100.0
 
 
 def test_blind_and_oracle_variants_train(dataset, tmp_path):
