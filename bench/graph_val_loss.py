@@ -10,7 +10,7 @@ policy cannot use; and the same on the reach alone (chunks starting in the episo
 the cube's position decides where the arm goes). The training's validation also lets the CVAE encoder see the target chunk (z = posterior
 mean); rollouts use z = 0, so the L1 at z = 0 is reported too (whole chunk and its first 25 steps). An ACT
 checkpoint gets the same numbers without graphs, for comparison.
-Writes results/cpu/diagnostics/graph_val_loss_<run name>.json.
+Writes results/cpu-3k/diagnostics/graph_val_loss_<run name>.json.
 """
 
 from __future__ import annotations
@@ -109,7 +109,7 @@ def main() -> None:
     result = {"run": str(args.run), "checkpoint": str(ckpt), "samples": len(indices), "reach_samples": len(reach),
               "val_episodes": run_info["dataset"]["val_episodes"], "granularity": getattr(config, "graph_granularity", None),
               "rows": rows, "commit": git_commit(), "machine": machine_info()}
-    out = args.out or Path("results/cpu/diagnostics") / f"graph_val_loss_{args.run.name}.json"
+    out = args.out or Path("results/cpu-3k/diagnostics") / f"graph_val_loss_{args.run.name}.json"
     write_json_atomic(out, result)
     print(f"-> {out}")
 
