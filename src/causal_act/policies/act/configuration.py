@@ -196,10 +196,14 @@ class ACTConfig:
 
         _check_int("backbone_width", self.backbone_width, minimum=8)
         if self.backbone_width % 8 != 0:
-            raise ValueError(f"ACTConfig.backbone_width must be a multiple of 8 (GroupNorm groups); got {self.backbone_width}")
+            raise ValueError(
+                f"ACTConfig.backbone_width must be a multiple of 8 (GroupNorm groups); got {self.backbone_width}"
+            )
         if (self.backbone != "resnet18" or self.backbone_width != 64) and self.backbone_init == "imagenet":
-            raise ValueError(f"ACTConfig.backbone={self.backbone!r} at width {self.backbone_width} has no ImageNet weights; "
-                             "use backbone_init='scratch'")
+            raise ValueError(
+                f"ACTConfig.backbone={self.backbone!r} at width {self.backbone_width} has no ImageNet weights; "
+                "use backbone_init='scratch'"
+            )
         # The backbone's initialisation decides its normalisation layers (see the class docstring).
         if self.backbone_init == "imagenet" and self.norm != "frozen_bn":
             raise ValueError(
