@@ -160,6 +160,9 @@ def test_resume_refuses_a_set_whose_parts_disagree(dataset, tmp_path):
         train(_cfg(dataset, late / "b", steps=9, resume=True), progress=False)
     with pytest.raises(ValueError, match="train_seed 0, this command asks for 1"):
         train(_cfg(dataset, early, steps=9, seed=1, resume=True), progress=False)
+    (early / "last" / "trainer_state.json").write_text("{torn")
+    with pytest.raises(RuntimeError, match=r"trainer_state.json is missing or not valid JSON"):
+        train(_cfg(dataset, early, steps=9, resume=True), progress=False)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -405,10 +408,21 @@ def test_unknown_top_level_key_is_refused_and_old_checkpoints_load(tmp_path):
     config.write_text(json.dumps({**meta, "extr": {"step": 2}}))
     with pytest.raises(CheckpointError, match=r"config.json: unknown top-level key\(s\) \['extr'\]"):
         load_checkpoint(ckpt)
+    config.write_text(json.dumps({**meta, "policy_type": "gpt"}))
+    with pytest.raises(CheckpointError, match=re.escape(f"checkpoint file {config}: unknown policy_type 'gpt'")):
+        load_checkpoint(ckpt)
     del meta["weights_sha256"]  # as written before the checksum existed
     config.write_text(json.dumps(meta))
     _, _, extra = load_checkpoint(ckpt)
     assert extra == {"step": 1}
+
+
+def test_a_graph_of_the_wrong_shape_is_named(tmp_path, capsys):
+    ckpt = _checkpoint(tmp_path / "causal", "causal_act")
+    np.save(tmp_path / "wrong.npy", np.ones((3, 3), np.uint8))
+    assert main(["eval", "--ckpt", str(ckpt), "--scene", "distractors", "--episodes", "1", "--workers", "1",
+                 "--out", str(tmp_path / "ev"), "--graph", str(tmp_path / "wrong.npy")]) == 2
+    assert "graph 'wrong.npy': graph of shape (3, 3)" in capsys.readouterr().err
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -314,7 +314,10 @@ def evaluate(
             f"a causal_act policy needs a graph: its compact graph has shape {tuple(model.graph_shape())} "
             f"({config.graph_granularity!r} granularity); pass the searched g* or an all-ones graph"
         )
-    runner = PolicyRunner(model, query_every=query_every, temporal_ensemble=temporal_ensemble, graph=graph)
+    try:
+        runner = PolicyRunner(model, query_every=query_every, temporal_ensemble=temporal_ensemble, graph=graph)
+    except ValueError as exc:  # name the graph (file) at fault, not only its shape
+        raise ValueError(f"graph {graph_name!r}: {exc}" if graph_name else str(exc)) from None
     graph_info = describe_graph(graph, graph_name)
     if graph_info is not None and policy_type == "causal_act" and tuple(graph.shape) == tuple(model.graph_shape()):
         graph_info["granularity"] = config.graph_granularity  # a compact graph; absent for an expanded mask

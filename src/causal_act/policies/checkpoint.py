@@ -147,7 +147,10 @@ def load_checkpoint(directory: str | Path, map_location: str | torch.device = "c
     directory = Path(directory)
     meta = read_checkpoint_metadata(directory)
     config_path = directory / CONFIG_FILE
-    policy_cls = _policy_class(meta["policy_type"])
+    try:
+        policy_cls = _policy_class(meta["policy_type"])
+    except CheckpointError as exc:
+        raise CheckpointError(f"checkpoint file {config_path}: {exc}") from None
     try:
         config = policy_cls.config_class.from_dict(meta["config"])
     except (TypeError, ValueError) as exc:

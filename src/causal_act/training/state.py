@@ -40,17 +40,21 @@ def save_training_state(directory: Path, optimizer: torch.optim.Optimizer, state
 
 
 def load_training_state(directory: Path, optimizer: torch.optim.Optimizer) -> dict:
+    from safetensors import SafetensorError
     from safetensors.torch import load_file
 
     path = directory / STATE_FILE
     try:
         state = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise RuntimeError(f"cannot resume from {directory}: {path} is missing or not valid JSON: {exc}") from exc
+    try:
         expected = state.pop(OPTIMIZER_SHA256, None)
         if expected is not None and file_sha256(directory / OPTIMIZER_FILE) != expected:
             raise ValueError(f"{directory / OPTIMIZER_FILE} does not match the checksum '{OPTIMIZER_SHA256}' in "
                              f"{path} (changed or damaged after saving)")
         tensors = load_file(str(directory / OPTIMIZER_FILE))
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, SafetensorError) as exc:
         raise RuntimeError(f"cannot resume from {directory}: {exc}") from exc
     opt = state.pop("optimizer")
     entries: dict[int, dict] = {}
