@@ -41,8 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep-failed", action="store_true", help="also keep episodes that did not reach reward 4")
     _add_image_args(p)
     p.add_argument("--preset", default=None, metavar="NAME",
-                   help="record what preset NAME (cpu | paper) trains on: its image size, rendered at the camera's "
-                        "480x640 and area-downsampled; in place of --image-size / --render-size")
+                   help="record what preset NAME (as in `train --preset`) trains on: its image size, rendered at "
+                        "the camera's 480x640 and area-downsampled; in place of --image-size / --render-size")
     p.set_defaults(func=cmd_record, image_size=None)  # None: --image-size not given (480x640 unless --preset)
 
     p = sub.add_parser("show", help="write a PNG of a scene (and an MP4 of a scripted episode)")
