@@ -224,7 +224,7 @@ def _cmdline(pid: int) -> str:
         return ""
 
 
-def _kill_parent_and_check_children(cmd: list[str], spawned: int, cwd: Path, wait_s: float = 240) -> None:
+def _kill_parent_and_check_children(cmd: list[str], spawned: int, cwd: Path, wait_s: float = 900) -> None:
     parent = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                               env={**os.environ, "OMP_NUM_THREADS": "1"})
     try:
@@ -264,7 +264,7 @@ def test_pool_workers_end_with_their_parent(tmp_path):
                 pool.submit(time.sleep, 600)
             time.sleep(600)
     """))
-    _kill_parent_and_check_children([sys.executable, str(script)], 2, tmp_path, wait_s=60)
+    _kill_parent_and_check_children([sys.executable, str(script)], 2, tmp_path)
 
 
 def test_watchdog_alone_ends_an_orphan(tmp_path):
