@@ -56,11 +56,12 @@ def recover_dir(path: str | Path) -> None:
     tmp, old = _sibling(path, TMP_SUFFIX), _sibling(path, OLD_SUFFIX)
     if old.is_dir():
         if path.exists():
-            shutil.rmtree(old)
+            shutil.rmtree(old, ignore_errors=True)
         else:
-            os.replace(old, path)
+            with contextlib.suppress(FileNotFoundError):  # another process (a DDP rank) moved it back first
+                os.replace(old, path)
     if tmp.is_dir():
-        shutil.rmtree(tmp)
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _sibling(path: Path, suffix: str) -> Path:
