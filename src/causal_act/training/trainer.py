@@ -9,6 +9,7 @@ RUN/last (with optimizer and RNG state: ``--resume`` continues from it exactly),
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import math
 import time
@@ -41,8 +42,8 @@ class TrainConfig:
     seed: int = 0
     overrides: dict = field(default_factory=dict)  # policy config fields, e.g. {"input_mode": "blind"}
     steps: int | None = None  # override the preset's training length
-    precision: str = "auto"  # auto: bf16 where the hardware has it (CUDA, AVX-512 CPUs), else fp32
-    channels_last: bool | None = None  # None: with bf16 on CPU (where it helped), else off
+    precision: str = "auto"  # auto: bf16 where it is known (CUDA) or measured (CPU probe) to be faster, else fp32
+    channels_last: bool | None = None  # None: on for CPU training (faster in fp32 and bf16), off on CUDA
     threads: int | None = None  # torch CPU threads (None: torch's default)
     val_every: int | None = None
     ckpt_every: int | None = None
@@ -55,13 +56,40 @@ class TrainConfig:
             raise ValueError(f"precision must be one of {PRECISIONS}, got '{self.precision}'")
 
 
-def resolve_precision(precision: str) -> str:
+def resolve_precision(precision: str) -> tuple[str, str]:
+    """(precision, why): "auto" becomes bf16 only where bf16 is known or measured to be faster than fp32."""
     if precision != "auto":
-        return precision
+        return precision, "asked for"
     if torch.cuda.is_available():
-        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
-    # bf16 matmuls are fast only with AVX-512-BF16 / AMX; on AVX2 they are emulated and ~10x slower.
-    return "bf16" if torch.backends.cpu.get_cpu_capability().startswith("AVX512") else "fp32"
+        if torch.cuda.is_bf16_supported():
+            return "bf16", "CUDA device with bf16 support"
+        return "fp32", "CUDA device without bf16 support"
+    # On CPUs, bf16 matmuls are fast only with AVX-512-BF16 or AMX; elsewhere (AVX2, and AVX-512 without BF16)
+    # they are emulated and 2-10x slower. The ISA flags do not tell the whole story, so measure.
+    ratio = cpu_bf16_speedup()
+    if ratio >= BF16_MIN_SPEEDUP:
+        return "bf16", f"bf16 matmul measured {ratio:.1f}x faster than fp32 on this CPU"
+    return "fp32", f"bf16 matmul measured {ratio:.2f}x the speed of fp32 on this CPU (bf16 needs >= {BF16_MIN_SPEEDUP}x)"
+
+
+BF16_MIN_SPEEDUP = 1.3  # below this the autocast casts eat the gain
+
+
+@functools.lru_cache(maxsize=1)
+def cpu_bf16_speedup(n: int = 512, reps: int = 8) -> float:
+    """bf16 over fp32 matmul throughput on this CPU (a probe of about 0.1 s, cached per process)."""
+    def rate(dtype: torch.dtype) -> float:
+        a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
+        a @ b  # warm-up (kernel selection, oneDNN primitive cache)
+        best = math.inf
+        for _ in range(3):
+            start = time.perf_counter()
+            for _ in range(reps):
+                a @ b
+            best = min(best, time.perf_counter() - start)
+        return 1.0 / best
+
+    return rate(torch.bfloat16) / rate(torch.float32)
 
 
 class LossModule(nn.Module):
@@ -97,9 +125,9 @@ class Plan:
         self.schedule = Schedule(**{**sched.to_dict(), **changes})
         self.total_steps = self.schedule.total_steps(len(self.train_eps), pc.batch_size)
         self.stats = normalization_stats(self.demos, self.train_eps)
-        self.precision = resolve_precision(cfg.precision)
-        self.channels_last = cfg.channels_last if cfg.channels_last is not None else (
-            self.precision == "bf16" and not torch.cuda.is_available())
+        self.precision, self.precision_reason = resolve_precision(cfg.precision)
+        # channels_last made a cpu step 1.8x faster in fp32 (bench/train_speed.py) and helps bf16 too.
+        self.channels_last = cfg.channels_last if cfg.channels_last is not None else not torch.cuda.is_available()
 
     def dataset_info(self) -> dict:
         return {"path": str(self.cfg.data), "scene": self.demos.scene, "seeds": self.demos.seeds,
@@ -114,7 +142,8 @@ class Plan:
             "train_val_episodes": [len(self.train_eps), len(self.val_eps)],
             "steps": self.total_steps, "batch_size": pc.batch_size,
             "epochs_equivalent": round(self.total_steps / math.ceil(len(self.train_eps) / pc.batch_size), 1),
-            "image_size": list(pc.image_size), "precision": self.precision, "channels_last": self.channels_last,
+            "image_size": list(pc.image_size), "precision": self.precision, "precision_reason": self.precision_reason,
+            "channels_last": self.channels_last,
             "schedule": self.schedule.to_dict(),
         }
 
