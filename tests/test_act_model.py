@@ -13,7 +13,14 @@ import torchvision
 
 from causal_act.policies.act import ACTConfig, ACTPolicy, act_preset
 from causal_act.policies.act.modeling import TORCHVISION_RESNET18_FILE, ResNetBackbone, _group_norm
-from causal_act.policies.checkpoint import CONFIG_FILE, MODEL_FILE, CheckpointError, load_checkpoint, save_checkpoint
+from causal_act.policies.checkpoint import (
+    CONFIG_FILE,
+    MODEL_FILE,
+    WEIGHTS_SHA256,
+    CheckpointError,
+    load_checkpoint,
+    save_checkpoint,
+)
 from causal_act.policies.keys import ACTION, ACTION_IS_PAD, OBS_CUBE_POSE, OBS_IMAGE, OBS_QPOS
 
 # 2 cores. Override with CAUSAL_ACT_TEST_THREADS=1 when other jobs load the machine: oversubscribed OpenMP
@@ -282,6 +289,11 @@ def test_corrupt_or_mismatched_checkpoint_gives_clear_error(tmp_path):
     wide = make_model(tiny_config(dim_feedforward=256))
     wide_dir = save_checkpoint(tmp_path / "wide", wide, wide.config, {})
     (ckpt / MODEL_FILE).write_bytes((wide_dir / MODEL_FILE).read_bytes())
+    with pytest.raises(CheckpointError, match="does not match the checksum"):  # caught by the checksum first
+        load_checkpoint(ckpt)
+    meta = json.loads((ckpt / CONFIG_FILE).read_text())  # a consistent set whose weights fit another config
+    meta[WEIGHTS_SHA256] = json.loads((wide_dir / CONFIG_FILE).read_text())[WEIGHTS_SHA256]
+    (ckpt / CONFIG_FILE).write_text(json.dumps(meta))
     with pytest.raises(CheckpointError, match=r"model\.safetensors: key '[a-z_.0-9]*linear1\.(weight|bias)' has shape"):
         load_checkpoint(ckpt)
 
