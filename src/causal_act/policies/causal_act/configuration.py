@@ -84,7 +84,7 @@ class CausalACTConfig(ACTConfig):
 _GRAPH_PRESETS: dict[str, dict[str, Any]] = {
     # The paper / the authors' code.
     "paper": dict(graph_granularity="element", graph_encoding="tokens", graph_sampling="per_batch", graph_p=0.5),
-    # The paper's graph settings: token graphs were no better on development seeds (README).
+    # The paper's graph settings (token graphs were no better on cpu-3k's development seeds, docs/results.md).
     "cpu": dict(graph_granularity="element", graph_encoding="tokens", graph_sampling="per_batch", graph_p=0.5),
     "cpu-3k": dict(graph_granularity="element", graph_encoding="tokens", graph_sampling="per_batch", graph_p=0.5),
 }
