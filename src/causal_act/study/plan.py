@@ -33,7 +33,7 @@ DEFAULT_EVAL_EPISODES = 200
 DEFAULT_SEARCH_ITERATIONS = 50
 DEFAULT_RANDOM_GRAPHS = 5
 
-# Rough costs on the project's 2-core CPU machine (docs/benchmarks.md, docs/cpu_preset.md), only for --dry-run estimates.
+# Rough costs on the 2-core CPU machine (docs/benchmarks.md, docs/cpu_preset.md), only for --dry-run estimates.
 RECORD_SECONDS_PER_EPISODE = 10.0  # renders at 480 x 640 every step
 TRAIN_SECONDS_PER_STEP = {"cpu": 0.4, "cpu-3k": 1.14, "paper": 9.6}
 EPISODE_SECONDS = {"cpu": 1.0, "cpu-3k": 1.0, "paper": 3.0}  # one policy rollout (eval or search)
