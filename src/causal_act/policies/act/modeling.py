@@ -519,14 +519,13 @@ class ACTPolicy(nn.Module):
         return groups
 
     def make_optimizer(self) -> torch.optim.AdamW:
-        # fused: one kernel for all parameters instead of a Python loop over tensors (15% of a cpu step),
-        # deterministic, so a resumed run still matches an uninterrupted one bit for bit.
+        # torch's default per-tensor loop: fused and foreach were no faster on a quiet cpu-3k step (1.36 / 1.46
+        # vs 1.38 s, 1 thread), and fused broke the bit-exact resume test (docs/cpu_preset.md).
         return torch.optim.AdamW(
             self.optim_param_groups(),
             lr=self.config.lr,
             betas=self.config.betas,
             weight_decay=self.config.weight_decay,
-            fused=True,
         )
 
     # ------------------------------------------------------------------------------------------------------
