@@ -77,9 +77,9 @@ def variant_spec(name: str, args) -> dict:
                             argv=["--impl", "causal_act", "--preset", "cpu-3k", "--channels-last", "1"]),
         "main-cpu": dict(python=args.python, pythonpath=main_src, config="cpu", code="main",
                          argv=["--impl", "causal_act", "--preset", "cpu", "--channels-last", "1"]),
-        "lerobot-cpu": dict(python=args.lerobot_python, pythonpath=None, config="cpu", code="lerobot 0.4.4",
+        "lerobot-cpu": dict(python=args.lerobot_python, pythonpath=main_src, config="cpu", code="lerobot 0.4.4",
                             argv=["--impl", "lerobot", "--config", json.dumps(act_preset("cpu").to_dict())]),
-        "lerobot-cpu-3k": dict(python=args.lerobot_python, pythonpath=None, config="cpu-3k", code="lerobot 0.4.4",
+        "lerobot-cpu-3k": dict(python=args.lerobot_python, pythonpath=main_src, config="cpu-3k", code="lerobot 0.4.4",
                                argv=["--impl", "lerobot", "--config", json.dumps(act_preset("cpu-3k").to_dict())]),
         "main-cpu-lrtorch": dict(python=args.lerobot_python, pythonpath=main_src, config="cpu",
                                  code="main on LeRobot's venv",
@@ -101,7 +101,7 @@ def run_worker(name: str, spec: dict, args, flops: bool) -> dict:
     if proc.returncode != 0 or not lines:
         raise SystemExit(f"{name} failed (exit {proc.returncode}):\n{' '.join(cmd)}\n{proc.stderr[-4000:]}")
     out = json.loads(lines[-1].split(" ", 1)[1])
-    if spec["pythonpath"] and not out["code"].startswith(spec["pythonpath"]):
+    if "causal_act" in spec["argv"] and not out["code"].startswith(spec["pythonpath"]):
         raise SystemExit(f"{name} imported causal_act from {out['code']}, not {spec['pythonpath']}")
     return out
 

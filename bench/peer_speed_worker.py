@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import platform
 import sys
@@ -74,7 +73,7 @@ def build_causal_act(args):
         K.ACTION: torch.randn(b, cfg.chunk_size, cfg.action_dim, generator=g),
         K.ACTION_IS_PAD: torch.zeros(b, cfg.chunk_size, dtype=torch.bool),
     }
-    opt = model.make_optimizer()  # the trainer's optimizer (fused AdamW on main, per-tensor loop before)
+    opt = model.make_optimizer()  # the trainer's optimizer (torch's default AdamW)
     info = {"code": os.path.dirname(os.path.dirname(os.path.abspath(causal_act.__file__))),
             "config": cfg.to_dict(), "parameters": model.num_parameters(),
             "backbone_parameters": n_params(model.backbone),
@@ -85,37 +84,18 @@ def build_causal_act(args):
 # ----------------------------------------------------------------------------------------------------------
 # LeRobot
 # ----------------------------------------------------------------------------------------------------------
-def _group_norm(num_channels: int, max_groups: int = 32):
-    # causal_act.policies.act.modeling._group_norm
-    return torch.nn.GroupNorm(math.gcd(num_channels, max_groups), num_channels)
+class _FeatureMap(torch.nn.Module):
+    """Our backbone (causal_act's ResNetBackbone) with the output LeRobot's ACT reads: {"feature_map": (B, C, h, w)}."""
 
+    def __init__(self, c: dict):
+        super().__init__()
+        from causal_act.policies.act.configuration import ACTConfig
+        from causal_act.policies.act.modeling import ResNetBackbone
 
-def our_resnet(c: dict):
-    """Our backbone's shape from torchvision's parts (causal_act.policies.act.modeling.ResNetBackbone): BasicBlocks
-    (2 per stage for resnet18, 1 for resnet10), stage widths (w, 2w, 4w, 8w), GroupNorm for norm=group_norm."""
-    import torchvision
-    from torch import nn
+        self.body = ResNetBackbone(ACTConfig.from_dict(c))
 
-    norm_layer = _group_norm if c["norm"] == "group_norm" else torchvision.ops.misc.FrozenBatchNorm2d
-    w, blocks = c["backbone_width"], {"resnet18": [2] * 4, "resnet10": [1] * 4}[c["backbone"]]
-    if (c["backbone"], w) == ("resnet18", 64):
-        return torchvision.models.resnet18(weights=None, norm_layer=norm_layer)
-    block = torchvision.models.resnet.BasicBlock
-    resnet = torchvision.models.ResNet(block, blocks, norm_layer=norm_layer)
-    resnet.inplanes = w
-    resnet.conv1 = nn.Conv2d(3, w, kernel_size=7, stride=2, padding=3, bias=False)
-    resnet.bn1 = norm_layer(w)
-    resnet.layer1 = resnet._make_layer(block, w, blocks[0])
-    for i, name in enumerate(("layer2", "layer3", "layer4"), start=1):
-        setattr(resnet, name, resnet._make_layer(block, w * 2**i, blocks[i], stride=2))
-    resnet.fc = nn.Identity()
-    for m in resnet.modules():
-        if isinstance(m, nn.Conv2d):
-            nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
-        elif isinstance(m, (nn.BatchNorm2d, nn.GroupNorm)):
-            nn.init.constant_(m.weight, 1)
-            nn.init.constant_(m.bias, 0)
-    return resnet
+    def forward(self, x):
+        return {"feature_map": self.body(x)}
 
 
 def lerobot_config(c: dict, batch_size: int):
@@ -145,14 +125,13 @@ def lerobot_config(c: dict, batch_size: int):
 def build_lerobot(args):
     """LeRobot's ACTPolicy at our configuration. LeRobot's ACT always takes torchvision's `vision_backbone` up to
     layer4 with FrozenBatchNorm2d; ours is ResNet-18/10 at width w up to `backbone_layer` with GroupNorm. So, after
-    building its policy, its `model.backbone` (an IntermediateLayerGetter) is replaced by one over our shape of
-    ResNet, ending at our layer, and the 1x1 projection of the image features (`encoder_img_feat_input_proj`) is
-    rebuilt for that channel count. Everything else (CVAE encoder, transformer, heads, loss, param groups, its
-    own optimizer preset) is LeRobot's."""
+    building its policy, its `model.backbone` is replaced by ours (causal_act's ResNetBackbone, ending at our
+    layer; the LeRobot variants run with PYTHONPATH=main's src for that), and the 1x1 projection of the image
+    features (`encoder_img_feat_input_proj`) is rebuilt for that channel count. Everything else (CVAE encoder,
+    transformer, heads, loss, param groups, its own optimizer preset) is LeRobot's."""
     import lerobot
     from lerobot.policies.act.modeling_act import ACTPolicy
     from torch import nn
-    from torchvision.models._utils import IntermediateLayerGetter
 
     c = json.loads(args.config)
     if c["loss"] != "l1" or c["use_all_decoder_layers"] or c["input_mode"] != "image":
@@ -161,7 +140,7 @@ def build_lerobot(args):
     torch.manual_seed(0)
     policy = ACTPolicy(lcfg)
     channels = c["backbone_width"] * {"layer3": 4, "layer4": 8}[c["backbone_layer"]]
-    policy.model.backbone = IntermediateLayerGetter(our_resnet(c), return_layers={c["backbone_layer"]: "feature_map"})
+    policy.model.backbone = _FeatureMap(c)
     policy.model.encoder_img_feat_input_proj = nn.Conv2d(channels, c["hidden_dim"], kernel_size=1)
     policy.train()
     g = torch.Generator().manual_seed(0)
