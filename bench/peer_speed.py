@@ -14,7 +14,7 @@ Samples/s of one training step (forward + loss, backward, AdamW step; fp32; batc
 | variant | code | configuration |
 | --- | --- | --- |
 | old-cpu-3k | c34a1f3 (its `cpu` = today's `cpu-3k`), as its fp32 trainer: contiguous, per-tensor AdamW | cpu-3k |
-| main-cpu-3k | main, as its trainer runs on a CPU: channels_last, fused AdamW | cpu-3k |
+| main-cpu-3k | main, as its trainer runs on a CPU: channels_last, torch's default AdamW | cpu-3k |
 | main-cpu | main, the new `cpu` preset | cpu |
 | lerobot-cpu | LeRobot 0.4.4's ACTPolicy in its own venv (its torch), backbone of our shape | cpu |
 | lerobot-cpu-3k | the same at cpu-3k | cpu-3k |
@@ -35,7 +35,7 @@ layer3 with GroupNorm (and `cpu` is a ResNet-10 at width 32, not a torchvision n
 LeRobot's backbone by the same torchvision-built ResNet ours is, ending at our layer, and rebuilds the 1x1 input
 projection for its channels; the backbone's parameter count is checked equal to ours. What still differs is
 each code's own: LeRobot gets normalised float images (its pre-processor's work is not timed), ours normalises
-its uint8 images inside the step; LeRobot's optimizer is its preset's torch AdamW (no `fused`), ours fused on
+its uint8 images inside the step; both use torch's default AdamW (no `fused`) on
 main; neither clips gradients (LeRobot's training script clips at norm 10, our trainer does not); LeRobot's torch
 is its own (< 2.11), which the control variant main-cpu-lrtorch measures. Parameters come out equal (1,412,462 at
 cpu, 8,707,470 at cpu-3k) and so do the convolution FLOPs; LeRobot's step counts ~6% more GFLOP because its CVAE
