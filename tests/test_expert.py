@@ -42,3 +42,28 @@ def test_no_robot_distractor_contact_in_physical_mode(expert, scene):
         if seed < 5:
             _, q_clean, _, _ = run_expert(clean, expert, seed)
             np.testing.assert_allclose(q_phys, q_clean, atol=1e-9)
+
+
+def test_plan_is_a_continuous_function_of_the_cube(expert):
+    """Neighbouring cubes get neighbouring joint targets, on one wrist twin (|forearm_roll| <= pi/2).
+
+    The expert once solved its whole path in Cartesian space from rest, and the right wrist ended on one of
+    two kinematic twins depending on the cube's y (forearm_roll +2.9 at y = 0.48, 0.0 at 0.50, -2.9 at 0.52):
+    demonstrations about pi apart for cubes 1 cm apart, which an imitation policy cannot average.
+    """
+    from causal_act.expert.ik import canonical_wrist
+
+    ys = np.linspace(0.40, 0.60, 41)  # 5 mm apart, across the whole spawn range
+    for x in (0.0, 0.2):
+        plans = [expert.reset(np.array([x, y, 0.02, 1, 0, 0, 0])).copy() for y in ys]
+        for plan in plans:
+            roll = plan[:, [3, 10]]  # forearm_roll of the left and the right arm
+            assert np.all(np.abs(roll) <= np.pi / 2 + 1e-9)
+            assert np.abs(np.diff(plan[:, :6], axis=0)).max() < 0.1  # no jump between steps
+            assert np.abs(np.diff(plan[:, 7:13], axis=0)).max() < 0.1
+        between = np.abs(np.diff(np.stack(plans), axis=0)).max()  # (y, step, joint) -> largest change
+        assert between < 0.3, f"x={x}: joint targets of cubes 5 mm apart differ by {between:.2f} rad"  # twins: ~pi
+    q = np.array([0.1, -0.5, 0.6, 2.8, -0.3, -2.6])
+    twin = canonical_wrist(q)
+    np.testing.assert_allclose(twin, [0.1, -0.5, 0.6, 2.8 - np.pi, 0.3, -2.6 + np.pi])
+    np.testing.assert_array_equal(canonical_wrist(twin), twin)

@@ -17,6 +17,23 @@ def rotation_error(target_quat: np.ndarray, current_quat: np.ndarray) -> np.ndar
     return err
 
 
+def canonical_wrist(q: np.ndarray) -> np.ndarray:
+    """The wrist twin of joint angles ``q`` (waist, shoulder, elbow, forearm_roll, wrist_angle, wrist_rotate)
+    whose forearm roll lies in [-pi/2, pi/2].
+
+    A 6-joint arm reaches every wrist orientation in two ways: (roll, angle, rotate) and
+    (roll + pi, -angle, rotate + pi) give the same tool pose. A solver warm-started along a path keeps whichever
+    twin it started on, so which twin it ends on depends on the target; picking one by rule keeps joint
+    targets a continuous function of the target.
+    """
+    q = np.array(q, float)
+    if abs(q[3]) > np.pi / 2:
+        q[3] -= np.copysign(np.pi, q[3])
+        q[4] = -q[4]
+        q[5] = (q[5] + 2 * np.pi) % (2 * np.pi) - np.pi  # rotate + pi, wrapped into [-pi, pi)
+    return q
+
+
 class ArmIK:
     """Solve joint angles that put a site at a target pose, warm-started from the last solution."""
 

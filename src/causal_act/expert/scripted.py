@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from causal_act.expert.ik import ArmIK
+from causal_act.expert.ik import ArmIK, canonical_wrist
 from causal_act.sim import constants as C
 from causal_act.sim.model import TOOL_SITES, build_model
 
@@ -139,12 +139,30 @@ class ScriptedExpert:
         ]
 
     def _solve(self, arm: str, waypoints, start: int = 0) -> np.ndarray:
-        """(EPISODE_STEPS - start, 7) joint targets + gripper, warm-started along the trajectory."""
+        """(EPISODE_STEPS - start, 7) joint targets + gripper, warm-started along the trajectory.
+
+        From rest (``start == 0``) the arm first moves in joint space to its first waypoint, solved on the
+        canonical wrist twin (``canonical_wrist``); from there the tool follows the waypoints in Cartesian
+        space. Solving the whole path in Cartesian space from rest would put the wrist on either twin
+        depending on the cube's position (the rest pose's wrist angle has the opposite sign to most
+        targets'), so that neighbouring cubes got joint targets about pi apart.
+        """
         ik = self._ik[arm]
-        if start == 0:
-            ik.set_robot_qpos(C.START_ARM_POSE)
         out = np.zeros((C.EPISODE_STEPS - start, 7))
-        for i, t in enumerate(range(start, C.EPISODE_STEPS)):
+        first = 0
+        if start == 0:
+            t_first, pos, quat, _ = waypoints[1]
+            rest = C.START_ARM_POSE[:6]
+            ik.set_robot_qpos(C.START_ARM_POSE)
+            target = canonical_wrist(ik.solve(pos, quat, iterations=100))
+            ik.data.qpos[ik.qpos_idx] = target
+            target = ik.solve(pos, quat, iterations=100)  # polish the twin (it is exact up to joint limits)
+            for t in range(t_first):
+                a = (t + 1) / t_first
+                out[t, :6] = (1 - a) * rest + a * target
+                out[t, 6] = _interpolate(waypoints, t + 1)[2]
+            first = t_first
+        for i, t in enumerate(range(start + first, C.EPISODE_STEPS), start=first):
             pos, quat, grip = _interpolate(waypoints, t + 1)  # where the arm should be after step t
             out[i, :6] = ik.solve(pos, quat, iterations=30 if i == 0 else 10)
             out[i, 6] = grip
