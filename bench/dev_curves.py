@@ -10,7 +10,8 @@ arm joints' predicted targets (grippers excluded) over the validation episodes' 
 [200, 300), where the left arm takes the cube, with z = 0 as at inference. A Causal-ACT run is evaluated under
 N random graphs of its training distribution (`--graph random:N` of `causal-act eval`; the rates are the mean
 over graphs) and its hand-over error under one random graph per sample. Writes OUT/<label>.json per run
-(resumable: finished evaluations are kept) and OUT/learning_curves.png with all runs.
+(resumable: finished evaluations are kept; a run still training contributes its snapshots only, so the script
+can follow trainings as they go) and OUT/learning_curves.png with all runs.
 """
 
 from __future__ import annotations
@@ -96,7 +97,10 @@ def curve(label: str, run: Path, data: Path, seeds: list[int], graphs: int, work
     done = {p["step"]: p for p in json.loads(path.read_text())["points"]} if path.exists() else {}
     val = {r["step"]: r for r in read_jsonl(run / "metrics.jsonl") if "val_loss" in r}
     points = []
+    finished = (run / "summary.json").exists()
     for step, ckpt in checkpoints(run):
+        if ckpt.parent.name != "snapshots" and not finished:
+            continue  # a run still training: its snapshots only (RUN/last moves on)
         if step in done and ckpt.parent.name == "snapshots":
             points.append(done[step])
             continue
