@@ -21,10 +21,11 @@ from causal_act.policies.causal_act.graph import (
     sample_graph,
     unpack_graph,
 )
+from causal_act.policies.causal_act.graph_io import load_graph, save_graph
 from causal_act.policies.checkpoint import load_checkpoint, save_checkpoint
 from causal_act.policies.factory import make_policy, policy_config
 from causal_act.policies.keys import ACTION, ACTION_IS_PAD, GRAPH, OBS_IMAGE, OBS_QPOS
-from causal_act.search import TargetedInterventionSearch, load_graph, save_graph
+from causal_act.search import TargetedInterventionSearch
 from causal_act.search.intervention import _loo_r2
 
 

@@ -43,6 +43,8 @@ class StubPolicy:
         self.t = 0  # set by the test loop: the step the policy is queried at
         self.masks = []
 
+    graph_mask = ACTPolicy.graph_mask  # the policy checks the graph (input mode, shape), as a real one does
+
     def feature_shape(self):
         return self._feature_shape
 

@@ -14,10 +14,10 @@ from causal_act.cli.main import main
 from causal_act.evaluation.policy_runner import PolicyRunner
 from causal_act.policies.act import ACTConfig, ACTPolicy
 from causal_act.policies.causal_act import CausalACTConfig, CausalACTPolicy, expand_graph
+from causal_act.policies.causal_act.graph_io import load_graph
 from causal_act.policies.checkpoint import save_checkpoint
 from causal_act.policies.keys import ACTION, OBS_QPOS
 from causal_act.search import run as search_run
-from causal_act.search.intervention import load_graph
 from causal_act.search.run import run_search
 from causal_act.sim.env import ImagePipeline
 from causal_act.utils.io import read_jsonl

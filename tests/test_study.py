@@ -13,21 +13,12 @@ import numpy as np
 import pytest
 
 from causal_act.cli.main import main
-from causal_act.study import plan as P
 from causal_act.study import stages as S
-from causal_act.study.plan import (
-    CHANGED,
-    DONE,
-    NEEDED,
-    NOT_NEEDED,
-    RERUN,
-    StudyConfig,
-    build_plan,
-    needed_stages,
-    plan_stages,
-    plan_status,
-)
+from causal_act.study.config import StudyConfig
+from causal_act.study.methods import METHOD_NAMES
+from causal_act.study.plan import build_plan, plan_stages
 from causal_act.study.runner import run_stages, run_study
+from causal_act.study.stage import CHANGED, DONE, KINDS, NEEDED, NOT_NEEDED, RERUN, needed_stages, plan_status
 from causal_act.study.tables import t_interval, write_tables
 from causal_act.utils.io import read_jsonl
 
@@ -50,7 +41,7 @@ def _cfg(tmp_path, **kw) -> StudyConfig:
 # --------------------------------------------------------------------------------------------------------------
 def test_plan_has_every_stage_of_both_tables(tmp_path):
     stages = build_plan("cpu", [0, 1], tmp_path / "out", tmp_path / "work", episodes=50, eval_episodes=200)
-    kinds = {k: [s for s in stages if s.kind == k] for k in P.KINDS}
+    kinds = {k: [s for s in stages if s.kind == k] for k in KINDS}
     assert sorted(s.params["scene"] for s in kinds["record"]) == sorted(
         ["distractors", "randomized:inf", "randomized:6", "randomized:3", "randomized:0"])
     assert all(s.params["episodes"] == 50 for s in kinds["record"])
@@ -60,7 +51,7 @@ def test_plan_has_every_stage_of_both_tables(tmp_path):
     # ACT, Causal-ACT and 4 DR rows have ID + OOD, the two ablations OOD only: 2 x (6 x 2 + 2) evaluations.
     evals = kinds["eval"]
     assert len(evals) == 28
-    assert {s.params["method"] for s in evals} == set(P.METHOD_NAMES) == {
+    assert {s.params["method"] for s in evals} == set(METHOD_NAMES) == {
         "ACT", "Causal-ACT", "ACT + DR (k=inf)", "ACT + DR (k=6)", "ACT + DR (k=3)", "ACT + DR (k=0)",
         "Causal-ACT (random graph)", "Causal-ACT (full graph)"}
     assert {tuple(s.params["seeds"]) for s in evals} == {(EVAL0, EVAL0 + 199)}  # paired: one seed range
@@ -312,7 +303,7 @@ def test_tables_from_fixtures(tmp_path):
     assert {(m["train_seed"], m["split"]) for m in causal["missing"]} == {(1, "ood"), (1, "id")}
 
     t2 = json.loads((cfg.out / "table2.json").read_text())["rows"]
-    assert [r["method"] for r in t2] == list(P.METHOD_NAMES) and all("id" not in r for r in t2)
+    assert [r["method"] for r in t2] == list(METHOD_NAMES) and all("id" not in r for r in t2)
     full = next(r for r in t2 if r["method"] == "Causal-ACT (full graph)")
     assert full["ood"] == {"touched": 0.1, "lifted": 0.05, "transfer": 0.0}
     assert next(r for r in t2 if r["method"] == "ACT + DR (k=0)")["ood"] is None  # no evaluation: shown missing

@@ -1,10 +1,14 @@
 """Disjoint seed ranges: no evaluation ever runs on a seed a dataset, a choice or a search has seen.
 
 A seed fixes an episode completely (cube pose and, in randomized scenes, the distractors), so keeping the
-ranges apart is what makes held-out numbers held-out.
+ranges apart is what makes held-out numbers held-out. The held-out *scene* is named here too: policies are
+trained in ID_SCENE and tested out of distribution in OOD_SCENE, where every evaluation is logged with a reason.
 """
 
 from __future__ import annotations
+
+ID_SCENE = "distractors"  # the training scene of ACT and Causal-ACT
+OOD_SCENE = "clean"  # the paper's out-of-distribution test scene
 
 SEED_RANGES = {
     "data": (0, 100_000),  # demonstrations

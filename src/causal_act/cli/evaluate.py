@@ -57,11 +57,11 @@ def _run_folder(ckpt: Path) -> Path:
 
 
 def cmd_eval(args) -> int:
-    from causal_act.evaluation.graphs import RANDOM_SUMMARY_FILE, combine_summaries, graph_tag, resolve_graphs
-    from causal_act.evaluation.rollout import evaluate, markdown_table, resolve_checkpoint
+    from causal_act.evaluation.graph_spec import graph_tag
+    from causal_act.evaluation.graphs import RANDOM_SUMMARY_FILE, evaluate_graphs, resolve_graphs
+    from causal_act.evaluation.rollout import markdown_table, resolve_checkpoint
     from causal_act.policies.checkpoint import read_checkpoint_metadata
     from causal_act.sim.scene import load_scene
-    from causal_act.utils.io import write_json_atomic
 
     scene = load_scene(args.scene)  # fail fast on a bad scene name or file
     if args.episodes <= 0:
@@ -82,20 +82,17 @@ def cmd_eval(args) -> int:
     folder += f"_graph-{graph_tag(args.graph)}" if args.graph else ""
     out = args.out or _run_folder(args.ckpt) / "eval" / folder
     requested = {"image_size": args.image_size, "render_size": args.render_size, "quality": args.quality}
-    several = len(graphs) > 1  # random:N: one subfolder per graph, the combined summary beside them
-    summaries = []
-    for graph_name, graph in graphs:
-        graph_out = out / graph_name if several else out
-        summaries.append(evaluate(
-            ckpt_dir, scene, range(args.seed_start, args.seed_start + args.episodes), graph_out,
-            workers=args.workers, query_every=args.query_every, temporal_ensemble=args.temporal_ensemble,
-            videos=args.videos, graph=graph, graph_name=graph_name, image_pipeline=requested,
-            allow_seed_overlap=args.allow_seed_overlap, ood_log=args.ood_log, why=args.why,
-        ))
-        print(f"wrote {graph_out / 'summary.json'} ({summaries[-1]['seconds_per_episode']:.1f} s per episode)")
-    if several:
-        combined = combine_summaries(summaries, [n for n, _ in graphs])
-        write_json_atomic(out / RANDOM_SUMMARY_FILE, combined)
+
+    def report(folder: Path, summary: dict) -> None:
+        print(f"wrote {folder / 'summary.json'} ({summary['seconds_per_episode']:.1f} s per episode)")
+
+    summaries, combined = evaluate_graphs(
+        ckpt_dir, scene, range(args.seed_start, args.seed_start + args.episodes), out, graphs, report=report,
+        workers=args.workers, query_every=args.query_every, temporal_ensemble=args.temporal_ensemble,
+        videos=args.videos, image_pipeline=requested, allow_seed_overlap=args.allow_seed_overlap,
+        ood_log=args.ood_log, why=args.why,
+    )
+    if combined is not None:
         print(markdown_table(summaries))
         print(f"{len(graphs)} random graphs x {args.episodes} episodes: " + ", ".join(
             f"{k} {combined[k]['mean']:.2f} [{combined[k]['min']:.2f}, {combined[k]['max']:.2f}]"

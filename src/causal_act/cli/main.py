@@ -92,7 +92,7 @@ def cmd_record(args) -> int:
     if args.preset is not None:
         if args.image_size is not None or args.render_size is not None:
             raise ValueError("--preset sets the image size: give --preset or --image-size / --render-size, not both")
-        from causal_act.study.plan import recording_pipeline  # the study's rule: the preset's size, from 480x640
+        from causal_act.study.config import recording_pipeline  # the study's rule: the preset's size, from 480x640
 
         pipeline = recording_pipeline(args.preset)
         image_size, render_size = pipeline["image_size"], pipeline["render_size"]
@@ -134,7 +134,7 @@ def cmd_show(args) -> int:
 
 def cmd_quickstart(args) -> int:
     from causal_act.cli.reproduce import finish_report
-    from causal_act.study.plan import QUICKSTART_STUDY, StudyConfig
+    from causal_act.study.config import QUICKSTART_STUDY, StudyConfig
     from causal_act.study.runner import run_study
     from causal_act.visualize.scenes import scene_overview
 

@@ -7,14 +7,10 @@ from pathlib import Path
 
 
 def add_subcommands(sub) -> None:
-    from causal_act.study.plan import (
-        DEFAULT_EPISODES,
-        DEFAULT_EVAL_EPISODES,
-        DEFAULT_RANDOM_GRAPHS,
-        DEFAULT_SEARCH_ITERATIONS,
-        METHODS,
-        TRAIN_SECONDS_PER_STEP,
-    )
+    from causal_act.evaluation.graph_spec import DEFAULT_RANDOM_GRAPHS
+    from causal_act.study.config import DEFAULT_EPISODES, DEFAULT_EVAL_EPISODES, DEFAULT_SEARCH_ITERATIONS
+    from causal_act.study.costs import TRAIN_SECONDS_PER_STEP
+    from causal_act.study.methods import METHODS
 
     aliases = ", ".join(f"{m.alias} = {m.name!r}" for m in METHODS)
     p = sub.add_parser(
@@ -53,7 +49,8 @@ def add_subcommands(sub) -> None:
 
 
 def study_config(args):
-    from causal_act.study.plan import METHOD_NAMES, StudyConfig, method_by_name
+    from causal_act.study.config import StudyConfig
+    from causal_act.study.methods import METHOD_NAMES, method_by_name
 
     methods = METHOD_NAMES if args.only is None else tuple(dict.fromkeys(method_by_name(m).name for m in args.only))
     return StudyConfig(
@@ -83,7 +80,7 @@ def cmd_reproduce(args) -> int:
 
 def finish_report(cfg, report) -> int:
     """Print Table 1, the findings and what failed; exit status 1 if any stage failed."""
-    from causal_act.study.plan import format_duration
+    from causal_act.study.costs import format_duration
 
     for name in ("table1.md", "findings.md"):
         if (cfg.out / name).is_file():

@@ -6,45 +6,26 @@
   every evaluation draws the same ones. They are the baseline g* has to beat: the training distribution;
 - a .npy file: a compact graph of the policy's granularity or an expanded mask (see `PolicyRunner`).
 
-`combine_summaries` turns the per-graph summaries of ``random:N`` into one: mean and range of each rate.
+`evaluate_graphs` evaluates under each of them (one subfolder per graph when there are several) and, for
+``random:N``, writes `combine_summaries` of the per-graph summaries beside them: mean and range of each rate.
+The grammar of the spec itself is in `graph_spec`.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from causal_act.evaluation.rollout import load_graph as load_graph_array
-from causal_act.evaluation.rollout import note
+from causal_act.evaluation.graph_spec import parse_graph_spec
+from causal_act.evaluation.rollout import evaluate, note
+from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, as_graph_array, load_graph
+from causal_act.utils.io import write_json_atomic
 
-DEFAULT_RANDOM_GRAPHS = 5
 RANDOM_SUMMARY_FILE = "random_summary.json"
-
-
-def parse_graph_spec(spec: str) -> tuple[str, int | None]:
-    """("best" | "full" | "file", None) or ("random", N)."""
-    if spec in ("best", "full"):
-        return spec, None
-    if spec == "random" or spec.startswith("random:"):
-        raw = spec.partition(":")[2] or str(DEFAULT_RANDOM_GRAPHS)
-        try:
-            n = int(raw)
-        except ValueError:
-            n = 0
-        if n < 1:
-            raise ValueError(f"--graph {spec!r}: random:N needs an integer N >= 1 (e.g. random:5)")
-        return "random", n
-    if not spec.endswith(".npy"):
-        raise ValueError(f"--graph {spec!r}: expected best, full, random[:N] or a .npy file")
-    return "file", None
-
-
-def graph_tag(spec: str) -> str:
-    """Short name of a spec for default folder names: best, full, random5, <file stem>."""
-    kind, n = parse_graph_spec(spec)
-    return {"random": f"random{n}", "file": Path(spec).stem}.get(kind, kind)
 
 
 def resolve_graphs(spec: str, ckpt_dir: Path, run_dir: Path) -> list[tuple[str, np.ndarray]]:
@@ -57,8 +38,6 @@ def resolve_graphs(spec: str, ckpt_dir: Path, run_dir: Path) -> list[tuple[str, 
     from causal_act.policies.causal_act.configuration import CausalACTConfig
     from causal_act.policies.causal_act.graph import sample_graph
     from causal_act.policies.checkpoint import MODEL_FILE, read_checkpoint_metadata
-    from causal_act.search.intervention import load_graph as load_saved_graph
-    from causal_act.search.run import BEST_GRAPH_FILE
 
     kind, n = parse_graph_spec(spec)
     meta = read_checkpoint_metadata(ckpt_dir)
@@ -74,12 +53,12 @@ def resolve_graphs(spec: str, ckpt_dir: Path, run_dir: Path) -> list[tuple[str, 
         return [(f"random_{i}", sample_graph(shape, 0.5, generator=torch.Generator().manual_seed(i)).numpy())
                 for i in range(n)]
     if kind == "file":
-        return [(Path(spec).name, load_graph_array(spec))]
+        return [(Path(spec).name, as_graph_array(spec))]
     path = run_dir / BEST_GRAPH_FILE
     if not path.is_file():
         raise FileNotFoundError(f"--graph best: {path} does not exist; run `causal-act search --ckpt {run_dir}` "
                                 "first (it writes the searched graph there)")
-    g, side = load_saved_graph(path)
+    g, side = load_graph(path)
     if side.get("granularity") not in (None, config.graph_granularity):
         raise ValueError(f"--graph best: {path} is a {side['granularity']!r} graph but the policy in {ckpt_dir} "
                          f"uses {config.graph_granularity!r} graphs of shape {shape}")
@@ -87,6 +66,36 @@ def resolve_graphs(spec: str, ckpt_dir: Path, run_dir: Path) -> list[tuple[str, 
     if searched is not None and searched != file_sha256(ckpt_dir / MODEL_FILE)[:16]:
         note(f"warning: {path} was searched with another checkpoint ({side.get('checkpoint')}) than {ckpt_dir}")
     return [("best", g.astype(np.float32))]
+
+
+def evaluate_graphs(
+    ckpt: str | Path,
+    scene: Any,
+    seeds: Iterable[int],
+    out: str | Path,
+    graphs: list[tuple[str | None, Any]],
+    report: Callable[[Path, dict], None] | None = None,
+    **options: Any,
+) -> tuple[list[dict], dict | None]:
+    """`evaluate` under each (name, graph) of `graphs` (from `resolve_graphs`, or [(None, None)] for none).
+
+    One graph writes to `out`; several (random:N) to out/<name> each, with their `combine_summaries` written to
+    out/RANDOM_SUMMARY_FILE. report(folder, summary) is called after each graph. `options` go to `evaluate`.
+    Returns (the per-graph summaries, the combined summary or None)."""
+    out = Path(out)
+    seeds = list(seeds)
+    several = len(graphs) > 1  # random:N: one subfolder per graph, the combined summary beside them
+    summaries = []
+    for name, graph in graphs:
+        folder = out / name if several else out
+        summaries.append(evaluate(ckpt, scene, seeds, folder, graph=graph, graph_name=name, **options))
+        if report is not None:
+            report(folder, summaries[-1])
+    if not several:
+        return summaries, None
+    combined = combine_summaries(summaries, [name for name, _ in graphs])
+    write_json_atomic(out / RANDOM_SUMMARY_FILE, combined)
+    return summaries, combined
 
 
 def combine_summaries(summaries: list[dict], names: list[str]) -> dict:

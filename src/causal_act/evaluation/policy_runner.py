@@ -12,8 +12,8 @@ image as a function that renders it: an image is rendered only when the policy i
 That is the main speed-up of evaluation on a CPU: with a chunk of 100, 4 renders per episode instead of 400.
 
 An optional graph (Causal-ACT's binary mask over the image features) is passed to every query as
-`feature_mask`. It is either a compact graph of a Causal-ACT policy's granularity (expanded here with the
-policy's own helper) or an already expanded mask broadcastable to (1, D, H', W').
+`feature_mask`. The policy checks and expands it once, when the runner is built (`policy.graph_mask`): a
+compact graph of a Causal-ACT policy's granularity, or an already expanded mask broadcastable to (1, D, H', W').
 """
 
 from __future__ import annotations
@@ -29,45 +29,17 @@ from causal_act.policies.keys import OBS_CUBE_POSE, OBS_IMAGE, OBS_QPOS
 ENSEMBLE_K = 0.01  # ACT's temporal-ensembling decay
 
 
-def graph_tensor(graph, model) -> torch.Tensor:
-    """A graph (numpy or torch array) as a float mask broadcastable to the model's (1, D, H', W').
-
-    For a Causal-ACT policy a graph of its compact shape (`model.graph_shape()`) is expanded at its
-    granularity; that is checked first, since e.g. a channel graph (D,) would otherwise broadcast along W'.
-    Anything else must already broadcast to the feature map."""
-    if model.config.input_mode != "image":
-        raise ValueError(f"a graph masks image features, but the policy's input_mode is {model.config.input_mode!r}")
-    g = torch.as_tensor(np.asarray(graph) if not isinstance(graph, torch.Tensor) else graph).float()
-    want = (1, *model.feature_shape())
-    compact = tuple(model.graph_shape()) if hasattr(model, "graph_shape") else None
-    if compact is not None and tuple(g.shape) == compact:
-        from causal_act.policies.causal_act.graph import expand_graph
-
-        return expand_graph(g, model.config.graph_granularity, model.feature_shape())  # (1, D, H', W')
-    try:
-        ok = torch.broadcast_shapes(g.shape, want) == want
-    except RuntimeError:
-        ok = False
-    if not ok:
-        if compact is not None:
-            raise ValueError(
-                f"graph of shape {tuple(g.shape)} fits neither this policy's compact graph shape {compact} "
-                f"({model.config.graph_granularity!r} granularity) nor its feature map {want}"
-            )
-        raise ValueError(f"graph of shape {tuple(g.shape)} does not broadcast to the feature map {want} of this policy")
-    return g
-
-
 class PolicyRunner:
     """Turns a chunk-predicting policy into a per-step controller.
 
     Args:
-        model: a policy with `.config.chunk_size`, `.config.input_mode` and
-            `predict_chunk(batch, feature_mask=None) -> (B, S, A)` un-normalized actions. The runner does not
+        model: a policy with `.config.chunk_size`, `.config.input_mode`,
+            `predict_chunk(batch, feature_mask=None) -> (B, S, A)` un-normalized actions and, to take a graph,
+            `graph_mask(graph) -> feature_mask`. The runner does not
             change the model's train/eval mode: call `model.eval()` first (load_checkpoint does).
         query_every: steps between queries, 1..S. Default: S for chunk playback, 1 with temporal ensembling.
         temporal_ensemble: average the overlapping chunks' predictions for each step (ACT's weights).
-        graph: optional feature mask for every query (see `graph_tensor`).
+        graph: optional graph for every query (numpy or torch; see `ACTPolicy.graph_mask`).
         ensemble_k: decay of the ensembling weights exp(-k i).
     """
 
@@ -85,7 +57,7 @@ class PolicyRunner:
         self.input_mode = model.config.input_mode
         self.needs_image = self.input_mode == "image"
         self.needs_cube_pose = self.input_mode == "oracle"
-        self.graph = None if graph is None else graph_tensor(graph, model)
+        self.graph = None if graph is None else model.graph_mask(graph)  # checked and expanded by the policy
         first = next(iter(model.parameters()), None) if hasattr(model, "parameters") else None
         self.device = first.device if first is not None else torch.device("cpu")  # where the batch goes
         self.reset()

@@ -32,7 +32,8 @@ import numpy as np
 from tqdm import tqdm
 
 from causal_act.evaluation.stats import rate_with_interval
-from causal_act.seeds import SEED_RANGES, purpose_of
+from causal_act.policies.causal_act.graph_io import as_graph_array, describe_graph
+from causal_act.seeds import OOD_SCENE, SEED_RANGES, purpose_of
 from causal_act.utils.io import append_jsonl, file_sha256, read_jsonl, write_json_atomic
 from causal_act.utils.provenance import git_commit, machine_info, package_versions
 from causal_act.utils.workers import worker_pool
@@ -40,7 +41,6 @@ from causal_act.utils.workers import worker_pool
 EPISODES_FILE = "episodes.jsonl"
 SUMMARY_FILE = "summary.json"
 VIDEO_DIR = "videos"
-OOD_SCENE = "clean"  # the paper's out-of-distribution test scene
 DEFAULT_OOD_LOG = Path("results/ood_log.jsonl")
 VIDEO_FPS = 50  # the control rate: videos play in real time
 
@@ -111,30 +111,6 @@ def checkpoint_pipeline(extra: dict, config, requested=None):
 def _plain(value):
     """Tuples -> lists, so that requested values compare with JSON-loaded ones."""
     return list(value) if isinstance(value, tuple) else value
-
-
-def load_graph(graph) -> np.ndarray | None:
-    """None, an array, or a path to a .npy graph file (read by the search's reader) -> float32 array."""
-    if graph is None:
-        return None
-    if isinstance(graph, (str, Path)):
-        from causal_act.search.intervention import load_graph as read_graph_file
-
-        graph, _ = read_graph_file(graph)
-    if hasattr(graph, "detach"):  # a torch tensor
-        graph = graph.detach().cpu().numpy()
-    return np.asarray(graph, dtype=np.float32)
-
-
-def describe_graph(graph: np.ndarray | None, name: str | None = None) -> dict | None:
-    if graph is None:
-        return None
-    return {
-        "name": name or "array",
-        "shape": list(graph.shape),
-        "kept_fraction": round(float(graph.mean()), 6),
-        "sha256": hashlib.sha256(np.ascontiguousarray(graph).tobytes()).hexdigest()[:16],
-    }
 
 
 def check_seeds(seeds: list[int], extra: dict, allow_seed_overlap: bool) -> None:
@@ -308,7 +284,7 @@ def evaluate(
         note("note: evaluating in the clean (out-of-distribution test) scene without a reason; "
              "say why (--why) so that the OOD log stays meaningful")
     pipeline = checkpoint_pipeline(extra, config, image_pipeline)
-    graph = load_graph(graph)
+    graph = as_graph_array(graph)
     if graph is None and policy_type == "causal_act":
         raise ValueError(
             f"a causal_act policy needs a graph: its compact graph has shape {tuple(model.graph_shape())} "

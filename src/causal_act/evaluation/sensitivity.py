@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from causal_act.evaluation.rollout import load_graph, make_env, note, resolve_checkpoint
+from causal_act.evaluation.rollout import make_env, note, resolve_checkpoint
+from causal_act.policies.causal_act.graph_io import as_graph_array
 from causal_act.utils.io import write_json_atomic
 from causal_act.utils.provenance import git_commit, machine_info, package_versions
 
@@ -60,7 +61,6 @@ def sensitivity(ckpt, data_dir, out_dir, episodes: int | None = None, every: int
     import torch
 
     from causal_act.data.hdf5 import DatasetError, episode_files, read_attrs, read_episode
-    from causal_act.evaluation.policy_runner import graph_tensor
     from causal_act.policies.checkpoint import load_checkpoint
     from causal_act.policies.keys import ACTION, OBS_IMAGE, OBS_QPOS
     from causal_act.sim import constants as C
@@ -94,8 +94,8 @@ def sensitivity(ckpt, data_dir, out_dir, episodes: int | None = None, every: int
     if tuple(pipeline.image_size) != tuple(config.image_size):
         raise ValueError(f"image pipeline {pipeline.to_dict()} makes {pipeline.image_size} images but the policy "
                          f"reads {tuple(config.image_size)}")
-    graph = load_graph(graph)
-    mask = None if graph is None else graph_tensor(graph, model)
+    graph = as_graph_array(graph)
+    mask = None if graph is None else model.graph_mask(graph)
     action_std = np.asarray(model.get_normalization()[ACTION]["std"])  # (14,) the policy's action units
 
     env_scene, env_clean = make_env(scene, pipeline), make_env("clean", pipeline)

@@ -11,12 +11,11 @@ config.json with a top-level key it does not know. Checkpoints saved before the 
 
 A policy class usable here has: class attributes `policy_type` (str) and `config_class` (with to_dict /
 from_dict), a constructor `(config, load_backbone_weights: bool)`, `.config` and `get_normalization()`.
-New policy types are added to `POLICY_CLASSES`.
+The policy types are those of `causal_act.policies.factory.POLICIES`.
 """
 
 from __future__ import annotations
 
-import importlib
 import json
 from pathlib import Path
 from typing import Any
@@ -24,6 +23,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from causal_act.policies.factory import POLICIES, policy_class
 from causal_act.utils.io import atomic_path, file_sha256
 
 MODEL_FILE = "model.safetensors"
@@ -33,27 +33,15 @@ WEIGHTS_SHA256 = "weights_sha256"
 META_KEYS = ("format_version", "policy_type", "config", "backbone_init", "normalization", "image_pipeline", "extra",
              WEIGHTS_SHA256)
 
-# policy_type -> "module:Class". Imported lazily so that this module has no dependency on any policy.
-POLICY_CLASSES: dict[str, str] = {
-    "act": "causal_act.policies.act.modeling:ACTPolicy",
-    "causal_act": "causal_act.policies.causal_act.modeling:CausalACTPolicy",
-}
-
 
 class CheckpointError(RuntimeError):
     """A checkpoint cannot be read: missing or corrupt file, unknown policy, mismatched tensors."""
 
 
-def register_policy(policy_type: str, target: str) -> None:
-    """Make `load_checkpoint` know a policy type; `target` is "package.module:ClassName"."""
-    POLICY_CLASSES[policy_type] = target
-
-
 def _policy_class(policy_type: str) -> type:
-    if policy_type not in POLICY_CLASSES:
-        raise CheckpointError(f"unknown policy_type {policy_type!r}; known: {sorted(POLICY_CLASSES)}")
-    module_name, class_name = POLICY_CLASSES[policy_type].split(":")
-    return getattr(importlib.import_module(module_name), class_name)
+    if policy_type not in POLICIES:
+        raise CheckpointError(f"unknown policy_type {policy_type!r}; known: {sorted(POLICIES)}")
+    return policy_class(policy_type)
 
 
 def _jsonable(value: Any) -> Any:

@@ -1,5 +1,7 @@
-"""Search for Causal-ACT's causal graph (simulator-independent; the caller supplies the episode returns)."""
+"""Search for Causal-ACT's causal graph (simulator-independent; the caller supplies the episode returns).
 
-from causal_act.search.intervention import TargetedInterventionSearch, load_graph, save_graph
+Graph files (`save_graph` / `load_graph`) live with the policy: `causal_act.policies.causal_act.graph_io`."""
 
-__all__ = ["TargetedInterventionSearch", "load_graph", "save_graph"]
+from causal_act.search.intervention import TargetedInterventionSearch
+
+__all__ = ["TargetedInterventionSearch"]

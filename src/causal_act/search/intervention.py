@@ -287,62 +287,6 @@ class TargetedInterventionSearch:
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Saved graphs: <name>.npy (uint8) + <name>.json sidecar.
-# ----------------------------------------------------------------------------------------------------------
-def save_graph(path: str | Path, graph: Any, meta: dict[str, Any] | None = None) -> Path:
-    """Write a binary graph to `path` (.npy, uint8) and `meta` + its shape to the .json sidecar beside it.
-
-    Recommended meta keys: "granularity" and "feature_shape" (so a reader can expand it), "source"
-    (e.g. the search trace), "checkpoint". Both files are written atomically."""
-    path = Path(path)
-    if path.suffix != ".npy":
-        raise ValueError(f"save_graph: the graph file must end in .npy; got {path}")
-    g = graph.detach().cpu().numpy() if hasattr(graph, "detach") else np.asarray(graph)
-    check_binary(g, "save_graph: graph")
-    g = g.astype(np.uint8)
-    side = {"shape": list(g.shape), "kept_fraction": float(g.mean()) if g.size else 0.0, "meta": meta or {}}
-    try:
-        text = json.dumps(side, indent=2, allow_nan=False, default=_json_default)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"save_graph: meta is not JSON-serialisable: {exc}") from exc
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:  # a file object: np.save would append .npy to a path
-            np.save(f, g, allow_pickle=False)
-    with atomic_path(path.with_suffix(".json")) as tmp:
-        tmp.write_text(text + "\n")
-    return path
-
-
-def load_graph(path: str | Path, expected_shape: Sequence[int] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
-    """Read a graph written by `save_graph`: (uint8 array, meta). The sidecar is optional (meta = {} without).
-
-    expected_shape: if given, a graph of another shape is a ValueError naming both shapes."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"graph file not found: {path}")
-    try:
-        g = np.load(path, allow_pickle=False)
-    except (ValueError, OSError) as exc:
-        raise ValueError(f"graph file {path} is not a .npy array: {exc}") from None
-    check_binary(g, f"graph file {path}")
-    meta: dict[str, Any] = {}
-    side_path = path.with_suffix(".json")
-    if side_path.is_file():
-        try:
-            side = json.loads(side_path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise ValueError(f"graph sidecar {side_path} is not valid JSON: {exc}") from None
-        if tuple(side.get("shape", g.shape)) != g.shape:
-            raise ValueError(f"graph file {path} holds shape {g.shape} but its sidecar {side_path} says "
-                             f"{tuple(side['shape'])}")
-        meta = side.get("meta", {})
-    if expected_shape is not None and g.shape != tuple(int(v) for v in expected_shape):
-        granularity = f" ({meta['granularity']} granularity)" if "granularity" in meta else ""
-        raise ValueError(f"graph file {path} has shape {g.shape}{granularity}; expected {tuple(expected_shape)}")
-    return g.astype(np.uint8), meta
-
-
-# ----------------------------------------------------------------------------------------------------------
 # Helpers.
 # ----------------------------------------------------------------------------------------------------------
 def _finite(v: Any) -> bool:
@@ -367,14 +311,6 @@ def _loo_r2(k: np.ndarray, y: np.ndarray, alpha: float) -> float | None:
         return None
     press = float(((resid / denom) ** 2).sum())
     return 1.0 - press / sst
-
-
-def _json_default(value: Any) -> Any:
-    if hasattr(value, "tolist"):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"{type(value).__name__} is not JSON-serialisable")
 
 
 def _read_trace_lines(trace: Path) -> list[dict[str, Any]]:

@@ -33,7 +33,6 @@ from tqdm import tqdm
 
 from causal_act.evaluation.rollout import (
     DEFAULT_OOD_LOG,
-    OOD_SCENE,
     checkpoint_pipeline,
     file_sha256,
     make_env,
@@ -41,8 +40,9 @@ from causal_act.evaluation.rollout import (
     resolve_checkpoint,
     run_episode,
 )
-from causal_act.search.intervention import TargetedInterventionSearch, save_graph
-from causal_act.seeds import SEED_RANGES, purpose_of
+from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, save_graph
+from causal_act.search.intervention import TargetedInterventionSearch
+from causal_act.seeds import OOD_SCENE, SEED_RANGES, purpose_of
 from causal_act.utils.io import append_jsonl, read_jsonl, write_json_atomic
 from causal_act.utils.provenance import git_commit, machine_info, package_versions
 from causal_act.utils.workers import worker_pool
@@ -53,7 +53,6 @@ CONFIG_FILE = "search_config.json"
 SUMMARY_FILE = "search_summary.json"
 HEATMAP_FILE = "graph_heatmap.png"
 CURVE_FILE = "search_curve.png"
-BEST_GRAPH_FILE = "graph_best.npy"  # in the run folder
 
 
 def run_folder(ckpt_dir: Path) -> Path:

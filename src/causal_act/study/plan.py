@@ -11,203 +11,29 @@ under WORK). So a finished evaluation never retrains its model, and a missing on
 
 from __future__ import annotations
 
-import glob
-import json
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from causal_act.seeds import SEED_RANGES
+from causal_act.seeds import OOD_SCENE
+from causal_act.study.config import DEFAULT_EPISODES, DEFAULT_EVAL_EPISODES, StudyConfig
+from causal_act.study.costs import (
+    EPISODE_SECONDS,
+    RECORD_SECONDS_PER_EPISODE,
+    TABLES_SECONDS,
+    TRAIN_SECONDS_PER_STEP,
+    format_duration,
+)
+from causal_act.study.methods import METHODS, MODELS, MethodSpec, ModelSpec, method_by_name
+from causal_act.study.stage import TO_RUN, Stage, plan_status, trained_config
 
-KINDS = ("record", "train", "search", "eval", "tables")
 STAGES_DIR = "stages"
 GRAPHS_DIR = "graphs"
 EVALS_DIR = "evals"
 OOD_LOG_FILE = "ood_log.jsonl"
 STUDY_FILE = "study.json"
-ID_SCENE = "distractors"  # the training scene of ACT and Causal-ACT
-OOD_SCENE = "clean"  # the paper's out-of-distribution test scene
-CAMERA_SIZE = (480, 640)  # the paper's top camera: every preset renders at this size, then area-downsamples
-DR_KS = ("inf", "6", "3", "0")  # the paper's domain-randomization exponents, in its table order
-DEFAULT_EPISODES = 50
-DEFAULT_EVAL_EPISODES = 200
-DEFAULT_SEARCH_ITERATIONS = 50
-DEFAULT_RANDOM_GRAPHS = 5
-
-# Rough costs on the 2-core CPU machine (docs/benchmarks.md, docs/cpu_preset.md), only for --dry-run estimates.
-RECORD_SECONDS_PER_EPISODE = 10.0  # renders at 480 x 640 every step
-TRAIN_SECONDS_PER_STEP = {"cpu": 0.4, "cpu-3k": 1.14, "paper": 9.6}
-EPISODE_SECONDS = {"cpu": 1.0, "cpu-3k": 1.0, "paper": 3.0}  # one policy rollout (eval or search)
-TABLES_SECONDS = 5.0
-
-
-@dataclass(frozen=True)
-class ModelSpec:
-    """A trained model of the study: which policy, on which scene's demonstrations."""
-
-    key: str
-    policy: str
-    scene: str
-
-
-@dataclass(frozen=True)
-class MethodSpec:
-    """A row of the paper's tables: a model, the graph it is evaluated under, and whether it has an ID column."""
-
-    name: str
-    alias: str
-    model: str
-    graph: str | None = None
-    with_id: bool = True
-
-
-MODELS: dict[str, ModelSpec] = {
-    "act": ModelSpec("act", "act", ID_SCENE),
-    "causal": ModelSpec("causal", "causal-act", ID_SCENE),
-    **{f"dr{k}": ModelSpec(f"dr{k}", "act", f"randomized:{k}") for k in DR_KS},
-}
-METHODS: tuple[MethodSpec, ...] = (
-    MethodSpec("ACT", "act", "act"),
-    MethodSpec("Causal-ACT", "causal", "causal", graph="best"),
-    *(MethodSpec(f"ACT + DR (k={k})", f"dr{k}", f"dr{k}") for k in DR_KS),
-    MethodSpec("Causal-ACT (random graph)", "random", "causal", graph="random", with_id=False),
-    MethodSpec("Causal-ACT (full graph)", "full", "causal", graph="full", with_id=False),
-)
-TABLE1_METHODS = ("ACT", "Causal-ACT")
-METHOD_NAMES = tuple(m.name for m in METHODS)
-
-
-def method_by_name(text: str) -> MethodSpec:
-    """A method by its paper name or short alias (case-insensitive); ValueError naming the valid ones."""
-    for m in METHODS:
-        if text.lower() in (m.name.lower(), m.alias):
-            return m
-    valid = ", ".join(f"{m.alias} ({m.name!r})" for m in METHODS)
-    raise ValueError(f"unknown method {text!r}; one of {valid}")
 
 
 def scene_tag(scene: str) -> str:
     return scene.replace(":", "_")
-
-
-def recording_pipeline(preset: str, overrides: dict | None = None) -> dict:
-    """How a preset's demonstrations are imaged: its policy's image size, rendered at the camera's 480 x 640 and
-    area-downsampled (the one place the study decides this; the checkpoint then carries it to evaluation)."""
-    from causal_act.policies.factory import policy_config
-
-    size = tuple(policy_config("act", preset, {k: v for k, v in (overrides or {}).items()
-                                               if k == "image_size"}).image_size)
-    factor = min(CAMERA_SIZE[0] // size[0], CAMERA_SIZE[1] // size[1])
-    render = (size[0] * factor, size[1] * factor) if factor >= 1 else size
-    return {"image_size": size, "render_size": render, "quality": "fast"}
-
-
-@dataclass(frozen=True)
-class Stage:
-    """One job of the study. ``result`` is its small JSON under OUT/stages (its presence = done); ``outputs``
-    are what its dependents read (a done stage whose outputs are missing is rerun when something needs it)."""
-
-    name: str
-    kind: str
-    params: dict = field(hash=False)
-    deps: tuple[str, ...] = ()
-    cost_s: float = 0.0
-    outputs: tuple[str, ...] = ()
-    result: str = ""
-
-    def __post_init__(self):
-        if self.kind not in KINDS:
-            raise ValueError(f"stage {self.name}: kind must be one of {KINDS}, got {self.kind!r}")
-
-    def is_done(self) -> bool:
-        return Path(self.result).is_file()
-
-    def is_changed(self) -> bool:
-        """Done, but with other parameters than the stage has now (JSON-compared)."""
-        if not self.is_done():
-            return False
-        try:
-            old = json.loads(Path(self.result).read_text()).get("params", {})
-        except (OSError, ValueError):
-            return True
-        if self.kind == "train":
-            old = _with_trained_config(old)
-        return old != json.loads(json.dumps(self.params))
-
-    def outputs_ready(self) -> bool:
-        """Whether what dependents read is on disk."""
-        if self.kind == "record":
-            return len(glob.glob(str(Path(self.outputs[0]) / "episode_*.hdf5"))) >= self.params["episodes"]
-        return all(Path(p).exists() for p in self.outputs)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-
-@dataclass(frozen=True)
-class StudyConfig:
-    """Everything that fixes a study's stages. ``overrides``/``pipeline`` exist for tiny studies (tests)."""
-
-    preset: str
-    train_seeds: tuple[int, ...]
-    out: Path
-    work: Path
-    episodes: int = DEFAULT_EPISODES
-    eval_episodes: int = DEFAULT_EVAL_EPISODES
-    search_iterations: int = DEFAULT_SEARCH_ITERATIONS
-    random_graphs: int = DEFAULT_RANDOM_GRAPHS
-    steps: int | None = None
-    methods: tuple[str, ...] = METHOD_NAMES
-    overrides: dict = field(default_factory=dict, hash=False)
-    pipeline: dict | None = field(default=None, hash=False)
-
-    def __post_init__(self):
-        object.__setattr__(self, "out", Path(self.out))
-        object.__setattr__(self, "work", Path(self.work))
-        object.__setattr__(self, "train_seeds", tuple(int(s) for s in self.train_seeds))
-        object.__setattr__(self, "methods", tuple(method_by_name(m).name for m in self.methods))
-        if not self.train_seeds or len(set(self.train_seeds)) != len(self.train_seeds):
-            raise ValueError(f"train seeds must be distinct and at least one; got {list(self.train_seeds)}")
-        for name in ("episodes", "eval_episodes", "search_iterations", "random_graphs"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1; got {getattr(self, name)}")
-        if self.steps is not None and self.steps < 1:
-            raise ValueError(f"steps must be >= 1; got {self.steps}")
-        if self.preset not in TRAIN_SECONDS_PER_STEP:
-            raise ValueError(f"unknown preset {self.preset!r}; one of {sorted(TRAIN_SECONDS_PER_STEP)}")
-        if self.eval_episodes > SEED_RANGES["eval"][1] - SEED_RANGES["eval"][0]:
-            raise ValueError(f"eval_episodes {self.eval_episodes} exceeds the final-evaluation seed range")
-
-    def image_pipeline(self) -> dict:
-        return dict(self.pipeline) if self.pipeline is not None else recording_pipeline(self.preset, self.overrides)
-
-    def eval_seeds(self) -> list[int]:
-        """The same seeds for every row and scene: paired comparisons."""
-        first = SEED_RANGES["eval"][0]
-        return list(range(first, first + self.eval_episodes))
-
-    def search_seeds(self) -> tuple[int, int]:
-        first = SEED_RANGES["search"][0]
-        return first, first + self.search_iterations - 1
-
-    def data_seeds(self) -> tuple[int, int]:
-        first = SEED_RANGES["data"][0]
-        return first, first + self.episodes - 1  # the expert succeeds on every seed; failures would extend it
-
-    def train_steps(self) -> int:
-        from causal_act.data.training_set import split_episodes
-        from causal_act.policies.factory import policy_config
-        from causal_act.training.presets import schedule_preset
-
-        if self.steps is not None:
-            return self.steps
-        batch = policy_config("act", self.preset, self.overrides).batch_size
-        return schedule_preset(self.preset).total_steps(len(split_episodes(self.episodes)[0]), batch)
-
-    def describe(self) -> dict:
-        d = asdict(self)
-        d.update(out=str(self.out), work=str(self.work), image_pipeline=self.image_pipeline(),
-                 train_steps=self.train_steps())
-        return d
 
 
 def build_plan(preset: str, train_seeds, out, work, episodes: int = DEFAULT_EPISODES,
@@ -215,32 +41,6 @@ def build_plan(preset: str, train_seeds, out, work, episodes: int = DEFAULT_EPIS
     """Every stage the tables need for the selected methods, in dependency order (options: StudyConfig's)."""
     return plan_stages(StudyConfig(preset=preset, train_seeds=tuple(train_seeds), out=out, work=work,
                                    episodes=episodes, eval_episodes=eval_episodes, **options))
-
-
-def trained_config(policy: str, preset: str, overrides: dict) -> dict:
-    """What a training stage trains, fully resolved: a change of preset shows up as changed parameters."""
-    from causal_act.policies.factory import policy_config
-    from causal_act.training.presets import schedule_preset
-
-    return json.loads(json.dumps({"policy_config": policy_config(policy, preset, overrides).to_dict(),
-                                  "schedule": schedule_preset(preset).to_dict()}))
-
-
-def run_trained_config(run: Path) -> dict | None:
-    """What a run folder really trained (from its run.json), in `trained_config`'s form; None if unknown."""
-    try:
-        info = json.loads((Path(run) / "run.json").read_text())
-        return {"policy_config": info["policy_config"], "schedule": info["plan"]["schedule"]}
-    except (OSError, ValueError, KeyError):
-        return None
-
-
-def _with_trained_config(params: dict) -> dict:
-    """A training result from before the resolved config was part of the parameters: take it from the run's
-    own run.json, so an unchanged preset does not retrain it."""
-    if "policy_config" in params:
-        return params
-    return {**params, **(run_trained_config(params["run"]) or {})}
 
 
 def model_name(model: str, seed: int) -> str:
@@ -341,50 +141,6 @@ def _topological(stages: list[Stage]) -> list[Stage]:
     return order
 
 
-# Status of a stage in a plan.
-DONE = "done"
-NEEDED = "needed"
-RERUN = "rerun (outputs missing)"
-CHANGED = "rerun (parameters changed)"
-NOT_NEEDED = "not needed (its dependents are done)"
-
-
-def plan_status(stages: list[Stage]) -> dict[str, str]:
-    """Backwards from the tables: each stage's status (DONE, NEEDED, RERUN, CHANGED or NOT_NEEDED)."""
-    dependents: dict[str, list[str]] = {s.name: [] for s in stages}
-    for s in stages:
-        for d in s.deps:
-            dependents[d].append(s.name)
-    # Forwards first: a changed stage makes everything downstream of it changed too.
-    changed: set[str] = set()
-    for s in stages:
-        if s.kind != "tables" and s.is_done() and (s.is_changed() or changed & set(s.deps)):
-            changed.add(s.name)
-    status: dict[str, str] = {}
-    for s in reversed(stages):  # dependents come later in topological order: they are decided first
-        done = s.is_done() and s.name not in changed
-        wanted = s.kind == "tables" or any(status[t] in TO_RUN for t in dependents[s.name])
-        if s.name in changed:  # its result is stale, whatever needs it now
-            status[s.name] = CHANGED
-        elif not wanted:
-            status[s.name] = DONE if done else NOT_NEEDED
-        elif s.kind == "tables" or not done:  # the tables are rebuilt on every run: they are cheap
-            status[s.name] = NEEDED
-        elif not s.outputs_ready():
-            status[s.name] = RERUN
-        else:
-            status[s.name] = DONE
-    return status
-
-
-TO_RUN = (NEEDED, RERUN, CHANGED)
-
-
-def needed_stages(stages: list[Stage]) -> list[Stage]:
-    status = plan_status(stages)
-    return [s for s in stages if status[s.name] in TO_RUN]
-
-
 def format_plan(stages: list[Stage]) -> str:
     """The --dry-run table: every stage, its status and estimated cost, and the total still to run."""
     status = plan_status(stages)
@@ -400,18 +156,3 @@ def format_plan(stages: list[Stage]) -> str:
     lines.append(f"{n} of {len(stages)} stages to run, about {format_duration(todo)} of work, one job at a time "
                  f"(estimated from the benchmarks of the 2-core CPU machine)")
     return "\n".join(lines)
-
-
-def format_duration(seconds: float) -> str:
-    if seconds < 120:
-        return f"{seconds:.0f} s"
-    if seconds < 7200:
-        return f"{seconds / 60:.0f} min"
-    return f"{seconds / 3600:.1f} h"
-
-
-# The quickstart's study: every kind of stage, small enough for ~10 minutes on 2 CPU cores. Its numbers are noise.
-QUICKSTART_STUDY = dict(
-    preset="cpu", train_seeds=(0,), episodes=3, eval_episodes=5, steps=100, search_iterations=5, random_graphs=2,
-    methods=("ACT", "Causal-ACT", "ACT + DR (k=0)", "Causal-ACT (random graph)", "Causal-ACT (full graph)"),
-)

@@ -21,15 +21,10 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from causal_act.seeds import SEED_RANGES
-from causal_act.study.plan import (
-    STUDY_FILE,
-    Stage,
-    StudyConfig,
-    format_duration,
-    format_plan,
-    needed_stages,
-    plan_stages,
-)
+from causal_act.study.config import StudyConfig
+from causal_act.study.costs import format_duration
+from causal_act.study.plan import STUDY_FILE, format_plan, plan_stages
+from causal_act.study.stage import Stage, needed_stages
 from causal_act.utils.io import write_json_atomic
 from causal_act.utils.provenance import git_commit, machine_info, package_versions
 from causal_act.utils.workers import worker_pool

@@ -11,6 +11,7 @@ import shutil
 from pathlib import Path
 from typing import Callable
 
+from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE
 from causal_act.utils.io import atomic_path, recover_dir, write_json_atomic
 
 RATES = ("touched", "lifted", "transferred")
@@ -60,9 +61,8 @@ def run_search_stage(p: dict, threads: int) -> dict:
 
 def run_eval(p: dict, threads: int) -> dict:
     """One table cell source: the rates of one model in one scene (for random:N, pooled over the N graphs)."""
-    from causal_act.evaluation.graphs import RANDOM_SUMMARY_FILE, combine_summaries, resolve_graphs
-    from causal_act.evaluation.rollout import evaluate, resolve_checkpoint
-    from causal_act.search.run import BEST_GRAPH_FILE
+    from causal_act.evaluation.graphs import evaluate_graphs, resolve_graphs
+    from causal_act.evaluation.rollout import resolve_checkpoint
 
     _set_threads(threads)
     run = Path(p["run"])
@@ -72,14 +72,8 @@ def run_eval(p: dict, threads: int) -> dict:
     graphs = resolve_graphs(p["graph_spec"], ckpt, run) if p["graph_spec"] else [(None, None)]
     first, last = p["seeds"]
     out = Path(p["eval_dir"])
-    summaries = [
-        evaluate(ckpt, p["scene"], range(first, last + 1), out / name if len(graphs) > 1 else out,
-                 workers=max(1, threads), videos=0, graph=graph, graph_name=name, ood_log=p["ood_log"],
-                 why=p["why"], progress=False)
-        for name, graph in graphs
-    ]
-    if len(graphs) > 1:
-        write_json_atomic(out / RANDOM_SUMMARY_FILE, combine_summaries(summaries, [n for n, _ in graphs]))
+    summaries, _ = evaluate_graphs(ckpt, p["scene"], range(first, last + 1), out, graphs, workers=max(1, threads),
+                                   videos=0, ood_log=p["ood_log"], why=p["why"], progress=False)
     first_summary = summaries[0]
     record = {
         "method": p["method"], "train_seed": p["train_seed"], "split": p["split"], "scene": p["scene"],
@@ -112,7 +106,7 @@ EXECUTORS: dict[str, Callable[[dict, int], dict]] = {
 
 
 def _trained_other_config(run: Path, policy_config: dict) -> bool:
-    from causal_act.study.plan import run_trained_config
+    from causal_act.study.stage import run_trained_config
 
     trained = run_trained_config(run)
     return trained is not None and trained["policy_config"] != policy_config

@@ -14,8 +14,11 @@ import json
 from pathlib import Path
 
 from causal_act.evaluation.stats import t_interval, wilson_interval
+from causal_act.study.costs import format_duration
 from causal_act.study.findings import findings_markdown, judge_findings
-from causal_act.study.plan import KINDS, METHOD_NAMES, STAGES_DIR, TABLE1_METHODS, format_duration
+from causal_act.study.methods import METHOD_NAMES, TABLE1_METHODS
+from causal_act.study.plan import STAGES_DIR
+from causal_act.study.stage import KINDS
 from causal_act.utils.io import atomic_path, write_json_atomic
 
 METRICS = ("touched", "lifted", "transfer")  # the paper's column names

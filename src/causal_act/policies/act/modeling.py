@@ -21,10 +21,11 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 import torchvision
 from torch import Tensor, nn
@@ -45,6 +46,26 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 # Lower bound on the per-dimension std used for z-scoring (dimensions that never move, e.g. the cube's
 # quaternion, would otherwise divide by ~0).
 MIN_STD = 1e-2
+
+
+# ==========================================================================================================
+# Feature masks.
+# ==========================================================================================================
+def as_float_tensor(mask: Any) -> Tensor:
+    """A numpy or torch mask as a floating torch tensor (float32 unless it is floating already)."""
+    m = mask if isinstance(mask, Tensor) else torch.as_tensor(np.asarray(mask))
+    return m if m.is_floating_point() else m.float()
+
+
+def check_feature_mask(mask: Tensor, full_shape: Sequence[int], name: str = "feature_mask", hint: str = "") -> None:
+    """ValueError naming both shapes unless `mask` broadcasts to the feature map `full_shape` (B, D, H', W')."""
+    full = tuple(int(v) for v in full_shape)
+    try:
+        ok = mask.ndim <= len(full) and torch.broadcast_shapes(mask.shape, full) == full
+    except RuntimeError:
+        ok = False
+    if not ok:
+        raise ValueError(f"{name} of shape {tuple(mask.shape)} does not broadcast to the feature map {full}{hint}")
 
 
 # ==========================================================================================================
@@ -504,6 +525,16 @@ class ACTPolicy(nn.Module):
         h, w = self.config.feature_grid()
         return self.config.hidden_dim, h, w
 
+    def graph_mask(self, graph: Any) -> Tensor:
+        """A caller's graph (numpy or torch) as the float `feature_mask` this policy multiplies into its feature
+        map: checked once here (e.g. before any evaluation episode), its shape kept. ValueError if the policy
+        reads no image or the graph does not broadcast to (1, D, H', W')."""
+        if self.config.input_mode != "image":
+            raise ValueError(f"a graph masks image features, but the policy's input_mode is {self.config.input_mode!r}")
+        g = as_float_tensor(graph)
+        check_feature_mask(g, (1, *self.feature_shape()), name="graph", hint=" of this policy")
+        return g
+
     def num_parameters(self, trainable_only: bool = False) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
 
@@ -607,15 +638,7 @@ class ACTPolicy(nn.Module):
         """Projected (and optionally masked) feature map: (B, D, H', W')."""
         feats = self.input_proj(self.backbone(self._preprocess_image(image)))  # (B, D, H', W')
         if feature_mask is not None:
-            try:
-                shape = torch.broadcast_shapes(feature_mask.shape, feats.shape)
-            except RuntimeError:
-                shape = None
-            if shape != feats.shape:
-                raise ValueError(
-                    f"feature_mask of shape {tuple(feature_mask.shape)} does not broadcast to the feature map "
-                    f"{tuple(feats.shape)}"
-                )
+            check_feature_mask(feature_mask, feats.shape)
             feats = feats * feature_mask.to(device=feats.device, dtype=feats.dtype)
         return feats
 

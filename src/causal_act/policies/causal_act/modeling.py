@@ -41,7 +41,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from causal_act.policies.act.modeling import ACTPolicy
+from causal_act.policies.act.modeling import ACTPolicy, as_float_tensor, check_feature_mask
 from causal_act.policies.causal_act.configuration import CausalACTConfig
 from causal_act.policies.causal_act.graph import expand_graph, full_graph, sample_graph, split_batch
 from causal_act.policies.keys import GRAPH, OBS_QPOS
@@ -104,20 +104,30 @@ class CausalACTPolicy(ACTPolicy):
         g = g.to(self.qpos_mean.device)
         return expand_graph(g, self.config.graph_granularity, self.feature_shape())  # (1 or B, D, H', W')
 
-    def _check_feature_mask(self, mask: Any, batch_size: int) -> Tensor:
-        m = mask if isinstance(mask, Tensor) else torch.as_tensor(np.asarray(mask))
-        full = (batch_size, *self.feature_shape())
+    def graph_mask(self, graph: Any) -> Tensor:
+        """A caller's graph as the float mask `feature_mask` takes: a compact graph of this policy's granularity
+        (`graph_shape()`) expanded to (1, D, H', W'), or an already expanded mask (checked by ACT, shape kept).
+
+        The compact shape is tried first: a channel graph (D,) would otherwise broadcast along W'."""
+        g = as_float_tensor(graph)
+        compact = tuple(self.graph_shape())
+        if tuple(g.shape) == compact:
+            return self.expand_graph(g)  # (1, D, H', W')
         try:
-            ok = m.ndim <= 4 and torch.broadcast_shapes(m.shape, full) == full
-        except RuntimeError:
-            ok = False
-        if not ok:
+            return super().graph_mask(g)
+        except ValueError:
             raise ValueError(
-                f"feature_mask of shape {tuple(m.shape)} does not broadcast to the feature map {full} "
-                f"(expected (1 or B, D, H', W') = (1 or {batch_size}, {', '.join(map(str, full[1:]))}))"
-            )
+                f"graph of shape {tuple(g.shape)} fits neither this policy's compact graph shape {compact} "
+                f"({self.config.graph_granularity!r} granularity) nor its feature map {(1, *self.feature_shape())}"
+            ) from None
+
+    def _check_feature_mask(self, mask: Any, batch_size: int) -> Tensor:
+        m = as_float_tensor(mask)
+        full = (batch_size, *self.feature_shape())
+        check_feature_mask(m, full, hint=f" (expected (1 or B, D, H', W') = (1 or {batch_size}, "
+                                         f"{', '.join(map(str, full[1:]))}))")
         m = m.reshape((1,) * (4 - m.ndim) + tuple(m.shape))  # (B' or 1, D or 1, H' or 1, W' or 1)
-        m = m.to(device=self.qpos_mean.device, dtype=torch.float32 if not m.is_floating_point() else m.dtype)
+        m = m.to(device=self.qpos_mean.device)
         # Full size so that the graph tokens always see a D-vector per cell.
         return m.expand(m.shape[0], *full[1:])  # (B' or 1, D, H', W')
 

@@ -1,0 +1,101 @@
+"""What fixes a study: its preset, training seeds, folders and sizes (`StudyConfig`), and how it images data."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from causal_act.evaluation.graph_spec import DEFAULT_RANDOM_GRAPHS
+from causal_act.policies.factory import policy_config
+from causal_act.seeds import SEED_RANGES
+from causal_act.study.costs import TRAIN_SECONDS_PER_STEP
+from causal_act.study.methods import METHOD_NAMES, method_by_name
+from causal_act.training.presets import schedule_preset
+
+CAMERA_SIZE = (480, 640)  # the paper's top camera: every preset renders at this size, then area-downsamples
+DEFAULT_EPISODES = 50
+DEFAULT_EVAL_EPISODES = 200
+DEFAULT_SEARCH_ITERATIONS = 50
+
+
+def recording_pipeline(preset: str, overrides: dict | None = None) -> dict:
+    """How a preset's demonstrations are imaged: its policy's image size, rendered at the camera's 480 x 640 and
+    area-downsampled (the one place the study decides this; the checkpoint then carries it to evaluation)."""
+    size = tuple(policy_config("act", preset, {k: v for k, v in (overrides or {}).items()
+                                               if k == "image_size"}).image_size)
+    factor = min(CAMERA_SIZE[0] // size[0], CAMERA_SIZE[1] // size[1])
+    render = (size[0] * factor, size[1] * factor) if factor >= 1 else size
+    return {"image_size": size, "render_size": render, "quality": "fast"}
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """Everything that fixes a study's stages. ``overrides``/``pipeline`` exist for tiny studies (tests)."""
+
+    preset: str
+    train_seeds: tuple[int, ...]
+    out: Path
+    work: Path
+    episodes: int = DEFAULT_EPISODES
+    eval_episodes: int = DEFAULT_EVAL_EPISODES
+    search_iterations: int = DEFAULT_SEARCH_ITERATIONS
+    random_graphs: int = DEFAULT_RANDOM_GRAPHS
+    steps: int | None = None
+    methods: tuple[str, ...] = METHOD_NAMES
+    overrides: dict = field(default_factory=dict, hash=False)
+    pipeline: dict | None = field(default=None, hash=False)
+
+    def __post_init__(self):
+        object.__setattr__(self, "out", Path(self.out))
+        object.__setattr__(self, "work", Path(self.work))
+        object.__setattr__(self, "train_seeds", tuple(int(s) for s in self.train_seeds))
+        object.__setattr__(self, "methods", tuple(method_by_name(m).name for m in self.methods))
+        if not self.train_seeds or len(set(self.train_seeds)) != len(self.train_seeds):
+            raise ValueError(f"train seeds must be distinct and at least one; got {list(self.train_seeds)}")
+        for name in ("episodes", "eval_episodes", "search_iterations", "random_graphs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1; got {getattr(self, name)}")
+        if self.steps is not None and self.steps < 1:
+            raise ValueError(f"steps must be >= 1; got {self.steps}")
+        if self.preset not in TRAIN_SECONDS_PER_STEP:
+            raise ValueError(f"unknown preset {self.preset!r}; one of {sorted(TRAIN_SECONDS_PER_STEP)}")
+        if self.eval_episodes > SEED_RANGES["eval"][1] - SEED_RANGES["eval"][0]:
+            raise ValueError(f"eval_episodes {self.eval_episodes} exceeds the final-evaluation seed range")
+
+    def image_pipeline(self) -> dict:
+        return dict(self.pipeline) if self.pipeline is not None else recording_pipeline(self.preset, self.overrides)
+
+    def eval_seeds(self) -> list[int]:
+        """The same seeds for every row and scene: paired comparisons."""
+        first = SEED_RANGES["eval"][0]
+        return list(range(first, first + self.eval_episodes))
+
+    def search_seeds(self) -> tuple[int, int]:
+        first = SEED_RANGES["search"][0]
+        return first, first + self.search_iterations - 1
+
+    def data_seeds(self) -> tuple[int, int]:
+        first = SEED_RANGES["data"][0]
+        return first, first + self.episodes - 1  # the expert succeeds on every seed; failures would extend it
+
+    def train_steps(self) -> int:
+        # Here, not at the top: training_set imports torch, and `causal-act --help` imports this module.
+        from causal_act.data.training_set import split_episodes
+
+        if self.steps is not None:
+            return self.steps
+        batch = policy_config("act", self.preset, self.overrides).batch_size
+        return schedule_preset(self.preset).total_steps(len(split_episodes(self.episodes)[0]), batch)
+
+    def describe(self) -> dict:
+        d = asdict(self)
+        d.update(out=str(self.out), work=str(self.work), image_pipeline=self.image_pipeline(),
+                 train_steps=self.train_steps())
+        return d
+
+
+# The quickstart's study: every kind of stage, small enough for ~10 minutes on 2 CPU cores. Its numbers are noise.
+QUICKSTART_STUDY = dict(
+    preset="cpu", train_seeds=(0,), episodes=3, eval_episodes=5, steps=100, search_iterations=5, random_graphs=2,
+    methods=("ACT", "Causal-ACT", "ACT + DR (k=0)", "Causal-ACT (random graph)", "Causal-ACT (full graph)"),
+)

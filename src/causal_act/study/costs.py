@@ -1,0 +1,19 @@
+"""Rough costs of the study's stages on the 2-core CPU machine, only for --dry-run estimates and progress lines.
+
+From docs/benchmarks.md and docs/cpu_preset.md; nothing is decided by them except which presets the study knows.
+"""
+
+from __future__ import annotations
+
+RECORD_SECONDS_PER_EPISODE = 10.0  # renders at 480 x 640 every step
+TRAIN_SECONDS_PER_STEP = {"cpu": 0.4, "cpu-3k": 1.14, "paper": 9.6}
+EPISODE_SECONDS = {"cpu": 1.0, "cpu-3k": 1.0, "paper": 3.0}  # one policy rollout (eval or search)
+TABLES_SECONDS = 5.0
+
+
+def format_duration(seconds: float) -> str:
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    if seconds < 7200:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"

@@ -1,0 +1,54 @@
+"""The study's methods: the rows of the paper's tables and the models they evaluate."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from causal_act.seeds import ID_SCENE
+
+DR_KS = ("inf", "6", "3", "0")  # the paper's domain-randomization exponents, in its table order
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """A trained model of the study: which policy, on which scene's demonstrations."""
+
+    key: str
+    policy: str
+    scene: str
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """A row of the paper's tables: a model, the graph it is evaluated under, and whether it has an ID column."""
+
+    name: str
+    alias: str
+    model: str
+    graph: str | None = None
+    with_id: bool = True
+
+
+MODELS: dict[str, ModelSpec] = {
+    "act": ModelSpec("act", "act", ID_SCENE),
+    "causal": ModelSpec("causal", "causal-act", ID_SCENE),
+    **{f"dr{k}": ModelSpec(f"dr{k}", "act", f"randomized:{k}") for k in DR_KS},
+}
+METHODS: tuple[MethodSpec, ...] = (
+    MethodSpec("ACT", "act", "act"),
+    MethodSpec("Causal-ACT", "causal", "causal", graph="best"),
+    *(MethodSpec(f"ACT + DR (k={k})", f"dr{k}", f"dr{k}") for k in DR_KS),
+    MethodSpec("Causal-ACT (random graph)", "random", "causal", graph="random", with_id=False),
+    MethodSpec("Causal-ACT (full graph)", "full", "causal", graph="full", with_id=False),
+)
+TABLE1_METHODS = ("ACT", "Causal-ACT")
+METHOD_NAMES = tuple(m.name for m in METHODS)
+
+
+def method_by_name(text: str) -> MethodSpec:
+    """A method by its paper name or short alias (case-insensitive); ValueError naming the valid ones."""
+    for m in METHODS:
+        if text.lower() in (m.name.lower(), m.alias):
+            return m
+    valid = ", ".join(f"{m.alias} ({m.name!r})" for m in METHODS)
+    raise ValueError(f"unknown method {text!r}; one of {valid}")

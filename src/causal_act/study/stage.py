@@ -1,0 +1,126 @@
+"""A stage of the study (one job), when it is done or changed, and which stages of a plan must run now.
+
+A stage is *done* when its small result JSON exists under OUT/stages/ and was made with the parameters the
+stage has now; see `plan` for how the stages are laid out.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from causal_act.policies.factory import policy_config
+from causal_act.training.presets import schedule_preset
+
+KINDS = ("record", "train", "search", "eval", "tables")
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One job of the study. ``result`` is its small JSON under OUT/stages (its presence = done); ``outputs``
+    are what its dependents read (a done stage whose outputs are missing is rerun when something needs it)."""
+
+    name: str
+    kind: str
+    params: dict = field(hash=False)
+    deps: tuple[str, ...] = ()
+    cost_s: float = 0.0
+    outputs: tuple[str, ...] = ()
+    result: str = ""
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"stage {self.name}: kind must be one of {KINDS}, got {self.kind!r}")
+
+    def is_done(self) -> bool:
+        return Path(self.result).is_file()
+
+    def is_changed(self) -> bool:
+        """Done, but with other parameters than the stage has now (JSON-compared)."""
+        if not self.is_done():
+            return False
+        try:
+            old = json.loads(Path(self.result).read_text()).get("params", {})
+        except (OSError, ValueError):
+            return True
+        if self.kind == "train":
+            old = _with_trained_config(old)
+        return old != json.loads(json.dumps(self.params))
+
+    def outputs_ready(self) -> bool:
+        """Whether what dependents read is on disk."""
+        if self.kind == "record":
+            return len(glob.glob(str(Path(self.outputs[0]) / "episode_*.hdf5"))) >= self.params["episodes"]
+        return all(Path(p).exists() for p in self.outputs)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def trained_config(policy: str, preset: str, overrides: dict) -> dict:
+    """What a training stage trains, fully resolved: a change of preset shows up as changed parameters."""
+    return json.loads(json.dumps({"policy_config": policy_config(policy, preset, overrides).to_dict(),
+                                  "schedule": schedule_preset(preset).to_dict()}))
+
+
+def run_trained_config(run: Path) -> dict | None:
+    """What a run folder really trained (from its run.json), in `trained_config`'s form; None if unknown."""
+    try:
+        info = json.loads((Path(run) / "run.json").read_text())
+        return {"policy_config": info["policy_config"], "schedule": info["plan"]["schedule"]}
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def _with_trained_config(params: dict) -> dict:
+    """A training result from before the resolved config was part of the parameters: take it from the run's
+    own run.json, so an unchanged preset does not retrain it."""
+    if "policy_config" in params:
+        return params
+    return {**params, **(run_trained_config(params["run"]) or {})}
+
+
+# Status of a stage in a plan.
+DONE = "done"
+NEEDED = "needed"
+RERUN = "rerun (outputs missing)"
+CHANGED = "rerun (parameters changed)"
+NOT_NEEDED = "not needed (its dependents are done)"
+
+
+def plan_status(stages: list[Stage]) -> dict[str, str]:
+    """Backwards from the tables: each stage's status (DONE, NEEDED, RERUN, CHANGED or NOT_NEEDED)."""
+    dependents: dict[str, list[str]] = {s.name: [] for s in stages}
+    for s in stages:
+        for d in s.deps:
+            dependents[d].append(s.name)
+    # Forwards first: a changed stage makes everything downstream of it changed too.
+    changed: set[str] = set()
+    for s in stages:
+        if s.kind != "tables" and s.is_done() and (s.is_changed() or changed & set(s.deps)):
+            changed.add(s.name)
+    status: dict[str, str] = {}
+    for s in reversed(stages):  # dependents come later in topological order: they are decided first
+        done = s.is_done() and s.name not in changed
+        wanted = s.kind == "tables" or any(status[t] in TO_RUN for t in dependents[s.name])
+        if s.name in changed:  # its result is stale, whatever needs it now
+            status[s.name] = CHANGED
+        elif not wanted:
+            status[s.name] = DONE if done else NOT_NEEDED
+        elif s.kind == "tables" or not done:  # the tables are rebuilt on every run: they are cheap
+            status[s.name] = NEEDED
+        elif not s.outputs_ready():
+            status[s.name] = RERUN
+        else:
+            status[s.name] = DONE
+    return status
+
+
+TO_RUN = (NEEDED, RERUN, CHANGED)
+
+
+def needed_stages(stages: list[Stage]) -> list[Stage]:
+    status = plan_status(stages)
+    return [s for s in stages if status[s.name] in TO_RUN]
