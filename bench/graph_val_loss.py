@@ -7,8 +7,9 @@ A rollout runs under ONE fixed graph (g*, a random graph, or all ones). This scr
 same validation samples (the run's held-out episodes, every 20th step, z = posterior mean) under each of
 those graphs, so a gap between open-loop loss and closed-loop success can be told apart from a graph the
 policy cannot use; and the same on the reach alone (chunks starting in the episode's first quarter, where
-the cube's position decides where the arm goes). The training's validation also lets the CVAE encoder see the target chunk (z = posterior
-mean); rollouts use z = 0, so the L1 at z = 0 is reported too (whole chunk and its first 25 steps). An ACT
+the cube's position decides where the arm goes). The training's validation also lets the CVAE encoder see
+the target chunk (z = posterior mean); rollouts use z = 0, so the L1 at z = 0 is reported too (whole chunk
+and its first 25 steps). An ACT
 checkpoint gets the same numbers without graphs, for comparison.
 Writes results/cpu-3k/diagnostics/graph_val_loss_<run name>.json.
 """
@@ -107,7 +108,8 @@ def main() -> None:
         rows.append(row)
         print(row, flush=True)
     result = {"run": str(args.run), "checkpoint": str(ckpt), "samples": len(indices), "reach_samples": len(reach),
-              "val_episodes": run_info["dataset"]["val_episodes"], "granularity": getattr(config, "graph_granularity", None),
+              "val_episodes": run_info["dataset"]["val_episodes"],
+              "granularity": getattr(config, "graph_granularity", None),
               "rows": rows, "commit": git_commit(), "machine": machine_info()}
     out = args.out or Path("results/cpu-3k/diagnostics") / f"graph_val_loss_{args.run.name}.json"
     write_json_atomic(out, result)

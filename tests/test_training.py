@@ -1,12 +1,15 @@
 """Training: determinism, exact resume after a kill, checkpoints, clear errors."""
 
 import json
+import shutil
 
+import h5py
 import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
 
+from causal_act.data.hdf5 import DatasetError
 from causal_act.data.record import RecordConfig, record_dataset
 from causal_act.data.training_set import ChunkSampler, load_demonstrations, normalization_stats, split_episodes
 from causal_act.policies import keys as K
@@ -140,6 +143,19 @@ def test_blind_and_oracle_variants_train(dataset, tmp_path):
                    overrides={**TINY, "input_mode": mode})
         summary = train(cfg, progress=False)
         assert np.isfinite(summary["best_val_loss"])
+
+
+def test_oracle_without_cube_pose_is_a_clear_error(dataset, tmp_path):
+    # A copy of the dataset whose episodes lack the true cube pose (as ACT's own files do).
+    copy = tmp_path / "no_cube_pose"
+    shutil.copytree(dataset, copy)
+    for path in sorted(copy.glob("episode_*.hdf5")):
+        with h5py.File(path, "r+") as f:
+            del f["/observations/cube_pose"]
+    cfg = _cfg(copy, tmp_path / "run", overrides={**TINY, "input_mode": "oracle"})
+    with pytest.raises(DatasetError, match=rf"dataset {copy}.*'/observations/cube_pose'.*episode_0\.hdf5"):
+        train(cfg, progress=False)
+    assert not (tmp_path / "run" / "last").exists()
 
 
 def test_image_size_mismatch_is_a_clear_error(dataset, tmp_path):

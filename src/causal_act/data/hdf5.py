@@ -107,7 +107,8 @@ def read_episode(path: str | Path, cameras: tuple[str, ...] | None = None, load_
                 frames = _read(path, f, key)
                 if frames.ndim != 4 or frames.shape[0] != steps or frames.shape[3] != 3 or frames.dtype != np.uint8:
                     raise DatasetError(
-                        f"{path}: key '{key}' has shape {frames.shape} {frames.dtype}, expected ({steps}, H, W, 3) uint8"
+                        f"{path}: key '{key}' has shape {frames.shape} {frames.dtype}, "
+                        f"expected ({steps}, H, W, 3) uint8"
                     )
                 images[cam] = frames
         optional = {k: (_read(path, f, k) if k in f else None) for k in (CUBE_POSE, SIM_QPOS, SIM_QVEL)}

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from causal_act.data.hdf5 import IMAGES, DatasetError, episode_files, open_episode, read_episode
+from causal_act.data.hdf5 import CUBE_POSE, IMAGES, DatasetError, episode_files, open_episode, read_episode
 from causal_act.policies import keys as K
 
 STD_FLOOR = 1e-2  # ACT clips the normalization std here so constant joints do not blow up
@@ -72,7 +72,8 @@ def load_demonstrations(directory: str | Path, camera: str = "top", load_images:
     if in_memory is None and load_images:
         in_memory = _fits_in_memory(files, camera)
     for path in files:
-        ep = read_episode(path, cameras=(camera,) if (load_images and in_memory) else (), load_images=bool(load_images and in_memory))
+        eager = bool(load_images and in_memory)  # images read now (else per frame, by `Demonstrations.frame`)
+        ep = read_episode(path, cameras=(camera,) if eager else (), load_images=eager)
         if load_images and not in_memory:
             with open_episode(path) as f:
                 key = f"{IMAGES}/{camera}"
@@ -137,6 +138,18 @@ def normalization_stats(demos: Demonstrations, episodes: list[int]) -> dict[str,
     return {k: {s: v.astype(float).tolist() for s, v in d.items()} for k, d in stats.items()}
 
 
+def require_cube_pose(demos: Demonstrations, episodes: list[int] | None = None) -> None:
+    """DatasetError naming the dataset, an episode file and the key unless every episode (of `episodes`, default
+    all) stores the true cube pose, which the state-oracle policy reads."""
+    episodes = list(range(len(demos))) if episodes is None else list(episodes)
+    missing = [demos.files[i] for i in episodes if demos.cube_pose[i] is None]
+    if missing:
+        raise DatasetError(
+            f"dataset {missing[0].parent}: the state-oracle policy (input_mode='oracle') needs '{CUBE_POSE}', "
+            f"which {len(missing)} of its {len(episodes)} episode file(s) lack (e.g. {missing[0].name})"
+        )
+
+
 class ChunkSampler:
     """Batches of training samples from a subset of episodes."""
 
@@ -146,8 +159,8 @@ class ChunkSampler:
             raise ValueError("no episodes to sample from")
         self.demos, self.episodes, self.chunk = demos, list(episodes), chunk_size
         self.use_images, self.use_cube_pose = use_images, use_cube_pose
-        if use_cube_pose and any(demos.cube_pose[i] is None for i in self.episodes):
-            raise DatasetError("the state-oracle policy needs '/observations/cube_pose', which the dataset lacks")
+        if use_cube_pose:
+            require_cube_pose(demos, self.episodes)
 
     def sample_indices(self, batch_size: int, rng: np.random.Generator) -> list[tuple[int, int]]:
         eps = rng.choice(self.episodes, size=batch_size)

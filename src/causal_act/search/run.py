@@ -207,7 +207,8 @@ def run_search(
     # Everything besides the trace header that a resumed search must share (iterations may grow).
     settings = {"ckpt_sha256": ckpt_sha, "scene": scene.to_dict(), "seed_start": seed_start,
                 "graph_granularity": config.graph_granularity, "search_granularity": search_granularity,
-                "feature_shape": list(model.feature_shape()), "query": runner_kwargs, "image_pipeline": pipeline.to_dict(), "search": search.settings()}
+                "feature_shape": list(model.feature_shape()), "query": runner_kwargs,
+                "image_pipeline": pipeline.to_dict(), "search": search.settings()}
     _check_or_write_settings(out_dir / CONFIG_FILE, settings)
     if scene.name == OOD_SCENE and why == "unspecified":
         note("note: searching in the clean (out-of-distribution test) scene without a reason; say why (--why)")

@@ -21,7 +21,13 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from causal_act.data.training_set import ChunkSampler, load_demonstrations, normalization_stats, split_episodes
+from causal_act.data.training_set import (
+    ChunkSampler,
+    load_demonstrations,
+    normalization_stats,
+    require_cube_pose,
+    split_episodes,
+)
 from causal_act.policies.checkpoint import WEIGHTS_SHA256, load_checkpoint, read_checkpoint_metadata, save_checkpoint
 from causal_act.policies.factory import make_policy, policy_config
 from causal_act.training.presets import Schedule, schedule_preset
@@ -69,7 +75,8 @@ def resolve_precision(precision: str) -> tuple[str, str]:
     ratio = cpu_bf16_speedup()
     if ratio >= BF16_MIN_SPEEDUP:
         return "bf16", f"bf16 matmul measured {ratio:.1f}x faster than fp32 on this CPU"
-    return "fp32", f"bf16 matmul measured {ratio:.2f}x the speed of fp32 on this CPU (bf16 needs >= {BF16_MIN_SPEEDUP}x)"
+    return "fp32", (f"bf16 matmul measured {ratio:.2f}x the speed of fp32 on this CPU "
+                    f"(bf16 needs >= {BF16_MIN_SPEEDUP}x)")
 
 
 BF16_MIN_SPEEDUP = 1.3  # below this the autocast casts eat the gain
@@ -118,6 +125,8 @@ class Plan:
                 f"preset '{cfg.preset}' trains on {pc.image_size[0]}x{pc.image_size[1]}: record the data with "
                 f"--image-size {pc.image_size[0]}x{pc.image_size[1]}"
             )
+        if pc.input_mode == "oracle":
+            require_cube_pose(self.demos)  # before the model: set_normalization would only say KeyError
         sched = schedule_preset(cfg.preset)
         changes = {k: v for k, v in (("steps", cfg.steps), ("val_every", cfg.val_every),
                                      ("ckpt_every", cfg.ckpt_every),
