@@ -147,6 +147,20 @@ def plot(results: list[dict], path: Path, episodes: int) -> None:
     fig.savefig(path, dpi=120)
 
 
+def table(results: list[dict]) -> str:
+    """The points of every run as one markdown table (what docs/cpu_preset.md shows)."""
+    lines = ["| run | step | val loss | hand-over error (rad) | touched | lifted | transfer [95% Wilson] |",
+             "|---|---|---|---|---|---|---|"]
+    for r in results:
+        for i, p in enumerate(r["points"]):
+            t = p["transferred"]
+            val = f"{p['val_loss']:.3f}" if p.get("val_loss") is not None else ""
+            lines.append(f"| {r['label'] if i == 0 else ''} | {p['step']} | {val} | {p['handover_rad']:.4f} | "
+                         f"{p['touched']['rate']:.2f} | {p['lifted']['rate']:.2f} | "
+                         f"{t['rate']:.2f} [{t['wilson95'][0]:.2f}, {t['wilson95'][1]:.2f}] |")
+    return "\n".join(lines) + "\n"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run", action="append", required=True, metavar="LABEL=RUN", help="a run folder and its label")
@@ -155,17 +169,23 @@ def main() -> None:
     ap.add_argument("--graphs", type=int, default=3, help="random graphs per Causal-ACT point")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--out", type=Path, default=Path("results/cpu_preset"))
+    ap.add_argument("--table-only", action="store_true",
+                    help="evaluate nothing: redraw the picture and the table from OUT/<label>.json")
     args = ap.parse_args()
     dev_start = seed_range("dev")[0]
     seeds = list(range(dev_start, dev_start + args.episodes))
     results = []
     for item in args.run:
         label, _, run = item.partition("=")
+        if args.table_only:
+            results.append(json.loads((args.out / f"{label}.json").read_text()))
+            continue
         run = Path(run)
         data = args.data or Path(json.loads((run / "run.json").read_text())["dataset"]["path"])
         results.append(curve(label, run, data, seeds, args.graphs, args.workers, args.out))
     plot(results, args.out / "learning_curves.png", args.episodes)
-    print(f"wrote {args.out}/<label>.json and {args.out / 'learning_curves.png'}")
+    (args.out / "learning_curves.md").write_text(table(results))
+    print(f"wrote {args.out}/<label>.json, {args.out / 'learning_curves.png'} and learning_curves.md")
 
 
 if __name__ == "__main__":
