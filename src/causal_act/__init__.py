@@ -13,7 +13,7 @@ _EPISODE_STEPS = 400  # causal_act.sim.constants.EPISODE_STEPS (not imported: ca
 
 def register_env() -> None:
     """Register ``ENV_ID`` with gymnasium (idempotent)."""
-    from gymnasium.envs.registration import register, registry
+    from gymnasium.envs.registration import register, registry  # here: `import causal_act` stays cheap
 
     if ENV_ID not in registry:
         register(id=ENV_ID, entry_point="causal_act.sim.env:TransferCubeEnv", max_episode_steps=_EPISODE_STEPS)

@@ -5,10 +5,11 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from causal_act.cli.main import parse_hw
+from causal_act.evaluation.graph_spec import graph_tag
+
 
 def add_subcommands(sub) -> None:
-    from causal_act.cli.main import parse_hw
-
     p = sub.add_parser("eval", help="roll a policy checkpoint out in a scene: success rates with 95%% intervals")
     p.add_argument("--ckpt", type=Path, required=True, help="run folder (uses RUN/best) or checkpoint directory")
     p.add_argument("--scene", required=True, help="clean | distractors | randomized:K | path/to/scene.json")
@@ -57,7 +58,7 @@ def _run_folder(ckpt: Path) -> Path:
 
 
 def cmd_eval(args) -> int:
-    from causal_act.evaluation.graph_spec import graph_tag
+    # torch and MuJoCo: each command imports what it runs (`causal-act --help` loads neither)
     from causal_act.evaluation.graphs import RANDOM_SUMMARY_FILE, evaluate_graphs, resolve_graphs
     from causal_act.evaluation.rollout import markdown_table, resolve_checkpoint
     from causal_act.policies.checkpoint import read_checkpoint_metadata
@@ -102,7 +103,7 @@ def cmd_eval(args) -> int:
 
 
 def cmd_sensitivity(args) -> int:
-    from causal_act.evaluation.sensitivity import sensitivity
+    from causal_act.evaluation.sensitivity import sensitivity  # torch and MuJoCo: only when run
 
     out = args.out or _run_folder(args.ckpt) / "sensitivity" / args.data.name
     s = sensitivity(args.ckpt, args.data, out, episodes=args.episodes, every=args.every, graph=args.graph,

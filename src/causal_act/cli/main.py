@@ -6,6 +6,11 @@ import argparse
 import sys
 from pathlib import Path
 
+from causal_act.cli.reproduce import add_subcommands as add_reproduce_subcommands
+from causal_act.cli.reproduce import finish_report
+from causal_act.study.config import QUICKSTART_STUDY, StudyConfig, recording_pipeline
+from causal_act.study.runner import run_study
+
 
 def parse_hw(text: str) -> tuple[int, int]:
     """'120x160' -> (120, 160)."""
@@ -60,12 +65,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_quickstart)
 
     # Later stages live in their own modules, each adding its subcommands.
-    from causal_act.cli import evaluate, reproduce, search, train
+    from causal_act.cli import evaluate, search, train  # they import parse_hw from here: a cycle at the top
 
     train.add_subcommands(sub)
     evaluate.add_subcommands(sub)
     search.add_subcommands(sub)
-    reproduce.add_subcommands(sub)
+    add_reproduce_subcommands(sub)
     return parser
 
 
@@ -82,8 +87,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def cmd_record(args) -> int:
-    from causal_act.data.record import RecordConfig, record_dataset
-    from causal_act.sim.scene import load_scene
+    from causal_act.data.record import RecordConfig, record_dataset  # MuJoCo: each command imports what it runs
+    from causal_act.sim.scene import load_scene  # (so that `causal-act --help` loads neither MuJoCo nor torch)
 
     load_scene(args.scene)  # fail fast on a bad scene name or file
     if args.episodes <= 0:
@@ -92,8 +97,6 @@ def cmd_record(args) -> int:
     if args.preset is not None:
         if args.image_size is not None or args.render_size is not None:
             raise ValueError("--preset sets the image size: give --preset or --image-size / --render-size, not both")
-        from causal_act.study.config import recording_pipeline  # the study's rule: the preset's size, from 480x640
-
         pipeline = recording_pipeline(args.preset)
         image_size, render_size = pipeline["image_size"], pipeline["render_size"]
     cfg = RecordConfig(
@@ -112,7 +115,7 @@ def cmd_record(args) -> int:
 
 
 def cmd_show(args) -> int:
-    from causal_act.visualize.scenes import scene_overview, scene_video, single_scene_picture
+    from causal_act.visualize.scenes import scene_overview, scene_video, single_scene_picture  # MuJoCo
 
     outputs = Path("outputs")
     if args.scene == "all":
@@ -133,10 +136,7 @@ def cmd_show(args) -> int:
 
 
 def cmd_quickstart(args) -> int:
-    from causal_act.cli.reproduce import finish_report
-    from causal_act.study.config import QUICKSTART_STUDY, StudyConfig
-    from causal_act.study.runner import run_study
-    from causal_act.visualize.scenes import scene_overview
+    from causal_act.visualize.scenes import scene_overview  # MuJoCo, matplotlib: only when run
 
     out: Path = args.out
     print(f"1/2 scene overview -> {out / 'scenes.png'}")

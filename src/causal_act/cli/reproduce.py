@@ -5,13 +5,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from causal_act.evaluation.graph_spec import DEFAULT_RANDOM_GRAPHS
+from causal_act.study.config import DEFAULT_EPISODES, DEFAULT_EVAL_EPISODES, DEFAULT_SEARCH_ITERATIONS, StudyConfig
+from causal_act.study.costs import TRAIN_SECONDS_PER_STEP, format_duration
+from causal_act.study.methods import METHOD_NAMES, METHODS, method_by_name
+from causal_act.study.plan import format_plan, plan_stages
+from causal_act.study.runner import run_study
+
 
 def add_subcommands(sub) -> None:
-    from causal_act.evaluation.graph_spec import DEFAULT_RANDOM_GRAPHS
-    from causal_act.study.config import DEFAULT_EPISODES, DEFAULT_EVAL_EPISODES, DEFAULT_SEARCH_ITERATIONS
-    from causal_act.study.costs import TRAIN_SECONDS_PER_STEP
-    from causal_act.study.methods import METHODS
-
     aliases = ", ".join(f"{m.alias} = {m.name!r}" for m in METHODS)
     p = sub.add_parser(
         "reproduce", help="run (or resume) the study of the paper's Tables 1 and 2",
@@ -49,9 +51,6 @@ def add_subcommands(sub) -> None:
 
 
 def study_config(args):
-    from causal_act.study.config import StudyConfig
-    from causal_act.study.methods import METHOD_NAMES, method_by_name
-
     methods = METHOD_NAMES if args.only is None else tuple(dict.fromkeys(method_by_name(m).name for m in args.only))
     return StudyConfig(
         preset=args.preset, train_seeds=tuple(args.seeds), out=args.out or Path("results") / args.preset,
@@ -62,9 +61,6 @@ def study_config(args):
 
 
 def cmd_reproduce(args) -> int:
-    from causal_act.study.plan import format_plan, plan_stages
-    from causal_act.study.runner import run_study
-
     if args.jobs < 1:
         raise ValueError(f"--jobs must be >= 1; got {args.jobs}")
     cfg = study_config(args)
@@ -80,8 +76,6 @@ def cmd_reproduce(args) -> int:
 
 def finish_report(cfg, report) -> int:
     """Print Table 1, the findings and what failed; exit status 1 if any stage failed."""
-    from causal_act.study.costs import format_duration
-
     for name in ("table1.md", "findings.md"):
         if (cfg.out / name).is_file():
             print((cfg.out / name).read_text())

@@ -41,7 +41,7 @@ def add_subcommands(sub) -> None:
 
 
 def cmd_search(args) -> int:
-    from causal_act.search.run import run_search
+    from causal_act.search.run import run_search  # torch and MuJoCo: only when run
 
     s = run_search(
         args.ckpt, scene=args.scene, iterations=args.iterations, episodes_per_iteration=args.episodes_per_iteration,

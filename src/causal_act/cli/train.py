@@ -48,7 +48,7 @@ def add_subcommands(sub) -> None:
 
 
 def cmd_train(args) -> int:
-    from causal_act.training.trainer import TrainConfig, train
+    from causal_act.training.trainer import TrainConfig, train  # torch: only when run
 
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     overrides = dict(args.overrides)

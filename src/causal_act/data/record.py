@@ -16,7 +16,11 @@ import numpy as np
 from tqdm import tqdm
 
 from causal_act.data.hdf5 import DatasetError, Episode, read_attrs, write_episode
+from causal_act.expert.scripted import ScriptedExpert
+from causal_act.sim import TransferCubeEnv
 from causal_act.sim import constants as C
+from causal_act.sim.env import ImagePipeline
+from causal_act.sim.scene import load_scene
 from causal_act.utils.io import append_jsonl, read_jsonl
 from causal_act.utils.provenance import package_versions
 from causal_act.utils.workers import worker_pool
@@ -103,9 +107,6 @@ _WORKER: dict = {}
 def _worker_state(env_kwargs: dict):
     key = tuple(sorted((k, str(v)) for k, v in env_kwargs.items()))
     if _WORKER.get("key") != key:
-        from causal_act.expert.scripted import ScriptedExpert
-        from causal_act.sim import TransferCubeEnv
-
         _WORKER.update(key=key, env=TransferCubeEnv(**env_kwargs), expert=ScriptedExpert())
     return _WORKER["env"], _WORKER["expert"]
 
@@ -150,9 +151,6 @@ def _existing_state(cfg: RecordConfig) -> tuple[dict[int, dict], set[int]]:
 
 
 def _check_same_recipe(cfg: RecordConfig, path: Path, attrs: dict) -> None:
-    from causal_act.sim.env import ImagePipeline
-    from causal_act.sim.scene import load_scene
-
     want_scene = load_scene(cfg.scene, physical=cfg.physical).to_dict()
     if attrs.get("scene") != want_scene:
         raise DatasetError(

@@ -19,10 +19,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from causal_act.evaluation.graph_spec import parse_graph_spec
-from causal_act.evaluation.rollout import evaluate, note
+from causal_act.evaluation.rollout import evaluate, file_sha256, note
+from causal_act.policies.causal_act.configuration import CausalACTConfig
+from causal_act.policies.causal_act.graph import sample_graph
 from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, as_graph_array, load_graph
+from causal_act.policies.checkpoint import MODEL_FILE, read_checkpoint_metadata
 from causal_act.utils.io import write_json_atomic
 
 RANDOM_SUMMARY_FILE = "random_summary.json"
@@ -32,13 +36,6 @@ def resolve_graphs(spec: str, ckpt_dir: Path, run_dir: Path) -> list[tuple[str, 
     """(name, graph) pairs to evaluate for a --graph spec and a resolved causal_act checkpoint directory.
 
     ValueError for a checkpoint whose policy takes no graph; FileNotFoundError for a missing file."""
-    import torch
-
-    from causal_act.evaluation.rollout import file_sha256
-    from causal_act.policies.causal_act.configuration import CausalACTConfig
-    from causal_act.policies.causal_act.graph import sample_graph
-    from causal_act.policies.checkpoint import MODEL_FILE, read_checkpoint_metadata
-
     kind, n = parse_graph_spec(spec)
     meta = read_checkpoint_metadata(ckpt_dir)
     if meta["policy_type"] != "causal_act":

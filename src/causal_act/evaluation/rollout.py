@@ -19,29 +19,30 @@ Worker processes use the spawn start method: a GL context must not cross a fork.
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 import sys
 import time
 from concurrent.futures import as_completed
-from datetime import datetime, timezone
 from pathlib import Path
 
+import imageio.v2 as imageio
 import numpy as np
+import torch
 from tqdm import tqdm
 
+from causal_act.evaluation.ledger import DEFAULT_OOD_LOG, log_ood, resumed_records, settings_key
+from causal_act.evaluation.policy_runner import PolicyRunner
 from causal_act.evaluation.stats import rate_with_interval
 from causal_act.policies.causal_act.graph_io import as_graph_array, describe_graph
+from causal_act.policies.checkpoint import CONFIG_FILE, MODEL_FILE, load_checkpoint
 from causal_act.seeds import OOD_SCENE, SEED_RANGES, purpose_of
-from causal_act.utils.io import append_jsonl, file_sha256, read_jsonl, write_json_atomic
-from causal_act.utils.provenance import git_commit, machine_info, package_versions
+from causal_act.utils.io import append_jsonl, file_sha256, write_json_atomic
+from causal_act.utils.provenance import provenance
 from causal_act.utils.workers import worker_pool
 
 EPISODES_FILE = "episodes.jsonl"
 SUMMARY_FILE = "summary.json"
 VIDEO_DIR = "videos"
-DEFAULT_OOD_LOG = Path("results/ood_log.jsonl")
 VIDEO_FPS = 50  # the control rate: videos play in real time
 
 
@@ -55,8 +56,6 @@ def note(message: str) -> None:
 # ----------------------------------------------------------------------------------------------------------
 def resolve_checkpoint(path: str | Path) -> Path:
     """A checkpoint directory, or a run folder (whose best/ checkpoint is used)."""
-    from causal_act.policies.checkpoint import CONFIG_FILE, MODEL_FILE
-
     path = Path(path)
     if (path / CONFIG_FILE).exists() or (path / MODEL_FILE).exists():
         return path
@@ -77,7 +76,7 @@ def checkpoint_pipeline(extra: dict, config, requested=None):
     for; any field that differs from the checkpoint's is an error. A checkpoint without pipeline metadata
     uses `requested`; for an image policy one of the two is required.
     """
-    from causal_act.sim.env import ImagePipeline
+    from causal_act.sim.env import ImagePipeline  # MuJoCo: imported only when needed
 
     if isinstance(requested, ImagePipeline):
         requested = requested.to_dict()
@@ -146,7 +145,7 @@ def check_seeds(seeds: list[int], extra: dict, allow_seed_overlap: bool) -> None
 # ----------------------------------------------------------------------------------------------------------
 def make_env(scene, pipeline):
     """The simulator with no cameras in its observations: images are rendered only when needed."""
-    from causal_act.sim import TransferCubeEnv
+    from causal_act.sim import TransferCubeEnv  # MuJoCo: imported only when needed
 
     return TransferCubeEnv(scene, image_size=pipeline.image_size, render_size=pipeline.render_size,
                            render_quality=pipeline.quality, cameras=())
@@ -154,9 +153,8 @@ def make_env(scene, pipeline):
 
 def run_episode(env, runner, seed: int, video_path: str | Path | None = None) -> dict:
     """One 400-step episode of `runner`'s policy; renders every step only when a video is written."""
-    import imageio.v2 as imageio
 
-    from causal_act.sim import constants as C
+    from causal_act.sim import constants as C  # MuJoCo: imported only when needed
 
     start = time.perf_counter()
     obs, info = env.reset(seed=seed)
@@ -203,26 +201,30 @@ def run_episode(env, runner, seed: int, video_path: str | Path | None = None) ->
     }
 
 
-# Worker processes: one environment and one loaded policy each, built once by the pool's initializer.
+# Worker processes of an evaluation or a search: one environment and one loaded policy each, built once by the
+# pool's initializer (`init_worker`), for the whole job.
 _WORKER: dict = {}
 
 
-def _init_worker(ckpt_dir: str, scene, pipeline_dict: dict, runner_kwargs: dict, graph, threads: int | None):
-    import torch
-
-    from causal_act.evaluation.policy_runner import PolicyRunner
-    from causal_act.policies.checkpoint import load_checkpoint
-    from causal_act.sim.env import ImagePipeline
+def init_worker(ckpt_dir: str, scene, pipeline_dict: dict, runner_kwargs: dict, graph=None,
+                threads: int | None = None) -> None:
+    """Load the checkpoint and make the environment of this worker; `graph` is the one of every episode that
+    does not bring its own (see `worker_episode`)."""
+    from causal_act.sim.env import ImagePipeline  # MuJoCo: imported only when needed
 
     if threads:
         torch.set_num_threads(threads)  # workers share the cores; oversubscribed threads stall every op
     model, _, _ = load_checkpoint(ckpt_dir)
-    _WORKER["runner"] = PolicyRunner(model, graph=graph, **runner_kwargs)
-    _WORKER["env"] = make_env(scene, ImagePipeline.from_dict(pipeline_dict))
+    _WORKER.update(model=model, runner_kwargs=runner_kwargs,
+                   runner=PolicyRunner(model, graph=graph, **runner_kwargs),
+                   env=make_env(scene, ImagePipeline.from_dict(pipeline_dict)))
 
 
-def _worker_episode(seed: int, video_path: str | None) -> dict:
-    return run_episode(_WORKER["env"], _WORKER["runner"], seed, video_path)
+def worker_episode(seed: int, video_path: str | None = None, graph=None) -> dict:
+    """One episode in a worker: under the worker's graph, or under `graph` if given (a search's proposal)."""
+    runner = _WORKER["runner"] if graph is None else PolicyRunner(_WORKER["model"], graph=graph,
+                                                                  **_WORKER["runner_kwargs"])
+    return run_episode(_WORKER["env"], runner, seed, video_path)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -264,10 +266,8 @@ def evaluate(
         ood_log: JSONL file that records every evaluation in the clean (OOD) scene; None = do not record.
         why: the reason for an OOD evaluation, written to ood_log.
     """
-    from causal_act.evaluation.policy_runner import PolicyRunner
-    from causal_act.policies.checkpoint import MODEL_FILE, load_checkpoint
-    from causal_act.sim import constants as C
-    from causal_act.sim.scene import load_scene
+    from causal_act.sim import constants as C  # MuJoCo: imported only when needed
+    from causal_act.sim.scene import load_scene  # MuJoCo: imported only when needed
 
     wall_start = time.perf_counter()
     ckpt_dir = resolve_checkpoint(ckpt)
@@ -306,16 +306,15 @@ def evaluate(
     ckpt_sha = file_sha256(ckpt_dir / MODEL_FILE)[:16]
     settings = {"ckpt_sha256": ckpt_sha, "scene": scene.to_dict(), "graph": graph_info and graph_info["sha256"],
                 "query": query, "image_pipeline": pipeline.to_dict()}
-    key = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
+    key = settings_key(settings)
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     episodes_path = out_dir / EPISODES_FILE
-    previous = read_jsonl(episodes_path)
-    same = [r for r in previous if r.get("settings_key") == key]
+    resumed, others = resumed_records(episodes_path, key, by="seed")
     wanted = set(seeds)
-    records = {r["seed"]: r for r in same if r.get("seed") in wanted}
-    if len(same) < len(previous):
+    records = {seed: r for seed, r in resumed.items() if seed in wanted}
+    if others:
         note(f"note: {episodes_path} also holds episodes of other settings; they are ignored here")
     todo = [s for s in seeds if s not in records]
     video_seeds = set(seeds[: max(0, videos)])
@@ -346,8 +345,8 @@ def evaluate(
         del runner, model  # each worker loads its own copy
         runner_kwargs = {"query_every": query["query_every"], "temporal_ensemble": temporal_ensemble}
         initargs = (str(ckpt_dir), scene, pipeline.to_dict(), runner_kwargs, graph, 1)
-        with worker_pool(n_workers, _init_worker, initargs) as pool:  # spawned; they end if this process dies
-            futures = [pool.submit(_worker_episode, seed, video_for(seed)) for seed in todo]
+        with worker_pool(n_workers, init_worker, initargs) as pool:  # spawned; they end if this process dies
+            futures = [pool.submit(worker_episode, seed, video_for(seed)) for seed in todo]
             for fut in as_completed(futures):
                 account(fut.result())
     bar.close()
@@ -387,19 +386,15 @@ def evaluate(
         "episode_steps": C.EPISODE_STEPS,
         "videos": sorted(r["video"] for r in done if r.get("video")),
         "out_dir": str(out_dir),
-        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "commit": git_commit(),
-        "machine": machine_info(),
-        "versions": package_versions(),
+        **provenance(),
     }
     write_json_atomic(out_dir / SUMMARY_FILE, summary)
 
-    if scene.name == OOD_SCENE and ood_log is not None:
-        append_jsonl(ood_log, {
-            "time": summary["created"], "ckpt": str(ckpt_dir), "ckpt_sha256": ckpt_sha, "scene": scene.name,
-            "seeds": {"first": min(seeds), "last": max(seeds), "count": n}, "why": why,
-            "transferred": summary["transferred"]["rate"], "episodes_run_now": len(todo), "out_dir": str(out_dir),
-        })
+    log_ood(ood_log, scene.name, {
+        "time": summary["created"], "ckpt": str(ckpt_dir), "ckpt_sha256": ckpt_sha, "scene": scene.name,
+        "seeds": {"first": min(seeds), "last": max(seeds), "count": n}, "why": why,
+        "transferred": summary["transferred"]["rate"], "episodes_run_now": len(todo), "out_dir": str(out_dir),
+    })
     if progress:
         print(markdown_table([summary]))
     return summary

@@ -16,10 +16,14 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
+from causal_act.data.hdf5 import DatasetError, episode_files, read_attrs, read_episode
 from causal_act.evaluation.rollout import make_env, note, resolve_checkpoint
 from causal_act.policies.causal_act.graph_io import as_graph_array
+from causal_act.policies.checkpoint import load_checkpoint
+from causal_act.policies.keys import ACTION, OBS_IMAGE, OBS_QPOS
 from causal_act.utils.io import write_json_atomic
 from causal_act.utils.provenance import git_commit, machine_info, package_versions
 
@@ -31,7 +35,7 @@ JOINT_DIMS = tuple(i for i in range(14) if i not in GRIPPER_DIMS)
 
 def scene_from_record(d: dict):
     """The Scene a dataset was recorded in, from the scene dict stored in its attributes."""
-    from causal_act.sim.scene import load_scene, scene_from_dict
+    from causal_act.sim.scene import load_scene, scene_from_dict  # MuJoCo: imported only when needed
 
     if d.get("randomize_k") is not None:
         return load_scene(f"randomized:{d['randomize_k']}", physical=d.get("physical", False))
@@ -58,13 +62,8 @@ def sensitivity(ckpt, data_dir, out_dir, episodes: int | None = None, every: int
         graph: optional feature mask for the policy (as in `evaluate`).
     Returns the summary dict (also in out_dir/sensitivity.json).
     """
-    import torch
-
-    from causal_act.data.hdf5 import DatasetError, episode_files, read_attrs, read_episode
-    from causal_act.policies.checkpoint import load_checkpoint
-    from causal_act.policies.keys import ACTION, OBS_IMAGE, OBS_QPOS
-    from causal_act.sim import constants as C
-    from causal_act.sim.env import ImagePipeline
+    from causal_act.sim import constants as C  # MuJoCo: imported only when needed
+    from causal_act.sim.env import ImagePipeline  # MuJoCo: imported only when needed
 
     start = time.perf_counter()
     if every < 1:
@@ -179,7 +178,7 @@ def sensitivity(ckpt, data_dir, out_dir, episodes: int | None = None, every: int
 
 def plot_sensitivity(summary: dict, out: Path) -> Path:
     """Histograms of the per-state change (raw and normalized) and its mean over the episode's timesteps."""
-    import matplotlib
+    import matplotlib  # only for the plot: slow to import
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -20,7 +20,9 @@ import json
 from pathlib import Path
 from typing import Any
 
+import safetensors.torch  # called through the module, so that a wrapped save_file is seen (tests do)
 import torch
+from safetensors import SafetensorError
 from torch import nn
 
 from causal_act.policies.factory import POLICIES, policy_class
@@ -69,8 +71,6 @@ def save_checkpoint(directory: str | Path, model: nn.Module, config: Any = None,
         extra: JSON-serialisable metadata (training step, data set, seed, ...); returned by `load_checkpoint`.
     Returns the directory.
     """
-    from safetensors.torch import save_file
-
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     config = model.config if config is None else config
@@ -100,7 +100,7 @@ def save_checkpoint(directory: str | Path, model: nn.Module, config: Any = None,
         raise ValueError(f"save_checkpoint: metadata/extra is not JSON-serialisable: {exc}") from exc
 
     with atomic_path(directory / MODEL_FILE) as tmp:
-        save_file(state, str(tmp), metadata={"format": "pt"})
+        safetensors.torch.save_file(state, str(tmp), metadata={"format": "pt"})
         meta[WEIGHTS_SHA256] = file_sha256(tmp)
     text = json.dumps(meta, indent=2, allow_nan=False)
     with atomic_path(directory / CONFIG_FILE) as tmp:
@@ -129,9 +129,6 @@ def read_checkpoint_metadata(directory: str | Path) -> dict[str, Any]:
 
 def load_checkpoint(directory: str | Path, map_location: str | torch.device = "cpu") -> tuple[nn.Module, Any, dict]:
     """Rebuild a policy from `directory`. Returns (model in eval mode, config, extra)."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
-
     directory = Path(directory)
     meta = read_checkpoint_metadata(directory)
     config_path = directory / CONFIG_FILE
@@ -154,7 +151,7 @@ def load_checkpoint(directory: str | Path, map_location: str | torch.device = "c
             "the weights were changed or damaged after saving (or the two files come from different checkpoints)"
         )
     try:
-        state = load_file(str(model_path), device="cpu")
+        state = safetensors.torch.load_file(str(model_path), device="cpu")
     except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
         raise CheckpointError(f"checkpoint file {model_path} is corrupt: {exc}") from exc
     for key, tensor in state.items():

@@ -21,7 +21,6 @@ goes there and RUN is left alone (``eval --graph OUT/graph_best.npy`` then).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from contextlib import ExitStack, closing
@@ -31,20 +30,25 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from causal_act.evaluation.ledger import DEFAULT_OOD_LOG, log_ood, resumed_records, settings_key
+from causal_act.evaluation.policy_runner import PolicyRunner
 from causal_act.evaluation.rollout import (
-    DEFAULT_OOD_LOG,
     checkpoint_pipeline,
     file_sha256,
+    init_worker,
     make_env,
     note,
     resolve_checkpoint,
     run_episode,
+    worker_episode,
 )
+from causal_act.policies.causal_act.graph import expand_graph, graph_shape, graph_to_cells
 from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, save_graph
+from causal_act.policies.checkpoint import MODEL_FILE, load_checkpoint
 from causal_act.search.intervention import TargetedInterventionSearch
 from causal_act.seeds import OOD_SCENE, SEED_RANGES, purpose_of
-from causal_act.utils.io import append_jsonl, read_jsonl, write_json_atomic
-from causal_act.utils.provenance import git_commit, machine_info, package_versions
+from causal_act.utils.io import append_jsonl, write_json_atomic
+from causal_act.utils.provenance import provenance
 from causal_act.utils.workers import worker_pool
 
 TRACE_FILE = "trace.jsonl"
@@ -62,7 +66,7 @@ def run_folder(ckpt_dir: Path) -> Path:
 
 def training_scene(extra: dict):
     """The Scene the checkpoint's demonstrations were recorded in (from extra['dataset']['scene'])."""
-    from causal_act.sim.scene import BUILTIN_SCENES, load_scene, scene_from_dict
+    from causal_act.sim.scene import BUILTIN_SCENES, load_scene, scene_from_dict  # MuJoCo: only when needed
 
     recorded = (extra.get("dataset") or {}).get("scene")
     if isinstance(recorded, str):
@@ -101,30 +105,8 @@ def check_search_seeds(seeds: list[int], extra: dict) -> None:
         note(f"warning: some search seeds lie outside the search range {lo}..{hi - 1} (purposes: {outside})")
 
 
-# Worker processes: one environment and one loaded policy each, built once for the whole search.
-_WORKER: dict = {}
-
-
-def _init_worker(ckpt_dir: str, scene, pipeline_dict: dict, runner_kwargs: dict, threads: int) -> None:
-    import torch
-
-    from causal_act.policies.checkpoint import load_checkpoint
-    from causal_act.sim.env import ImagePipeline
-
-    torch.set_num_threads(threads)  # workers share the cores; oversubscribed threads stall every op
-    _WORKER["model"] = load_checkpoint(ckpt_dir)[0]
-    _WORKER["env"] = make_env(scene, ImagePipeline.from_dict(pipeline_dict))
-    _WORKER["runner_kwargs"] = runner_kwargs
-
-
 def _episode(model, env, graph: np.ndarray, seed: int, runner_kwargs: dict) -> dict:
-    from causal_act.evaluation.policy_runner import PolicyRunner
-
     return run_episode(env, PolicyRunner(model, graph=graph, **runner_kwargs), seed)
-
-
-def _worker_episode(graph: np.ndarray, seed: int) -> dict:
-    return _episode(_WORKER["model"], _WORKER["env"], graph, seed, _WORKER["runner_kwargs"])
 
 
 def run_search(
@@ -165,11 +147,8 @@ def run_search(
         out_dir: where everything goes, the best graph included; default RUN/search_<scene>, with the best graph
             in RUN (where `eval --graph best` looks).
     """
-    from causal_act.evaluation.policy_runner import PolicyRunner
-    from causal_act.policies.causal_act.graph import expand_graph, graph_shape, graph_to_cells
-    from causal_act.policies.checkpoint import MODEL_FILE, load_checkpoint
-    from causal_act.sim import constants as C
-    from causal_act.sim.scene import load_scene
+    from causal_act.sim import constants as C  # MuJoCo: imported only when needed
+    from causal_act.sim.scene import load_scene  # MuJoCo: imported only when needed
 
     wall_start = time.perf_counter()
     ckpt_dir = resolve_checkpoint(ckpt)
@@ -212,15 +191,14 @@ def run_search(
     _check_or_write_settings(out_dir / CONFIG_FILE, settings)
     if scene.name == OOD_SCENE and why == "unspecified":
         note("note: searching in the clean (out-of-distribution test) scene without a reason; say why (--why)")
-    if scene.name == OOD_SCENE and ood_log is not None:
-        # Logged up front: a killed search has looked at the test scene too.
-        append_jsonl(ood_log, {
-            "time": datetime.now(timezone.utc).isoformat(timespec="seconds"), "kind": "graph search",
-            "ckpt": str(ckpt_dir), "ckpt_sha256": ckpt_sha, "scene": scene.name,
-            "seeds": {"first": seeds[0], "last": seeds[-1], "count": n_episodes}, "why": why, "out_dir": str(out_dir),
-        })
+    # Logged up front: a killed search has looked at the test scene too.
+    log_ood(ood_log, scene.name, {
+        "time": datetime.now(timezone.utc).isoformat(timespec="seconds"), "kind": "graph search",
+        "ckpt": str(ckpt_dir), "ckpt_sha256": ckpt_sha, "scene": scene.name,
+        "seeds": {"first": seeds[0], "last": seeds[-1], "count": n_episodes}, "why": why, "out_dir": str(out_dir),
+    })
 
-    key = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
+    key = settings_key(settings)
     trace = out_dir / TRACE_FILE
     episodes_path = out_dir / EPISODES_FILE
     bar = tqdm(total=iterations, desc=f"search {scene.name}", unit="it", disable=not progress)
@@ -232,7 +210,7 @@ def run_search(
         n_workers = min(workers, episodes_per_iteration)
         if n_workers > 1:
             pool = stack.enter_context(worker_pool(  # spawned; they end if this process dies
-                n_workers, _init_worker, (str(ckpt_dir), scene, pipeline.to_dict(), runner_kwargs, 1)))
+                n_workers, init_worker, (str(ckpt_dir), scene, pipeline.to_dict(), runner_kwargs, None, 1)))
         else:
             env = make_env(scene, pipeline)
             stack.callback(env.close)
@@ -248,7 +226,8 @@ def run_search(
                 ep_seeds = [seed_start + k * episodes_per_iteration + i for i in range(episodes_per_iteration)]
                 policy_graph = to_policy_graph(graph)
                 if pool is not None:
-                    records = [f.result() for f in [pool.submit(_worker_episode, policy_graph, s) for s in ep_seeds]]
+                    futures = [pool.submit(worker_episode, s, None, policy_graph) for s in ep_seeds]
+                    records = [f.result() for f in futures]
                 else:
                     records = [_episode(model, env, policy_graph, s, runner_kwargs) for s in ep_seeds]
                 for i, rec in enumerate(records):
@@ -297,7 +276,7 @@ def run_search(
         "search": search_settings, "diagnostics": diag,
     })
 
-    from causal_act.visualize.graphs import graph_heatmap, search_curve
+    from causal_act.visualize.graphs import graph_heatmap, search_curve  # matplotlib: only for the pictures
 
     def cells(g):  # (H', W') fraction of the feature entries kept (or kept with probability p) per cell
         return graph_to_cells(expand_graph(g, search_granularity, model.feature_shape())[0])
@@ -334,10 +313,7 @@ def run_search(
         "files": {"trace": str(trace), "episodes": str(episodes_path), "heatmap": str(out_dir / HEATMAP_FILE),
                   "curve": str(out_dir / CURVE_FILE)},
         "settings_key": key,
-        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "commit": git_commit(),
-        "machine": machine_info(),
-        "versions": package_versions(),
+        **provenance(),
     }
     write_json_atomic(out_dir / SUMMARY_FILE, summary)
     return summary
@@ -345,8 +321,6 @@ def run_search(
 
 def _search_space(config, granularity: str | None):
     """(search granularity, function from a search graph to the policy's compact graph)."""
-    from causal_act.policies.causal_act.graph import expand_graph, graph_shape
-
     own = config.graph_granularity
     if granularity is None or granularity == own:
         return own, lambda g: g
@@ -380,5 +354,5 @@ def _check_or_write_settings(path: Path, settings: dict) -> None:
 
 def _search_episodes(path: Path, key: str, n: int) -> list[dict]:
     """The records of episodes 0..n-1 of this search (the last one of each, if a kill made a rerun repeat it)."""
-    by_episode = {r["episode"]: r for r in read_jsonl(path) if r.get("settings_key") == key}
+    by_episode, _ = resumed_records(path, key, by="episode")
     return [by_episode[e] for e in range(n) if e in by_episode]

@@ -7,8 +7,10 @@ import (see ``causal_act.sim.__init__``). A user's own MUJOCO_GL always wins.
 from __future__ import annotations
 
 import ctypes.util
+import importlib.util
 import os
 import sys
+import warnings
 
 GL_PACKAGES_HINT = (
     "Headless rendering needs EGL or OSMesa. On Debian/Ubuntu install them with: "
@@ -26,8 +28,6 @@ def select_gl_backend() -> str:
     if chosen:
         return chosen
     if "mujoco" in sys.modules:
-        import warnings
-
         warnings.warn(
             "mujoco was imported before causal_act and MUJOCO_GL is unset, so MuJoCo may have picked a windowed "
             "GL backend; for headless rendering set MUJOCO_GL=egl (or osmesa) or import causal_act first",
@@ -54,18 +54,16 @@ def _preload_triton() -> None:
     LLVM; once Mesa's is loaded, importing triton segfaults the process. Loading triton first is safe, and
     cheap (~0.2 s; it does not import torch).
     """
-    import importlib.util
-
     if "triton" not in sys.modules and importlib.util.find_spec("triton") is not None:
         try:
-            import triton  # noqa: F401
+            import triton  # noqa: F401 - optional; imported only to load its LLVM first
         except Exception:  # a broken triton only matters to code that needs it
             pass
 
 
 def make_renderer(model, height: int, width: int):
     """A ``mujoco.Renderer``, or one clear error saying which system package to install."""
-    import mujoco
+    import mujoco  # after select_gl_backend (causal_act.sim's import): MUJOCO_GL must be set first
 
     _preload_triton()
 

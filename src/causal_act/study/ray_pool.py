@@ -29,7 +29,7 @@ class RayPool:
 
     def __init__(self, address: str | None = None, env: dict[str, str] | None = None):
         try:
-            import ray
+            import ray  # optional: causal-act[ray]
         except ImportError:
             raise RuntimeError("--backend ray needs Ray: pip install 'causal-act[ray]'") from None
         self._ray = ray

@@ -11,6 +11,7 @@ rebuilt, with its rows shown as missing. Every stage's result records its wall t
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import time
@@ -20,6 +21,7 @@ from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 
+from causal_act.policies.factory import policy_config
 from causal_act.seeds import SEED_RANGES
 from causal_act.study.config import StudyConfig
 from causal_act.study.costs import format_duration
@@ -54,7 +56,7 @@ class StudyRun:
 def execute_stage(stage: dict, threads: int, env: dict[str, str]) -> dict:
     """Run one stage (in a worker process or here); returns its result with wall time."""
     os.environ.update(env)
-    from causal_act.study.stages import EXECUTORS
+    from causal_act.study.stages import EXECUTORS  # in the stage's own process: it imports what it runs
 
     start = time.perf_counter()
     started = _now()
@@ -93,7 +95,7 @@ def run_stages(todo: list[Stage], jobs: int = 1, pool: str = "process", gpus: tu
     if jobs > 1:
         os.environ.update(OMP_SHARED_ENV)  # inherited by spawned workers, before they import torch
     if pool == "ray":
-        from causal_act.study.ray_pool import RayPool
+        from causal_act.study.ray_pool import RayPool  # ray is optional (causal-act[ray])
 
         executor = RayPool(ray_address, env=OMP_SHARED_ENV)  # a node runs several tasks at once
         threads = threads or max(1, executor.cluster_cpus() // jobs)
@@ -199,14 +201,13 @@ def write_study_json(cfg: StudyConfig, session: dict) -> dict:
 
 
 def _backbone_init(cfg: StudyConfig) -> str | None:
-    from causal_act.policies.act.modeling import resolve_backbone
-    from causal_act.policies.factory import policy_config
+    from causal_act.policies.act.modeling import resolve_backbone  # torch: the planner does not load it
 
     return resolve_backbone(policy_config("act", cfg.preset, cfg.overrides)).backbone_init
 
 
 def _gpus() -> list[str]:
-    import torch
+    import torch  # the planner loads torch only to list the GPUs
 
     return [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())]
 
@@ -241,8 +242,6 @@ def _dependents(name: str, stages) -> list[Stage]:
 
 
 def _read_json(path: Path) -> dict:
-    import json
-
     try:
         return json.loads(path.read_text())
     except (OSError, ValueError):

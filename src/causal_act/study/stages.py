@@ -7,20 +7,31 @@ table or a later session needs (graphs, evaluation summaries, the OOD log) go un
 
 from __future__ import annotations
 
+import json
 import shutil
+from dataclasses import asdict
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable
 
+import torch
+
+from causal_act.evaluation.graphs import evaluate_graphs, resolve_graphs
+from causal_act.evaluation.rollout import file_sha256, resolve_checkpoint
 from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE
+from causal_act.policies.checkpoint import MODEL_FILE
+from causal_act.search.run import CONFIG_FILE as SEARCH_CONFIG_FILE
+from causal_act.search.run import run_search
+from causal_act.study.stage import run_trained_config
+from causal_act.study.tables import write_tables
+from causal_act.training import trainer  # the module: a test replaces trainer.train
 from causal_act.utils.io import atomic_path, recover_dir, write_json_atomic
 
 RATES = ("touched", "lifted", "transferred")
 
 
 def run_record(p: dict, threads: int) -> dict:
-    from dataclasses import asdict
-
-    from causal_act.data.record import RecordConfig, record_dataset
+    from causal_act.data.record import RecordConfig, record_dataset  # MuJoCo: only a recording stage loads it
 
     summary = record_dataset(RecordConfig(
         scene=p["scene"], episodes=p["episodes"], out=Path(p["data"]), seed_start=p["seed_start"],
@@ -32,22 +43,18 @@ def run_record(p: dict, threads: int) -> dict:
 
 
 def run_train(p: dict, threads: int) -> dict:
-    from causal_act.training.trainer import TrainConfig, train
-
     run = Path(p["run"])
     if "policy_config" in p and _trained_other_config(run, p["policy_config"]):
         _supersede(run)  # the preset changed: train anew, keep the old run beside
     recover_dir(run / "last")  # a kill while RUN/last was being replaced: the previous set comes back
     resume = (run / "last" / "config.json").exists()  # a killed (or finished) run continues from RUN/last
-    summary = train(TrainConfig(data=Path(p["data"]), out=run, policy=p["policy"], preset=p["preset"],
+    summary = trainer.train(trainer.TrainConfig(data=Path(p["data"]), out=run, policy=p["policy"], preset=p["preset"],
                                 seed=p["seed"], overrides=dict(p["overrides"]), steps=p["steps"],
                                 threads=max(1, threads), resume=resume), progress=False)
     return {**summary, "resumed": resume, "run": str(run)}
 
 
 def run_search_stage(p: dict, threads: int) -> dict:
-    from causal_act.search.run import run_search
-
     _set_threads(threads)
     run = Path(p["run"])
     _supersede_search_of_another_model(Path(p["search_dir"]), run)
@@ -61,9 +68,6 @@ def run_search_stage(p: dict, threads: int) -> dict:
 
 def run_eval(p: dict, threads: int) -> dict:
     """One table cell source: the rates of one model in one scene (for random:N, pooled over the N graphs)."""
-    from causal_act.evaluation.graphs import evaluate_graphs, resolve_graphs
-    from causal_act.evaluation.rollout import resolve_checkpoint
-
     _set_threads(threads)
     run = Path(p["run"])
     ckpt = resolve_checkpoint(run)
@@ -94,8 +98,6 @@ def run_eval(p: dict, threads: int) -> dict:
 
 
 def run_tables_stage(p: dict, threads: int) -> dict:
-    from causal_act.study.tables import write_tables
-
     return write_tables(Path(p["out"]), p["rows"], preset=p["preset"])
 
 
@@ -106,22 +108,15 @@ EXECUTORS: dict[str, Callable[[dict, int], dict]] = {
 
 
 def _trained_other_config(run: Path, policy_config: dict) -> bool:
-    from causal_act.study.stage import run_trained_config
-
     trained = run_trained_config(run)
     return trained is not None and trained["policy_config"] != policy_config
 
 
 def _supersede_search_of_another_model(search_dir: Path, run: Path) -> None:
     """A search folder left by a model since retrained (another checkpoint) is moved aside."""
-    import json
-
-    from causal_act.evaluation.rollout import file_sha256, resolve_checkpoint
-    from causal_act.policies.checkpoint import MODEL_FILE
-    from causal_act.search.run import CONFIG_FILE
 
     try:
-        searched = json.loads((search_dir / CONFIG_FILE).read_text())["ckpt_sha256"]
+        searched = json.loads((search_dir / SEARCH_CONFIG_FILE).read_text())["ckpt_sha256"]
     except (OSError, ValueError, KeyError):
         return
     if searched != file_sha256(resolve_checkpoint(run) / MODEL_FILE)[:16]:
@@ -130,8 +125,6 @@ def _supersede_search_of_another_model(search_dir: Path, run: Path) -> None:
 
 def _supersede(path: Path) -> None:
     """Move a stale output folder aside (never delete results): PATH -> PATH.superseded-<UTC time>."""
-    from datetime import datetime, timezone
-
     if path.exists():
         stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
         path.rename(path.with_name(f"{path.name}.superseded-{stamp}"))
@@ -157,6 +150,4 @@ def _copy_graph(src: Path, dst: Path) -> None:
 
 
 def _set_threads(threads: int) -> None:
-    import torch
-
     torch.set_num_threads(max(1, threads))

@@ -13,6 +13,8 @@ import io
 import json
 from pathlib import Path
 
+import numpy as np
+
 from causal_act.evaluation.stats import t_interval, wilson_interval
 from causal_act.study.costs import format_duration
 from causal_act.study.findings import findings_markdown, judge_findings
@@ -138,11 +140,10 @@ def csv_text(rows: list[dict], splits: tuple[str, ...]) -> str:
 
 def bar_chart(path: Path, rows: list[dict], splits: tuple[str, ...], title: str) -> None:
     """Ours as bars with the pooled Wilson interval (and the seed interval as a thick line), the paper as x."""
-    import matplotlib
+    import matplotlib  # only for the figure: slow to import
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     fig, axes = plt.subplots(1, len(splits), figsize=(max(6, 1.6 * len(rows)) * len(splits), 4), squeeze=False)
     width = 0.8 / len(METRICS)

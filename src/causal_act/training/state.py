@@ -9,7 +9,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import safetensors.torch  # called through the module, so that a wrapped save_file is seen (tests do)
 import torch
+from safetensors import SafetensorError
 
 from causal_act.utils.io import atomic_path, file_sha256, write_json_atomic
 
@@ -19,8 +21,6 @@ OPTIMIZER_SHA256 = "optimizer_sha256"
 
 
 def save_training_state(directory: Path, optimizer: torch.optim.Optimizer, state: dict) -> None:
-    from safetensors.torch import save_file
-
     sd = optimizer.state_dict()
     tensors, scalars = {}, {}
     for idx, entry in sd["state"].items():
@@ -30,7 +30,7 @@ def save_training_state(directory: Path, optimizer: torch.optim.Optimizer, state
             else:
                 scalars.setdefault(str(idx), {})[name] = value
     with atomic_path(directory / OPTIMIZER_FILE) as tmp:
-        save_file(tensors, str(tmp))
+        safetensors.torch.save_file(tensors, str(tmp))
         checksum = file_sha256(tmp)
     write_json_atomic(directory / STATE_FILE, {
         **state,
@@ -40,9 +40,6 @@ def save_training_state(directory: Path, optimizer: torch.optim.Optimizer, state
 
 
 def load_training_state(directory: Path, optimizer: torch.optim.Optimizer) -> dict:
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
-
     path = directory / STATE_FILE
     try:
         state = json.loads(path.read_text())
@@ -53,7 +50,7 @@ def load_training_state(directory: Path, optimizer: torch.optim.Optimizer) -> di
         if expected is not None and file_sha256(directory / OPTIMIZER_FILE) != expected:
             raise ValueError(f"{directory / OPTIMIZER_FILE} does not match the checksum '{OPTIMIZER_SHA256}' in "
                              f"{path} (changed or damaged after saving)")
-        tensors = load_file(str(directory / OPTIMIZER_FILE))
+        tensors = safetensors.torch.load_file(str(directory / OPTIMIZER_FILE))
     except (OSError, ValueError, SafetensorError) as exc:
         raise RuntimeError(f"cannot resume from {directory}: {exc}") from exc
     opt = state.pop("optimizer")

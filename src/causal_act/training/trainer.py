@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from accelerate import Accelerator
 from torch import nn
 from tqdm import tqdm
 
@@ -167,8 +168,6 @@ def _build(plan: Plan, seed: int):
 
 
 def train(cfg: TrainConfig, dry_run: bool = False, progress: bool = True) -> dict:
-    from accelerate import Accelerator
-
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     plan = Plan(cfg)

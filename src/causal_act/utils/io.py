@@ -9,6 +9,8 @@ import os
 import shutil
 from pathlib import Path
 
+import numpy as np
+
 TMP_SUFFIX = ".partial"
 OLD_SUFFIX = ".old"  # a complete folder being replaced, kept until its successor is in place
 
@@ -111,8 +113,6 @@ def read_jsonl(path: str | Path) -> list[dict]:
 
 
 def _jsonable(obj):
-    import numpy as np
-
     if isinstance(obj, np.generic):
         return obj.item()
     if isinstance(obj, np.ndarray):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import platform
 import subprocess
+from datetime import datetime, timezone
 from functools import lru_cache
 from importlib import metadata
 from pathlib import Path
@@ -46,3 +47,9 @@ def git_commit() -> str | None:
         return out.stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         return None
+
+
+def provenance() -> dict:
+    """When and with what a result was made: {"created" (UTC, ISO), "commit", "machine", "versions"}."""
+    return {"created": datetime.now(timezone.utc).isoformat(timespec="seconds"), "commit": git_commit(),
+            "machine": machine_info(), "versions": package_versions()}

@@ -11,6 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from causal_act.expert.scripted import ScriptedExpert  # noqa: E402
 from causal_act.sim import TransferCubeEnv  # noqa: E402
 from causal_act.sim import constants as C  # noqa: E402
 
@@ -61,8 +62,6 @@ def scene_overview(out: Path, seed: int = 0, scenes=OVERVIEW_SCENES, **env_kwarg
 
 def scene_video(scene: str, out: Path, seed: int = 0, **env_kwargs) -> dict:
     """MP4 of the scripted expert in a scene (50 fps, the control rate)."""
-    from causal_act.expert.scripted import ScriptedExpert
-
     env = TransferCubeEnv(scene, **_env_kwargs(env_kwargs))
     expert = ScriptedExpert()
     obs, info = env.reset(seed=seed)

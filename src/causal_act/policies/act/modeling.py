@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 import torchvision
+from safetensors.torch import load_file
 from torch import Tensor, nn
 
 from causal_act.policies.act.configuration import (
@@ -119,8 +120,6 @@ def load_backbone_state_dict(path: str | Path) -> dict[str, Tensor]:
     path = Path(path)
     try:
         if path.suffix == ".safetensors":
-            from safetensors.torch import load_file
-
             state = load_file(str(path))
         else:
             state = torch.load(path, map_location="cpu", weights_only=True)

@@ -1,0 +1,41 @@
+"""The bookkeeping every rollout job (an evaluation, a graph search) shares: its settings key, its resumable
+JSONL ledger of episodes, and the OOD log.
+
+- The settings key is a short hash of everything that makes two jobs the same (checkpoint, scene, graph, query
+  mode, image pipeline, ...). Each ledger line carries it; a rerun reuses only the lines of its own key, so a
+  killed job resumes and a job with other settings in the same folder starts afresh.
+- The OOD log records every look at the out-of-distribution test scene (`OOD_SCENE`) with a reason, so that how
+  often the test scene was looked at is on record.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+from causal_act.seeds import OOD_SCENE
+from causal_act.utils.io import append_jsonl, read_jsonl
+
+DEFAULT_OOD_LOG = Path("results/ood_log.jsonl")
+SETTINGS_KEY = "settings_key"  # the ledger field that names a line's settings
+
+
+def settings_key(settings: dict[str, Any]) -> str:
+    """16 hex digits of the SHA-256 of `settings` as sorted JSON."""
+    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def resumed_records(path: str | Path, key: str, by: str) -> tuple[dict[Any, dict], int]:
+    """The ledger lines of settings `key`, by their field `by` (a repeated one: the last line wins), and how
+    many lines of other settings the ledger also holds."""
+    lines = read_jsonl(path)
+    same = [r for r in lines if r.get(SETTINGS_KEY) == key]
+    return {r.get(by): r for r in same}, len(lines) - len(same)
+
+
+def log_ood(ood_log: str | Path | None, scene_name: str, record: dict[str, Any]) -> None:
+    """Append `record` to the OOD log when the scene is the OOD test scene (and a log is given)."""
+    if scene_name == OOD_SCENE and ood_log is not None:
+        append_jsonl(ood_log, record)
