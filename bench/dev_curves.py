@@ -101,7 +101,7 @@ def curve(label: str, run: Path, data: Path, seeds: list[int], graphs: int, work
     for step, ckpt in checkpoints(run):
         if ckpt.parent.name != "snapshots" and not finished:
             continue  # a run still training: its snapshots only (RUN/last moves on)
-        if step in done and (ckpt.parent.name == "snapshots" or finished):  # a finished run's last is final
+        if step in done:  # a snapshot, or the final weights of a finished run: both never change
             points.append(done[step])
             continue
         s = evaluate_point(ckpt, run, step, seeds, graphs, workers)
