@@ -267,6 +267,35 @@ def test_pool_workers_end_with_their_parent(tmp_path):
     _kill_parent_and_check_children([sys.executable, str(script)], 2, tmp_path)
 
 
+@pytest.mark.parametrize("workers", [1, 2])
+def test_task_runner_runs_every_task_and_stops_when_told(workers):
+    """The one episode loop of evaluate / run_search / record_dataset: here or in a pool, same results."""
+    import itertools
+    import operator
+
+    from causal_act.utils.workers import TaskRunner
+
+    with TaskRunner(workers) as tasks:
+        assert sorted(tasks.run(operator.mul, [(i, i) for i in range(5)])) == [0, 1, 4, 9, 16]
+    got: list[int] = []
+    with TaskRunner(workers) as tasks:  # an endless supply, ended by `more` (a recording's enough successes)
+        for result in tasks.run(operator.add, ((i, 0) for i in itertools.count()), more=lambda n: len(got) + n < 3):
+            got.append(result)
+    assert len(got) == 3 and len(set(got)) == 3
+
+
+def test_task_runner_builds_and_releases_the_state_here():
+    from causal_act.utils.workers import TaskRunner
+
+    calls = []
+    with TaskRunner(1, calls.append, ("init",), close=lambda: calls.append("close")) as tasks:
+        assert calls == ["init"]
+        assert list(tasks.run(len, [("ab",)])) == [2]
+    assert calls == ["init", "close"]
+    with pytest.raises(ValueError, match="workers"):
+        TaskRunner(0)
+
+
 def test_watchdog_alone_ends_an_orphan(tmp_path):
     """Where the kernel's parent-death signal is missing, the watchdog thread ends the orphan."""
     child = tmp_path / "child.py"

@@ -119,7 +119,7 @@ def test_killed_search_resumes_to_the_same_result(run_dir, searched, tmp_path, m
     best = np.load(run_dir / "graph_best.npy")
     untouched = (run_dir / "graph_best.npy").stat().st_mtime_ns
     out = tmp_path / "killed"
-    real = search_run._episode
+    real = search_run.worker_episode
     calls = []
 
     def dies_on_third_episode(*args):
@@ -128,10 +128,10 @@ def test_killed_search_resumes_to_the_same_result(run_dir, searched, tmp_path, m
             raise Killed  # a kill in the middle of iteration 2
         return real(*args)
 
-    monkeypatch.setattr(search_run, "_episode", dies_on_third_episode)
+    monkeypatch.setattr(search_run, "worker_episode", dies_on_third_episode)
     with pytest.raises(Killed):
         run_search(run_dir, iterations=3, out_dir=out, ood_log=None, progress=False)
-    monkeypatch.setattr(search_run, "_episode", real)
+    monkeypatch.setattr(search_run, "worker_episode", real)
     assert len(iteration_lines(out / "trace.jsonl")) == 2
     with open(out / "trace.jsonl", "a") as f:
         f.write('{"type": "iteration", "iter')  # and a torn last line, as from a kill mid-write

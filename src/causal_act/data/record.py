@@ -8,7 +8,6 @@ is how a rerun knows what is done, and what the success rate was.
 from __future__ import annotations
 
 import time
-from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -23,7 +22,7 @@ from causal_act.sim.env import ImagePipeline
 from causal_act.sim.scene import load_scene
 from causal_act.utils.io import append_jsonl, read_jsonl
 from causal_act.utils.provenance import package_versions
-from causal_act.utils.workers import worker_pool
+from causal_act.utils.workers import TaskRunner
 
 LOG_NAME = "recording.jsonl"
 
@@ -99,20 +98,27 @@ def rollout_expert(env, expert, seed: int, images: bool = True) -> Episode:
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Worker side: one environment and one expert per process (a GL context must not cross a fork).
+# The per-process state: one environment and one expert, built once by `init_recorder` (in each pool worker,
+# or here; see `TaskRunner`). A GL context must not cross a fork: pool workers are spawned.
 
 _WORKER: dict = {}
 
 
-def _worker_state(env_kwargs: dict):
-    key = tuple(sorted((k, str(v)) for k, v in env_kwargs.items()))
-    if _WORKER.get("key") != key:
-        _WORKER.update(key=key, env=TransferCubeEnv(**env_kwargs), expert=ScriptedExpert())
-    return _WORKER["env"], _WORKER["expert"]
+def init_recorder(env_kwargs: dict) -> None:
+    close_recorder()
+    _WORKER.update(env=TransferCubeEnv(**env_kwargs), expert=ScriptedExpert())
 
 
-def record_one(env_kwargs: dict, seed: int, path: str, keep_failed: bool) -> dict:
-    env, expert = _worker_state(env_kwargs)
+def close_recorder() -> None:
+    env = _WORKER.pop("env", None)
+    if env is not None:
+        env.close()
+    _WORKER.clear()
+
+
+def record_one(seed: int, path: str, keep_failed: bool) -> dict:
+    """Roll out the expert on `seed`; write the episode to `path` if it succeeded (or `keep_failed`)."""
+    env, expert = _WORKER["env"], _WORKER["expert"]
     start = time.perf_counter()
     episode = rollout_expert(env, expert, seed)
     success = episode.attrs["success"]
@@ -194,28 +200,14 @@ def record_dataset(cfg: RecordConfig, progress: bool = True) -> RecordSummary:
             failed.add(result["seed"])
         bar.set_postfix(success=f"{_rate(done, failed):.0%}")
 
-    if cfg.workers <= 1:
-        while kept < cfg.episodes:
-            seed = next(candidates, None)
-            if seed is None:
-                break
-            account(record_one(env_kwargs, seed, path_for(seed), cfg.keep_failed))
-    else:
-        with worker_pool(cfg.workers) as pool:  # spawned (no GL context crosses a fork); they end if we die
-            pending = set()
-            exhausted = False
-            while kept < cfg.episodes and not (exhausted and not pending):
-                while not exhausted and len(pending) < min(cfg.workers, cfg.episodes - kept):
-                    seed = next(candidates, None)
-                    if seed is None:
-                        exhausted = True
-                        break
-                    pending.add(pool.submit(record_one, env_kwargs, seed, path_for(seed), cfg.keep_failed))
-                if not pending:
-                    break
-                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for fut in finished:
-                    account(fut.result())
+    def more(in_flight: int) -> bool:  # start another seed only while the running ones may not be enough
+        return kept + in_flight < cfg.episodes
+
+    if kept < cfg.episodes:
+        tasks = ((seed, path_for(seed), cfg.keep_failed) for seed in candidates)
+        with TaskRunner(max(1, cfg.workers), init_recorder, (env_kwargs,), close=close_recorder) as runner:
+            for result in runner.run(record_one, tasks, more=more):
+                account(result)
     bar.close()
 
     sizes = [d["bytes"] for d in done.values() if d.get("bytes")]

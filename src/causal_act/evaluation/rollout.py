@@ -22,7 +22,6 @@ from __future__ import annotations
 import os
 import sys
 import time
-from concurrent.futures import as_completed
 from pathlib import Path
 
 import imageio.v2 as imageio
@@ -38,7 +37,7 @@ from causal_act.policies.checkpoint import CONFIG_FILE, MODEL_FILE, load_checkpo
 from causal_act.seeds import OOD_SCENE, SEED_RANGES, purpose_of
 from causal_act.utils.io import append_jsonl, file_sha256, write_json_atomic
 from causal_act.utils.provenance import provenance
-from causal_act.utils.workers import worker_pool
+from causal_act.utils.workers import TaskRunner
 
 EPISODES_FILE = "episodes.jsonl"
 SUMMARY_FILE = "summary.json"
@@ -201,30 +200,46 @@ def run_episode(env, runner, seed: int, video_path: str | Path | None = None) ->
     }
 
 
-# Worker processes of an evaluation or a search: one environment and one loaded policy each, built once by the
-# pool's initializer (`init_worker`), for the whole job.
+# The per-process state of an evaluation or a search: one environment and one loaded policy, built once by
+# `init_worker` (in each pool worker, or here when the job runs in this process; see `TaskRunner`).
 _WORKER: dict = {}
 
 
 def init_worker(ckpt_dir: str, scene, pipeline_dict: dict, runner_kwargs: dict, graph=None,
                 threads: int | None = None) -> None:
-    """Load the checkpoint and make the environment of this worker; `graph` is the one of every episode that
-    does not bring its own (see `worker_episode`)."""
+    """Load the checkpoint and make the environment of this process; `graph` is the one of every episode that
+    does not bring its own (see `worker_episode`). threads: torch's threads (pool workers share the cores)."""
     from causal_act.sim.env import ImagePipeline  # MuJoCo: imported only when needed
 
     if threads:
         torch.set_num_threads(threads)  # workers share the cores; oversubscribed threads stall every op
     model, _, _ = load_checkpoint(ckpt_dir)
+    close_worker()
     _WORKER.update(model=model, runner_kwargs=runner_kwargs,
                    runner=PolicyRunner(model, graph=graph, **runner_kwargs),
                    env=make_env(scene, ImagePipeline.from_dict(pipeline_dict)))
 
 
+def close_worker() -> None:
+    """Release this process's environment and policy (a job run here; a pool worker's end with it)."""
+    env = _WORKER.pop("env", None)
+    if env is not None:
+        env.close()
+    _WORKER.clear()
+
+
 def worker_episode(seed: int, video_path: str | None = None, graph=None) -> dict:
-    """One episode in a worker: under the worker's graph, or under `graph` if given (a search's proposal)."""
+    """One episode under this process's graph, or under `graph` if given (a search's proposal)."""
     runner = _WORKER["runner"] if graph is None else PolicyRunner(_WORKER["model"], graph=graph,
                                                                   **_WORKER["runner_kwargs"])
     return run_episode(_WORKER["env"], runner, seed, video_path)
+
+
+def episode_tasks(ckpt_dir: Path, scene, pipeline, runner_kwargs: dict, graph, workers: int) -> TaskRunner:
+    """The `TaskRunner` of a rollout job: `worker_episode` tasks in `workers` processes (or here)."""
+    threads = 1 if workers > 1 else None  # pool workers share the cores; here, keep the caller's threads
+    return TaskRunner(workers, init_worker, (str(ckpt_dir), scene, pipeline.to_dict(), runner_kwargs, graph, threads),
+                      close=close_worker)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -333,22 +348,12 @@ def evaluate(
 
     run_start = time.perf_counter()
     bar = tqdm(total=len(todo), desc=f"eval {scene.name}", unit="ep", disable=not progress)
-    n_workers = min(workers, len(todo))
-    if n_workers <= 1:
-        env = make_env(scene, pipeline)
-        try:
-            for seed in todo:
-                account(run_episode(env, runner, seed, video_for(seed)))
-        finally:
-            env.close()
-    else:
-        del runner, model  # each worker loads its own copy
-        runner_kwargs = {"query_every": query["query_every"], "temporal_ensemble": temporal_ensemble}
-        initargs = (str(ckpt_dir), scene, pipeline.to_dict(), runner_kwargs, graph, 1)
-        with worker_pool(n_workers, init_worker, initargs) as pool:  # spawned; they end if this process dies
-            futures = [pool.submit(worker_episode, seed, video_for(seed)) for seed in todo]
-            for fut in as_completed(futures):
-                account(fut.result())
+    del runner, model  # the job's processes load their own copy
+    runner_kwargs = {"query_every": query["query_every"], "temporal_ensemble": temporal_ensemble}
+    if todo:
+        with episode_tasks(ckpt_dir, scene, pipeline, runner_kwargs, graph, min(workers, len(todo))) as tasks:
+            for record in tasks.run(worker_episode, [(seed, video_for(seed)) for seed in todo]):
+                account(record)
     bar.close()
     run_seconds = time.perf_counter() - run_start
 

@@ -34,12 +34,11 @@ from causal_act.evaluation.ledger import DEFAULT_OOD_LOG, log_ood, resumed_recor
 from causal_act.evaluation.policy_runner import PolicyRunner
 from causal_act.evaluation.rollout import (
     checkpoint_pipeline,
+    episode_tasks,
     file_sha256,
-    init_worker,
     make_env,
     note,
     resolve_checkpoint,
-    run_episode,
     worker_episode,
 )
 from causal_act.policies.causal_act.graph import expand_graph, graph_shape, graph_to_cells
@@ -49,7 +48,6 @@ from causal_act.search.intervention import TargetedInterventionSearch
 from causal_act.seeds import OOD_SCENE, SEED_RANGES, purpose_of
 from causal_act.utils.io import append_jsonl, write_json_atomic
 from causal_act.utils.provenance import provenance
-from causal_act.utils.workers import worker_pool
 
 TRACE_FILE = "trace.jsonl"
 EPISODES_FILE = "episodes.jsonl"
@@ -103,10 +101,6 @@ def check_search_seeds(seeds: list[int], extra: dict) -> None:
     if outside:
         lo, hi = SEED_RANGES["search"]
         note(f"warning: some search seeds lie outside the search range {lo}..{hi - 1} (purposes: {outside})")
-
-
-def _episode(model, env, graph: np.ndarray, seed: int, runner_kwargs: dict) -> dict:
-    return run_episode(env, PolicyRunner(model, graph=graph, **runner_kwargs), seed)
 
 
 def run_search(
@@ -206,14 +200,8 @@ def run_search(
 
     with ExitStack() as stack:
         stack.callback(bar.close)
-        pool = env = None
-        n_workers = min(workers, episodes_per_iteration)
-        if n_workers > 1:
-            pool = stack.enter_context(worker_pool(  # spawned; they end if this process dies
-                n_workers, init_worker, (str(ckpt_dir), scene, pipeline.to_dict(), runner_kwargs, None, 1)))
-        else:
-            env = make_env(scene, pipeline)
-            stack.callback(env.close)
+        tasks = stack.enter_context(episode_tasks(ckpt_dir, scene, pipeline, runner_kwargs, None,
+                                                  min(workers, episodes_per_iteration)))
 
         def reward_fn(graph: np.ndarray, episode: int) -> float:
             # run() asks for the episodes of an iteration one by one, with the same graph: the first call of
@@ -225,11 +213,8 @@ def run_search(
                 bar.update(k - bar.n)  # iterations recorded so far, resumed ones included
                 ep_seeds = [seed_start + k * episodes_per_iteration + i for i in range(episodes_per_iteration)]
                 policy_graph = to_policy_graph(graph)
-                if pool is not None:
-                    futures = [pool.submit(worker_episode, s, None, policy_graph) for s in ep_seeds]
-                    records = [f.result() for f in futures]
-                else:
-                    records = [_episode(model, env, policy_graph, s, runner_kwargs) for s in ep_seeds]
+                records = sorted(tasks.run(worker_episode, [(s, None, policy_graph) for s in ep_seeds]),
+                                 key=lambda r: r["seed"])
                 for i, rec in enumerate(records):
                     rec.update(iteration=k, episode=k * episodes_per_iteration + i,
                                kept_fraction=round(float(graph.mean()), 6), settings_key=key)
@@ -244,7 +229,7 @@ def run_search(
         bar.update(search.iteration - bar.n)
 
         # The picture's frame: the first search episode's scene at reset, through the checkpoint's pipeline.
-        frame_env = env if env is not None else stack.enter_context(closing(make_env(scene, pipeline)))
+        frame_env = stack.enter_context(closing(make_env(scene, pipeline)))
         frame_env.reset(seed=seed_start)
         frame = frame_env.render_camera(C.TOP_CAMERA)
 
