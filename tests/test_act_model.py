@@ -275,6 +275,20 @@ def test_save_load_round_trip(tmp_path):
     torch.testing.assert_close(loaded.action_std, model.action_std)
 
 
+def test_a_checkpoint_of_the_former_metadata_name_still_loads(tmp_path):
+    """config.json's image normalization was once named "image_pipeline" (now the data's, in extra)."""
+    config = tiny_config()
+    model = make_model(config).eval()
+    ckpt = save_checkpoint(tmp_path / "ckpt", model, model.config, {})
+    meta = json.loads((ckpt / CONFIG_FILE).read_text())
+    assert "image_pipeline" not in meta and meta["image_normalization"]["std"] == [0.229, 0.224, 0.225]
+    meta["image_pipeline"] = meta.pop("image_normalization")
+    (ckpt / CONFIG_FILE).write_text(json.dumps(meta))
+    loaded, _, _ = load_checkpoint(ckpt)
+    batch = make_batch(config)
+    assert torch.equal(model.predict_chunk(batch), loaded.predict_chunk(batch))
+
+
 def test_corrupt_or_mismatched_checkpoint_gives_clear_error(tmp_path):
     config = tiny_config()
     model = make_model(config)

@@ -68,19 +68,20 @@ def resolve_checkpoint(path: str | Path) -> Path:
     )
 
 
-def checkpoint_pipeline(extra: dict, config, requested=None):
+def checkpoint_pipeline(extra: dict, config, requested=None, fallback: dict | None = None):
     """The ImagePipeline to evaluate with: the one of the checkpoint's training data.
 
     `requested` (an ImagePipeline or a dict of some of its fields, None entries ignored) is what the user asked
-    for; any field that differs from the checkpoint's is an error. A checkpoint without pipeline metadata
-    uses `requested`; for an image policy one of the two is required.
+    for; any field that differs from the checkpoint's is an error. A checkpoint without pipeline metadata uses
+    `fallback` (a whole stored pipeline, e.g. a dataset's) or else `requested`; for an image policy one of the
+    three is required. The pipeline must make the images the policy reads.
     """
     from causal_act.sim.env import ImagePipeline  # MuJoCo: imported only when needed
 
     if isinstance(requested, ImagePipeline):
         requested = requested.to_dict()
     requested = {k: v for k, v in (requested or {}).items() if v is not None}
-    stored = (extra.get("dataset") or {}).get("image_pipeline")
+    stored = (extra.get("dataset") or {}).get("image_pipeline") or fallback
     if stored is not None:
         pipeline = ImagePipeline.from_dict(stored)
         have = pipeline.to_dict()
@@ -101,8 +102,8 @@ def checkpoint_pipeline(extra: dict, config, requested=None):
     else:  # blind / oracle policies read no image: the pipeline only shapes the videos
         pipeline = ImagePipeline(tuple(config.image_size))
     if config.input_mode == "image" and tuple(pipeline.image_size) != tuple(config.image_size):
-        raise ValueError(f"the image pipeline makes {pipeline.image_size} images but the policy reads "
-                         f"{tuple(config.image_size)}")
+        raise ValueError(f"the image pipeline {pipeline.to_dict()} makes {pipeline.image_size} images but the "
+                         f"policy reads {tuple(config.image_size)}")
     return pipeline
 
 

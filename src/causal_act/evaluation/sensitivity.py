@@ -20,7 +20,7 @@ import torch
 from tqdm import tqdm
 
 from causal_act.data.hdf5 import DatasetError, episode_files, read_attrs, read_episode
-from causal_act.evaluation.rollout import make_env, note, resolve_checkpoint
+from causal_act.evaluation.rollout import checkpoint_pipeline, make_env, note, resolve_checkpoint
 from causal_act.policies.causal_act.graph_io import as_graph_array
 from causal_act.policies.checkpoint import load_checkpoint
 from causal_act.policies.keys import ACTION, OBS_IMAGE, OBS_QPOS
@@ -63,7 +63,6 @@ def sensitivity(ckpt, data_dir, out_dir, episodes: int | None = None, every: int
     Returns the summary dict (also in out_dir/sensitivity.json).
     """
     from causal_act.sim import constants as C  # MuJoCo: imported only when needed
-    from causal_act.sim.env import ImagePipeline  # MuJoCo: imported only when needed
 
     start = time.perf_counter()
     if every < 1:
@@ -86,13 +85,7 @@ def sensitivity(ckpt, data_dir, out_dir, episodes: int | None = None, every: int
                          "so there is nothing to compare; use a dataset recorded with distractors")
 
     # The images the policy was trained on; the dataset's own pipeline if the checkpoint does not say.
-    stored = (extra.get("dataset") or {}).get("image_pipeline") or first.get("image_pipeline")
-    if stored is None:
-        raise ValueError("neither the checkpoint nor the dataset records an image pipeline")
-    pipeline = ImagePipeline.from_dict(stored)
-    if tuple(pipeline.image_size) != tuple(config.image_size):
-        raise ValueError(f"image pipeline {pipeline.to_dict()} makes {pipeline.image_size} images but the policy "
-                         f"reads {tuple(config.image_size)}")
+    pipeline = checkpoint_pipeline(extra, config, fallback=first.get("image_pipeline"))
     graph = as_graph_array(graph)
     mask = None if graph is None else model.graph_mask(graph)
     action_std = np.asarray(model.get_normalization()[ACTION]["std"])  # (14,) the policy's action units

@@ -2,7 +2,12 @@
 
     <dir>/model.safetensors   the state dict (parameters and persistent buffers, incl. normalisation stats)
     <dir>/config.json         {"format_version", "policy_type", "config", "backbone_init", "normalization",
-                               "image_pipeline", "extra", "weights_sha256"}
+                               "image_normalization", "extra", "weights_sha256"}
+
+"image_normalization" says what the model does to the images it is given (scaling, ImageNet mean / std); how
+those images are made (render size, downsampling, quality) is the training data's `ImagePipeline`, stored once,
+in extra["dataset"]["image_pipeline"]. Checkpoints written before the rename name the former "image_pipeline";
+they still load.
 
 No pickles are written or read. Both files are written to a temporary file in the same directory and moved into
 place with os.replace, so a crash never leaves a half-written file under the final name. config.json holds the
@@ -32,8 +37,9 @@ MODEL_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
 FORMAT_VERSION = 1
 WEIGHTS_SHA256 = "weights_sha256"
-META_KEYS = ("format_version", "policy_type", "config", "backbone_init", "normalization", "image_pipeline", "extra",
-             WEIGHTS_SHA256)
+META_KEYS = ("format_version", "policy_type", "config", "backbone_init", "normalization", "image_normalization",
+             "extra", WEIGHTS_SHA256)
+LEGACY_META_KEYS = ("image_pipeline",)  # the former name of "image_normalization"; read, never written
 
 
 class CheckpointError(RuntimeError):
@@ -85,7 +91,7 @@ def save_checkpoint(directory: str | Path, model: nn.Module, config: Any = None,
         "config": cfg,
         "backbone_init": cfg.get("backbone_init"),
         "normalization": model.get_normalization(),
-        "image_pipeline": {
+        "image_normalization": {
             "input": "uint8 (B, 3, H, W) in [0, 255] or float in [0, 1]; uint8 is divided by 255",
             "image_size": cfg.get("image_size"),
             "mean": [0.485, 0.456, 0.406],
@@ -120,7 +126,7 @@ def read_checkpoint_metadata(directory: str | Path) -> dict[str, Any]:
     for key in ("policy_type", "config"):
         if not isinstance(meta, dict) or key not in meta:
             raise CheckpointError(f"checkpoint file {path} lacks the key {key!r}")
-    unknown = sorted(set(meta) - set(META_KEYS))
+    unknown = sorted(set(meta) - set(META_KEYS) - set(LEGACY_META_KEYS))
     if unknown:
         raise CheckpointError(f"checkpoint file {path}: unknown top-level key(s) {unknown}; "
                               f"allowed: {list(META_KEYS)}")
