@@ -261,20 +261,8 @@ def run_search(
         "search": search_settings, "diagnostics": diag,
     })
 
-    from causal_act.visualize.graphs import graph_heatmap, search_curve  # matplotlib: only for the pictures
-
-    def cells(g):  # (H', W') fraction of the feature entries kept (or kept with probability p) per cell
-        return graph_to_cells(expand_graph(g, search_granularity, model.feature_shape())[0])
-
-    graph_heatmap(out_dir / HEATMAP_FILE, frame, [cells(best), cells(search.probabilities())],
-                  [f"g* = 1[w > 0]: {best.mean():.0%} kept", f"P(keep) of the next proposal (T = {temperature:g})"],
-                  stride=config.backbone_stride, labels=["fraction kept per cell", "mean P(keep) per cell"],
-                  suptitle=f"{scene.name}, {search_granularity} graph {tuple(best.shape)}, "
-                           f"{search.iteration} iterations")
-    r2 = diagnostics["r2_loo"]
-    search_curve(out_dir / CURVE_FILE, returns,
-                 title=f"search in {scene.name}: {search.iteration} iterations x {episodes_per_iteration} episode(s)"
-                       f"; LOO R^2 {'n/a' if r2 is None else f'{r2:.2f}'}")
+    _draw_search(out_dir, frame, search, best, search_granularity, model.feature_shape(), config.backbone_stride,
+                 scene.name, episodes_per_iteration)
 
     summary = {
         "ckpt": str(ckpt_dir),
@@ -302,6 +290,26 @@ def run_search(
     }
     write_json_atomic(out_dir / SUMMARY_FILE, summary)
     return summary
+
+
+def _draw_search(out_dir: Path, frame: np.ndarray, search: TargetedInterventionSearch, best: np.ndarray,
+                 granularity: str, feature_shape, stride: int, scene_name: str, episodes_per_iteration: int) -> None:
+    """out_dir/graph_heatmap.png (g* and the next proposal's P(keep), per cell, over `frame`) and
+    out_dir/search_curve.png (the return of every iteration)."""
+    from causal_act.visualize.graphs import graph_heatmap, search_curve  # matplotlib: only for the pictures
+
+    def cells(g):  # (H', W') fraction of the feature entries kept (or kept with probability p) per cell
+        return graph_to_cells(expand_graph(g, granularity, feature_shape)[0])
+
+    temperature = search.temperature
+    graph_heatmap(out_dir / HEATMAP_FILE, frame, [cells(best), cells(search.probabilities())],
+                  [f"g* = 1[w > 0]: {best.mean():.0%} kept", f"P(keep) of the next proposal (T = {temperature:g})"],
+                  stride=stride, labels=["fraction kept per cell", "mean P(keep) per cell"],
+                  suptitle=f"{scene_name}, {granularity} graph {tuple(best.shape)}, {search.iteration} iterations")
+    r2 = search.r2_loo
+    search_curve(out_dir / CURVE_FILE, search.iteration_returns(),
+                 title=f"search in {scene_name}: {search.iteration} iterations x {episodes_per_iteration} episode(s)"
+                       f"; LOO R^2 {'n/a' if r2 is None else f'{r2:.2f}'}")
 
 
 def _search_space(config, granularity: str | None):
