@@ -164,6 +164,13 @@ def test_image_size_mismatch_is_a_clear_error(dataset, tmp_path):
         train(cfg, progress=False)
 
 
+def test_without_an_image_size_override_the_model_takes_the_datasets_size(dataset, tmp_path):
+    overrides = {k: v for k, v in TINY.items() if k != "image_size"}
+    desc = train(_cfg(dataset, tmp_path / "x", overrides=overrides), dry_run=True, progress=False)
+    assert desc["image_size"] == list(SMALL)  # the cpu preset was chosen at 120x160; the dataset holds 48x64
+    assert "the dataset's" in desc["image_size_source"] and "120x160" in desc["image_size_source"]
+
+
 def test_unknown_option_is_a_clear_error(dataset, tmp_path):
     with pytest.raises(ValueError, match="hidden_dimm"):
         train(_cfg(dataset, tmp_path / "x", overrides={"hidden_dimm": 3}), progress=False)

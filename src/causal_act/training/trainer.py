@@ -111,6 +111,28 @@ class LossModule(nn.Module):
         return self.policy.compute_loss(batch)
 
 
+def _config_for_dataset(cfg: TrainConfig, data_size: tuple[int, int]):
+    """(policy config, where its image size came from). Like LeRobot's features, the image size is the dataset's:
+    a model trains on the frames that were recorded. Only an explicit ``image_size`` override pins another size,
+    and then the dataset must have it."""
+    preset_config = policy_config(cfg.policy, cfg.preset, cfg.overrides)
+    if preset_config.input_mode != "image":
+        return preset_config, "not used"
+    size = tuple(preset_config.image_size)
+    if "image_size" in cfg.overrides:
+        if data_size != size:
+            raise ValueError(
+                f"dataset {cfg.data} stores {data_size[0]}x{data_size[1]} images but image_size={size[0]}x{size[1]} "
+                f"was asked for: record the data with --image-size {size[0]}x{size[1]}, or drop the override to "
+                f"train on the dataset's size")
+        return preset_config, "asked for"
+    if data_size == size:
+        return preset_config, f"the dataset's (= preset '{cfg.preset}')"
+    config = policy_config(cfg.policy, cfg.preset, {**cfg.overrides, "image_size": data_size})
+    return config, (f"the dataset's; preset '{cfg.preset}' was chosen at {size[0]}x{size[1]} "
+                    f"(`record --preset {cfg.preset}` records that size)")
+
+
 class Plan:
     """Everything a run will do, computed before any training (``--dry-run`` prints it)."""
 
@@ -118,14 +140,8 @@ class Plan:
         self.cfg = cfg
         self.demos = load_demonstrations(cfg.data)
         self.train_eps, self.val_eps = split_episodes(len(self.demos))
-        self.policy_config = policy_config(cfg.policy, cfg.preset, cfg.overrides)
+        self.policy_config, self.image_size_source = _config_for_dataset(cfg, tuple(self.demos.image_shape))
         pc = self.policy_config
-        if pc.input_mode == "image" and tuple(self.demos.image_shape) != tuple(pc.image_size):
-            raise ValueError(
-                f"dataset {cfg.data} stores {self.demos.image_shape[0]}x{self.demos.image_shape[1]} images but "
-                f"preset '{cfg.preset}' trains on {pc.image_size[0]}x{pc.image_size[1]}: record the data with "
-                f"--image-size {pc.image_size[0]}x{pc.image_size[1]}"
-            )
         if pc.input_mode == "oracle":
             require_cube_pose(self.demos)  # before the model: set_normalization would only say KeyError
         sched = schedule_preset(cfg.preset)
@@ -152,7 +168,7 @@ class Plan:
             "train_val_episodes": [len(self.train_eps), len(self.val_eps)],
             "steps": self.total_steps, "batch_size": pc.batch_size,
             "epochs_equivalent": round(self.total_steps / math.ceil(len(self.train_eps) / pc.batch_size), 1),
-            "image_size": list(pc.image_size), "precision": self.precision, "precision_reason": self.precision_reason,
+            "image_size": list(pc.image_size), "image_size_source": self.image_size_source, "precision": self.precision, "precision_reason": self.precision_reason,
             "channels_last": self.channels_last,
             "schedule": self.schedule.to_dict(),
         }
@@ -218,6 +234,9 @@ def train(cfg: TrainConfig, dry_run: bool = False, progress: bool = True) -> dic
         })
         print(f"training {cfg.policy} ({cfg.preset}, {n_params / 1e6:.1f} M parameters, backbone {backbone_init}, "
               f"{plan.precision}) for {plan.total_steps} steps -> {out}")
+        if model.config.input_mode == "image":
+            h, w = model.config.image_size
+            print(f"images {h}x{w}: {plan.image_size_source}")
 
     wrapped, optimizer = accelerator.prepare(LossModule(model), optimizer)
     extra = {"train_seed": cfg.seed, "preset": cfg.preset, "dataset": plan.dataset_info(),
