@@ -168,7 +168,8 @@ class Plan:
             "train_val_episodes": [len(self.train_eps), len(self.val_eps)],
             "steps": self.total_steps, "batch_size": pc.batch_size,
             "epochs_equivalent": round(self.total_steps / math.ceil(len(self.train_eps) / pc.batch_size), 1),
-            "image_size": list(pc.image_size), "image_size_source": self.image_size_source, "precision": self.precision, "precision_reason": self.precision_reason,
+            "image_size": list(pc.image_size), "image_size_source": self.image_size_source,
+            "precision": self.precision, "precision_reason": self.precision_reason,
             "channels_last": self.channels_last,
             "schedule": self.schedule.to_dict(),
         }
