@@ -445,3 +445,13 @@ def test_tiny_study_through_ray_tasks(tmp_path):
     assert [s.name for s in needed_stages(plan_stages(cfg))] == ["tables"]  # resumable as with local processes
     with pytest.raises(ValueError, match="Ray assigns the GPUs"):
         run_stages([], pool="ray", gpus=("0",), **QUIET)
+
+
+def test_the_headline_rows_run_first_and_the_tables_keep_the_papers_order(tmp_path):
+    stages = build_plan("cpu", [0, 1, 2], tmp_path / "out", tmp_path / "work", episodes=50, eval_episodes=200)
+    trains = [s.params["model"] for s in stages if s.kind == "train"]
+    assert trains == [f"{m}_s{s}" for m in ("act", "causal", "dr0", "drinf", "dr6", "dr3") for s in (0, 1, 2)]
+    names = [s.name for s in stages]
+    assert names.index("eval-full_s2-ood") < names.index("train-dr0_s0")  # Causal-ACT's rows before the DR sweep
+    rows = next(s for s in stages if s.kind == "tables").params["rows"]
+    assert [r["method"] for r in rows if r["train_seed"] == 0 and r["split"] == "ood"] == list(METHOD_NAMES)

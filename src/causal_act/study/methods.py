@@ -41,8 +41,12 @@ METHODS: tuple[MethodSpec, ...] = (
     MethodSpec("Causal-ACT (random graph)", "random", "causal", graph="random", with_id=False),
     MethodSpec("Causal-ACT (full graph)", "full", "causal", graph="full", with_id=False),
 )
+# The order the study runs its rows in (the tables keep the paper's): the headline first, ACT and Causal-ACT
+# with the rows that only re-evaluate Causal-ACT's models, then the ends of the DR sweep, then its middle.
+RUN_ORDER = ("act", "causal", "random", "full", "dr0", "drinf", "dr6", "dr3")
 TABLE1_METHODS = ("ACT", "Causal-ACT")
 METHOD_NAMES = tuple(m.name for m in METHODS)
+assert sorted(RUN_ORDER) == sorted(m.alias for m in METHODS), "RUN_ORDER must list every method's alias once"
 
 
 def method_by_name(text: str) -> MethodSpec:

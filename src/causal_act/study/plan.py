@@ -22,7 +22,7 @@ from causal_act.study.costs import (
     TRAIN_SECONDS_PER_STEP,
     format_duration,
 )
-from causal_act.study.methods import METHODS, MODELS, MethodSpec, ModelSpec, method_by_name
+from causal_act.study.methods import METHODS, MODELS, RUN_ORDER, MethodSpec, ModelSpec, method_by_name
 from causal_act.study.stage import TO_RUN, Stage, plan_status, trained_config
 
 STAGES_DIR = "stages"
@@ -54,7 +54,7 @@ def eval_file(out: Path, method: MethodSpec, seed: int, split: str) -> Path:
 def plan_stages(cfg: StudyConfig) -> list[Stage]:
     """The full job graph of ``cfg`` (records, trainings, searches, evaluations, tables)."""
     out, work, preset = cfg.out, cfg.work, cfg.preset
-    methods = [method_by_name(m) for m in cfg.methods]
+    methods = sorted((method_by_name(m) for m in cfg.methods), key=lambda m: RUN_ORDER.index(m.alias))
     pipeline = cfg.image_pipeline()
     episode_s = EPISODE_SECONDS[preset]
     stages: dict[str, Stage] = {}
