@@ -454,4 +454,22 @@ def test_the_headline_rows_run_first_and_the_tables_keep_the_papers_order(tmp_pa
     names = [s.name for s in stages]
     assert names.index("eval-full_s2-ood") < names.index("train-dr0_s0")  # Causal-ACT's rows before the DR sweep
     rows = next(s for s in stages if s.kind == "tables").params["rows"]
-    assert [r["method"] for r in rows if r["train_seed"] == 0 and r["split"] == "ood"] == list(METHOD_NAMES)
+    assert [r["method"] for r in rows if r["train_seed"] == 0 and r["split"] == "ood"] == [
+        *METHOD_NAMES, "Causal-ACT (masking only)"]  # the paper's order, then the rows outside its tables
+
+
+def test_the_masking_only_row_is_an_extra_on_seed_0_outside_the_papers_tables(tmp_path, fake_stages):
+    assert "Causal-ACT (masking only)" not in METHOD_NAMES  # a default study runs the paper's rows only
+    cfg = _cfg(tmp_path, methods=("ACT", "mask"))  # training seeds 0 and 1
+    stages = {s.name: s for s in plan_stages(cfg)}
+    assert [n for n in stages if n.startswith("train-")] == ["train-act_s0", "train-act_s1", "train-mask_s0"]
+    train = stages["train-mask_s0"].params
+    assert train["policy"] == "causal-act" and train["overrides"] == {"graph_encoding": "none"}
+    assert train["policy_config"]["graph_encoding"] == "none"  # what the stage trains, resolved
+    assert set(stages["eval-mask_s0-ood"].deps) == {"train-mask_s0", "search-mask_s0"}
+    assert run_study(cfg, pool="inline", **QUIET).ok
+    extras = json.loads((cfg.out / "extras.json").read_text())["rows"]
+    assert [(r["method"], r["seeds"]) for r in extras] == [("Causal-ACT (masking only)", [0])]
+    assert "Causal-ACT (masking only)" in (cfg.out / "extras.md").read_text()
+    table2 = json.loads((cfg.out / "table2.json").read_text())["rows"]
+    assert "Causal-ACT (masking only)" not in {r["method"] for r in table2}

@@ -8,13 +8,14 @@ from pathlib import Path
 from causal_act.evaluation.graph_spec import DEFAULT_RANDOM_GRAPHS
 from causal_act.study.config import DEFAULT_EPISODES, DEFAULT_EVAL_EPISODES, DEFAULT_SEARCH_ITERATIONS, StudyConfig
 from causal_act.study.costs import TRAIN_SECONDS_PER_STEP, format_duration
-from causal_act.study.methods import METHOD_NAMES, METHODS, method_by_name
+from causal_act.study.methods import EXTRA_METHODS, METHOD_NAMES, METHODS, method_by_name
 from causal_act.study.plan import format_plan, plan_stages
 from causal_act.study.runner import run_study
 
 
 def add_subcommands(sub) -> None:
     aliases = ", ".join(f"{m.alias} = {m.name!r}" for m in METHODS)
+    extras = ", ".join(f"{m.alias} = {m.name!r}" for m in EXTRA_METHODS)
     p = sub.add_parser(
         "reproduce", help="run (or resume) the study of the paper's Tables 1 and 2",
         description="Record, train, search and evaluate everything Tables 1 and 2 need, then write the tables. "
@@ -38,7 +39,8 @@ def add_subcommands(sub) -> None:
     p.add_argument("--threads", type=int, default=None,
                    help="CPU threads per stage (default: cores / jobs, the cluster's with --backend ray)")
     p.add_argument("--only", nargs="+", default=None, metavar="METHOD",
-                   help=f"rows to run (default all), by name or alias: {aliases}")
+                   help=f"rows to run (default: all of the paper's), by name or alias: {aliases}; "
+                        f"outside the paper's tables, only when named: {extras}")
     p.add_argument("--dry-run", action="store_true", help="print the plan (done / needed, estimated cost) only")
     p.add_argument("--episodes", type=int, default=DEFAULT_EPISODES, help="demonstrations per dataset")
     p.add_argument("--eval-episodes", type=int, default=DEFAULT_EVAL_EPISODES,

@@ -16,6 +16,7 @@ class ModelSpec:
     key: str
     policy: str
     scene: str
+    overrides: tuple[tuple[str, object], ...] = ()  # config fields on top of the preset's (an ablation's change)
 
 
 @dataclass(frozen=True)
@@ -27,32 +28,41 @@ class MethodSpec:
     model: str
     graph: str | None = None
     with_id: bool = True
+    seeds: tuple[int, ...] | None = None  # only these of the study's training seeds (None: all of them)
 
 
 MODELS: dict[str, ModelSpec] = {
     "act": ModelSpec("act", "act", ID_SCENE),
     "causal": ModelSpec("causal", "causal-act", ID_SCENE),
     **{f"dr{k}": ModelSpec(f"dr{k}", "act", f"randomized:{k}") for k in DR_KS},
+    "mask": ModelSpec("mask", "causal-act", ID_SCENE, overrides=(("graph_encoding", "none"),)),
 }
-METHODS: tuple[MethodSpec, ...] = (
+METHODS: tuple[MethodSpec, ...] = (  # the paper's rows, in its table order
     MethodSpec("ACT", "act", "act"),
     MethodSpec("Causal-ACT", "causal", "causal", graph="best"),
     *(MethodSpec(f"ACT + DR (k={k})", f"dr{k}", f"dr{k}") for k in DR_KS),
     MethodSpec("Causal-ACT (random graph)", "random", "causal", graph="random", with_id=False),
     MethodSpec("Causal-ACT (full graph)", "full", "causal", graph="full", with_id=False),
 )
+# Rows outside the paper's tables, run only when asked for (`reproduce --only mask`), written to extras.md:
+# is it the masking or the conditioning? Causal-ACT whose graph only masks the features (seed 0).
+EXTRA_METHODS: tuple[MethodSpec, ...] = (
+    MethodSpec("Causal-ACT (masking only)", "mask", "mask", graph="best", seeds=(0,)),
+)
+ALL_METHODS = METHODS + EXTRA_METHODS
 # The order the study runs its rows in (the tables keep the paper's): the headline first, ACT and Causal-ACT
 # with the rows that only re-evaluate Causal-ACT's models, then the ends of the DR sweep, then its middle.
-RUN_ORDER = ("act", "causal", "random", "full", "dr0", "drinf", "dr6", "dr3")
+RUN_ORDER = ("act", "causal", "random", "full", "dr0", "drinf", "dr6", "dr3", "mask")
 TABLE1_METHODS = ("ACT", "Causal-ACT")
 METHOD_NAMES = tuple(m.name for m in METHODS)
-assert sorted(RUN_ORDER) == sorted(m.alias for m in METHODS), "RUN_ORDER must list every method's alias once"
+EXTRA_METHOD_NAMES = tuple(m.name for m in EXTRA_METHODS)
+assert sorted(RUN_ORDER) == sorted(m.alias for m in ALL_METHODS), "RUN_ORDER must list every method's alias once"
 
 
 def method_by_name(text: str) -> MethodSpec:
     """A method by its paper name or short alias (case-insensitive); ValueError naming the valid ones."""
-    for m in METHODS:
+    for m in ALL_METHODS:
         if text.lower() in (m.name.lower(), m.alias):
             return m
-    valid = ", ".join(f"{m.alias} ({m.name!r})" for m in METHODS)
+    valid = ", ".join(f"{m.alias} ({m.name!r})" for m in ALL_METHODS)
     raise ValueError(f"unknown method {text!r}; one of {valid}")

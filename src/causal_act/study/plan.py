@@ -22,7 +22,7 @@ from causal_act.study.costs import (
     TRAIN_SECONDS_PER_STEP,
     format_duration,
 )
-from causal_act.study.methods import METHODS, MODELS, RUN_ORDER, MethodSpec, ModelSpec, method_by_name
+from causal_act.study.methods import ALL_METHODS, MODELS, RUN_ORDER, MethodSpec, ModelSpec, method_by_name
 from causal_act.study.stage import TO_RUN, Stage, plan_status, trained_config
 
 STAGES_DIR = "stages"
@@ -45,6 +45,11 @@ def build_plan(preset: str, train_seeds, out, work, episodes: int = DEFAULT_EPIS
 
 def model_name(model: str, seed: int) -> str:
     return f"{model}_s{seed}"
+
+
+def method_seeds(method: MethodSpec, train_seeds) -> list[int]:
+    """The study's training seeds a row is evaluated on (an extra row may ask for fewer)."""
+    return [s for s in train_seeds if method.seeds is None or s in method.seeds]
 
 
 def eval_file(out: Path, method: MethodSpec, seed: int, split: str) -> Path:
@@ -76,10 +81,11 @@ def plan_stages(cfg: StudyConfig) -> list[Stage]:
         name = model_name(model.key, seed)
         run = work / "runs" / name
         steps = cfg.train_steps()
+        overrides = {**cfg.overrides, **dict(model.overrides)}
         return add(f"train-{name}", "train",
                    {"model": name, "policy": model.policy, "preset": preset, "seed": seed, "steps": cfg.steps,
                     "data": str(work / "data" / scene_tag(model.scene)), "run": str(run),
-                    "overrides": dict(cfg.overrides), **trained_config(model.policy, preset, cfg.overrides)},
+                    "overrides": overrides, **trained_config(model.policy, preset, overrides)},
                    deps=[record(model.scene)], cost=TRAIN_SECONDS_PER_STEP[preset] * steps,
                    outputs=[run / "best" / "config.json", run / "summary.json"])
 
@@ -95,7 +101,7 @@ def plan_stages(cfg: StudyConfig) -> list[Stage]:
     rows = []
     for method in methods:
         model = MODELS[method.model]
-        for seed in cfg.train_seeds:
+        for seed in method_seeds(method, cfg.train_seeds):
             splits = (("id", model.scene), ("ood", OOD_SCENE)) if method.with_id else (("ood", OOD_SCENE),)
             for split, scene in splits:
                 deps = [train(model, seed)]
@@ -116,7 +122,8 @@ def plan_stages(cfg: StudyConfig) -> list[Stage]:
                            cost=episode_s * cfg.eval_episodes * graphs, outputs=[params["file"]])
                 rows.append(name)
     all_rows = [{"method": m.name, "train_seed": s, "split": split, "file": str(eval_file(out, m, s, split))}
-                for m in METHODS for s in cfg.train_seeds for split in (("id", "ood") if m.with_id else ("ood",))]
+                for m in ALL_METHODS for s in method_seeds(m, cfg.train_seeds)
+                for split in (("id", "ood") if m.with_id else ("ood",))]
     add("tables", "tables", {"out": str(out), "rows": all_rows, "preset": preset,
                              "train_seeds": list(cfg.train_seeds)},
         deps=rows, cost=TABLES_SECONDS, outputs=[out / "table1.md", out / "table2.md"])

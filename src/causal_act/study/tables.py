@@ -18,7 +18,7 @@ import numpy as np
 from causal_act.evaluation.stats import t_interval, wilson_interval
 from causal_act.study.costs import format_duration
 from causal_act.study.findings import findings_markdown, judge_findings
-from causal_act.study.methods import METHOD_NAMES, TABLE1_METHODS
+from causal_act.study.methods import EXTRA_METHOD_NAMES, METHOD_NAMES, TABLE1_METHODS
 from causal_act.study.plan import STAGES_DIR
 from causal_act.study.stage import KINDS
 from causal_act.utils.io import atomic_path, write_json_atomic
@@ -106,6 +106,8 @@ def markdown(rows: list[dict], splits: tuple[str, ...], title: str) -> str:
         lines.append("| " + " | ".join([row["method"], size] + [_fmt(row, s, m) for s in splits for m in METRICS])
                      + " |")
         paper = row["paper"]
+        if not paper:  # a row outside the paper's tables
+            continue
         lines.append("| " + " | ".join(["*paper*", f"{PAPER_SEEDS} x {PAPER_EPISODES}"] + [
             f"{paper[s][m]:.2f}" if s in paper else "" for s in splits for m in METRICS]) + " |")
     lines += ["", NOISE_NOTE]
@@ -218,6 +220,13 @@ def write_tables(out: Path, rows: list[dict], preset: str) -> dict:
         bar_chart(out / f"{name}.png", table, splits, title)
         written += [str(out / f"{name}{s}") for s in (".md", ".csv", ".json", ".png")]
         result[name] = table
+    extras = [r for r in build_rows(rows, EXTRA_METHOD_NAMES, SPLITS) if r["seeds"]]  # written once one exists
+    if extras:
+        title = f"Rows outside the paper's tables ({preset} preset)"
+        with atomic_path(out / "extras.md") as tmp:
+            tmp.write_text(markdown(extras, ("ood", "id"), title))
+        write_json_atomic(out / "extras.json", {"preset": preset, "note": NOISE_NOTE, "rows": extras})
+        written += [str(out / "extras.md"), str(out / "extras.json")]
     findings = judge_findings(build_rows(rows, METHOD_NAMES, SPLITS))
     with atomic_path(out / "findings.md") as tmp:
         tmp.write_text(findings_markdown(findings, preset))
