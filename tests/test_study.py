@@ -65,7 +65,7 @@ def test_plan_has_every_stage_of_both_tables(tmp_path):
     by = {s.name: s for s in stages}
     assert by["train-act_s0"].deps == by["train-act_s1"].deps == ("record-distractors",)
     assert set(by["eval-causal_s1-id"].deps) == {"train-causal_s1", "search-causal_s1"}
-    assert by["eval-random_s0-ood"].params["graph_spec"] == "random:5"
+    assert by["eval-random_s0-ood"].params["graph_spec"] == "random:20"  # the study places g* among 20 random graphs
     assert all(s.params["ood_log"] == str(tmp_path / "out" / "ood_log.jsonl") for s in evals)
     assert all(Path(s.result).parent == tmp_path / "out" / "stages" for s in stages)
 
@@ -473,3 +473,26 @@ def test_the_masking_only_row_is_an_extra_on_seed_0_outside_the_papers_tables(tm
     assert "Causal-ACT (masking only)" in (cfg.out / "extras.md").read_text()
     table2 = json.loads((cfg.out / "table2.json").read_text())["rows"]
     assert "Causal-ACT (masking only)" not in {r["method"] for r in table2}
+
+
+def test_search_vs_random_places_the_searched_graph_among_the_random_ones(tmp_path):
+    from causal_act.study.search_vs_random import percentile, search_vs_random
+
+    def rate(r):
+        return {"rate": r, "successes": int(r * 200), "n": 200}
+
+    files = {"causal": tmp_path / "causal_s0_ood.json", "random": tmp_path / "random_s0_ood.json"}
+    files["causal"].write_text(json.dumps({"episodes": 200, "transferred": rate(0.3)}))
+    files["random"].write_text(json.dumps({"episodes": 200, "transferred": rate(0.225), "per_graph": [
+        {"name": f"random_{i}", "transferred": t} for i, t in enumerate((0.1, 0.2, 0.3, 0.3))]}))
+    (tmp_path / "stages").mkdir()
+    (tmp_path / "stages" / "search-causal_s0.json").write_text(json.dumps(
+        {"result": {"diagnostics": {"r2_loo": -0.03, "best_graph_kept_fraction": 0.503}}}))
+    rows = [{"method": "Causal-ACT", "train_seed": 0, "split": "ood", "file": str(files["causal"])},
+            {"method": "Causal-ACT (random graph)", "train_seed": 0, "split": "ood", "file": str(files["random"])},
+            {"method": "Causal-ACT", "train_seed": 1, "split": "ood", "file": str(tmp_path / "not_yet.json")}]
+    [rec] = search_vs_random(rows, tmp_path / "stages")  # seed 1 has no evaluation yet: left out
+    assert rec["train_seed"] == 0 and rec["random_graphs"] == 4 and rec["random_mean"] == 0.225
+    assert rec["percentile"] == 0.75  # two graphs below 0.3, two tied (half each): (2 + 1) / 4
+    assert rec["search_r2_loo"] == -0.03 and rec["kept_fraction"] == 0.503
+    assert percentile(0.5, [0.1, 0.2]) == 1.0 and percentile(0.0, [0.1, 0.2]) == 0.0

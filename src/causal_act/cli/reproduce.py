@@ -5,8 +5,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from causal_act.evaluation.graph_spec import DEFAULT_RANDOM_GRAPHS
-from causal_act.study.config import DEFAULT_EPISODES, DEFAULT_EVAL_EPISODES, DEFAULT_SEARCH_ITERATIONS, StudyConfig
+from causal_act.study.config import (
+    DEFAULT_EPISODES,
+    DEFAULT_EVAL_EPISODES,
+    DEFAULT_SEARCH_ITERATIONS,
+    STUDY_RANDOM_GRAPHS,
+    StudyConfig,
+)
 from causal_act.study.costs import TRAIN_SECONDS_PER_STEP, format_duration
 from causal_act.study.methods import EXTRA_METHODS, METHOD_NAMES, METHODS, method_by_name
 from causal_act.study.plan import format_plan, plan_stages
@@ -47,7 +52,7 @@ def add_subcommands(sub) -> None:
                    help="evaluation episodes per row and scene (seeds 300000..)")
     p.add_argument("--steps", type=int, default=None, help="override the preset's training steps (tiny studies)")
     p.add_argument("--search-iterations", type=int, default=DEFAULT_SEARCH_ITERATIONS)
-    p.add_argument("--random-graphs", type=int, default=DEFAULT_RANDOM_GRAPHS,
+    p.add_argument("--random-graphs", type=int, default=STUDY_RANDOM_GRAPHS,
                    help="graphs of the random-graph ablation")
     p.set_defaults(func=cmd_reproduce)
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from causal_act.evaluation.graph_spec import DEFAULT_RANDOM_GRAPHS
 from causal_act.policies.factory import policy_config
 from causal_act.seeds import SEED_RANGES
 from causal_act.study.costs import TRAIN_SECONDS_PER_STEP
@@ -16,6 +15,10 @@ CAMERA_SIZE = (480, 640)  # the paper's top camera: every preset renders at this
 DEFAULT_EPISODES = 50
 DEFAULT_EVAL_EPISODES = 200
 DEFAULT_SEARCH_ITERATIONS = 50
+# Graphs of the random-graph row, each on all the row's seeds: enough to place the searched graph's OOD transfer
+# within the distribution of random graphs of the training distribution (its percentile), not only against
+# their mean (search_vs_random.md).
+STUDY_RANDOM_GRAPHS = 20  # (`eval --graph random` alone defaults to fewer)
 
 
 def recording_pipeline(preset: str, overrides: dict | None = None) -> dict:
@@ -39,7 +42,7 @@ class StudyConfig:
     episodes: int = DEFAULT_EPISODES
     eval_episodes: int = DEFAULT_EVAL_EPISODES
     search_iterations: int = DEFAULT_SEARCH_ITERATIONS
-    random_graphs: int = DEFAULT_RANDOM_GRAPHS
+    random_graphs: int = STUDY_RANDOM_GRAPHS
     steps: int | None = None
     methods: tuple[str, ...] = METHOD_NAMES
     overrides: dict = field(default_factory=dict, hash=False)

@@ -20,6 +20,8 @@ from causal_act.study.costs import format_duration
 from causal_act.study.findings import findings_markdown, judge_findings
 from causal_act.study.methods import EXTRA_METHOD_NAMES, METHOD_NAMES, TABLE1_METHODS
 from causal_act.study.plan import STAGES_DIR
+from causal_act.study.search_vs_random import markdown as search_vs_random_markdown
+from causal_act.study.search_vs_random import search_vs_random
 from causal_act.study.stage import KINDS
 from causal_act.utils.io import atomic_path, write_json_atomic
 
@@ -227,6 +229,12 @@ def write_tables(out: Path, rows: list[dict], preset: str) -> dict:
             tmp.write_text(markdown(extras, ("ood", "id"), title))
         write_json_atomic(out / "extras.json", {"preset": preset, "note": NOISE_NOTE, "rows": extras})
         written += [str(out / "extras.md"), str(out / "extras.json")]
+    searched = search_vs_random(rows, out / STAGES_DIR)
+    if searched:
+        with atomic_path(out / "search_vs_random.md") as tmp:
+            tmp.write_text(search_vs_random_markdown(searched, preset))
+        write_json_atomic(out / "search_vs_random.json", {"preset": preset, "seeds": searched})
+        written += [str(out / "search_vs_random.md"), str(out / "search_vs_random.json")]
     findings = judge_findings(build_rows(rows, METHOD_NAMES, SPLITS))
     with atomic_path(out / "findings.md") as tmp:
         tmp.write_text(findings_markdown(findings, preset))
