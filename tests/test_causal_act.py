@@ -230,7 +230,7 @@ def test_factory_knows_causal_act():
 # --------------------------------------------------------------------------------------------------------------
 # Policy.
 # --------------------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("encoding", ["tokens", "none"])
+@pytest.mark.parametrize("encoding", ["tokens", "add", "none"])
 def test_masked_features_get_zero_gradient(encoding):
     config = tiny_config(graph_encoding=encoding)
     model = make_model(config).train()
@@ -252,7 +252,7 @@ def test_masked_features_get_zero_gradient(encoding):
     assert grad[mask].abs().max() > 0
 
 
-@pytest.mark.parametrize("encoding", ["none", "tokens"])
+@pytest.mark.parametrize("encoding", ["none", "tokens", "add"])
 def test_masked_out_inputs_do_not_change_the_output(encoding):
     config = tiny_config(graph_encoding=encoding, graph_granularity="token")
     model = make_model(config).eval()
@@ -283,13 +283,28 @@ def test_graph_tokens_tell_the_model_the_graph():
     # output depends on g only through the mask. All-zero features isolate the graph's own contribution.
     g1 = torch.tensor([[1, 0, 0, 1], [0, 1, 0, 0], [1, 1, 0, 0]], dtype=torch.float32)
     g2 = 1 - g1
-    for encoding, differs in (("tokens", True), ("none", False)):
+    for encoding, differs in (("tokens", True), ("add", True), ("none", False)):
         model = make_model(tiny_config(graph_encoding=encoding, graph_granularity="token")).eval()
         obs = obs_only(make_batch(model.config))
         handle = model.input_proj.register_forward_hook(lambda m, i, o: torch.zeros_like(o))
         a, b = model.predict_chunk(obs, graph=g1), model.predict_chunk(obs, graph=g2)
         handle.remove()
         assert ((a - b).abs().max() > 1e-5) == differs
+
+
+def test_added_graph_encoding_keeps_acts_encoder_length():
+    lengths = {}
+    for encoding in ("tokens", "add", "none"):
+        model = make_model(tiny_config(graph_encoding=encoding, graph_granularity="token")).eval()
+        batch = obs_only(make_batch(model.config))
+        mask = model.expand_graph(model.full_graph())
+        qpos = model._z(batch[OBS_QPOS], model.qpos_mean, model.qpos_std)
+        latent = torch.zeros(qpos.shape[0], model.config.hidden_dim)
+        x, pos = model.build_encoder_input(batch, qpos, latent, mask)  # (B, N, D), (1, N, D)
+        assert x.shape[1] == pos.shape[1]
+        lengths[encoding] = x.shape[1]
+    cells = 3 * 4  # the tiny config's feature grid
+    assert lengths["add"] == lengths["none"] == lengths["tokens"] - cells
 
 
 @pytest.mark.parametrize("sampling", ["per_batch", "per_sample"])

@@ -19,7 +19,7 @@ from typing import Any
 from causal_act.policies.act.configuration import ACTConfig, _is_number, act_preset
 from causal_act.policies.causal_act.graph import GRANULARITIES, graph_shape, parse_granularity
 
-GRAPH_ENCODINGS = ("tokens", "none")
+GRAPH_ENCODINGS = ("tokens", "add", "none")
 GRAPH_SAMPLINGS = ("per_batch", "per_sample")
 
 
@@ -36,7 +36,10 @@ class CausalACTConfig(ACTConfig):
         graph_encoding: how the model is told g (the paper's pi(a | x*g, g, ...)).
             "tokens": g, expanded to element level, gives H'*W' extra encoder tokens: the D-bit column of g
             at each cell goes through a Linear(D -> D); the token's position embedding is that cell's 2D sine
-            embedding plus a learned "graph token" embedding. "none": g only masks the features (an ablation).
+            embedding plus a learned "graph token" embedding. "add": the same Linear(D -> D) of each cell's
+            column is added to that cell's (masked) image token, i.e. a linear map of [x*g, g] concatenated along
+            the feature axis as in de Haan et al., with no extra tokens (the encoder keeps ACT's length, so a
+            step costs about ACT's). "none": g only masks the features (an ablation).
         graph_sampling: how training draws graphs when none is given. "per_batch" (one graph shared by the
             minibatch, the authors' code) or "per_sample" (one per sample, de Haan et al. 2019).
         graph_p: probability that a bit of a training graph is 1 (kept). 0.5 in the paper.

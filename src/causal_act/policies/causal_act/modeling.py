@@ -15,6 +15,9 @@ How g enters the model (B = batch, D = hidden_dim, H' x W' = feature grid):
    gives columns of all-0 or all-1). The decoder cross-attends to the graph tokens as to any other memory.
    The authors instead fed the raw bit columns as the tokens and as their position embeddings; the
    projection + cell position used here costs D*D + 2D parameters (263 k at D = 512).
+   With ``graph_encoding="add"`` the same projection of cell (i, j)'s column is added to the image token of
+   that cell instead (a linear map of [x*g, g] concatenated along the feature axis, de Haan's form): no extra
+   tokens, so the encoder keeps ACT's length.
    With ``graph_encoding="none"`` g only masks (an ablation).
 
 Graph sources, in every entry point (`forward`, `compute_loss`, `predict_chunk`), at most one of:
@@ -67,8 +70,9 @@ class CausalACTPolicy(ACTPolicy):
         super().__init__(config, load_backbone_weights=load_backbone_weights)
         self.config: CausalACTConfig
         d = config.hidden_dim
-        if config.graph_encoding == "tokens":
+        if config.graph_encoding in ("tokens", "add"):
             self.graph_proj = nn.Linear(d, d)
+        if config.graph_encoding == "tokens":
             self.graph_token_embed = nn.Embedding(1, d)
 
     # ------------------------------------------------------------------------------------------------------
@@ -166,7 +170,7 @@ class CausalACTPolicy(ACTPolicy):
     def build_encoder_input(
         self, batch: Mapping[str, Tensor], qpos: Tensor, latent_token: Tensor, feature_mask: Tensor | None
     ) -> tuple[Tensor, Tensor]:
-        """ACT's tokens (with the image features masked) + the H'*W' graph tokens when graph_encoding="tokens"."""
+        """ACT's tokens (with the image features masked), told g as graph_encoding says (module docstring)."""
         if feature_mask is None:
             raise ValueError("CausalACTPolicy.build_encoder_input needs the expanded graph (feature_mask)")
         x, pos = super().build_encoder_input(batch, qpos, latent_token, feature_mask)  # (B, N, D), (1, N, D)
@@ -174,6 +178,9 @@ class CausalACTPolicy(ACTPolicy):
             return x, pos
         cols = feature_mask.flatten(2).transpose(1, 2)  # (B' or 1, H'*W', D): the D-bit column of each cell
         tokens = self.graph_proj(cols.float()).to(x.dtype).expand(x.shape[0], -1, -1)  # (B, H'*W', D)
+        if self.config.graph_encoding == "add":  # the image tokens are the last H'*W' of x
+            n = tokens.shape[1]
+            return torch.cat([x[:, :-n], x[:, -n:] + tokens], dim=1), pos  # (B, N, D), (1, N, D)
         # Same cell position as the image token it masks, plus a marker that this is a graph token.
         graph_pos = self.image_pos + self.graph_token_embed.weight[None]  # (1, H'*W', D)
         return torch.cat([x, tokens], dim=1), torch.cat([pos, graph_pos.to(pos.dtype)], dim=1)
