@@ -206,10 +206,10 @@ def test_config_validation_and_roundtrip():
         tiny_config(graph_p=1.0)
     with pytest.raises(ValueError, match="input_mode must be 'image'"):
         tiny_config(input_mode="blind")
-    for name in ("paper", "cpu"):
+    for name, sampling in (("paper", "per_batch"), ("cpu-6k", "per_batch"), ("cpu", "per_sample")):
         p = causal_act_preset(name)
         assert (p.graph_granularity, p.graph_encoding, p.graph_sampling, p.graph_p) == (
-            "element", "tokens", "per_batch", 0.5)
+            "element", "tokens", sampling, 0.5)
     assert causal_act_preset("paper").graph_shape() == (512, 15, 20)
     with pytest.raises(ValueError, match="paper"):
         causal_act_preset("huge")

@@ -4,11 +4,13 @@
 dataclass that validates itself on construction and round-trips through JSON (`to_dict` / `from_dict`), so a
 checkpoint's config.json fully describes how to rebuild the model.
 
-Three presets are provided by `act_preset`:
+Four presets are provided by `act_preset`:
 
 - ``"paper"``: Table 3 of the Causal-ACT paper (the ACT defaults): ~84 M parameters, 480x640 images.
 - ``"cpu"``: the scaled-down configuration chosen on development seeds of the training scene
-  (docs/cpu_preset.md): a 1.4 M-parameter model whose step is 4.6x cheaper than cpu-3k's.
+  (docs/cpu_preset.md): a 1.4 M-parameter model whose step is 4.6x cheaper than cpu-3k's, trained for 20,000
+  steps (training/presets.py).
+- ``"cpu-6k"``: the same model on the previous 6000-step schedule (its ACT learned the task, its Causal-ACT not).
 - ``"cpu-3k"``: the first cpu preset (3000 steps of an 8.7 M-parameter model), kept so that the study in
   results/cpu-3k reproduces; its policies did not learn the task.
 """
@@ -323,7 +325,7 @@ def _cpu_3k_preset() -> ACTConfig:
     )
 
 
-def _cpu_preset() -> ACTConfig:
+def _cpu_6k_preset() -> ACTConfig:
     # A step 4.6x cheaper than cpu-3k's (bench/train_speed.py), so that a 2-core CPU affords several times
     # more steps (docs/cpu_preset.md): a ResNet-10 at width 32 (torchvision's BasicBlocks, one per stage) to
     # layer3 (128 channels, the same 8 x 10 grid at 120 x 160), a 128-wide transformer with 2 encoder layers,
@@ -340,12 +342,18 @@ def _cpu_preset() -> ACTConfig:
     )
 
 
-_PRESETS = {"paper": _paper_preset, "cpu": _cpu_preset, "cpu-3k": _cpu_3k_preset}
+def _cpu_preset() -> ACTConfig:
+    # cpu-6k's model; what changed is the schedule (training/presets.py) and Causal-ACT's graph sampling
+    # (docs/cpu_preset.md, section 8).
+    return _cpu_6k_preset()
+
+
+_PRESETS = {"paper": _paper_preset, "cpu": _cpu_preset, "cpu-6k": _cpu_6k_preset, "cpu-3k": _cpu_3k_preset}
 PRESET_NAMES = tuple(_PRESETS)
 
 
 def act_preset(name: str) -> ACTConfig:
-    """A fresh `ACTConfig` for a named preset ("paper", "cpu" or "cpu-3k")."""
+    """A fresh `ACTConfig` for a named preset ("paper", "cpu", "cpu-6k" or "cpu-3k")."""
     try:
         return _PRESETS[name]()
     except (KeyError, TypeError):

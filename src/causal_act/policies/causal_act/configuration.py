@@ -5,7 +5,9 @@
 
 - ``"paper"``: element graph (D x H' x W' = 512 x 15 x 20), graph tokens in the encoder, one Bernoulli(0.5)
   graph per minibatch (what the authors' code does).
-- ``"cpu"``: the paper's graph settings on ACT's cpu preset (128 x 8 x 10 features).
+- ``"cpu"``: the paper's graph settings on ACT's cpu preset (128 x 8 x 10 features), except one graph per
+  sample (de Haan's), with which Causal-ACT learned the reach on the longer schedule (docs/cpu_preset.md 7-8).
+- ``"cpu-6k"``: the paper's graph settings on the previous 6000-step cpu preset.
 - ``"cpu-3k"``: the same on the first cpu preset (256 x 8 x 10). Token graphs were trained and compared there on
   development seeds (docs, "Why Causal-ACT fails at cpu scale"): no better (transfer 0.00 for both, lifted
   0.20 vs 0.16, the same validation loss), so the paper's element graphs stay.
@@ -88,7 +90,10 @@ _GRAPH_PRESETS: dict[str, dict[str, Any]] = {
     # The paper / the authors' code.
     "paper": dict(graph_granularity="element", graph_encoding="tokens", graph_sampling="per_batch", graph_p=0.5),
     # The paper's graph settings (token graphs were no better on cpu-3k's development seeds, docs/results.md).
-    "cpu": dict(graph_granularity="element", graph_encoding="tokens", graph_sampling="per_batch", graph_p=0.5),
+    # One graph per sample (de Haan's) on the cpu preset: with it Causal-ACT learned the reach (docs/cpu_preset.md
+    # sections 7-8; not separated from the longer schedule).
+    "cpu": dict(graph_granularity="element", graph_encoding="tokens", graph_sampling="per_sample", graph_p=0.5),
+    "cpu-6k": dict(graph_granularity="element", graph_encoding="tokens", graph_sampling="per_batch", graph_p=0.5),
     "cpu-3k": dict(graph_granularity="element", graph_encoding="tokens", graph_sampling="per_batch", graph_p=0.5),
 }
 PRESET_NAMES = tuple(_GRAPH_PRESETS)
