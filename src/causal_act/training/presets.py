@@ -56,9 +56,10 @@ class Schedule:
 SCHEDULES = {
     # The paper / ACT: 2000 epochs, constant learning rate.
     "paper": Schedule(epochs=2000, lr_schedule="constant", val_every=500, ckpt_every=500),
-    # The cpu preset (docs/cpu_preset.md, section 8): 20,000 steps of the 4.6x cheaper model, the same shape.
-    "cpu": Schedule(steps=20000, lr_schedule="cosine", warmup_steps=500, min_lr_ratio=0.05,
-                    val_every=500, ckpt_every=250, snapshot_steps=(4000, 8000, 12000, 16000)),
+    # The cpu preset (docs/cpu_preset.md, sections 7-8): 12,000 steps of the 4.6x cheaper model, the same shape;
+    # frozen by section 8's rule (a 20,000-step Causal-ACT ended lower under random graphs, 0.72 vs 0.79).
+    "cpu": Schedule(steps=12000, lr_schedule="cosine", warmup_steps=500, min_lr_ratio=0.05,
+                    val_every=500, ckpt_every=250, snapshot_steps=(3000, 6000, 9000)),
     # The previous cpu preset: 6000 steps (its ACT learned, its Causal-ACT did not; sections 6-7).
     "cpu-6k": Schedule(steps=6000, lr_schedule="cosine", warmup_steps=500, min_lr_ratio=0.05,
                        val_every=500, ckpt_every=250, snapshot_steps=(1500, 3000, 4500)),

@@ -8,7 +8,7 @@ Four presets are provided by `act_preset`:
 
 - ``"paper"``: Table 3 of the Causal-ACT paper (the ACT defaults): ~84 M parameters, 480x640 images.
 - ``"cpu"``: the scaled-down configuration chosen on development seeds of the training scene
-  (docs/cpu_preset.md): a 1.4 M-parameter model whose step is 4.6x cheaper than cpu-3k's, trained for 20,000
+  (docs/cpu_preset.md): a 1.4 M-parameter model whose step is 4.6x cheaper than cpu-3k's, trained for 12,000
   steps (training/presets.py).
 - ``"cpu-6k"``: the same model on the previous 6000-step schedule (its ACT learned the task, its Causal-ACT not).
 - ``"cpu-3k"``: the first cpu preset (3000 steps of an 8.7 M-parameter model), kept so that the study in

@@ -1,0 +1,25 @@
+#!/bin/bash
+# Issue 14: the study on the frozen cpu preset (12,000 steps; docs/cpu_preset.md section 8), run from a fixed
+# worktree of the freeze commit so that work on main cannot change a running job. Small outputs go straight to
+# main's results/cpu (committed as they come), big ones (datasets, checkpoints, rollouts) to /work/study_cpu.
+# Rerun this script to resume: finished stages (results/cpu/stages/*.json) are skipped and a killed training
+# continues from RUN/last.
+#
+# The third round's 12,000-step runs (docs/cpu_preset.md section 7: Causal-ACT seed 0 with per-sample graphs,
+# ACT seed 1) trained with exactly the frozen preset's configuration (policy config, schedule, seed) on the
+# same demonstrations (the study's recording of distractors seeds 0-49 equals data/distractors_120x160,
+# checked episode by episode), so they are copied in instead of trained again; the study's train stage then
+# finds them finished. Everything else the study trains itself.
+set -e
+WT=${WT:-/work/wt_study}; WORK=${WORK:-/work/study_cpu}; OUT=${OUT:-/work/main/results/cpu}
+mkdir -p $WORK/runs $WORK/data
+[ -d $WORK/data/distractors ] || cp -a /work/main/data/distractors_120x160 $WORK/data/distractors
+for pair in causal_s0:causal_ps act_s1:act_s1_12k; do
+  dst=${pair%%:*}; src=/work/runs3/${pair##*:}
+  [ -d $WORK/runs/$dst ] || cp -a $src $WORK/runs/$dst
+done
+cd $WT
+export PYTHONPATH=$WT/src OMP_WAIT_POLICY=PASSIVE
+setsid nohup /work/main/.venv/bin/causal-act reproduce --preset cpu --seeds 0 1 2 --out $OUT --work $WORK \
+  --jobs 2 "$@" >> $WORK/reproduce.log 2>&1 &
+echo "started: tail -f $WORK/reproduce.log"
