@@ -6,7 +6,7 @@ From docs/benchmarks.md and docs/cpu_preset.md; nothing is decided by them excep
 from __future__ import annotations
 
 RECORD_SECONDS_PER_EPISODE = 10.0  # renders at 480 x 640 every step
-# cpu: one-thread trainings side by side, ACT ~0.5 s and Causal-ACT ~0.7 s a step (docs/cpu_preset.md section 8).
+# cpu: one-thread trainings side by side, ACT 0.62 s and Causal-ACT 0.83 s a step (docs/cpu_preset.md section 8).
 TRAIN_SECONDS_PER_STEP = {"cpu": 0.6, "cpu-6k": 0.4, "cpu-3k": 1.14, "paper": 9.6}
 EPISODE_SECONDS = {"cpu": 1.3, "cpu-6k": 1.0, "cpu-3k": 1.0, "paper": 3.0}  # one policy rollout (eval or search)
 TABLES_SECONDS = 5.0

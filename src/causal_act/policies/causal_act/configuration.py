@@ -100,7 +100,7 @@ PRESET_NAMES = tuple(_GRAPH_PRESETS)
 
 
 def causal_act_preset(name: str) -> CausalACTConfig:
-    """A fresh `CausalACTConfig`: ACT's preset `name` ("paper", "cpu", "cpu-3k") plus its graph settings."""
+    """A fresh `CausalACTConfig`: ACT's preset `name` ("paper", "cpu", "cpu-6k", "cpu-3k") plus its graph settings."""
     if name not in _GRAPH_PRESETS:
         raise ValueError(f"unknown Causal-ACT preset {name!r}; valid presets are {list(PRESET_NAMES)}")
     return CausalACTConfig.from_act_config(act_preset(name), **_GRAPH_PRESETS[name])
