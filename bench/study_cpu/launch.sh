@@ -16,7 +16,7 @@ mkdir -p $WORK/runs $WORK/data
 [ -d $WORK/data/distractors ] || cp -a /work/main/data/distractors_120x160 $WORK/data/distractors
 for pair in causal_s0:causal_ps act_s1:act_s1_12k; do
   dst=${pair%%:*}; src=/work/runs3/${pair##*:}
-  [ -d $WORK/runs/$dst ] || cp -a $src $WORK/runs/$dst
+  [ -d $WORK/runs/$dst ] || [ ! -d $src ] || cp -a $src $WORK/runs/$dst
 done
 cd $WT
 export PYTHONPATH=$WT/src OMP_WAIT_POLICY=PASSIVE
