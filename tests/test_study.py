@@ -496,3 +496,21 @@ def test_search_vs_random_places_the_searched_graph_among_the_random_ones(tmp_pa
     assert rec["percentile"] == 0.75  # two graphs below 0.3, two tied (half each): (2 + 1) / 4
     assert rec["search_r2_loo"] == -0.03 and rec["kept_fraction"] == 0.503
     assert percentile(0.5, [0.1, 0.2]) == 1.0 and percentile(0.0, [0.1, 0.2]) == 0.0
+
+
+def test_stage_times_count_a_resumed_training_by_its_own_time(tmp_path):
+    # A training resumed in a later session (or copied in and found finished) runs for seconds as a stage; its
+    # time is the trainer's train_seconds, accumulated over every piece of it.
+    from causal_act.study.tables import stage_times, stage_times_markdown
+
+    stages = tmp_path / "stages"
+    stages.mkdir()
+    (stages / "train-act_s0.json").write_text(json.dumps(
+        {"stage": "train-act_s0", "kind": "train", "wall_seconds": 13.0, "result": {"train_seconds": 7446.3}}))
+    (stages / "eval-act_s0-id.json").write_text(json.dumps(
+        {"stage": "eval-act_s0-id", "kind": "eval", "wall_seconds": 240.0, "result": {}}))
+    times = {t["stage"]: t for t in stage_times(tmp_path)}
+    assert times["train-act_s0"]["train_seconds"] == 7446.3 and times["train-act_s0"]["wall_seconds"] == 13.0
+    assert times["eval-act_s0-id"]["train_seconds"] is None
+    md = stage_times_markdown(list(times.values()))
+    assert "| train | 1 | 2.1 h | 2.1 h |" in md and "| eval | 1 | 4 min | 4 min |" in md

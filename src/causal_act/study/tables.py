@@ -183,25 +183,38 @@ def bar_chart(path: Path, rows: list[dict], splits: tuple[str, ...], title: str)
 
 
 def stage_times(out: Path) -> list[dict]:
-    """Wall time of every finished stage (from OUT/stages/*.json)."""
+    """Time of every finished stage (from OUT/stages/*.json).
+
+    ``wall_seconds`` is the stage's last run. A training stage also has ``train_seconds``, the training's own
+    time summed over every piece of it: a killed training continues from RUN/last (another session, or a run
+    trained elsewhere and copied in), so its last stage run alone can be seconds long.
+    """
     times = []
     for path in sorted((out / STAGES_DIR).glob("*.json")):
         rec = json.loads(path.read_text())
+        train_seconds = (rec.get("result") or {}).get("train_seconds") if rec.get("kind") == "train" else None
         times.append({"stage": rec.get("stage", path.stem), "kind": rec.get("kind"),
-                      "wall_seconds": rec.get("wall_seconds"), "finished": rec.get("finished")})
+                      "wall_seconds": rec.get("wall_seconds"), "train_seconds": train_seconds,
+                      "finished": rec.get("finished")})
     return times
 
 
+def _stage_seconds(t: dict) -> float:
+    return t["train_seconds"] or t["wall_seconds"] or 0.0
+
+
 def stage_times_markdown(times: list[dict]) -> str:
-    """Wall time per kind of stage: how many, the total, the longest (what to expect when rerunning)."""
-    lines = ["| stage kind | stages | total wall time | longest |", "|---|---|---|---|"]
+    """Time per kind of stage: how many, the total, the longest (what to expect when rerunning)."""
+    lines = ["| stage kind | stages | total time | longest |", "|---|---|---|---|"]
     total = 0.0
     for kind in KINDS:
-        walls = [t["wall_seconds"] or 0.0 for t in times if t["kind"] == kind]
+        walls = [_stage_seconds(t) for t in times if t["kind"] == kind]
         if walls:
             total += sum(walls)
             lines.append(f"| {kind} | {len(walls)} | {format_duration(sum(walls))} | {format_duration(max(walls))} |")
     lines.append(f"| all | {len(times)} | {format_duration(total)} | |")
+    lines.append("\ntrain: each training's own time, summed over its resumed pieces (RUN's `train_seconds`); "
+                 "the other kinds: the stage's wall time.")
     return "\n".join(lines) + "\n"
 
 
@@ -243,7 +256,7 @@ def write_tables(out: Path, rows: list[dict], preset: str) -> dict:
     times = stage_times(out)
     with atomic_path(out / "stage_times.csv") as tmp:
         with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=["stage", "kind", "wall_seconds", "finished"])
+            w = csv.DictWriter(f, fieldnames=["stage", "kind", "wall_seconds", "train_seconds", "finished"])
             w.writeheader()
             w.writerows(times)
     with atomic_path(out / "stage_times.md") as tmp:
