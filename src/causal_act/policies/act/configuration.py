@@ -342,13 +342,9 @@ def _cpu_6k_preset() -> ACTConfig:
     )
 
 
-def _cpu_preset() -> ACTConfig:
-    # cpu-6k's model; what changed is the schedule (training/presets.py) and Causal-ACT's graph sampling
-    # (docs/cpu_preset.md, section 8).
-    return _cpu_6k_preset()
-
-
-_PRESETS = {"paper": _paper_preset, "cpu": _cpu_preset, "cpu-6k": _cpu_6k_preset, "cpu-3k": _cpu_3k_preset}
+# cpu is cpu-6k's model; what changed is the schedule (training/presets.py) and Causal-ACT's graph sampling
+# (docs/cpu_preset.md, section 8).
+_PRESETS = {"paper": _paper_preset, "cpu": _cpu_6k_preset, "cpu-6k": _cpu_6k_preset, "cpu-3k": _cpu_3k_preset}
 PRESET_NAMES = tuple(_PRESETS)
 
 
