@@ -10,7 +10,12 @@
 # same demonstrations (the study's recording of distractors seeds 0-49 equals data/distractors_120x160,
 # checked episode by episode), so they are copied in instead of trained again; the study's train stage then
 # finds them finished. Everything else the study trains itself.
+#
+# JOBS=1 runs one stage at a time on both cores (2 threads, OpenMP's default spin-wait): each training is then
+# "one training of the preset on this 2-core machine", the figure issue 11 times; JOBS=2 (default) runs two
+# one-thread stages side by side with OMP_WAIT_POLICY=PASSIVE, about 8% more work per hour.
 set -e
+JOBS=${JOBS:-2}
 WT=${WT:-/work/wt_study}; WORK=${WORK:-/work/study_cpu}; OUT=${OUT:-/work/main/results/cpu}
 mkdir -p $WORK/runs $WORK/data
 [ -d $WORK/data/distractors ] || cp -a /work/main/data/distractors_120x160 $WORK/data/distractors
@@ -19,7 +24,8 @@ for pair in causal_s0:causal_ps act_s1:act_s1_12k; do
   [ -d $WORK/runs/$dst ] || [ ! -d $src ] || cp -a $src $WORK/runs/$dst
 done
 cd $WT
-export PYTHONPATH=$WT/src OMP_WAIT_POLICY=PASSIVE
+export PYTHONPATH=$WT/src
+[ "$JOBS" -gt 1 ] && export OMP_WAIT_POLICY=PASSIVE
 setsid nohup /work/main/.venv/bin/causal-act reproduce --preset cpu --seeds 0 1 2 --out $OUT --work $WORK \
-  --jobs 2 "$@" >> $WORK/reproduce.log 2>&1 &
+  --jobs $JOBS "$@" >> $WORK/reproduce.log 2>&1 &
 echo "started: tail -f $WORK/reproduce.log"
