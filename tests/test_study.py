@@ -382,6 +382,22 @@ def test_reproduce_dry_run_and_errors(tmp_path, capsys):
     assert "invalid choice: 'gpu'" in capsys.readouterr().err
 
 
+def test_tables_only_writes_the_tables_of_a_study_in_progress_and_runs_nothing(tmp_path, capsys):
+    out, work = tmp_path / "out", tmp_path / "work"
+    (out / "evals").mkdir(parents=True)
+    for f in FIXTURES.glob("*.json"):  # ACT seeds 0 and 1 evaluated, Causal-ACT only seed 0
+        shutil.copy(f, out / "evals" / f.name)
+    argv = ["reproduce", "--out", str(out), "--work", str(work), "--seeds", "0", "1", "--episodes", "4",
+            "--eval-episodes", "3", "--tables-only"]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "| ACT | 2 x 20 | **0.85** t[" in (out / "table1.md").read_text() and "| ACT | 2 x 20 |" in printed
+    assert "Causal-ACT: seed 1 OOD, seed 1 ID" in (out / "table1.md").read_text()
+    assert "rows still missing evaluations: Causal-ACT," in printed
+    assert (out / "findings.md").is_file() and (out / "table2.png").read_bytes()[:4] == b"\x89PNG"
+    assert not work.exists() and not (out / "stages").exists()  # nothing recorded, trained or evaluated
+
+
 # --------------------------------------------------------------------------------------------------------------
 # A tiny study end to end through the real stages.
 # --------------------------------------------------------------------------------------------------------------

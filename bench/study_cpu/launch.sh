@@ -13,7 +13,8 @@
 #
 # JOBS=1 runs one stage at a time on both cores (2 threads, OpenMP's default spin-wait): each training is then
 # "one training of the preset on this 2-core machine", the figure issue 11 times; JOBS=2 (default) runs two
-# one-thread stages side by side with OMP_WAIT_POLICY=PASSIVE, about 8% more work per hour.
+# one-thread stages side by side with OMP_WAIT_POLICY=PASSIVE, 1.36-1.44x the aggregate samples/s
+# (docs/study.md, bench/parallel_training.py).
 set -e
 JOBS=${JOBS:-2}
 WT=${WT:-/work/wt_study}; WORK=${WORK:-/work/study_cpu}; OUT=${OUT:-/work/main/results/cpu}

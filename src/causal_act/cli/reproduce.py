@@ -16,6 +16,7 @@ from causal_act.study.costs import TRAIN_SECONDS_PER_STEP, format_duration
 from causal_act.study.methods import EXTRA_METHODS, METHOD_NAMES, METHODS, method_by_name
 from causal_act.study.plan import format_plan, plan_stages
 from causal_act.study.runner import run_study
+from causal_act.study.tables import write_tables
 
 
 def add_subcommands(sub) -> None:
@@ -47,6 +48,9 @@ def add_subcommands(sub) -> None:
                    help=f"rows to run (default: all of the paper's), by name or alias: {aliases}; "
                         f"outside the paper's tables, only when named: {extras}")
     p.add_argument("--dry-run", action="store_true", help="print the plan (done / needed, estimated cost) only")
+    p.add_argument("--tables-only", action="store_true",
+                   help="write the tables and findings from the evaluations finished so far (a study in "
+                        "progress: missing cells are shown as missing) and run nothing else")
     p.add_argument("--episodes", type=int, default=DEFAULT_EPISODES, help="demonstrations per dataset")
     p.add_argument("--eval-episodes", type=int, default=DEFAULT_EVAL_EPISODES,
                    help="evaluation episodes per row and scene (seeds 300000..)")
@@ -73,6 +77,14 @@ def cmd_reproduce(args) -> int:
     cfg = study_config(args)
     if args.dry_run:
         print(format_plan(plan_stages(cfg)))
+        return 0
+    if args.tables_only:
+        tables = next(s for s in plan_stages(cfg) if s.kind == "tables")
+        written = write_tables(cfg.out, tables.params["rows"], preset=cfg.preset)
+        for name in ("table1.md", "findings.md"):
+            print((cfg.out / name).read_text())
+        missing = ", ".join(dict.fromkeys(written["rows_with_missing_evals"])) or "none"
+        print(f"tables written to {cfg.out}; rows still missing evaluations: {missing}")
         return 0
     if args.backend == "ray" and args.gpus:
         raise ValueError("--gpus is for the local backend; with --backend ray, Ray assigns the GPUs")
