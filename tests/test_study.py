@@ -425,6 +425,7 @@ def test_tiny_study_end_to_end(tmp_path):
     assert len(log) == 6 and all(r["scene"] == "clean" and r["why"].startswith("study cpu: final OOD row")
                                  for r in log)
     assert (out / "graphs" / "causal_s0.npy").is_file() and (out / "graphs" / "causal_s0.json").is_file()
+    assert (out / "graphs" / "causal_s0_heatmap.png").read_bytes()[:4] == b"\x89PNG"  # g*, for the docs
     dr_id = json.loads((out / "evals" / "dr0_s0_id.json").read_text())
     assert dr_id["scene"] == "randomized:0" and dr_id["seeds"] == {"first": EVAL0, "last": EVAL0, "count": 1}
     study = json.loads((out / "study.json").read_text())
