@@ -18,7 +18,17 @@ from causal_act.study.config import StudyConfig
 from causal_act.study.methods import METHOD_NAMES
 from causal_act.study.plan import build_plan, plan_stages
 from causal_act.study.runner import run_stages, run_study
-from causal_act.study.stage import CHANGED, DONE, KINDS, NEEDED, NOT_NEEDED, RERUN, needed_stages, plan_status
+from causal_act.study.stage import (
+    CHANGED,
+    DONE,
+    KINDS,
+    NEEDED,
+    NOT_NEEDED,
+    RERUN,
+    RETRAINED,
+    needed_stages,
+    plan_status,
+)
 from causal_act.study.tables import t_interval, write_tables
 from causal_act.utils.io import read_jsonl
 
@@ -146,17 +156,21 @@ def test_rerun_skips_finished_stages_and_a_fresh_clone_retrains_only_what_a_miss
     shutil.rmtree(cfg.work)
     status = plan_status(plan_stages(cfg))
     assert status["train-act_s0"] == DONE and status["record-distractors"] == DONE and status["tables"] == NEEDED
-    # ... until a row is missing: its eval runs, its model is retrained (its checkpoint is gone), and its dataset
-    # re-recorded; the other models and the search (its graph is in OUT/graphs) stay untouched.
+    # ... until a row is missing: its eval runs, its model is retrained (its checkpoint is gone) and its dataset
+    # re-recorded. A retrained model is another model (bit-exact only on the same kind of CPU), so its search and
+    # its other evaluation are measured again; the other models stay untouched.
     for name in ("eval-causal_s1-ood",):
         (cfg.out / "stages" / f"{name}.json").unlink()
     status = plan_status(plan_stages(cfg))
     assert status["eval-causal_s1-ood"] == NEEDED
     assert status["train-causal_s1"] == RERUN and status["record-distractors"] == RERUN
-    assert status["search-causal_s1"] == DONE and status["train-act_s0"] == DONE
+    assert status["search-causal_s1"] == status["eval-causal_s1-id"] == RETRAINED
+    assert status["train-act_s0"] == status["search-causal_s0"] == status["eval-causal_s0-ood"] == DONE
     run_study(cfg, pool="inline", **QUIET)
-    assert fake_stages == [("record", "distractors"), ("train", "causal_s1"),
-                           ("eval", str(cfg.out / "evals" / "causal_s1_ood.json"))]
+    evals = {("eval", str(cfg.out / "evals" / f"causal_s1_{split}.json")) for split in ("id", "ood")}
+    assert fake_stages[:3] == [("record", "distractors"), ("train", "causal_s1"), ("search", "causal_s1")]
+    assert set(fake_stages[3:]) == evals and len(fake_stages) == 5
+    assert [s.name for s in needed_stages(plan_stages(cfg))] == ["tables"]
 
 
 def test_a_changed_preset_reruns_its_models_and_everything_downstream(tmp_path, fake_stages, monkeypatch):

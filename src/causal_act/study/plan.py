@@ -6,7 +6,9 @@ config and schedule, so changing a preset makes its trainings *changed*, and wit
 (searches, evaluations): they rerun, and the superseded run folders are moved aside, never deleted. Planning
 is make-like and goes backwards from the tables: a stage is needed when a needed stage depends on it and it is
 not done, or is done but its outputs are gone (a fresh clone has OUT but not the datasets and checkpoints
-under WORK). So a finished evaluation never retrains its model, and a missing one retrains only what it reads.
+under WORK). So a finished evaluation never retrains its model, and a missing one retrains only what it reads;
+a model trained again is a new model (bit-exact only on the same kind of CPU), so everything that measured the
+old one (its search, its evaluations) reruns with it.
 """
 
 from __future__ import annotations

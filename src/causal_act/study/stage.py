@@ -87,6 +87,7 @@ DONE = "done"
 NEEDED = "needed"
 RERUN = "rerun (outputs missing)"
 CHANGED = "rerun (parameters changed)"
+RETRAINED = "rerun (its model is trained again)"
 NOT_NEEDED = "not needed (its dependents are done)"
 
 
@@ -101,12 +102,27 @@ def plan_status(stages: list[Stage]) -> dict[str, str]:
     for s in stages:
         if s.kind != "tables" and s.is_done() and (s.is_changed() or changed & set(s.deps)):
             changed.add(s.name)
+    # A training rerun because its checkpoint is gone (a fresh machine) makes a new model: bit-exact only on the
+    # same kind of CPU, so whatever measured the old model (its search, its evaluations) is measured again.
+    retrained: set[str] = set()
+    while True:
+        status = _backwards(stages, dependents, changed, retrained)
+        more = {d for s in stages if s.kind == "train" and status[s.name] == RERUN
+                for d in _descendants(s.name, dependents) if d != "tables"} - retrained
+        if not more:
+            return status
+        retrained |= more
+
+
+def _backwards(stages, dependents, changed, retrained) -> dict[str, str]:
     status: dict[str, str] = {}
     for s in reversed(stages):  # dependents come later in topological order: they are decided first
         done = s.is_done() and s.name not in changed
         wanted = s.kind == "tables" or any(status[t] in TO_RUN for t in dependents[s.name])
         if s.name in changed:  # its result is stale, whatever needs it now
             status[s.name] = CHANGED
+        elif s.name in retrained:
+            status[s.name] = RETRAINED if done else NEEDED
         elif not wanted:
             status[s.name] = DONE if done else NOT_NEEDED
         elif s.kind == "tables" or not done:  # the tables are rebuilt on every run: they are cheap
@@ -118,7 +134,17 @@ def plan_status(stages: list[Stage]) -> dict[str, str]:
     return status
 
 
-TO_RUN = (NEEDED, RERUN, CHANGED)
+def _descendants(name: str, dependents: dict[str, list[str]]) -> set[str]:
+    found, todo = set(), list(dependents[name])
+    while todo:
+        d = todo.pop()
+        if d not in found:
+            found.add(d)
+            todo.extend(dependents[d])
+    return found
+
+
+TO_RUN = (NEEDED, RERUN, CHANGED, RETRAINED)
 
 
 def needed_stages(stages: list[Stage]) -> list[Stage]:
