@@ -173,6 +173,17 @@ def test_rerun_skips_finished_stages_and_a_fresh_clone_retrains_only_what_a_miss
     assert [s.name for s in needed_stages(plan_stages(cfg))] == ["tables"]
 
 
+def test_a_study_moved_to_other_folders_is_the_same_study(tmp_path, fake_stages):
+    cfg = _cfg(tmp_path / "a", methods=("ACT", "Causal-ACT"), train_seeds=(0,))
+    run_study(cfg, pool="inline", **QUIET)
+    # Another clone at another path, with its own (empty) work folder: the committed OUT is all it has.
+    moved = _cfg(tmp_path / "b", methods=("ACT", "Causal-ACT"), train_seeds=(0,))
+    shutil.copytree(cfg.out, moved.out)
+    status = plan_status(plan_stages(moved))
+    assert {n for n, st in status.items() if st != DONE} == {"tables"}, status
+    assert [s.name for s in needed_stages(plan_stages(moved))] == ["tables"]
+
+
 def test_a_changed_preset_reruns_its_models_and_everything_downstream(tmp_path, fake_stages, monkeypatch):
     from causal_act.policies.causal_act import configuration as C
 

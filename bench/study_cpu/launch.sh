@@ -19,7 +19,7 @@ set -e
 JOBS=${JOBS:-2}
 WT=${WT:-/work/wt_study}; WORK=${WORK:-/work/study_cpu}; OUT=${OUT:-/work/main/results/cpu}
 mkdir -p $WORK/runs $WORK/data
-[ -d $WORK/data/distractors ] || cp -a /work/main/data/distractors_120x160 $WORK/data/distractors
+[ -d $WORK/data/distractors ] || [ ! -d /work/main/data/distractors_120x160 ] || cp -a /work/main/data/distractors_120x160 $WORK/data/distractors
 for pair in causal_s0:causal_ps act_s1:act_s1_12k; do
   dst=${pair%%:*}; src=/work/runs3/${pair##*:}
   [ -d $WORK/runs/$dst ] || [ ! -d $src ] || cp -a $src $WORK/runs/$dst

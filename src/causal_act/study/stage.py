@@ -47,7 +47,7 @@ class Stage:
             return True
         if self.kind == "train":
             old = _with_trained_config(old)
-        return old != json.loads(json.dumps(self.params))
+        return _what(old) != _what(json.loads(json.dumps(self.params)))
 
     def outputs_ready(self) -> bool:
         """Whether what dependents read is on disk."""
@@ -57,6 +57,15 @@ class Stage:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+# Where a stage reads and writes, not what it computes: a study moved to other folders (another clone, another
+# --out or --work) is the same study, so these keys are left out when a stage's parameters are compared.
+LOCATION_KEYS = frozenset({"data", "run", "eval_dir", "file", "ood_log", "graph_file", "search_dir", "graph", "out"})
+
+
+def _what(params: dict) -> dict:
+    return {k: v for k, v in params.items() if k not in LOCATION_KEYS}
 
 
 def trained_config(policy: str, preset: str, overrides: dict) -> dict:
