@@ -111,7 +111,9 @@ def test_resume_after_kill_matches_uninterrupted(dataset, tmp_path, monkeypatch)
 
 def test_dry_run_trains_nothing(dataset, tmp_path, capsys):
     plan = train(_cfg(dataset, tmp_path / "dry"), dry_run=True, progress=False)
-    assert plan["parameters"] > 0 and plan["steps"] == 6 and plan["estimated_minutes"] > 0
+    assert plan["parameters"] > 0 and plan["steps"] == 6 and plan["seconds_per_step"] > 0
+    # Rounded to 0.01 min: a fast CPU's estimate of 6 tiny steps is 0.00, and correct.
+    assert plan["estimated_minutes"] == pytest.approx(6 * plan["seconds_per_step"] / 60, abs=0.01)
     assert not (tmp_path / "dry" / "last").exists()
     printed = capsys.readouterr().out
     assert "seconds_per_step" in printed and "precision_reason" in printed
