@@ -556,3 +556,23 @@ def test_stage_times_count_a_resumed_training_by_its_own_time(tmp_path):
     assert times["eval-act_s0-id"]["train_seconds"] is None
     md = stage_times_markdown(list(times.values()))
     assert "| train | 1 | 2.1 h | 2.1 h |" in md and "| eval | 1 | 4 min | 4 min |" in md
+    assert "| not recorded | 2 | 2.1 h |" in md  # per machine; these records name none
+
+
+def test_stage_times_name_the_machine_and_layout_and_the_elapsed_time(tmp_path):
+    from causal_act.study.tables import stage_times, stage_times_markdown
+
+    (tmp_path / "stages").mkdir()
+    for name, kind, start, end, cpu, jobs in (
+        ("train-act_s0", "train", "10:00", "11:00", "Xeon", 2), ("train-act_s1", "train", "10:30", "11:30", "Xeon", 2),
+        ("eval-act_s0-id", "eval", "12:00", "12:10", "EPYC", 1),
+    ):
+        (tmp_path / "stages" / f"{name}.json").write_text(json.dumps(
+            {"stage": name, "kind": kind, "wall_seconds": 3600.0 if kind == "train" else 600.0,
+             "started": f"2026-12-17T{start}:00+00:00", "finished": f"2026-12-17T{end}:00+00:00",
+             "threads": 2 // jobs, "jobs": jobs, "machine": {"cpu": cpu}}))
+    md = stage_times_markdown(stage_times(tmp_path))
+    # Two trainings at once (10:00-11:30) and an evaluation (10 min): 2.2 h of stages in 100 min.
+    assert "| all | 3 | 2.2 h | |" in md and "Elapsed while the stages' last runs ran: 100 min" in md
+    assert "| Xeon | 2 | 2.0 h |" in md and "| EPYC | 1 | 10 min |" in md
+    assert "| train-act_s1 | 60 min | 2 x 1 | Xeon | 2026-12-17 11:30 |" in md

@@ -127,7 +127,7 @@ def run_stages(todo: list[Stage], jobs: int = 1, pool: str = "process", gpus: tu
                 report.skipped.append(dependent.name)
                 log(f"[{_clock()}] skip {dependent.name} (needs {stage.name})")
             return
-        write_json_atomic(stage.result, {**record, "commit": git_commit(), "machine": machine_info()})
+        write_json_atomic(stage.result, {**record, "jobs": jobs, "commit": git_commit(), "machine": machine_info()})
         report.ran.append(stage.name)
         log(f"[{_clock()}] done {stage.name} in {format_duration(record['wall_seconds'])} "
             f"({len(settled)}/{len(names)})")

@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+from datetime import datetime
 from pathlib import Path
 
 import numpy as np
@@ -183,11 +184,12 @@ def bar_chart(path: Path, rows: list[dict], splits: tuple[str, ...], title: str)
 
 
 def stage_times(out: Path) -> list[dict]:
-    """Time of every finished stage (from OUT/stages/*.json).
+    """Time of every finished stage (from OUT/stages/*.json), with the machine and threads it ran on.
 
     ``wall_seconds`` is the stage's last run. A training stage also has ``train_seconds``, the training's own
     time summed over every piece of it: a killed training continues from RUN/last (another session, or a run
-    trained elsewhere and copied in), so its last stage run alone can be seconds long.
+    trained elsewhere and copied in), so its last stage run alone can be seconds long. ``jobs`` (stages run at
+    once) is recorded from this version on; older records have only ``threads`` (cores / jobs).
     """
     times = []
     for path in sorted((out / STAGES_DIR).glob("*.json")):
@@ -195,16 +197,34 @@ def stage_times(out: Path) -> list[dict]:
         train_seconds = (rec.get("result") or {}).get("train_seconds") if rec.get("kind") == "train" else None
         times.append({"stage": rec.get("stage", path.stem), "kind": rec.get("kind"),
                       "wall_seconds": rec.get("wall_seconds"), "train_seconds": train_seconds,
-                      "finished": rec.get("finished")})
+                      "machine": (rec.get("machine") or {}).get("cpu"), "jobs": rec.get("jobs"),
+                      "threads": rec.get("threads"), "started": rec.get("started"), "finished": rec.get("finished")})
     return times
+
+
+STAGE_TIME_FIELDS = ["stage", "kind", "wall_seconds", "train_seconds", "machine", "jobs", "threads", "started",
+                     "finished"]
 
 
 def _stage_seconds(t: dict) -> float:
     return t["train_seconds"] or t["wall_seconds"] or 0.0
 
 
+def _elapsed_seconds(times: list[dict]) -> float:
+    """Wall clock during which at least one stage's last run was running (the union of [started, finished])."""
+    spans = sorted((datetime.fromisoformat(t["started"]), datetime.fromisoformat(t["finished"]))
+                   for t in times if t.get("started") and t.get("finished"))
+    total, end = 0.0, None
+    for a, b in spans:
+        if end is None or a > end:
+            total, end = total + (b - a).total_seconds(), b
+        elif b > end:
+            total, end = total + (b - end).total_seconds(), b
+    return total
+
+
 def stage_times_markdown(times: list[dict]) -> str:
-    """Time per kind of stage: how many, the total, the longest (what to expect when rerunning)."""
+    """Time per kind of stage (how many, the total, the longest), per machine, and every stage."""
     lines = ["| stage kind | stages | total time | longest |", "|---|---|---|---|"]
     total = 0.0
     for kind in KINDS:
@@ -214,7 +234,22 @@ def stage_times_markdown(times: list[dict]) -> str:
             lines.append(f"| {kind} | {len(walls)} | {format_duration(sum(walls))} | {format_duration(max(walls))} |")
     lines.append(f"| all | {len(times)} | {format_duration(total)} | |")
     lines.append("\ntrain: each training's own time, summed over its resumed pieces (RUN's `train_seconds`); "
-                 "the other kinds: the stage's wall time.")
+                 "the other kinds: the stage's wall time. The total is stage time, not elapsed time: with "
+                 f"`--jobs 2` two stages run at once. Elapsed while the stages' last runs ran: "
+                 f"{format_duration(_elapsed_seconds(times))} (a training resumed over several sessions counts "
+                 "only its last piece there).")
+    machines = sorted({t.get("machine") or "not recorded" for t in times})
+    lines += ["", "| machine | stages | stage time |", "|---|---|---|"]
+    for m in machines:
+        mine = [t for t in times if (t.get("machine") or "not recorded") == m]
+        lines.append(f"| {m} | {len(mine)} | {format_duration(sum(_stage_seconds(t) for t in mine))} |")
+    lines += ["", "| stage | time | jobs x threads | machine | finished |", "|---|---|---|---|---|"]
+    for t in sorted(times, key=lambda t: t.get("finished") or ""):
+        layout = f"{t.get('jobs') or '?'} x {t.get('threads') or '?'}"
+        lines.append(f"| {t['stage']} | {format_duration(_stage_seconds(t))} | {layout} | {t.get('machine') or '?'} "
+                     f"| {(t.get('finished') or '?')[:16].replace('T', ' ')} |")
+    lines.append("\njobs x threads (of the stage's last run): stages run at once x torch threads per stage (`?`: not "
+                 "recorded, older records; on 2 cores, 1 thread means `--jobs 2`).")
     return "\n".join(lines) + "\n"
 
 
@@ -256,7 +291,7 @@ def write_tables(out: Path, rows: list[dict], preset: str) -> dict:
     times = stage_times(out)
     with atomic_path(out / "stage_times.csv") as tmp:
         with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=["stage", "kind", "wall_seconds", "train_seconds", "finished"])
+            w = csv.DictWriter(f, fieldnames=STAGE_TIME_FIELDS)
             w.writeheader()
             w.writerows(times)
     with atomic_path(out / "stage_times.md") as tmp:
