@@ -138,7 +138,8 @@ def fake_stages(monkeypatch):
     return calls
 
 
-def test_rerun_skips_finished_stages_and_a_fresh_clone_retrains_only_what_a_missing_row_needs(tmp_path, fake_stages):
+def test_rerun_skips_finished_stages_and_a_fresh_clone_retrains_only_what_a_missing_row_needs(tmp_path, fake_stages,
+                                                                                              capsys):
     cfg = _cfg(tmp_path, methods=("ACT", "Causal-ACT"))
     report = run_study(cfg, pool="inline", **QUIET)
     assert report.ok and len(report.ran) == len(plan_stages(cfg))  # 1 record, 4 trains, 2 searches, 8 evals
@@ -166,6 +167,13 @@ def test_rerun_skips_finished_stages_and_a_fresh_clone_retrains_only_what_a_miss
     assert status["train-causal_s1"] == RERUN and status["record-distractors"] == RERUN
     assert status["search-causal_s1"] == status["eval-causal_s1-id"] == RETRAINED
     assert status["train-act_s0"] == status["search-causal_s0"] == status["eval-causal_s0-ood"] == DONE
+    # Meanwhile the interim tables leave out seed 1's ID evaluation: it measured the model that is gone.
+    argv = ["reproduce", "--out", str(cfg.out), "--work", str(cfg.work), "--seeds", "0", "1", "--only", "act",
+            "causal", "--episodes", "4", "--eval-episodes", "3", "--search-iterations", "2", "--tables-only"]
+    assert main(argv) == 0
+    assert "Missing evaluations (not yet run): Causal-ACT: seed 1 ID." in (cfg.out / "table1.md").read_text()
+    assert "left out, to be measured again: eval-causal_s1-id (rerun (its model is trained again))\n" in \
+        capsys.readouterr().out
     run_study(cfg, pool="inline", **QUIET)
     evals = {("eval", str(cfg.out / "evals" / f"causal_s1_{split}.json")) for split in ("id", "ood")}
     assert fake_stages[:3] == [("record", "distractors"), ("train", "causal_s1"), ("search", "causal_s1")]

@@ -16,6 +16,7 @@ from causal_act.study.costs import TRAIN_SECONDS_PER_STEP, format_duration
 from causal_act.study.methods import EXTRA_METHODS, METHOD_NAMES, METHODS, method_by_name
 from causal_act.study.plan import format_plan, plan_stages
 from causal_act.study.runner import run_study
+from causal_act.study.stage import CHANGED, RETRAINED, plan_status
 from causal_act.study.tables import write_tables
 
 
@@ -79,18 +80,31 @@ def cmd_reproduce(args) -> int:
         print(format_plan(plan_stages(cfg)))
         return 0
     if args.tables_only:
-        tables = next(s for s in plan_stages(cfg) if s.kind == "tables")
-        written = write_tables(cfg.out, tables.params["rows"], preset=cfg.preset)
-        for name in ("table1.md", "findings.md"):
-            print((cfg.out / name).read_text())
-        missing = ", ".join(dict.fromkeys(written["rows_with_missing_evals"])) or "none"
-        print(f"tables written to {cfg.out}; rows still missing evaluations: {missing}")
-        return 0
+        return tables_only(cfg)
     if args.backend == "ray" and args.gpus:
         raise ValueError("--gpus is for the local backend; with --backend ray, Ray assigns the GPUs")
     report = run_study(cfg, jobs=args.jobs, gpus=tuple(args.gpus), threads=args.threads,
                        pool="ray" if args.backend == "ray" else "process", ray_address=args.ray_address)
     return finish_report(cfg, report)
+
+
+def tables_only(cfg) -> int:
+    """Tables and findings from the evaluations finished so far. An evaluation the plan will redo because its
+    model is trained again or its parameters changed measured another model than its row will have: left out."""
+    stages = plan_stages(cfg)
+    status = plan_status(stages)
+    stale = {s.params["file"]: s.name for s in stages if s.kind == "eval" and status[s.name] in (RETRAINED, CHANGED)}
+    tables = next(s for s in stages if s.kind == "tables")
+    rows = [{**r, "stale": r["file"] in stale} for r in tables.params["rows"]]
+    written = write_tables(cfg.out, rows, preset=cfg.preset)
+    for name in ("table1.md", "findings.md"):
+        print((cfg.out / name).read_text())
+    missing = ", ".join(dict.fromkeys(written["rows_with_missing_evals"])) or "none"
+    print(f"tables written to {cfg.out}; rows still missing evaluations: {missing}")
+    left_out = [f"{name} ({status[name]})" for file, name in stale.items() if Path(file).is_file()]
+    if left_out:
+        print(f"left out, to be measured again: {', '.join(left_out)}")
+    return 0
 
 
 def finish_report(cfg, report) -> int:

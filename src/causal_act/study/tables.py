@@ -59,7 +59,8 @@ def cell(evals: list[dict], metric: str) -> dict:
 
 
 def build_rows(rows: list[dict], methods=METHOD_NAMES, splits=SPLITS) -> list[dict]:
-    """Table rows from the planned evaluation files (``rows``: method, train_seed, split, file)."""
+    """Table rows from the planned evaluation files (``rows``: method, train_seed, split, file; a row marked
+    ``stale`` counts as missing: its file measured another model than the one the row will have)."""
     out = []
     for method in methods:
         planned = [r for r in rows if r["method"] == method]
@@ -71,7 +72,7 @@ def build_rows(rows: list[dict], methods=METHOD_NAMES, splits=SPLITS) -> list[di
             found = []
             for r in wanted:
                 path = Path(r["file"])
-                if path.is_file():
+                if path.is_file() and not r.get("stale"):
                     found.append(json.loads(path.read_text()))
                 else:
                     row["missing"].append({"train_seed": r["train_seed"], "split": split})
