@@ -18,6 +18,7 @@
 set -e
 JOBS=${JOBS:-2}
 WT=${WT:-/work/wt_study}; WORK=${WORK:-/work/study_cpu}; OUT=${OUT:-/work/main/results/cpu}
+[ -d $WT ] || git -C /work/main worktree add --detach $WT HEAD  # a fresh machine: the worktree of main's HEAD
 mkdir -p $WORK/runs $WORK/data
 [ -d $WORK/data/distractors ] || [ ! -d /work/main/data/distractors_120x160 ] || cp -a /work/main/data/distractors_120x160 $WORK/data/distractors
 for pair in causal_s0:causal_ps act_s1:act_s1_12k; do
