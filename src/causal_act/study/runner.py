@@ -26,7 +26,7 @@ from causal_act.seeds import SEED_RANGES
 from causal_act.study.config import StudyConfig
 from causal_act.study.costs import format_duration
 from causal_act.study.plan import STUDY_FILE, format_plan, plan_stages
-from causal_act.study.stage import Stage, needed_stages
+from causal_act.study.stage import Stage, dependents_of, needed_stages
 from causal_act.utils.io import write_json_atomic
 from causal_act.utils.provenance import git_commit, machine_info, package_versions
 from causal_act.utils.workers import worker_pool
@@ -121,7 +121,7 @@ def run_stages(todo: list[Stage], jobs: int = 1, pool: str = "process", gpus: tu
         if error is not None:
             report.failed[stage.name] = error
             log(f"[{_clock()}] FAILED {stage.name}: {error.strip().splitlines()[-1]}")
-            for dependent in _dependents(stage.name, waiting.values()):
+            for dependent in dependents_of(stage.name, waiting.values()):
                 waiting.pop(dependent.name, None)
                 settled.add(dependent.name)
                 report.skipped.append(dependent.name)
@@ -227,18 +227,6 @@ def _call(stage: Stage, threads: int, env: dict) -> tuple[dict | None, str | Non
         return execute_stage(stage.to_dict(), threads, env), None
     except Exception as exc:  # noqa: BLE001 - a failed stage must not stop the others
         return None, "".join(traceback.format_exception(exc))
-
-
-def _dependents(name: str, stages) -> list[Stage]:
-    """Stages (among ``stages``) that need ``name`` directly or indirectly, except the tables."""
-    stages = list(stages)
-    out: list[Stage] = []
-    frontier = {name}
-    while frontier:
-        nxt = {s.name for s in stages if s.kind != "tables" and frontier & set(s.deps) and s not in out}
-        out += [s for s in stages if s.name in nxt and s not in out]
-        frontier = nxt
-    return out
 
 
 def _read_json(path: Path) -> dict:

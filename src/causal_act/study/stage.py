@@ -116,8 +116,8 @@ def plan_status(stages: list[Stage]) -> dict[str, str]:
     retrained: set[str] = set()
     while True:
         status = _backwards(stages, dependents, changed, retrained)
-        more = {d for s in stages if s.kind == "train" and status[s.name] == RERUN
-                for d in _descendants(s.name, dependents) if d != "tables"} - retrained
+        more = {d.name for s in stages if s.kind == "train" and status[s.name] == RERUN
+                for d in dependents_of(s.name, stages)} - retrained
         if not more:
             return status
         retrained |= more
@@ -143,14 +143,16 @@ def _backwards(stages, dependents, changed, retrained) -> dict[str, str]:
     return status
 
 
-def _descendants(name: str, dependents: dict[str, list[str]]) -> set[str]:
-    found, todo = set(), list(dependents[name])
-    while todo:
-        d = todo.pop()
-        if d not in found:
-            found.add(d)
-            todo.extend(dependents[d])
-    return found
+def dependents_of(name: str, stages) -> list[Stage]:
+    """Stages (among ``stages``) that need ``name`` directly or indirectly, except the tables."""
+    stages = list(stages)
+    out: list[Stage] = []
+    frontier = {name}
+    while frontier:
+        nxt = {s.name for s in stages if s.kind != "tables" and frontier & set(s.deps) and s not in out}
+        out += [s for s in stages if s.name in nxt and s not in out]
+        frontier = nxt
+    return out
 
 
 TO_RUN = (NEEDED, RERUN, CHANGED, RETRAINED)
