@@ -366,11 +366,14 @@ def test_findings_from_fixtures(tmp_path):
     gain = found["causal_closes_drop"]  # Causal-ACT has seed 0 only: paired on it, episode interval
     assert gain["paired_seeds"] == [0] and gain["per_seed"] == [0.55] and gain["seed_t95"] is None
     assert found["searched_above_random"]["verdict"] == "not testable"  # no random-graph evaluation
+    assert found["searched_above_random"]["ours"] is None  # but the paper's value is there: 0.82 - 0.48
+    assert found["searched_above_random"]["paper"] == pytest.approx(0.34)
     assert found["dr_improves_as_k_falls"]["ours"] is None and found["dr_improves_as_k_falls"]["note"] == "no DR row"
     full = found["full_graph_near_zero"]  # 0 of 20: Wilson upper 0.161 > 0.10
     assert full["ours"] == 0.0 and full["verdict"] == "not shown"
     md = (cfg.out / "findings.md").read_text()
     assert "| ACT's OOD transfer is well below its ID transfer | ACT ID - ACT OOD > 0 | +0.66 | +0.600 | 0 1 |" in md
+    assert "| Causal-ACT OOD - random-graph OOD > 0 | +0.34 | missing | - |" in md  # the paper's gap, no row
 
 
 def test_verdict_rules_and_newcombe_interval():
@@ -381,7 +384,8 @@ def test_verdict_rules_and_newcombe_interval():
     assert newcombe_difference(56, 70, 48, 80) == pytest.approx((0.0524, 0.3339), abs=1e-4)
     episodes_only = {"seed_t95": None, "episode95": [0.05, 0.3]}
     assert verdict(episodes_only, 0.0) == "holds" and verdict(episodes_only, 0.1) == "not shown"
-    assert verdict(episodes_only, 0.4) == "contradicted" and verdict(None, 0.0) == "not testable"
+    assert verdict(episodes_only, 0.4) == "contradicted"
+    assert verdict({"ours": None, "paper": 0.3}, 0.0) == "not testable"  # a row missing: no interval
     seeds_first = {"seed_t95": [-0.1, 0.2], "episode95": [0.05, 0.3]}  # the seed interval decides
     assert verdict(seeds_first, 0.0) == "not shown"
     assert verdict({"seed_t95": None, "episode95": [0.0, 0.08]}, 0.1, above=False) == "holds"  # below 0.1

@@ -47,39 +47,40 @@ def _paper(rows: dict[str, dict], term: Term) -> float | None:
     return ((rows.get(term.method) or {}).get("paper") or {}).get(term.split, {}).get(METRIC)
 
 
-def difference(rows: dict[str, dict], a: Term, b: Term) -> dict | None:
+def difference(rows: dict[str, dict], a: Term, b: Term) -> dict:
     """a - b on the training seeds both rows have: the mean of the per-seed differences, their t-interval, and
-    the episode interval of the pooled rates over those seeds. None when a row is missing or no seed is shared."""
+    the episode interval of the pooled rates over those seeds. Only the paper's value (``ours`` None) when a row
+    is missing or no seed is shared."""
+    pa, pb = _paper(rows, a), _paper(rows, b)
+    paper = None if pa is None or pb is None else round(pa - pb, 4)
     ca, cb = _cell(rows, a), _cell(rows, b)
-    if ca is None or cb is None:
-        return None
-    paired = sorted(set(ca["per_seed"]) & set(cb["per_seed"]), key=int)
+    paired = [] if ca is None or cb is None else sorted(set(ca["per_seed"]) & set(cb["per_seed"]), key=int)
     if not paired:
-        return None
+        return {"kind": "difference", "ours": None, "paper": paper}
     per_seed = [ca["per_seed"][s] - cb["per_seed"][s] for s in paired]
     (ka, na), (kb, nb) = ([sum(c["per_seed_counts"][s][i] for s in paired) for i in (0, 1)] for c in (ca, cb))
     episode = newcombe_difference(ka, na, kb, nb)
-    pa, pb = _paper(rows, a), _paper(rows, b)
-    return {"kind": "difference", "ours": round(sum(per_seed) / len(per_seed), 4),
-            "paper": None if pa is None or pb is None else round(pa - pb, 4),
+    return {"kind": "difference", "ours": round(sum(per_seed) / len(per_seed), 4), "paper": paper,
             "paired_seeds": [int(s) for s in paired], "per_seed": [round(d, 4) for d in per_seed],
             "seed_t95": t_interval(per_seed, bounds=(-1.0, 1.0)),
             "episode95": [round(episode[0], 4), round(episode[1], 4)]}
 
 
-def rate(rows: dict[str, dict], a: Term) -> dict | None:
+def rate(rows: dict[str, dict], a: Term) -> dict:
+    """a's pooled rate with its intervals; only the paper's value (``ours`` None) when the row is missing."""
     c = _cell(rows, a)
     if c is None:
-        return None
+        return {"kind": "rate", "ours": None, "paper": _paper(rows, a)}
     lo, hi = wilson_interval(c["successes"], c["episodes"])
     return {"kind": "rate", "ours": c["mean"], "paper": _paper(rows, a),
             "paired_seeds": sorted(int(s) for s in c["per_seed"]), "per_seed": list(c["per_seed"].values()),
             "seed_t95": c["seed_t95"], "episode95": [round(lo, 4), round(hi, 4)]}
 
 
-def verdict(stat: dict | None, threshold: float, above: bool = True) -> str:
-    """Where the stat's interval lies against ``threshold`` (``above``: the finding says greater)."""
-    if stat is None:
+def verdict(stat: dict, threshold: float, above: bool = True) -> str:
+    """Where the stat's interval lies against ``threshold`` (``above``: the finding says greater); a stat without
+    intervals (a row missing) is not testable."""
+    if stat.get("episode95") is None:
         return "not testable"
     lo, hi = stat["seed_t95"] or stat["episode95"]
     if not above:
@@ -96,8 +97,8 @@ def judge_findings(table_rows: list[dict]) -> list[dict]:
     rows = {r["method"]: r for r in table_rows}
     findings = []
 
-    def add(key: str, claim: str, test: str, stat: dict | None, result: str, note: str = "") -> dict:
-        f = {"key": key, "claim": claim, "test": test, **(stat or {"ours": None}), "verdict": result}
+    def add(key: str, claim: str, test: str, stat: dict, result: str, note: str = "") -> dict:
+        f = {"key": key, "claim": claim, "test": test, **stat, "verdict": result}
         if note:
             f["note"] = note
         findings.append(f)
@@ -136,7 +137,7 @@ def judge_findings(table_rows: list[dict]) -> list[dict]:
     vs_full = difference(rows, Term(CAUSAL), Term(FULL))
     add("full_graph_near_zero", "The full graph is near zero",
         f"full-graph OOD transfer < {NEAR_ZERO}", full, verdict(full, NEAR_ZERO, above=False),
-        "" if vs_full is None else f"searched minus full: {vs_full['ours']:+.3f} "
+        "" if vs_full["ours"] is None else f"searched minus full: {vs_full['ours']:+.3f} "
         f"(episode 95% [{vs_full['episode95'][0]:+.3f}, {vs_full['episode95'][1]:+.3f}])")
     return findings
 
