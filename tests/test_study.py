@@ -192,6 +192,34 @@ def test_a_study_moved_to_other_folders_is_the_same_study(tmp_path, fake_stages)
     assert [s.name for s in needed_stages(plan_stages(moved))] == ["tables"]
 
 
+def test_estimates_are_scaled_by_the_stages_measured_on_this_cpu(tmp_path, fake_stages):
+    from causal_act.study.plan import calibrate, format_plan
+
+    cfg = _cfg(tmp_path, methods=("ACT", "Causal-ACT"), train_seeds=(0,))
+    run_study(cfg, pool="inline", threads=2, **QUIET)
+    cfg = _cfg(tmp_path, methods=("ACT", "Causal-ACT"), train_seeds=(0, 1))  # seed 1: to run
+    planned = {s.name: s for s in plan_stages(cfg)}
+    evals = [(name, 4.0) for name in planned if name.startswith("eval-") and planned[name].is_done()]
+    for name, measured in [("train-act_s0", 3.0), ("train-causal_s0", 1.5)] + evals:
+        path = cfg.out / "stages" / f"{name}.json"
+        record = json.loads(path.read_text())
+        path.write_text(json.dumps({**record, "wall_seconds": measured * planned[name].cost_s}))
+    cpu = json.loads((cfg.out / "stages" / "train-act_s0.json").read_text())["machine"]["cpu"]
+
+    scaled, n = calibrate(list(planned.values()), threads=2, cpu=cpu)
+    cost = {s.name: s.cost_s for s in scaled}
+    assert cost["train-act_s1"] == pytest.approx(3.0 * planned["train-act_s1"].cost_s, abs=0.1)  # per policy
+    assert cost["train-causal_s1"] == pytest.approx(1.5 * planned["train-causal_s1"].cost_s, abs=0.1)
+    assert cost["eval-act_s1-ood"] == pytest.approx(4.0 * planned["eval-act_s1-ood"].cost_s, abs=0.1)
+    assert n >= 2 + len(evals) == 2 + 4  # and the fakes' other stages, where they took a measurable time
+    # Measured at other threads a job, or on another CPU: the built-in costs stand.
+    for other in (dict(threads=1, cpu=cpu), dict(threads=2, cpu="another CPU")):
+        assert [s.cost_s for s in calibrate(list(planned.values()), **other)[0]] == \
+            [s.cost_s for s in planned.values()]
+    assert "stages measured on this CPU at 2 thread(s)" in format_plan(list(planned.values()), threads=2)
+    assert "2 jobs side by side" in format_plan(list(planned.values()), jobs=2)
+
+
 def test_a_changed_preset_reruns_its_models_and_everything_downstream(tmp_path, fake_stages, monkeypatch):
     from causal_act.policies.causal_act import configuration as C
 

@@ -77,7 +77,7 @@ def cmd_reproduce(args) -> int:
         raise ValueError(f"--jobs must be >= 1; got {args.jobs}")
     cfg = study_config(args)
     if args.dry_run:
-        print(format_plan(plan_stages(cfg)))
+        print(format_plan(plan_stages(cfg), jobs=args.jobs, threads=args.threads))
         return 0
     if args.tables_only:
         return tables_only(cfg)

@@ -13,12 +13,17 @@ old one (its search, its evaluations) reruns with it.
 
 from __future__ import annotations
 
+import json
+import os
+import statistics
+from dataclasses import replace
 from pathlib import Path
 
 from causal_act.seeds import OOD_SCENE
 from causal_act.study.config import DEFAULT_EPISODES, DEFAULT_EVAL_EPISODES, StudyConfig
 from causal_act.study.costs import (
     EPISODE_SECONDS,
+    POLICY_STEP_FACTOR,
     RECORD_SECONDS_PER_EPISODE,
     TABLES_SECONDS,
     TRAIN_SECONDS_PER_STEP,
@@ -26,6 +31,7 @@ from causal_act.study.costs import (
 )
 from causal_act.study.methods import ALL_METHODS, MODELS, RUN_ORDER, MethodSpec, ModelSpec, method_by_name
 from causal_act.study.stage import TO_RUN, Stage, plan_status, trained_config
+from causal_act.utils.provenance import machine_info
 
 STAGES_DIR = "stages"
 GRAPHS_DIR = "graphs"
@@ -88,7 +94,8 @@ def plan_stages(cfg: StudyConfig) -> list[Stage]:
                    {"model": name, "policy": model.policy, "preset": preset, "seed": seed, "steps": cfg.steps,
                     "data": str(work / "data" / scene_tag(model.scene)), "run": str(run),
                     "overrides": overrides, **trained_config(model.policy, preset, overrides)},
-                   deps=[record(model.scene)], cost=TRAIN_SECONDS_PER_STEP[preset] * steps,
+                   deps=[record(model.scene)],
+                   cost=TRAIN_SECONDS_PER_STEP[preset] * POLICY_STEP_FACTOR.get(model.policy, 1.0) * steps,
                    outputs=[run / "best" / "config.json", run / "summary.json"])
 
     def search(model: ModelSpec, seed: int) -> str:
@@ -150,8 +157,37 @@ def _topological(stages: list[Stage]) -> list[Stage]:
     return order
 
 
-def format_plan(stages: list[Stage]) -> str:
-    """The --dry-run table: every stage, its status and estimated cost, and the total still to run."""
+def _cost_key(stage: Stage) -> tuple:
+    return (stage.kind, stage.params.get("policy"))  # a training's cost depends on its policy
+
+
+def calibrate(stages: list[Stage], threads: int, cpu: str | None = None) -> tuple[list[Stage], int]:
+    """The stages with their estimated costs scaled by what the study's finished stages of the same kind (and
+    policy) took on this CPU at this many threads a job: the median of measured over estimated cost. Returns
+    the stages and how many measurements were used (0: the built-in costs stand). A resumed training's record
+    times only its last piece, so it is left out."""
+    cpu = cpu or machine_info()["cpu"]
+    ratios: dict[tuple, list[float]] = {}
+    for s in stages:
+        if not s.is_done() or s.cost_s <= 0:
+            continue
+        try:
+            record = json.loads(Path(s.result).read_text())
+        except (OSError, ValueError):
+            continue
+        same_host = (record.get("machine") or {}).get("cpu") == cpu and record.get("threads") == threads
+        if same_host and not (record.get("result") or {}).get("resumed") and record.get("wall_seconds"):
+            ratios.setdefault(_cost_key(s), []).append(record["wall_seconds"] / s.cost_s)
+    factor = {key: statistics.median(r) for key, r in ratios.items()}
+    scaled = [replace(s, cost_s=round(s.cost_s * factor.get(_cost_key(s), 1.0), 1)) for s in stages]
+    return scaled, sum(map(len, ratios.values()))
+
+
+def format_plan(stages: list[Stage], jobs: int = 1, threads: int | None = None, calibrated: bool = True) -> str:
+    """The --dry-run table: every stage, its status and estimated cost, and the total still to run. The costs
+    are calibrated on the finished stages measured on this CPU at the same threads a job (`calibrate`)."""
+    threads = threads or max(1, (os.cpu_count() or 1) // jobs)
+    stages, measured = calibrate(stages, threads) if calibrated else (stages, 0)
     status = plan_status(stages)
     width = max(len(s.name) for s in stages)
     lines = [f"{'stage':<{width}}  {'est. cost':>10}  status"]
@@ -162,6 +198,9 @@ def format_plan(stages: list[Stage]) -> str:
             todo += s.cost_s
         lines.append(f"{s.name:<{width}}  {format_duration(s.cost_s):>10}  {st}")
     n = sum(1 for s in stages if status[s.name] in TO_RUN)
-    lines.append(f"{n} of {len(stages)} stages to run, about {format_duration(todo)} of work, one job at a time "
-                 f"(estimated from the benchmarks of the 2-core CPU machine)")
+    basis = (f"scaled by {measured} stages measured on this CPU at {threads} thread(s) a job" if measured
+             else "estimated from the benchmarks of the 2-core CPU machine")
+    side_by_side = f"; {jobs} jobs side by side: about {format_duration(todo / jobs)} at best" if jobs > 1 else ""
+    lines.append(f"{n} of {len(stages)} stages to run, about {format_duration(todo)} of stage time at {threads} "
+                 f"thread(s) a stage ({basis}){side_by_side}")
     return "\n".join(lines)
