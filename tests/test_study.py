@@ -558,7 +558,7 @@ def test_the_masking_only_row_is_an_extra_on_seed_0_outside_the_papers_tables(tm
 
 
 def test_search_vs_random_places_the_searched_graph_among_the_random_ones(tmp_path):
-    from causal_act.study.search_vs_random import percentile, search_vs_random
+    from causal_act.study.search_vs_random import figure, percentile, search_vs_random
 
     def rate(r):
         return {"rate": r, "successes": int(r * 200), "n": 200}
@@ -578,6 +578,8 @@ def test_search_vs_random_places_the_searched_graph_among_the_random_ones(tmp_pa
     assert rec["percentile"] == 0.75  # two graphs below 0.3, two tied (half each): (2 + 1) / 4
     assert rec["search_r2_loo"] == -0.03 and rec["kept_fraction"] == 0.503
     assert percentile(0.5, [0.1, 0.2]) == 1.0 and percentile(0.0, [0.1, 0.2]) == 0.0
+    figure([rec], tmp_path / "search_vs_random.png", "cpu")
+    assert (tmp_path / "search_vs_random.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_stage_times_count_a_resumed_training_by_its_own_time(tmp_path):

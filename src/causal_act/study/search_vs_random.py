@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from causal_act.study.methods import method_by_name
+from causal_act.utils.io import atomic_path
 
 SEARCHED, RANDOM = method_by_name("causal"), method_by_name("random")
 
@@ -66,3 +67,35 @@ def markdown(records: list[dict], preset: str) -> str:
     lines += ["", "Percentile: the share of random graphs (Bernoulli(0.5) per bit, the training distribution) whose "
               "OOD transfer on the same seeds is below g*'s, ties counted half."]
     return "\n".join(lines) + "\n"
+
+
+def figure(records: list[dict], path: Path, preset: str) -> None:
+    """One column per training seed: every random graph's OOD transfer as a dot (jittered sideways), their mean
+    as a bar, g*'s as a red diamond with its percentile."""
+    import matplotlib  # only for the figure: slow to import
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(max(4.0, 1.4 * len(records) + 1.5), 3.6))
+    jitter = np.random.default_rng(0)  # only spreads the dots sideways
+    for x, r in enumerate(records):
+        values = np.asarray(r["random_values"], dtype=float)
+        ax.scatter(x + jitter.uniform(-0.18, 0.18, len(values)), values, s=14, color="#6baed6",
+                   label="random graphs" if x == 0 else None, zorder=2)
+        ax.hlines(r["random_mean"], x - 0.25, x + 0.25, color="#08519c", lw=2,
+                  label="random mean" if x == 0 else None, zorder=3)
+        ax.plot(x, r["searched_transfer"], "D", color="tab:red", ms=8, label="searched g*" if x == 0 else None,
+                zorder=4)
+        ax.annotate(f"{r['percentile']:.2f}", (x, r["searched_transfer"]), xytext=(10, -3),
+                    textcoords="offset points", fontsize=8, color="tab:red")
+    ax.set_xticks(range(len(records)), [f"seed {r['train_seed']}" for r in records])
+    ax.set_xlim(-0.6, len(records) - 0.4)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("OOD transfer (clean)")
+    ax.set_title(f"Does the search matter? ({preset})\nred: g* and its percentile among random graphs", fontsize=8)
+    ax.legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)

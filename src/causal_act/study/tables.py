@@ -21,6 +21,7 @@ from causal_act.study.costs import format_duration
 from causal_act.study.findings import findings_markdown, judge_findings
 from causal_act.study.methods import EXTRA_METHOD_NAMES, METHOD_NAMES, TABLE1_METHODS
 from causal_act.study.plan import STAGES_DIR
+from causal_act.study.search_vs_random import figure as search_vs_random_figure
 from causal_act.study.search_vs_random import markdown as search_vs_random_markdown
 from causal_act.study.search_vs_random import search_vs_random
 from causal_act.study.stage import KINDS
@@ -283,7 +284,8 @@ def write_tables(out: Path, rows: list[dict], preset: str) -> dict:
         with atomic_path(out / "search_vs_random.md") as tmp:
             tmp.write_text(search_vs_random_markdown(searched, preset))
         write_json_atomic(out / "search_vs_random.json", {"preset": preset, "seeds": searched})
-        written += [str(out / "search_vs_random.md"), str(out / "search_vs_random.json")]
+        search_vs_random_figure(searched, out / "search_vs_random.png", preset)
+        written += [str(out / f"search_vs_random{ext}") for ext in (".md", ".json", ".png")]
     findings = judge_findings(build_rows(rows, METHOD_NAMES, SPLITS))
     with atomic_path(out / "findings.md") as tmp:
         tmp.write_text(findings_markdown(findings, preset))
