@@ -183,11 +183,16 @@ def calibrate(stages: list[Stage], threads: int, cpu: str | None = None) -> tupl
     return scaled, sum(map(len, ratios.values()))
 
 
-def format_plan(stages: list[Stage], jobs: int = 1, threads: int | None = None, calibrated: bool = True) -> str:
+def threads_per_stage(jobs: int) -> int:
+    """A local stage's CPU threads when ``jobs`` stages share this machine's cores."""
+    return max(1, (os.cpu_count() or 1) // jobs)
+
+
+def format_plan(stages: list[Stage], jobs: int = 1, threads: int | None = None) -> str:
     """The --dry-run table: every stage, its status and estimated cost, and the total still to run. The costs
     are calibrated on the finished stages measured on this CPU at the same threads a job (`calibrate`)."""
-    threads = threads or max(1, (os.cpu_count() or 1) // jobs)
-    stages, measured = calibrate(stages, threads) if calibrated else (stages, 0)
+    threads = threads or threads_per_stage(jobs)
+    stages, measured = calibrate(stages, threads)
     status = plan_status(stages)
     width = max(len(s.name) for s in stages)
     lines = [f"{'stage':<{width}}  {'est. cost':>10}  status"]

@@ -25,7 +25,7 @@ from causal_act.policies.factory import policy_config
 from causal_act.seeds import SEED_RANGES
 from causal_act.study.config import StudyConfig
 from causal_act.study.costs import format_duration
-from causal_act.study.plan import STUDY_FILE, calibrate, format_plan, plan_stages
+from causal_act.study.plan import STUDY_FILE, calibrate, format_plan, plan_stages, threads_per_stage
 from causal_act.study.stage import Stage, dependents_of, needed_stages
 from causal_act.utils.io import write_json_atomic
 from causal_act.utils.provenance import git_commit, machine_info, package_versions
@@ -71,7 +71,7 @@ def run_study(cfg: StudyConfig, jobs: int = 1, pool: str = "process", gpus: tupl
     """Plan ``cfg``, record the study's provenance in OUT/study.json, and run what is needed."""
     stages = plan_stages(cfg)
     log(format_plan(stages, jobs=jobs, threads=threads))
-    todo = needed_stages(calibrate(stages, threads or max(1, (os.cpu_count() or 1) // jobs))[0])  # for its ETAs
+    todo = needed_stages(calibrate(stages, threads or threads_per_stage(jobs))[0])  # for its ETAs
     started = _now()
     report = run_stages(todo, jobs=jobs, pool=pool, gpus=gpus, threads=threads, ray_address=ray_address, log=log)
     write_study_json(cfg, {"started": started, "finished": _now(), "wall_seconds": report.wall_seconds,
@@ -101,7 +101,7 @@ def run_stages(todo: list[Stage], jobs: int = 1, pool: str = "process", gpus: tu
         threads = threads or max(1, executor.cluster_cpus() // jobs)
     else:
         executor = _executor(pool if jobs > 1 else "inline", jobs, bool(gpus))
-        threads = threads or max(1, (os.cpu_count() or 1) // jobs)
+        threads = threads or threads_per_stage(jobs)
     names = {s.name for s in todo}
     waiting = {s.name: s for s in todo}
     report = StudyRun()
