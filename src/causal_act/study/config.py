@@ -19,6 +19,15 @@ DEFAULT_SEARCH_ITERATIONS = 50
 # within the distribution of random graphs of the training distribution (its percentile), not only against
 # their mean (search_vs_random.md).
 STUDY_RANDOM_GRAPHS = 20  # (`eval --graph random` alone defaults to fewer)
+# The precision every training of a study runs at, fixed per preset so that its models are trained alike on any
+# machine: `--precision auto` would pick bf16 on a CPU with AMX (3.5x fp32's matmul speed there) and fp32
+# elsewhere, and a study's seeds would then differ in more than their seed. The cpu studies train in fp32, as
+# every finished training of results/cpu did; the paper preset runs on CUDA, where auto means bf16.
+STUDY_PRECISION = {"paper": "auto"}  # any other preset: fp32
+
+
+def study_precision(preset: str) -> str:
+    return STUDY_PRECISION.get(preset, "fp32")
 
 
 def recording_pipeline(preset: str, overrides: dict | None = None) -> dict:

@@ -20,7 +20,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from causal_act.seeds import OOD_SCENE
-from causal_act.study.config import DEFAULT_EPISODES, DEFAULT_EVAL_EPISODES, StudyConfig
+from causal_act.study.config import DEFAULT_EPISODES, DEFAULT_EVAL_EPISODES, StudyConfig, study_precision
 from causal_act.study.costs import (
     EPISODE_SECONDS,
     POLICY_STEP_FACTOR,
@@ -92,6 +92,7 @@ def plan_stages(cfg: StudyConfig) -> list[Stage]:
         overrides = {**cfg.overrides, **dict(model.overrides)}
         return add(f"train-{name}", "train",
                    {"model": name, "policy": model.policy, "preset": preset, "seed": seed, "steps": cfg.steps,
+                    "precision": study_precision(preset),
                     "data": str(work / "data" / scene_tag(model.scene)), "run": str(run),
                     "overrides": overrides, **trained_config(model.policy, preset, overrides)},
                    deps=[record(model.scene)],

@@ -42,11 +42,14 @@ class Stage:
         if not self.is_done():
             return False
         try:
-            old = json.loads(Path(self.result).read_text()).get("params", {})
+            record = json.loads(Path(self.result).read_text())
+            old = record.get("params", {})
         except (OSError, ValueError):
             return True
         if self.kind == "train":
             old = _with_trained_config(old)
+            if "precision" not in old and "precision" in record.get("result", {}):
+                old = {**old, "precision": record["result"]["precision"]}  # from before precision was a parameter
         return _what(old) != _what(json.loads(json.dumps(self.params)))
 
     def outputs_ready(self) -> bool:

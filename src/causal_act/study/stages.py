@@ -50,6 +50,7 @@ def run_train(p: dict, threads: int) -> dict:
     resume = (run / "last" / "config.json").exists()  # a killed (or finished) run continues from RUN/last
     summary = trainer.train(trainer.TrainConfig(data=Path(p["data"]), out=run, policy=p["policy"], preset=p["preset"],
                                 seed=p["seed"], overrides=dict(p["overrides"]), steps=p["steps"],
+                                precision=p.get("precision", "auto"),
                                 threads=max(1, threads), resume=resume), progress=False)
     return {**summary, "resumed": resume, "run": str(run)}
 
