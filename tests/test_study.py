@@ -249,6 +249,22 @@ def test_a_changed_preset_reruns_its_models_and_everything_downstream(tmp_path, 
     assert [s.name for s in needed_stages(plan_stages(cfg))] == ["tables"]
 
 
+def test_every_training_of_a_cpu_study_runs_in_fp32_and_one_trained_otherwise_is_trained_again(tmp_path,
+                                                                                               fake_stages):
+    cfg = _cfg(tmp_path, methods=("ACT",), train_seeds=(0,))
+    assert {s.params["precision"] for s in plan_stages(cfg) if s.kind == "train"} == {"fp32"}
+    assert {s.params["precision"] for s in plan_stages(_cfg(tmp_path, preset="paper")) if s.kind == "train"} == \
+        {"auto"}
+    run_study(cfg, pool="inline", **QUIET)
+    # A result from before precision was a parameter counts by the precision it records it trained at.
+    stage_file = cfg.out / "stages" / "train-act_s0.json"
+    record = json.loads(stage_file.read_text())
+    del record["params"]["precision"]
+    for trained_at, status in (("fp32", DONE), ("bf16", CHANGED)):
+        stage_file.write_text(json.dumps({**record, "result": {**record["result"], "precision": trained_at}}))
+        assert plan_status(plan_stages(cfg))["train-act_s0"] == status, trained_at
+
+
 def test_a_superseded_training_is_moved_aside_not_deleted(tmp_path):
     run = tmp_path / "runs" / "causal_s0"
     (run / "last").mkdir(parents=True)
