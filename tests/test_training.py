@@ -132,6 +132,41 @@ def test_auto_precision_follows_the_measured_bf16_speedup(monkeypatch, speedup, 
     assert trainer.resolve_precision("fp32") == ("fp32", "asked for")
 
 
+@pytest.mark.parametrize("step, expected", [(0.8, "fp32"), (1.5, "bf16")])
+def test_auto_precision_where_bf16_matmuls_are_fast_follows_the_runs_own_step(monkeypatch, step, expected):
+    """A fast bf16 matmul (AMX: 7.6x fp32) does not make the training step fast (0.8x): the step decides."""
+    from causal_act.training import trainer
+
+    monkeypatch.setattr(trainer.torch.cuda, "is_available", lambda: False)
+    monkeypatch.setattr(trainer, "cpu_bf16_speedup", lambda: 7.6)
+    precision, why = trainer.resolve_precision("auto", step_speedup=lambda: step)
+    assert precision == expected and f"step {'only ' if step < 1 else ''}{step:.2f}x" in why
+
+
+def test_the_step_probe_times_the_runs_step_without_touching_its_random_streams(dataset, tmp_path):
+    from causal_act.training.trainer import Plan, bf16_step_speedup
+
+    plan = Plan(_cfg(dataset, tmp_path / "probe", precision="fp32"))
+    torch.manual_seed(7)
+    expected = torch.rand(3)
+    torch.manual_seed(7)
+    ratio = bf16_step_speedup(plan, repeats=1)
+    assert 0.0 < ratio < 100.0 and torch.equal(torch.rand(3), expected)
+
+
+def test_a_resumed_auto_run_keeps_the_precision_it_started_with(dataset, tmp_path, monkeypatch):
+    from causal_act.training import trainer
+
+    run = tmp_path / "run"
+    train(_cfg(dataset, run, steps=3), progress=False)
+    started = json.loads((run / "run.json").read_text())["plan"]["precision"]
+    other = {"fp32": "bf16", "bf16": "fp32"}[started]
+    monkeypatch.setattr(trainer, "resolve_precision", lambda *a, **k: (other, "measured again"))
+    plan = trainer.Plan(_cfg(dataset, run, steps=6, resume=True))
+    assert plan.precision == started and "run.json" in plan.precision_reason
+    assert trainer.Plan(_cfg(dataset, tmp_path / "new")).precision == other
+
+
 def test_bf16_probe_measures_a_ratio():
     from causal_act.training.trainer import cpu_bf16_speedup
 

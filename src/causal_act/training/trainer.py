@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import json
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -63,24 +65,35 @@ class TrainConfig:
             raise ValueError(f"precision must be one of {PRECISIONS}, got '{self.precision}'")
 
 
-def resolve_precision(precision: str) -> tuple[str, str]:
-    """(precision, why): "auto" becomes bf16 only where bf16 is known or measured to be faster than fp32."""
+def resolve_precision(precision: str, step_speedup: Callable[[], float] | None = None) -> tuple[str, str]:
+    """(precision, why): "auto" becomes bf16 only where bf16 is known or measured to be faster than fp32.
+
+    On a CPU, a matmul probe first: without AVX-512-BF16 or AMX a bf16 matmul is emulated and slower, so fp32.
+    Where it passes, ``step_speedup`` (this run's own training step timed both ways) decides: a fast bf16 matmul
+    does not make the step fast (AMX: matmul 7.6x fp32, the cpu preset's step 0.8x, bench/results/
+    train_speed_cpu_amx.json). Without ``step_speedup`` the matmul probe decides alone.
+    """
     if precision != "auto":
         return precision, "asked for"
     if torch.cuda.is_available():
         if torch.cuda.is_bf16_supported():
             return "bf16", "CUDA device with bf16 support"
         return "fp32", "CUDA device without bf16 support"
-    # On CPUs, bf16 matmuls are fast only with AVX-512-BF16 or AMX; elsewhere (AVX2, and AVX-512 without BF16)
-    # they are emulated and 2-10x slower. The ISA flags do not tell the whole story, so measure.
     ratio = cpu_bf16_speedup()
-    if ratio >= BF16_MIN_SPEEDUP:
+    if ratio < BF16_MIN_SPEEDUP:
+        return "fp32", (f"bf16 matmul measured {ratio:.2f}x the speed of fp32 on this CPU "
+                        f"(bf16 needs >= {BF16_MIN_SPEEDUP}x)")
+    if step_speedup is None:
         return "bf16", f"bf16 matmul measured {ratio:.1f}x faster than fp32 on this CPU"
-    return "fp32", (f"bf16 matmul measured {ratio:.2f}x the speed of fp32 on this CPU "
-                    f"(bf16 needs >= {BF16_MIN_SPEEDUP}x)")
+    step = step_speedup()
+    if step >= BF16_MIN_STEP_SPEEDUP:
+        return "bf16", f"bf16 matmul {ratio:.1f}x and this run's training step {step:.2f}x faster than fp32 here"
+    return "fp32", (f"bf16 matmul measured {ratio:.1f}x faster than fp32 on this CPU, but this run's training "
+                    f"step only {step:.2f}x (bf16 needs >= {BF16_MIN_STEP_SPEEDUP}x)")
 
 
 BF16_MIN_SPEEDUP = 1.3  # below this the autocast casts eat the gain
+BF16_MIN_STEP_SPEEDUP = 1.15  # bf16 changes the numerics: only worth it for a clear gain of the whole step
 
 
 @functools.lru_cache(maxsize=1)
@@ -151,9 +164,20 @@ class Plan:
         self.schedule = Schedule(**{**sched.to_dict(), **changes})
         self.total_steps = self.schedule.total_steps(len(self.train_eps), pc.batch_size)
         self.stats = normalization_stats(self.demos, self.train_eps)
-        self.precision, self.precision_reason = resolve_precision(cfg.precision)
         # channels_last made a cpu step 1.8x faster in fp32 (bench/train_speed.py) and helps bf16 too.
         self.channels_last = cfg.channels_last if cfg.channels_last is not None else not torch.cuda.is_available()
+        started = _started_precision(cfg)
+        if started is not None:  # a run keeps one precision: auto is not measured again when it resumes
+            self.precision, self.precision_reason = started, f"the precision the run started with ({cfg.out}/run.json)"
+        else:
+            self.precision, self.precision_reason = resolve_precision(
+                cfg.precision, step_speedup=lambda: bf16_step_speedup(self))
+
+    def sampler(self, episodes: list[int]) -> ChunkSampler:
+        """Chunks of ``episodes`` (training or validation) with what this policy reads."""
+        pc = self.policy_config
+        return ChunkSampler(self.demos, episodes, pc.chunk_size, use_images=pc.input_mode == "image",
+                            use_cube_pose=pc.input_mode == "oracle")
 
     def dataset_info(self) -> dict:
         return {"path": str(self.cfg.data), "scene": self.demos.scene, "seeds": self.demos.seeds,
@@ -184,6 +208,38 @@ def _build(plan: Plan, seed: int):
     return model
 
 
+def _started_precision(cfg: TrainConfig) -> str | None:
+    """The precision a run to be resumed with --precision auto started with (None: not such a run)."""
+    if not (cfg.resume and cfg.precision == "auto"):
+        return None
+    try:
+        return json.loads((cfg.out / "run.json").read_text())["plan"]["precision"]
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def bf16_step_speedup(plan: Plan, repeats: int = 3) -> float:
+    """fp32 over bf16-autocast time of this run's own training step (forward and backward on one real batch, a
+    throwaway model), fp32 and bf16 interleaved, fastest of ``repeats`` each after a warm-up; the training's
+    random streams are left as they were."""
+    with torch.random.fork_rng(devices=[]):
+        model = _build(plan, seed=0)
+        model.train()
+        sampler = plan.sampler(plan.train_eps)
+        batch = sampler.batch(sampler.sample_indices(plan.policy_config.batch_size, np.random.default_rng(0)))
+        best = {False: math.inf, True: math.inf}
+        for i in range(repeats + 1):
+            for bf16 in (False, True):
+                start = time.perf_counter()
+                with torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext():
+                    loss, _ = model.compute_loss(batch)
+                loss.backward()
+                model.zero_grad(set_to_none=True)
+                if i > 0:  # the first round pays kernel selection
+                    best[bf16] = min(best[bf16], time.perf_counter() - start)
+    return best[False] / best[True]
+
+
 def train(cfg: TrainConfig, dry_run: bool = False, progress: bool = True) -> dict:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -199,11 +255,8 @@ def train(cfg: TrainConfig, dry_run: bool = False, progress: bool = True) -> dic
                               cpu=not torch.cuda.is_available())
     main = accelerator.is_main_process
     model = _build(plan, cfg.seed)
-    sampler = ChunkSampler(plan.demos, plan.train_eps, plan.policy_config.chunk_size,
-                           use_images=plan.policy_config.input_mode == "image",
-                           use_cube_pose=plan.policy_config.input_mode == "oracle")
-    val_sampler = ChunkSampler(plan.demos, plan.val_eps, plan.policy_config.chunk_size,
-                               use_images=sampler.use_images, use_cube_pose=sampler.use_cube_pose)
+    sampler = plan.sampler(plan.train_eps)
+    val_sampler = plan.sampler(plan.val_eps)
     val_indices = val_sampler.fixed_indices(every=20)
     rank = accelerator.process_index
     optimizer = model.make_optimizer()
