@@ -31,11 +31,15 @@ def worker(args) -> None:
     from train_speed import build, synthetic_batch  # noqa: E402
 
     from causal_act.policies.factory import policy_config
+    from causal_act.study.config import study_precision
     from causal_act.training.trainer import resolve_precision
 
     torch.set_num_threads(args.threads)
     cfg = policy_config("act", args.preset, {})
-    bf16 = resolve_precision("auto")[0] == "bf16"
+    # What the study trains at (fp32 for the cpu presets): auto's matmul probe alone would say bf16 on AMX, where
+    # the cpu preset's step is slower in bf16 (bench/results/train_speed_cpu_amx.json).
+    precision = study_precision(args.preset)
+    bf16 = (resolve_precision("auto")[0] if precision == "auto" else precision) == "bf16"
     model = build("act", cfg, channels_last=bf16)
     opt = model.make_optimizer()
     batch = synthetic_batch(cfg, cfg.batch_size)
