@@ -573,6 +573,34 @@ def test_the_masking_only_row_is_an_extra_on_seed_0_outside_the_papers_tables(tm
     assert "Causal-ACT (masking only)" not in {r["method"] for r in table2}
 
 
+def test_the_extra_row_is_read_against_causal_act_and_act_on_the_seeds_they_share(tmp_path):
+    """extras.md/json: the masking-only row minus Causal-ACT and minus ACT, paired by training seed (the mask row
+    has seed 0 only), split by split; a split the other row lacks is 'not run yet', not a number."""
+    n = 200
+    transfers = {("ACT", 0, "ood"): 40, ("ACT", 1, "ood"): 30, ("ACT", 0, "id"): 180, ("Causal-ACT", 0, "ood"): 70,
+                 ("Causal-ACT (masking only)", 0, "ood"): 50, ("Causal-ACT (masking only)", 0, "id"): 150}
+    rows = []
+    for (method, seed, split), k in transfers.items():
+        file = tmp_path / "evals" / f"{method}_{seed}_{split}.json"
+        file.parent.mkdir(parents=True, exist_ok=True)
+        rate = {"rate": k / n, "successes": k, "n": n}
+        file.write_text(json.dumps({"method": method, "train_seed": seed, "split": split, "episodes": n,
+                                    **{key: dict(rate) for key in S.RATES}}))
+        rows.append({"method": method, "train_seed": seed, "split": split, "file": str(file)})
+    write_tables(tmp_path / "out", rows, "cpu")
+    extras = json.loads((tmp_path / "out" / "extras.json").read_text())
+    got = {(c["against"], c["split"]): c for c in extras["comparisons"]}
+    assert set(got) == {(o, s) for o in ("Causal-ACT", "ACT") for s in ("ood", "id")}
+    assert got["Causal-ACT", "ood"]["ours"] == pytest.approx(-0.10) and got["Causal-ACT", "ood"]["paired_seeds"] == [0]
+    assert got["ACT", "ood"]["ours"] == pytest.approx(0.05)  # seed 0 only: ACT's seed 1 has no partner
+    assert got["ACT", "id"]["ours"] == pytest.approx(-0.15)
+    lo, hi = got["ACT", "id"]["episode95"]
+    assert lo < -0.15 < hi < 0 and got["ACT", "id"]["seed_t95"] is None  # one seed: no seed interval
+    assert got["Causal-ACT", "id"]["ours"] is None  # Causal-ACT's ID evaluation is missing
+    text = (tmp_path / "out" / "extras.md").read_text()
+    assert "| Causal-ACT (masking only) | Causal-ACT | OOD | 0 | -0.100 |" in text and "not run yet" in text
+
+
 def test_search_vs_random_places_the_searched_graph_among_the_random_ones(tmp_path):
     from causal_act.study.search_vs_random import figure, percentile, search_vs_random
 

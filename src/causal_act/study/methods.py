@@ -29,6 +29,9 @@ class MethodSpec:
     graph: str | None = None
     with_id: bool = True
     seeds: tuple[int, ...] | None = None  # only these of the study's training seeds (None: all of them)
+    # Rows outside the paper's tables only: the rows this one is read against (paired differences on the
+    # training seeds both have, in extras.md).
+    compare_to: tuple[str, ...] = ()
 
 
 MODELS: dict[str, ModelSpec] = {
@@ -45,9 +48,11 @@ METHODS: tuple[MethodSpec, ...] = (  # the paper's rows, in its table order
     MethodSpec("Causal-ACT (full graph)", "full", "causal", graph="full", with_id=False),
 )
 # Rows outside the paper's tables, run only when asked for (`reproduce --only mask`), written to extras.md:
-# is it the masking or the conditioning? Causal-ACT whose graph only masks the features (seed 0).
+# is it the masking or the conditioning? Causal-ACT whose graph only masks the features (seed 0), read against
+# Causal-ACT (what conditioning on the graph adds to masking) and ACT (what masking adds to ACT).
 EXTRA_METHODS: tuple[MethodSpec, ...] = (
-    MethodSpec("Causal-ACT (masking only)", "mask", "mask", graph="best", seeds=(0,)),
+    MethodSpec("Causal-ACT (masking only)", "mask", "mask", graph="best", seeds=(0,),
+               compare_to=("Causal-ACT", "ACT")),
 )
 ALL_METHODS = METHODS + EXTRA_METHODS
 # The order the study runs its rows in (the tables keep the paper's): the headline first, ACT and Causal-ACT

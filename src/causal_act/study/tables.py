@@ -18,8 +18,8 @@ import numpy as np
 
 from causal_act.evaluation.stats import t_interval, wilson_interval
 from causal_act.study.costs import format_duration
-from causal_act.study.findings import findings_markdown, judge_findings
-from causal_act.study.methods import EXTRA_METHOD_NAMES, METHOD_NAMES, TABLE1_METHODS
+from causal_act.study.findings import Term, difference, findings_markdown, judge_findings
+from causal_act.study.methods import EXTRA_METHOD_NAMES, EXTRA_METHODS, METHOD_NAMES, TABLE1_METHODS
 from causal_act.study.plan import STAGES_DIR
 from causal_act.study.search_vs_random import figure as search_vs_random_figure
 from causal_act.study.search_vs_random import markdown as search_vs_random_markdown
@@ -255,6 +255,42 @@ def stage_times_markdown(times: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def extra_comparisons(extras: list[dict], paper_rows: list[dict]) -> list[dict]:
+    """Each extra row against the rows it is read against (its ``compare_to``), split by split: the transfer
+    difference on the training seeds both have (``findings.difference``: per seed, seed and episode
+    intervals). No verdict: these rows answer questions the paper does not ask."""
+    by_name = {r["method"]: r for r in paper_rows + extras}
+    out = []
+    for spec in EXTRA_METHODS:
+        if spec.name not in by_name:
+            continue
+        for other in spec.compare_to:
+            for split in SPLITS:
+                stat = difference(by_name, Term(spec.name, split), Term(other, split))
+                out.append({"row": spec.name, "against": other, "split": split, **stat})
+    return out
+
+
+def comparisons_markdown(comparisons: list[dict]) -> str:
+    if not comparisons:
+        return ""
+    lines = ["", "Paired differences of transfer rates (this row minus the other, on the training seeds both "
+             "have and the same evaluation seeds):", "",
+             "| row | minus | split | seeds | difference | per seed | seed 95% | episode 95% |", "|" + "---|" * 8]
+    for c in comparisons:
+        if c["ours"] is None:
+            cells = ["not run yet", "", "", ""]
+        else:
+            seed = "n/a" if c["seed_t95"] is None else "[{:+.2f}, {:+.2f}]".format(*c["seed_t95"])
+            cells = [f"{c['ours']:+.3f}", " / ".join(f"{d:+.3f}" for d in c["per_seed"]), seed,
+                     "[{:+.2f}, {:+.2f}]".format(*c["episode95"])]
+        seeds = " ".join(map(str, c.get("paired_seeds", [])))
+        lines.append("| " + " | ".join([c["row"], c["against"], c["split"].upper(), seeds, *cells]) + " |")
+    lines += ["", "Episode 95%: Newcombe's interval of the difference of the pooled rates (conservative: the rows "
+              "share their evaluation seeds); seed 95%: a t-interval over training seeds (n/a with one)."]
+    return "\n".join(lines) + "\n"
+
+
 def write_tables(out: Path, rows: list[dict], preset: str) -> dict:
     """Write table1/table2 (.md, .csv, .json, .png), findings (.md, .json) and stage_times.csv under ``out``."""
     out = Path(out)
@@ -272,12 +308,15 @@ def write_tables(out: Path, rows: list[dict], preset: str) -> dict:
         bar_chart(out / f"{name}.png", table, splits, title)
         written += [str(out / f"{name}{s}") for s in (".md", ".csv", ".json", ".png")]
         result[name] = table
+    paper_rows = build_rows(rows, METHOD_NAMES, SPLITS)
     extras = [r for r in build_rows(rows, EXTRA_METHOD_NAMES, SPLITS) if r["seeds"]]  # written once one exists
     if extras:
         title = f"Rows outside the paper's tables ({preset} preset)"
+        comparisons = extra_comparisons(extras, paper_rows)
         with atomic_path(out / "extras.md") as tmp:
-            tmp.write_text(markdown(extras, ("ood", "id"), title))
-        write_json_atomic(out / "extras.json", {"preset": preset, "note": NOISE_NOTE, "rows": extras})
+            tmp.write_text(markdown(extras, ("ood", "id"), title) + comparisons_markdown(comparisons))
+        write_json_atomic(out / "extras.json", {"preset": preset, "note": NOISE_NOTE, "rows": extras,
+                                                "comparisons": comparisons})
         written += [str(out / "extras.md"), str(out / "extras.json")]
     searched = search_vs_random(rows, out / STAGES_DIR)
     if searched:
@@ -286,7 +325,7 @@ def write_tables(out: Path, rows: list[dict], preset: str) -> dict:
         write_json_atomic(out / "search_vs_random.json", {"preset": preset, "seeds": searched})
         search_vs_random_figure(searched, out / "search_vs_random.png", preset)
         written += [str(out / f"search_vs_random{ext}") for ext in (".md", ".json", ".png")]
-    findings = judge_findings(build_rows(rows, METHOD_NAMES, SPLITS))
+    findings = judge_findings(paper_rows)
     with atomic_path(out / "findings.md") as tmp:
         tmp.write_text(findings_markdown(findings, preset))
     write_json_atomic(out / "findings.json", {"preset": preset, "findings": findings})
