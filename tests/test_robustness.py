@@ -252,6 +252,33 @@ def _kill_parent_and_check_children(cmd: list[str], spawned: int, cwd: Path, wai
     assert not left, f"still running 10 s after their parent was killed: {left}"
 
 
+def test_two_writers_of_one_file_at_once_both_succeed(tmp_path):
+    """Two stages writing the same file at the same moment (the study's ID and OOD evaluations of one model
+    both copy its searched graph into the run folder): both renames succeed and the file is whole."""
+    import threading
+
+    from causal_act.utils.io import atomic_path
+
+    target, both_written, errors = tmp_path / "graph_best.npy", threading.Barrier(2), []
+
+    def write(text: str) -> None:
+        try:
+            with atomic_path(target) as tmp:
+                tmp.write_text(text)
+                both_written.wait(timeout=10)  # both temporary files exist before either is renamed
+        except Exception as e:  # noqa: BLE001 - the test reports what a writer raised
+            errors.append(e)
+
+    writers = [threading.Thread(target=write, args=(t,)) for t in ("a" * 1000, "b" * 1000)]
+    for w in writers:
+        w.start()
+    for w in writers:
+        w.join()
+    assert errors == []
+    assert target.read_text() in ("a" * 1000, "b" * 1000)
+    assert [p.name for p in tmp_path.iterdir()] == ["graph_best.npy"]  # no temporary file left
+
+
 def test_pool_workers_end_with_their_parent(tmp_path):
     script = tmp_path / "parent.py"
     script.write_text(textwrap.dedent("""

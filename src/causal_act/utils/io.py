@@ -7,6 +7,7 @@ import hashlib
 import json
 import os
 import shutil
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -17,10 +18,14 @@ OLD_SUFFIX = ".old"  # a complete folder being replaced, kept until its successo
 
 @contextlib.contextmanager
 def atomic_path(path: str | Path):
-    """Yield a temporary path beside ``path``; on success it is renamed to ``path`` (atomic on POSIX)."""
+    """Yield a temporary path beside ``path``; on success it is renamed to ``path`` (atomic on POSIX).
+
+    The temporary name is this writer's own (process and a random tag), so writers of the same file at once
+    (two evaluations of one model copying its graph in) do not take each other's file away: the last rename
+    wins, and a reader sees one whole version or the other."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + TMP_SUFFIX)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}{TMP_SUFFIX}")
     try:
         yield tmp
         os.replace(tmp, path)
