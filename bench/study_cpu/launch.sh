@@ -15,6 +15,9 @@
 # "one training of the preset on this 2-core machine", the figure issue 11 times; JOBS=2 (default) runs two
 # one-thread stages side by side with OMP_WAIT_POLICY=PASSIVE, 1.36-1.44x the aggregate samples/s
 # (docs/study.md, bench/parallel_training.py).
+#
+# The row outside the paper's tables (Causal-ACT with graph_encoding=none, seed 0) runs only when named:
+#   bash bench/study_cpu/launch.sh --only act causal random full dr0 drinf dr6 dr3 mask
 set -e
 JOBS=${JOBS:-2}
 WT=${WT:-/work/wt_study}; WORK=${WORK:-/work/study_cpu}; OUT=${OUT:-/work/main/results/cpu}
