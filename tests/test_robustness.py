@@ -279,6 +279,22 @@ def test_two_writers_of_one_file_at_once_both_succeed(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["graph_best.npy"]  # no temporary file left
 
 
+def test_a_write_removes_what_killed_writers_left_and_keeps_a_live_writers_file(tmp_path):
+    from causal_act.utils.io import TMP_SUFFIX, atomic_path
+
+    target = tmp_path / "run.json"
+    dead = tmp_path / f"run.json.999999999-1{TMP_SUFFIX}"  # beyond any pid: its writer is gone
+    legacy = tmp_path / f"run.json{TMP_SUFFIX}"  # the single temporary name of earlier versions
+    live = tmp_path / f"run.json.{os.getppid()}-1{TMP_SUFFIX}"  # a running process's write in progress
+    other = tmp_path / f"run.jsonl.999999999-1{TMP_SUFFIX}"  # another file's
+    for f in (dead, legacy, live, other):
+        f.write_text("half")
+    with atomic_path(target) as tmp:
+        tmp.write_text("{}")
+    assert target.read_text() == "{}"
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["run.json", live.name, other.name])
+
+
 def test_pool_workers_end_with_their_parent(tmp_path):
     script = tmp_path / "parent.py"
     script.write_text(textwrap.dedent("""

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import contextlib
+import glob
 import hashlib
 import json
 import os
+import re
 import shutil
-import uuid
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -20,18 +22,51 @@ OLD_SUFFIX = ".old"  # a complete folder being replaced, kept until its successo
 def atomic_path(path: str | Path):
     """Yield a temporary path beside ``path``; on success it is renamed to ``path`` (atomic on POSIX).
 
-    The temporary name is this writer's own (process and a random tag), so writers of the same file at once
-    (two evaluations of one model copying its graph in) do not take each other's file away: the last rename
-    wins, and a reader sees one whole version or the other."""
+    The temporary name is this writer's own (``NAME.<pid>-<thread>.partial``), so writers of the same file at
+    once (two evaluations of one model copying its graph in) do not take each other's file away: the last
+    rename wins, and a reader sees one whole version or the other. What a killed writer left of ``path`` (its
+    process gone, or this very thread's earlier attempt) is removed first."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}{TMP_SUFFIX}")
+    _remove_stale_temporaries(path)
+    tmp = path.with_name(f"{path.name}.{_writer_tag()}{TMP_SUFFIX}")
     try:
         yield tmp
         os.replace(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def _writer_tag(pid: int | None = None, thread: int | None = None) -> str:
+    return f"{pid or os.getpid()}-{thread or threading.get_ident()}"
+
+
+def _remove_stale_temporaries(path: Path) -> None:
+    """Remove ``path``'s temporaries whose writer cannot still be writing: the old single name, a dead
+    process's, or this thread's own (a write of it that was interrupted)."""
+    mine = _writer_tag()
+    for tmp in path.parent.glob(f"{glob.escape(path.name)}*{TMP_SUFFIX}"):
+        tag = tmp.name[len(path.name):-len(TMP_SUFFIX)]
+        if tag == "":
+            stale = True  # the single temporary name of earlier versions
+        elif not re.fullmatch(r"\.\d+-\d+", tag):
+            continue  # another file's temporary (NAME.suffix...) or not ours
+        else:
+            pid = int(tag[1:].split("-")[0])
+            stale = tag[1:] == mine or not _alive(pid)
+        if stale and tmp.is_file():
+            tmp.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # another user's process
+    return True
 
 
 @contextlib.contextmanager
