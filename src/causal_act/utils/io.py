@@ -38,8 +38,8 @@ def atomic_path(path: str | Path):
             tmp.unlink()
 
 
-def _writer_tag(pid: int | None = None, thread: int | None = None) -> str:
-    return f"{pid or os.getpid()}-{thread or threading.get_ident()}"
+def _writer_tag() -> str:
+    return f"{os.getpid()}-{threading.get_ident()}"
 
 
 def _remove_stale_temporaries(path: Path) -> None:
