@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -32,7 +33,7 @@ from causal_act.policies.keys import ACTION, OBS_QPOS
 from causal_act.sim.env import ImagePipeline
 from causal_act.sim.scene import SceneWarning, load_scene
 from causal_act.training.trainer import TrainConfig, train
-from causal_act.utils.io import read_jsonl
+from causal_act.utils.io import TMP_SUFFIX, atomic_path, read_jsonl
 
 from conftest import SMALL
 
@@ -255,10 +256,6 @@ def _kill_parent_and_check_children(cmd: list[str], spawned: int, cwd: Path, wai
 def test_two_writers_of_one_file_at_once_both_succeed(tmp_path):
     """Two stages writing the same file at the same moment (the study's ID and OOD evaluations of one model
     both copy its searched graph into the run folder): both renames succeed and the file is whole."""
-    import threading
-
-    from causal_act.utils.io import atomic_path
-
     target, both_written, errors = tmp_path / "graph_best.npy", threading.Barrier(2), []
 
     def write(text: str) -> None:
@@ -280,8 +277,6 @@ def test_two_writers_of_one_file_at_once_both_succeed(tmp_path):
 
 
 def test_a_write_removes_what_killed_writers_left_and_keeps_a_live_writers_file(tmp_path):
-    from causal_act.utils.io import TMP_SUFFIX, atomic_path
-
     target = tmp_path / "run.json"
     dead = tmp_path / f"run.json.999999999-1{TMP_SUFFIX}"  # beyond any pid: its writer is gone
     legacy = tmp_path / f"run.json{TMP_SUFFIX}"  # the single temporary name of earlier versions
