@@ -543,3 +543,54 @@ def test_trainer_runs_causal_act_deterministically(tmp_path):
     model, config, _ = load_checkpoint(tmp_path / "a" / "best")
     # layer3: stride 16
     assert isinstance(model, CausalACTPolicy) and config.graph_shape() == config.feature_grid() == (3, 4)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Image-site graphs (graph_site="image") and keep-probability ranges (graph_p_max).
+# ----------------------------------------------------------------------------------------------------------
+# (granularity, the dropped bit, the pixels (rows, columns) it covers at 96 x 128: 3 x 4 cells of 32 x 32)
+DROPPED_PATCHES = [("token", (1, 2), (slice(32, 64), slice(64, 96))),
+                   ("grid:2x3", (1, 2), (slice(64, 96), slice(96, 128)))]  # block (1, 2): cell row 2, column 3
+
+
+@pytest.mark.parametrize("granularity,bit,patch", DROPPED_PATCHES)
+def test_image_site_graph_hides_dropped_patches_from_the_whole_model(granularity, bit, patch):
+    # With graph_site="image", what lies in a dropped cell's patch of pixels must not change the actions at
+    # all (the backbone's receptive field would otherwise carry it into the kept cells); at the feature site
+    # (the paper's) it does, and with the cell kept it does.
+    config = tiny_config(graph_granularity=granularity, graph_site="image", graph_encoding="add")
+    policy = make_model(config).eval()
+    feature_policy = make_model(config.replace(graph_site="features")).eval()  # the same weights
+    batch = obs_only(make_batch(config, batch_size=1))
+    changed = {**batch, OBS_IMAGE: batch[OBS_IMAGE].clone()}
+    changed[OBS_IMAGE][:, :, patch[0], patch[1]] = 255 - changed[OBS_IMAGE][:, :, patch[0], patch[1]]
+    g = policy.full_graph()
+    g[bit] = 0
+    assert torch.equal(policy.predict_chunk(batch, graph=g), policy.predict_chunk(changed, graph=g))
+    assert not torch.allclose(feature_policy.predict_chunk(batch, graph=g),
+                              feature_policy.predict_chunk(changed, graph=g))
+    kept = policy.full_graph()
+    assert not torch.allclose(policy.predict_chunk(batch, graph=kept), policy.predict_chunk(changed, graph=kept))
+
+
+def test_image_site_needs_a_cell_granularity():
+    for granularity in ("element", "channel"):
+        with pytest.raises(ValueError, match="graph_site='image'"):
+            tiny_config(graph_granularity=granularity, graph_site="image").validate()
+    with pytest.raises(ValueError, match="graph_site"):
+        tiny_config(graph_granularity="token", graph_site="pixels").validate()
+
+
+def test_graph_p_max_draws_each_graphs_keep_probability_from_the_range():
+    policy = CausalACTPolicy(tiny_config(graph_granularity="token", graph_p=0.2, graph_p_max=0.9,
+                                         graph_sampling="per_sample"), load_backbone_weights=False)
+    gen = torch.Generator().manual_seed(0)
+    g = policy.sample_graph(4000, generator=gen)  # (4000, 3, 4)
+    kept = g.mean(dim=(1, 2))
+    assert g.shape == (4000, 3, 4)
+    assert abs(kept.mean().item() - 0.55) < 0.02  # the range's mean
+    assert kept.std().item() > 0.15  # per-graph probabilities spread over the range (fixed p: ~0.14 at 12 bits)
+    assert policy.sample_graph(3, generator=gen, sampling="per_batch").shape == (3, 4)
+    for bad in (0.2, 1.5, "x"):
+        with pytest.raises(ValueError, match="graph_p_max"):
+            tiny_config(graph_p=0.2, graph_p_max=bad).validate()

@@ -23,6 +23,9 @@ from causal_act.policies.causal_act.graph import GRANULARITIES, graph_shape, par
 
 GRAPH_ENCODINGS = ("tokens", "add", "none")
 GRAPH_SAMPLINGS = ("per_batch", "per_sample")
+GRAPH_SITES = ("features", "image")
+# Granularities whose bits each switch off whole cells (what an image-site graph can mask).
+CELL_GRANULARITY_KINDS = ("token", "grid")
 
 
 @dataclass
@@ -45,12 +48,22 @@ class CausalACTConfig(ACTConfig):
         graph_sampling: how training draws graphs when none is given. "per_batch" (one graph shared by the
             minibatch, the authors' code) or "per_sample" (one per sample, de Haan et al. 2019).
         graph_p: probability that a bit of a training graph is 1 (kept). 0.5 in the paper.
+        graph_p_max: None (every training graph keeps each bit with probability graph_p), or the upper end of
+            a range: each training graph (each sample's with "per_sample") first draws its own keep
+            probability uniformly from [graph_p, graph_p_max], so the model sees sparse and dense graphs.
+        graph_site: where g acts. "features" (the paper): on the projected feature map after the backbone.
+            "image": each cell's bit also blanks that cell's patch of the image before the backbone (the
+            patch of pixels that maps onto the cell: 15 x 16 pixels for an 8 x 10 grid at 120 x 160; blanked
+            = the ImageNet mean colour, 0 after normalisation), so a dropped cell cannot leak into its
+            neighbours through the backbone's receptive field. Needs a "token" or "grid:RxC" granularity.
     """
 
     graph_granularity: str = "element"
     graph_encoding: str = "tokens"
     graph_sampling: str = "per_batch"
     graph_p: float = 0.5
+    graph_p_max: float | None = None
+    graph_site: str = "features"
 
     def validate(self) -> None:
         super().validate()
@@ -65,11 +78,24 @@ class CausalACTConfig(ACTConfig):
             raise ValueError(
                 f"CausalACTConfig.graph_granularity: {exc} (valid forms: {list(GRANULARITIES)})"
             ) from None
-        for name, choices in (("graph_encoding", GRAPH_ENCODINGS), ("graph_sampling", GRAPH_SAMPLINGS)):
+        for name, choices in (("graph_encoding", GRAPH_ENCODINGS), ("graph_sampling", GRAPH_SAMPLINGS),
+                              ("graph_site", GRAPH_SITES)):
             if getattr(self, name) not in choices:
                 raise ValueError(f"CausalACTConfig.{name} must be one of {list(choices)}; got {getattr(self, name)!r}")
         if not _is_number(self.graph_p) or not 0.0 < self.graph_p < 1.0:
             raise ValueError(f"CausalACTConfig.graph_p must be a number in (0, 1); got {self.graph_p!r}")
+        if self.graph_p_max is not None and (
+            not _is_number(self.graph_p_max) or not self.graph_p < self.graph_p_max <= 1.0
+        ):
+            raise ValueError(
+                f"CausalACTConfig.graph_p_max must be None or a number in (graph_p, 1] = ({self.graph_p}, 1]; "
+                f"got {self.graph_p_max!r}"
+            )
+        if self.graph_site == "image" and parse_granularity(self.graph_granularity)[0] not in CELL_GRANULARITY_KINDS:
+            raise ValueError(
+                "CausalACTConfig.graph_site='image' blanks whole image patches, so graph_granularity must be "
+                f"'token' or 'grid:RxC'; got {self.graph_granularity!r}"
+            )
 
     def feature_shape(self) -> tuple[int, int, int]:
         """(D, H', W') of the projected feature map that g masks."""

@@ -19,6 +19,10 @@ How g enters the model (B = batch, D = hidden_dim, H' x W' = feature grid):
    that cell instead (a linear map of [x*g, g] concatenated along the feature axis, de Haan's form): no extra
    tokens, so the encoder keeps ACT's length.
    With ``graph_encoding="none"`` g only masks (an ablation).
+3. With ``graph_site="image"`` (token or grid granularity) each cell's bit also blanks the cell's patch of the
+   image before the backbone (`image_features`): the features of the kept cells are then computed from kept
+   pixels only, so what a dropped cell shows (a distractor, say) cannot reach them through the backbone's
+   receptive field, which at cpu scale covers most of the image.
 
 Graph sources, in every entry point (`forward`, `compute_loss`, `predict_chunk`), at most one of:
     graph=         the compact graph (keyword-only): `config.graph_shape()` (shared by the batch) or
@@ -91,11 +95,18 @@ class CausalACTPolicy(ACTPolicy):
         """A random compact training graph (CPU, float32): `graph_shape` for "per_batch", (B, *graph_shape)
         for "per_sample" (`sampling` defaults to the config's). generator None = torch's global RNG."""
         sampling = self.config.graph_sampling if sampling is None else sampling
-        if sampling == "per_batch":
-            return sample_graph(self.graph_shape(), self.config.graph_p, generator)
-        if sampling == "per_sample":
-            return sample_graph(self.graph_shape(), self.config.graph_p, generator, batch=batch_size)
-        raise ValueError(f"sampling must be 'per_batch' or 'per_sample'; got {sampling!r}")
+        if sampling not in ("per_batch", "per_sample"):
+            raise ValueError(f"sampling must be 'per_batch' or 'per_sample'; got {sampling!r}")
+        batch = batch_size if sampling == "per_sample" else None
+        lo, hi = self.config.graph_p, self.config.graph_p_max
+        if hi is None:
+            return sample_graph(self.graph_shape(), lo, generator, batch=batch)
+        # Each graph first draws its own keep probability from [lo, hi].
+        n = 1 if batch is None else batch
+        p = lo + (hi - lo) * torch.rand(n, generator=generator)  # (n,)
+        u = torch.rand((n, *self.graph_shape()), generator=generator)  # (n, *graph_shape)
+        g = (u < p.view(n, *([1] * len(self.graph_shape())))).float()
+        return g if batch is not None else g[0]
 
     def expand_graph(self, graph: Any, batch_size: int | None = None) -> Tensor:
         """Element-level float mask (1 or B, D, H', W') on the model's device of a compact graph.
@@ -167,6 +178,21 @@ class CausalACTPolicy(ACTPolicy):
     # ------------------------------------------------------------------------------------------------------
     # Forward.
     # ------------------------------------------------------------------------------------------------------
+    def image_features(self, image: Tensor, feature_mask: Tensor | None = None) -> Tensor:
+        """ACT's masked feature map (B, D, H', W'); with ``graph_site="image"`` the image patch of every dropped
+        cell is blanked before the backbone too, so nothing of it reaches the kept cells."""
+        if self.config.graph_site != "image" or feature_mask is None:
+            return super().image_features(image, feature_mask)
+        x = self._preprocess_image(image)  # (B, 3, H, W), normalised: 0 is the ImageNet mean colour
+        cells = feature_mask[:, :1].to(device=x.device, dtype=x.dtype)  # (B' or 1, 1, H', W'): one bit per cell
+        pixels = nn.functional.interpolate(cells, size=x.shape[-2:], mode="nearest")  # (B' or 1, 1, H, W)
+        x = x * pixels  # (B, 3, H, W)
+        if self.backbone.conv1.weight.is_contiguous(memory_format=torch.channels_last):
+            x = x.contiguous(memory_format=torch.channels_last)
+        feats = self.input_proj(self.backbone(x))  # (B, D, H', W')
+        check_feature_mask(feature_mask, feats.shape)
+        return feats * feature_mask.to(device=feats.device, dtype=feats.dtype)
+
     def build_encoder_input(
         self, batch: Mapping[str, Tensor], qpos: Tensor, latent_token: Tensor, feature_mask: Tensor | None
     ) -> tuple[Tensor, Tensor]:
