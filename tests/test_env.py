@@ -119,10 +119,11 @@ def test_full_quality_renders():
 
 @pytest.mark.filterwarnings("ignore:mujoco was imported before causal_act")
 def test_missing_gl_libraries_give_one_clear_error(monkeypatch):
+    from causal_act import _gl
     from causal_act.sim import rendering
 
     monkeypatch.delenv("MUJOCO_GL", raising=False)
-    monkeypatch.setattr(rendering.ctypes.util, "find_library", lambda name: None)
+    monkeypatch.setattr(_gl.ctypes.util, "find_library", lambda name: None)
     monkeypatch.setattr(rendering.sys, "platform", "linux")
     assert rendering.select_gl_backend() == "none"
     env = TransferCubeEnv("clean", cameras=())

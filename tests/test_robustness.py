@@ -5,6 +5,7 @@ The training runs here are tiny blind policies on small synthetic episodes (a fe
 
 from __future__ import annotations
 
+import ctypes.util
 import json
 import os
 import re
@@ -24,6 +25,7 @@ import safetensors.torch
 import torch
 from safetensors.torch import load_file
 
+from causal_act._gl import GL_LIBRARIES
 from causal_act.cli.main import main
 from causal_act.data.hdf5 import DatasetError, Episode, write_episode
 from causal_act.data.training_set import load_demonstrations, split_episodes
@@ -563,3 +565,70 @@ def test_table_bounds_match_the_model():
     np.testing.assert_allclose(world[:, :2].min(0), [C.TABLE_X_RANGE[0], C.TABLE_Y_RANGE[0]], atol=1e-3)
     np.testing.assert_allclose(world[:, :2].max(0), [C.TABLE_X_RANGE[1], C.TABLE_Y_RANGE[1]], atol=1e-3)
     assert abs(world[:, 2].max()) < 1e-3  # the table top is at z = 0
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Issue 25: the first command works on a fresh headless machine; no bad input loses, mixes or silently
+# changes a result.
+
+CLI = str(Path(sys.executable).with_name("causal-act"))
+
+
+def _headless_env() -> dict:
+    """This process's environment as a fresh headless machine has it: no GL backend chosen, no display."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "DISPLAY", "WAYLAND_DISPLAY")}
+    return env | {"OMP_NUM_THREADS": "1", "TQDM_DISABLE": "1"}
+
+
+def test_show_and_quickstart_scenes_render_in_a_fresh_headless_process(tmp_path):
+    """`causal-act show` (its modules import mujoco through expert/ik.py before sim/) and quickstart's first
+    part, each in a fresh process with MUJOCO_GL and PYOPENGL_PLATFORM unset."""
+    png = tmp_path / "clean.png"
+    show = subprocess.run([CLI, "show", "--scene", "clean", "--out", str(png), "--image-size", "48x64"],
+                          env=_headless_env(), capture_output=True, text=True, cwd=tmp_path)
+    assert show.returncode == 0, show.stderr
+    assert png.stat().st_size > 1000 and "mujoco was imported before" not in show.stderr
+    # quickstart's scene overview, then stop before its study (the study's stages are tested in test_study.py)
+    code = textwrap.dedent("""
+        import sys
+        import causal_act.cli.main as cli
+        def stop(cfg, jobs):
+            print("study reached"); sys.exit(0)
+        cli.run_study = stop
+        sys.exit(cli.main(["quickstart", "--out", sys.argv[1]]))
+    """)
+    quick = subprocess.run([sys.executable, "-c", code, str(tmp_path / "qs")], env=_headless_env(),
+                           capture_output=True, text=True, cwd=tmp_path)
+    assert quick.returncode == 0 and "study reached" in quick.stdout, quick.stderr
+    assert (tmp_path / "qs" / "scenes.png").stat().st_size > 1000
+
+
+def test_record_renders_in_a_fresh_headless_process(tmp_path):
+    result = subprocess.run([CLI, "record", "--scene", "distractors", "--episodes", "1", "--image-size", "24x32",
+                             "--out", str(tmp_path / "ds")], env=_headless_env(), capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / "ds" / "episode_0.hdf5").is_file()
+
+
+def test_gl_error_says_what_was_tried_and_blames_no_present_package(tmp_path):
+    """mujoco imported before causal_act, MUJOCO_GL unset: the error names the backend tried, what MuJoCo
+    bound, and the fix, and does not tell the user to install the libraries that were found."""
+    code = textwrap.dedent("""
+        import mujoco, warnings
+        warnings.simplefilter("ignore")
+        from causal_act.sim.env import TransferCubeEnv
+        from causal_act.sim.rendering import make_renderer, RenderingUnavailable
+        env = TransferCubeEnv("clean", cameras=())
+        try:
+            make_renderer(env.model, 24, 32)
+        except RenderingUnavailable as exc:
+            print(exc)
+    """)
+    result = subprocess.run([sys.executable, "-c", code], env=_headless_env(), capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    if not any(ctypes.util.find_library(library) for library in GL_LIBRARIES.values()):
+        pytest.skip("no EGL or OSMesa library on this machine")
+    message = result.stdout
+    assert "Could not create a MuJoCo renderer: tried MUJOCO_GL=" in message
+    assert "mujoco was imported before" in message and "apt-get" not in message

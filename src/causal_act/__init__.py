@@ -2,8 +2,13 @@
 
 Importing the package registers the gymnasium environment ``causal_act/TransferCube-v0`` (as gym-aloha does),
 cheaply: the entry point is a string, so neither MuJoCo nor torch is imported, and no GL context is made, until
-``gym.make``.
+``gym.make``. It first chooses MuJoCo's headless GL backend (``causal_act._gl``): every module of the package is
+imported after this file, so none can import mujoco before MUJOCO_GL is set.
 """
+
+from causal_act._gl import select_gl_backend
+
+select_gl_backend()  # before anything imports mujoco: MuJoCo reads MUJOCO_GL once, at its import
 
 __version__ = "0.1.0"
 

@@ -1,11 +1,8 @@
 """Simulation: the ALOHA cube-transfer environment and its scenes. Never imports torch."""
 
-from causal_act.sim.rendering import select_gl_backend
-
-select_gl_backend()  # must run before the first `import mujoco`
-
-from causal_act.sim.env import ENV_ID, TransferCubeEnv, register_env  # noqa: E402
-from causal_act.sim.scene import Scene, load_scene  # noqa: E402
+# The GL backend (MUJOCO_GL) is chosen by causal_act/__init__.py, before any module here imports mujoco.
+from causal_act.sim.env import ENV_ID, TransferCubeEnv, register_env
+from causal_act.sim.scene import Scene, load_scene
 
 register_env()
 

@@ -1,16 +1,19 @@
 """Headless OpenGL for MuJoCo: EGL (Mesa on CPU, NVIDIA on GPU), OSMesa as the fallback.
 
-MuJoCo reads MUJOCO_GL once, when ``mujoco`` is first imported, so ``select_gl_backend`` runs before that
-import (see ``causal_act.sim.__init__``). A user's own MUJOCO_GL always wins.
+MuJoCo reads MUJOCO_GL once, when ``mujoco`` is first imported, so the backend is chosen by
+``causal_act._gl.select_gl_backend``, which ``causal_act/__init__.py`` runs before any module of the package can
+import mujoco. A user's own MUJOCO_GL always wins.
 """
 
 from __future__ import annotations
 
-import ctypes.util
 import importlib.util
 import os
 import sys
-import warnings
+
+from causal_act._gl import GL_CHOICE, GL_LIBRARIES, describe_gl_choice, select_gl_backend
+
+__all__ = ["RenderingUnavailable", "make_renderer", "select_gl_backend"]
 
 GL_PACKAGES_HINT = (
     "Headless rendering needs EGL or OSMesa. On Debian/Ubuntu install them with: "
@@ -20,31 +23,6 @@ GL_PACKAGES_HINT = (
 
 class RenderingUnavailable(RuntimeError):
     pass
-
-
-def select_gl_backend() -> str:
-    """Set MUJOCO_GL to a backend whose library exists and return its name."""
-    chosen = os.environ.get("MUJOCO_GL")
-    if chosen:
-        return chosen
-    if "mujoco" in sys.modules:
-        warnings.warn(
-            "mujoco was imported before causal_act and MUJOCO_GL is unset, so MuJoCo may have picked a windowed "
-            "GL backend; for headless rendering set MUJOCO_GL=egl (or osmesa) or import causal_act first",
-            stacklevel=2,
-        )
-    if sys.platform == "darwin":  # macOS has no EGL; MuJoCo's default (glfw/cgl) works there
-        return "default"
-    for backend, library in (("egl", "EGL"), ("osmesa", "OSMesa")):
-        if ctypes.util.find_library(library):
-            os.environ["MUJOCO_GL"] = backend
-            if backend == "egl":
-                os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-            else:
-                os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
-            return backend
-    # Leave MUJOCO_GL unset: physics still works; the first render raises RenderingUnavailable.
-    return "none"
 
 
 def _preload_triton() -> None:
@@ -61,18 +39,47 @@ def _preload_triton() -> None:
             pass
 
 
+def _mujoco_context_backend(mujoco) -> str | None:
+    """The backend MuJoCo actually bound at its import ('egl', 'osmesa', 'glfw', ...), or None if unknown."""
+    context = getattr(mujoco, "GLContext", None)
+    module = getattr(context, "__module__", "") or ""
+    return module.split(".")[1] if module.startswith("mujoco.") else None
+
+
+def _gl_hint(wanted: str, bound: str | None) -> str:
+    """What to do next, blaming only what is really missing."""
+    if bound is not None and wanted in GL_LIBRARIES and bound != wanted:
+        return (f"mujoco was imported before MUJOCO_GL={wanted} was set, so it bound its '{bound}' backend "
+                f"(which needs a display): set MUJOCO_GL={wanted} in the environment before starting Python")
+    found = GL_CHOICE.get("found") or {}
+    if found and not any(found.values()):
+        return GL_PACKAGES_HINT
+    others = [b for b, path in found.items() if path and b != wanted]
+    library = found.get(wanted)
+    hint = (f"the {GL_LIBRARIES[wanted]} library is present ({library}) but could not make a context; "
+            if library else "")
+    if wanted == "egl":
+        hint += "with Mesa on a CPU the EGL driver also needs its DRI drivers (Debian/Ubuntu: libgl1-mesa-dri)"
+    else:
+        hint += "check the GL driver"
+    if others:
+        hint += f", or set MUJOCO_GL={others[0]} ({found[others[0]]} is present)"
+    return hint
+
+
 def make_renderer(model, height: int, width: int):
-    """A ``mujoco.Renderer``, or one clear error saying which system package to install."""
-    import mujoco  # after select_gl_backend (causal_act.sim's import): MUJOCO_GL must be set first
+    """A ``mujoco.Renderer``, or one clear error saying what was tried and what to do."""
+    import mujoco  # after select_gl_backend (causal_act/__init__): MUJOCO_GL must be set first
 
     _preload_triton()
 
     if os.environ.get("MUJOCO_GL") is None and sys.platform != "darwin":
-        raise RenderingUnavailable(f"No EGL or OSMesa library found. {GL_PACKAGES_HINT}")
+        raise RenderingUnavailable(f"No EGL or OSMesa library found ({describe_gl_choice()}). {GL_PACKAGES_HINT}")
     try:
         return mujoco.Renderer(model, height=height, width=width)
     except Exception as exc:  # MuJoCo raises several types depending on the backend
+        bound = _mujoco_context_backend(mujoco)
         raise RenderingUnavailable(
-            f"Could not create a MuJoCo renderer with MUJOCO_GL={os.environ.get('MUJOCO_GL')}: {exc}. "
-            f"{GL_PACKAGES_HINT} (or set MUJOCO_GL=osmesa)"
+            f"Could not create a MuJoCo renderer: tried {describe_gl_choice()}; MuJoCo bound its "
+            f"'{bound or 'unknown'}' backend: {exc}. {_gl_hint(os.environ.get('MUJOCO_GL', ''), bound)}"
         ) from exc
