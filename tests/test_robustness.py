@@ -632,3 +632,68 @@ def test_gl_error_says_what_was_tried_and_blames_no_present_package(tmp_path):
     message = result.stdout
     assert "Could not create a MuJoCo renderer: tried MUJOCO_GL=" in message
     assert "mujoco was imported before" in message and "apt-get" not in message
+
+
+UNWRITABLE = "/proc/1/causal_act_out"  # not writable, even for root (os.access says so for /proc/1)
+
+
+def _options_cases(tmp: Path) -> list[tuple[list[str], str]]:
+    """(argv, the option the error must name) for every bad option value of issue 25."""
+    a_file = tmp / "a_file"
+    train = ["train", "--data", str(tmp / "data"), "--out", str(tmp / "run")]
+    record = ["record", "--scene", "clean", "--episodes", "1", "--out", str(tmp / "ds")]
+    evaluate = ["eval", "--ckpt", str(tmp / "run"), "--scene", "clean", "--episodes", "1"]
+    search = ["search", "--ckpt", str(tmp / "run")]
+    show = ["show", "--scene", "clean"]
+    cases = [
+        (train + ["--val-every", "0"], "--val-every"), (train + ["--steps", "0"], "--steps"),
+        (train + ["--steps", "-4"], "--steps"), (train + ["--threads", "0"], "--threads"),
+        (train + ["--ckpt-every", "-1"], "--ckpt-every"), (train + ["--snapshots", "10", "-1"], "--snapshots"),
+        (train + ["--seed", "-1"], "--seed"), (record + ["--workers", "0"], "--workers"),
+        (record + ["--seed-start", "-5"], "--seed-start"), (evaluate + ["--videos", "-1"], "--videos"),
+        (["reproduce", "--seeds", "0", "-1", "--dry-run"], "--seeds"), (show + ["--seed", "-1"], "--seed"),
+        (evaluate + ["--ood-log", str(tmp)], "--ood-log"),
+    ]
+    for argv in (train, record, evaluate + ["--out", str(tmp / "ev")], search + ["--out", str(tmp / "se")],
+                 show + ["--out", str(tmp / "x.png")]):
+        at = argv.index("--out") + 1
+        cases.append((argv[:at] + [UNWRITABLE] + argv[at + 1:], "--out"))  # unwritable
+        inside_a_file = str(a_file / "x.png") if argv[0] == "show" else str(a_file)  # an existing file
+        cases.append((argv[:at] + [inside_a_file] + argv[at + 1:], "--out"))
+    return cases
+
+
+def test_every_bad_option_is_one_line_naming_the_option_and_nothing_is_written(tmp_path, capsys):
+    (tmp_path / "a_file").write_text("not a folder")
+    before = sorted(tmp_path.rglob("*"))
+    cases = _options_cases(tmp_path)
+    assert len(cases) == 23
+    for argv, option in cases:
+        with pytest.raises(SystemExit) as exit_:
+            main(argv)
+        err = capsys.readouterr().err.strip()
+        assert exit_.value.code == 2, argv
+        assert len(err.splitlines()) == 1 and f"error: argument {option}" in err, (argv, err)
+        assert "Traceback" not in err
+    assert sorted(tmp_path.rglob("*")) == before  # nothing written
+
+
+def test_record_seed_start_in_the_final_evaluation_range_warns(tmp_path, capsys, monkeypatch):
+    import causal_act.data.record as record
+
+    seen = []
+    monkeypatch.setattr(record, "record_dataset", lambda cfg: seen.append(cfg) or (_ for _ in ()).throw(
+        ValueError("stop here")))
+    assert main(["record", "--scene", "clean", "--episodes", "2", "--out", str(tmp_path / "ds"),
+                 "--seed-start", "300000"]) == 2
+    err = capsys.readouterr().err
+    assert "warning: --seed-start 300000" in err and "final-evaluation range 300000..399999" in err
+    assert seen and seen[0].seed_start == 300_000
+    assert main(["record", "--scene", "clean", "--episodes", "2", "--out", str(tmp_path / "ds")]) == 2
+    assert "warning" not in capsys.readouterr().err  # data seeds: no warning
+
+
+def test_show_out_an_existing_folder_writes_inside_it_and_says_where(tmp_path, capsys):
+    assert main(["show", "--scene", "clean", "--out", str(tmp_path), "--image-size", "24x32"]) == 0
+    assert (tmp_path / "scene_clean.png").stat().st_size > 500
+    assert f"wrote {tmp_path / 'scene_clean.png'}" in capsys.readouterr().out

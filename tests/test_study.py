@@ -456,8 +456,9 @@ def test_reproduce_dry_run_and_errors(tmp_path, capsys):
 
     assert main(argv[:-1][:10] + ["nope", "--dry-run"]) == 2
     assert "unknown method 'nope'" in capsys.readouterr().err
-    assert main(["reproduce", "--jobs", "0", "--dry-run"]) == 2
-    assert "--jobs must be >= 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["reproduce", "--jobs", "0", "--dry-run"])
+    assert "argument --jobs: must be >= 1, got 0" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["reproduce", "--preset", "gpu"])
     assert "invalid choice: 'gpu'" in capsys.readouterr().err

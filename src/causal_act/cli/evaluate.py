@@ -6,6 +6,7 @@ import os
 from pathlib import Path
 
 from causal_act.cli.main import parse_hw
+from causal_act.cli.options import NON_NEGATIVE, OUT_FILE, OUT_FOLDER, POSITIVE
 from causal_act.evaluation.graph_spec import graph_tag
 
 
@@ -13,24 +14,25 @@ def add_subcommands(sub) -> None:
     p = sub.add_parser("eval", help="roll a policy checkpoint out in a scene: success rates with 95%% intervals")
     p.add_argument("--ckpt", type=Path, required=True, help="run folder (uses RUN/best) or checkpoint directory")
     p.add_argument("--scene", required=True, help="clean | distractors | randomized:K | path/to/scene.json")
-    p.add_argument("--episodes", type=int, default=50, help="episodes (one per seed)")
-    p.add_argument("--seed-start", type=int, default=300_000, help="first seed (final-eval seeds: 300000..399999)")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel worker processes")
-    p.add_argument("--out", type=Path, default=None,
+    p.add_argument("--episodes", type=POSITIVE, default=50, help="episodes (one per seed)")
+    p.add_argument("--seed-start", type=NON_NEGATIVE, default=300_000,
+                   help="first seed (final-eval seeds: 300000..399999)")
+    p.add_argument("--workers", type=POSITIVE, default=os.cpu_count() or 1, help="parallel worker processes")
+    p.add_argument("--out", type=OUT_FOLDER, default=None,
                    help="output folder (default RUN/eval/<scene>_<seed-start>_<episodes>[_te][_qN][_graph-NAME]); "
                         "rerun to resume")
-    p.add_argument("--query-every", type=int, default=None,
+    p.add_argument("--query-every", type=POSITIVE, default=None,
                    help="steps between policy queries (default: the chunk size; 1 with --temporal-ensemble)")
     p.add_argument("--temporal-ensemble", action="store_true",
                    help="ACT's temporal ensembling: query every step, average overlapping chunks (exp(-0.01 i))")
-    p.add_argument("--videos", type=int, default=3, help="MP4s of the first N episodes")
+    p.add_argument("--videos", type=NON_NEGATIVE, default=3, help="MP4s of the first N episodes")
     p.add_argument("--graph", default=None, metavar="best|full|random[:N]|FILE.npy",
                    help="Causal-ACT's graph (required for a causal_act policy, refused for act): best = "
                         "RUN/graph_best.npy from `causal-act search`; full = all ones; random:N = N seeded "
                         "Bernoulli(0.5) graphs (default 5) on the same seeds, with their mean and range; or a "
                         ".npy file (compact graph of the policy's granularity, or an expanded (D, H', W') mask)")
     p.add_argument("--allow-seed-overlap", action="store_true", help="allow seeds the training data used")
-    p.add_argument("--ood-log", type=Path, default=Path("results/ood_log.jsonl"),
+    p.add_argument("--ood-log", type=OUT_FILE, default="results/ood_log.jsonl",
                    help="log of every evaluation in the clean (OOD test) scene")
     p.add_argument("--why", default="unspecified", help="why the clean (OOD test) scene is evaluated (logged)")
     p.add_argument("--image-size", type=parse_hw, default=None, metavar="HxW",
@@ -45,9 +47,10 @@ def add_subcommands(sub) -> None:
                                            "re-rendered without distractors")
     p.add_argument("--ckpt", type=Path, required=True, help="run folder (uses RUN/best) or checkpoint directory")
     p.add_argument("--data", type=Path, required=True, help="a recorded dataset in a scene with distractors")
-    p.add_argument("--out", type=Path, default=None, help="output folder (default RUN/sensitivity/<dataset name>)")
-    p.add_argument("--every", type=int, default=20, help="use every N-th step of each episode")
-    p.add_argument("--episodes", type=int, default=None, help="use the first N episodes (default all)")
+    p.add_argument("--out", type=OUT_FOLDER, default=None,
+                   help="output folder (default RUN/sensitivity/<dataset name>)")
+    p.add_argument("--every", type=POSITIVE, default=20, help="use every N-th step of each episode")
+    p.add_argument("--episodes", type=POSITIVE, default=None, help="use the first N episodes (default all)")
     p.add_argument("--graph", default=None, help="feature mask: a .npy file of the policy's feature shape")
     p.set_defaults(func=cmd_sensitivity)
 
@@ -65,8 +68,6 @@ def cmd_eval(args) -> int:
     from causal_act.sim.scene import load_scene
 
     scene = load_scene(args.scene)  # fail fast on a bad scene name or file
-    if args.episodes <= 0:
-        raise ValueError("--episodes must be positive")
     ckpt_dir = resolve_checkpoint(args.ckpt)
     if args.graph is None:
         if read_checkpoint_metadata(ckpt_dir)["policy_type"] == "causal_act":

@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from causal_act.cli.options import NON_NEGATIVE, OUT_FOLDER, POSITIVE, OneLineErrorParser, out_file_or_folder
 from causal_act.cli.reproduce import add_subcommands as add_reproduce_subcommands
 from causal_act.cli.reproduce import finish_report
 from causal_act.study.config import QUICKSTART_STUDY, StudyConfig, recording_pipeline
@@ -23,6 +24,18 @@ def parse_hw(text: str) -> tuple[int, int]:
     return h, w
 
 
+def warn_final_eval_seeds(option: str, seed_start: int, episodes: int) -> None:
+    """A warning when a recording's first seeds fall in the final-evaluation range (its episodes would be seen
+    in training, then evaluated on)."""
+    from causal_act.seeds import seed_range
+
+    lo, hi = seed_range("eval")
+    if seed_start < hi and seed_start + episodes > lo:
+        print(f"warning: {option} {seed_start}: seeds {seed_start}..{seed_start + episodes - 1} (at least) overlap "
+              f"the final-evaluation range {lo}..{hi - 1}; evaluations on them would not be held out "
+              "(data seeds are 0..99999)", file=sys.stderr)
+
+
 def _add_image_args(p: argparse.ArgumentParser, default_size="480x640") -> None:
     p.add_argument("--image-size", type=parse_hw, default=parse_hw(default_size), metavar="HxW",
                    help=f"image size stored / shown (default {default_size}, the paper's top camera)")
@@ -33,15 +46,15 @@ def _add_image_args(p: argparse.ArgumentParser, default_size="480x640") -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="causal-act", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = OneLineErrorParser(prog="causal-act", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineErrorParser)
 
     p = sub.add_parser("record", help="record scripted demonstrations as HDF5 episodes")
     p.add_argument("--scene", required=True, help="clean | distractors | randomized:K | path/to/scene.json")
-    p.add_argument("--episodes", type=int, required=True, help="successful episodes wanted")
-    p.add_argument("--out", type=Path, required=True, help="dataset folder (rerun to resume)")
-    p.add_argument("--seed-start", type=int, default=0, help="first seed (data seeds are 0..99999)")
-    p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    p.add_argument("--episodes", type=POSITIVE, required=True, help="successful episodes wanted")
+    p.add_argument("--out", type=OUT_FOLDER, required=True, help="dataset folder (rerun to resume)")
+    p.add_argument("--seed-start", type=NON_NEGATIVE, default=0, help="first seed (data seeds are 0..99999)")
+    p.add_argument("--workers", type=POSITIVE, default=1, help="parallel worker processes")
     p.add_argument("--physical", action="store_true", help="distractors collide (default: visual only)")
     p.add_argument("--keep-failed", action="store_true", help="also keep episodes that did not reach reward 4")
     _add_image_args(p)
@@ -52,22 +65,24 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("show", help="write a PNG of a scene (and an MP4 of a scripted episode)")
     p.add_argument("--scene", default="all", help="a scene name or file, or 'all' for an overview")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, default=None, help="output PNG (default outputs/scene_<name>.png)")
+    p.add_argument("--seed", type=NON_NEGATIVE, default=0)
+    p.add_argument("--out", type=out_file_or_folder, default=None,
+                   help="output PNG, or a folder to write it in (default outputs/scene_<name>.png)")
     p.add_argument("--video", action="store_true", help="also write an MP4 of the scripted expert")
     p.add_argument("--physical", action="store_true")
     _add_image_args(p)
     p.set_defaults(func=cmd_show)
 
     p = sub.add_parser("quickstart", help="the whole study at a tiny size (~10 min on 2 cores): prints its Table 1")
-    p.add_argument("--out", type=Path, default=Path("outputs/quickstart"))
-    p.add_argument("--jobs", type=int, default=2, help="stages run in parallel")
+    p.add_argument("--out", type=OUT_FOLDER, default="outputs/quickstart")
+    p.add_argument("--jobs", type=POSITIVE, default=2, help="stages run in parallel")
     p.set_defaults(func=cmd_quickstart)
 
     # Later stages live in their own modules, each adding its subcommands.
-    from causal_act.cli import evaluate, search, train  # they import parse_hw from here: a cycle at the top
+    from causal_act.cli import evaluate, export, search, train  # they import parse_hw from here: a cycle at the top
 
     train.add_subcommands(sub)
+    export.add_subcommands(sub)
     evaluate.add_subcommands(sub)
     search.add_subcommands(sub)
     add_reproduce_subcommands(sub)
@@ -91,8 +106,7 @@ def cmd_record(args) -> int:
     from causal_act.sim.scene import load_scene  # (so that `causal-act --help` loads neither MuJoCo nor torch)
 
     load_scene(args.scene)  # fail fast on a bad scene name or file
-    if args.episodes <= 0:
-        raise ValueError("--episodes must be positive")
+    warn_final_eval_seeds("--seed-start", args.seed_start, args.episodes)
     image_size, render_size = args.image_size or parse_hw("480x640"), args.render_size
     if args.preset is not None:
         if args.image_size is not None or args.render_size is not None:
@@ -120,10 +134,12 @@ def cmd_show(args) -> int:
     outputs = Path("outputs")
     if args.scene == "all":
         out = args.out or outputs / "scenes.png"
+        out = out / "scenes.png" if out.is_dir() else out  # an existing folder: the picture goes inside
         scene_overview(out, seed=args.seed, image_size=args.image_size, quality=args.quality)
     else:
         name = Path(args.scene).stem if args.scene.endswith(".json") else args.scene.replace(":", "_")
         out = args.out or outputs / f"scene_{name}.png"
+        out = out / f"scene_{name}.png" if out.is_dir() else out
         single_scene_picture(args.scene, out, seed=args.seed, image_size=args.image_size,
                              render_size=args.render_size, quality=args.quality, physical=args.physical)
         if args.video:

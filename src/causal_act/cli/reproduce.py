@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from causal_act.cli.options import NON_NEGATIVE, OUT_FOLDER, POSITIVE
 from causal_act.study.config import (
     DEFAULT_EPISODES,
     DEFAULT_EVAL_EPISODES,
@@ -29,13 +30,13 @@ def add_subcommands(sub) -> None:
                     "Rerun the same command to resume: finished stages (OUT/stages/*.json) are skipped.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--preset", default="cpu", choices=sorted(TRAIN_SECONDS_PER_STEP))
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], metavar="SEED", help="training seeds")
-    p.add_argument("--out", type=Path, default=None,
+    p.add_argument("--seeds", type=NON_NEGATIVE, nargs="+", default=[0, 1, 2], metavar="SEED", help="training seeds")
+    p.add_argument("--out", type=OUT_FOLDER, default=None,
                    help="small, committed outputs: tables, stage results, graphs, eval summaries, OOD log "
                         "(default results/<preset>)")
-    p.add_argument("--work", type=Path, default=None,
+    p.add_argument("--work", type=OUT_FOLDER, default=None,
                    help="big outputs: datasets, checkpoints, rollouts (default outputs/study_<preset>)")
-    p.add_argument("--jobs", type=int, default=1, help="stages run in parallel (each gets cores / jobs threads)")
+    p.add_argument("--jobs", type=POSITIVE, default=1, help="stages run in parallel (each gets cores / jobs threads)")
     p.add_argument("--gpus", nargs="+", default=(), metavar="ID",
                    help="GPU ids: each training job gets one of them via CUDA_VISIBLE_DEVICES (local backend)")
     p.add_argument("--backend", choices=("local", "ray"), default="local",
@@ -43,7 +44,7 @@ def add_subcommands(sub) -> None:
                         "cluster at --ray-address (trainings get one GPU each; needs a shared file system)")
     p.add_argument("--ray-address", default=None,
                    help="Ray cluster to join, e.g. 'auto' on a cluster node (default: start a local one)")
-    p.add_argument("--threads", type=int, default=None,
+    p.add_argument("--threads", type=POSITIVE, default=None,
                    help="CPU threads per stage (default: cores / jobs, the cluster's with --backend ray)")
     p.add_argument("--only", nargs="+", default=None, metavar="METHOD",
                    help=f"rows to run (default: all of the paper's), by name or alias: {aliases}; "
@@ -52,12 +53,12 @@ def add_subcommands(sub) -> None:
     p.add_argument("--tables-only", action="store_true",
                    help="write the tables and findings from the evaluations finished so far (a study in "
                         "progress: missing cells are shown as missing) and run nothing else")
-    p.add_argument("--episodes", type=int, default=DEFAULT_EPISODES, help="demonstrations per dataset")
-    p.add_argument("--eval-episodes", type=int, default=DEFAULT_EVAL_EPISODES,
+    p.add_argument("--episodes", type=POSITIVE, default=DEFAULT_EPISODES, help="demonstrations per dataset")
+    p.add_argument("--eval-episodes", type=POSITIVE, default=DEFAULT_EVAL_EPISODES,
                    help="evaluation episodes per row and scene (seeds 300000..)")
-    p.add_argument("--steps", type=int, default=None, help="override the preset's training steps (tiny studies)")
-    p.add_argument("--search-iterations", type=int, default=DEFAULT_SEARCH_ITERATIONS)
-    p.add_argument("--random-graphs", type=int, default=STUDY_RANDOM_GRAPHS,
+    p.add_argument("--steps", type=POSITIVE, default=None, help="override the preset's training steps (tiny studies)")
+    p.add_argument("--search-iterations", type=POSITIVE, default=DEFAULT_SEARCH_ITERATIONS)
+    p.add_argument("--random-graphs", type=POSITIVE, default=STUDY_RANDOM_GRAPHS,
                    help="graphs of the random-graph ablation")
     p.set_defaults(func=cmd_reproduce)
 
@@ -73,8 +74,6 @@ def study_config(args):
 
 
 def cmd_reproduce(args) -> int:
-    if args.jobs < 1:
-        raise ValueError(f"--jobs must be >= 1; got {args.jobs}")
     cfg = study_config(args)
     if args.dry_run:
         print(format_plan(plan_stages(cfg), jobs=args.jobs, threads=args.threads))

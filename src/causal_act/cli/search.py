@@ -5,6 +5,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from causal_act.cli.options import NON_NEGATIVE, OUT_FILE, OUT_FOLDER, POSITIVE
+
 
 def add_subcommands(sub) -> None:
     p = sub.add_parser("search", help="search a Causal-ACT checkpoint's causal graph by targeted intervention "
@@ -12,25 +14,25 @@ def add_subcommands(sub) -> None:
     p.add_argument("--ckpt", type=Path, required=True, help="run folder (uses RUN/best) or checkpoint directory")
     p.add_argument("--scene", default=None,
                    help="scene of the episodes (default: the checkpoint's training scene, as the authors did)")
-    p.add_argument("--iterations", type=int, default=50, help="sampled graphs (50 in the paper)")
-    p.add_argument("--episodes-per-iteration", type=int, default=1,
+    p.add_argument("--iterations", type=POSITIVE, default=50, help="sampled graphs (50 in the paper)")
+    p.add_argument("--episodes-per-iteration", type=POSITIVE, default=1,
                    help="episodes per sampled graph (1 in the paper); they run in parallel with --workers")
     p.add_argument("--temperature", type=float, default=10.0, help="T in g_i ~ Bernoulli(sigmoid(w_i / T))")
     p.add_argument("--alpha", type=float, default=1.0, help="ridge penalty of the fit of return on g")
-    p.add_argument("--seed-start", type=int, default=200_000,
+    p.add_argument("--seed-start", type=NON_NEGATIVE, default=200_000,
                    help="seed of episode 0; episode e uses seed-start + e (search seeds: 200000..299999)")
-    p.add_argument("--search-seed", type=int, default=0, help="seed of the graph proposals")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+    p.add_argument("--search-seed", type=NON_NEGATIVE, default=0, help="seed of the graph proposals")
+    p.add_argument("--workers", type=POSITIVE, default=os.cpu_count() or 1,
                    help="processes for the episodes of one iteration (iterations are sequential)")
-    p.add_argument("--out", type=Path, default=None,
+    p.add_argument("--out", type=OUT_FOLDER, default=None,
                    help="output folder for everything, the best graph included (default RUN/search_<scene>, with "
                         "the graph in RUN); rerun the same command to resume a killed search")
-    p.add_argument("--query-every", type=int, default=None,
+    p.add_argument("--query-every", type=POSITIVE, default=None,
                    help="steps between policy queries (default: the chunk size; 1 with --temporal-ensemble)")
     p.add_argument("--temporal-ensemble", action="store_true", help="ACT's temporal ensembling (as in eval)")
     p.add_argument("--allow-test-scene", action="store_true",
                    help="allow searching in the clean (OOD test) scene; logged to the OOD log")
-    p.add_argument("--ood-log", type=Path, default=Path("results/ood_log.jsonl"),
+    p.add_argument("--ood-log", type=OUT_FILE, default="results/ood_log.jsonl",
                    help="log of every use of the clean (OOD test) scene")
     p.add_argument("--granularity", default=None,
                    help="search space if not the policy's own (only for an element policy): token, channel or "

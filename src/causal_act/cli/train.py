@@ -7,6 +7,8 @@ import json
 import logging
 from pathlib import Path
 
+from causal_act.cli.options import NON_NEGATIVE, OUT_FOLDER, POSITIVE
+
 
 def parse_override(text: str) -> tuple[str, object]:
     """'hidden_dim=128' -> ('hidden_dim', 128); values are JSON when they parse as JSON, else strings."""
@@ -24,24 +26,28 @@ def parse_override(text: str) -> tuple[str, object]:
 
 def add_subcommands(sub) -> None:
     p = sub.add_parser("train", help="train a policy on recorded demonstrations")
-    p.add_argument("--data", type=Path, required=True, help="dataset folder written by `causal-act record`")
-    p.add_argument("--out", type=Path, required=True, help="run folder (checkpoints, metrics.jsonl)")
+    p.add_argument("--data", type=Path, required=True,
+                   help="dataset folder written by `causal-act record`, or a LeRobotDataset v3 folder")
+    p.add_argument("--lerobot-keys", default=None, metavar="NAME=FEATURE,...",
+                   help="a LeRobot dataset's feature for state, action, image, velocity (default: observation.state, "
+                        "action, observation.images.top, observation.velocity; velocity=none skips it)")
+    p.add_argument("--out", type=OUT_FOLDER, required=True, help="run folder (checkpoints, metrics.jsonl)")
     p.add_argument("--policy", default="act", help="act")
     p.add_argument("--preset", default="cpu", help="cpu | paper")
-    p.add_argument("--seed", type=int, default=0, help="training seed (model init, sampling, dropout)")
+    p.add_argument("--seed", type=NON_NEGATIVE, default=0, help="training seed (model init, sampling, dropout)")
     p.add_argument("--input-mode", choices=("image", "blind", "oracle"), default=None,
                    help="diagnostic variants: blind = qpos only, oracle = qpos + true cube pose")
     p.add_argument("--set", dest="overrides", type=parse_override, action="append", default=[],
                    metavar="KEY=VALUE", help="override a policy config field, e.g. --set hidden_dim=128")
-    p.add_argument("--steps", type=int, default=None, help="override the preset's number of steps")
-    p.add_argument("--val-every", type=int, default=None)
-    p.add_argument("--ckpt-every", type=int, default=None)
-    p.add_argument("--snapshots", type=int, nargs="+", default=None, metavar="STEP",
+    p.add_argument("--steps", type=POSITIVE, default=None, help="override the preset's number of steps")
+    p.add_argument("--val-every", type=POSITIVE, default=None)
+    p.add_argument("--ckpt-every", type=POSITIVE, default=None)
+    p.add_argument("--snapshots", type=POSITIVE, nargs="+", default=None, metavar="STEP",
                    help="steps at which to keep a copy of the weights (default: the preset's)")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
                    help="auto: bf16 autocast on CUDA, and on CPUs where a matmul probe finds bf16 faster; else fp32")
     p.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None)
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--threads", type=POSITIVE, default=None, help="torch CPU threads")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     p.add_argument("--dry-run", action="store_true", help="print the plan and its estimated time; train nothing")
     p.set_defaults(func=cmd_train)
@@ -59,6 +65,7 @@ def cmd_train(args) -> int:
         overrides=overrides, steps=args.steps, precision=args.precision, channels_last=args.channels_last,
         threads=args.threads, val_every=args.val_every, ckpt_every=args.ckpt_every,
         snapshot_steps=tuple(args.snapshots) if args.snapshots else None, resume=args.resume,
+        lerobot_keys=args.lerobot_keys,
     )
     train(cfg, dry_run=args.dry_run)
     return 0
