@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from causal_act.data.hdf5 import CUBE_POSE, IMAGES, DatasetError, episode_files, open_episode, read_episode
+from causal_act.data.lerobot import KeyMapping, is_lerobot_dataset, training_cache
 from causal_act.policies import keys as K
 
 STD_FLOOR = 1e-2  # ACT clips the normalization std here so constant joints do not blow up
@@ -62,8 +63,13 @@ class Demonstrations:
 
 
 def load_demonstrations(directory: str | Path, camera: str = "top", load_images: bool = True,
-                        in_memory: bool | None = None) -> Demonstrations:
-    """Read and validate every episode of a dataset folder; all must share one image pipeline and size."""
+                        in_memory: bool | None = None, lerobot_keys: str | None = None) -> Demonstrations:
+    """Read and validate every episode of a dataset folder; all must share one image pipeline and size.
+
+    A LeRobotDataset v3 folder (``meta/info.json``) is read through its training cache: its videos decoded once
+    into HDF5 episodes (`causal_act.data.lerobot.training_cache`; ``lerobot_keys`` maps its features)."""
+    if is_lerobot_dataset(directory):
+        directory = training_cache(directory, KeyMapping.parse(lerobot_keys))
     files = episode_files(directory)
     if not files:
         raise DatasetError(f"{directory}: no episode_<i>.hdf5 files")

@@ -58,6 +58,7 @@ class TrainConfig:
     ckpt_every: int | None = None
     snapshot_steps: tuple[int, ...] | None = None  # override the preset's snapshot steps (learning curves)
     resume: bool = False
+    lerobot_keys: str | None = None  # a LeRobot dataset's features, e.g. "image=observation.images.cam_high"
 
     def __post_init__(self):
         self.data, self.out = Path(self.data), Path(self.out)
@@ -151,7 +152,7 @@ class Plan:
 
     def __init__(self, cfg: TrainConfig):
         self.cfg = cfg
-        self.demos = load_demonstrations(cfg.data)
+        self.demos = load_demonstrations(cfg.data, lerobot_keys=cfg.lerobot_keys)
         self.train_eps, self.val_eps = split_episodes(len(self.demos))
         self.policy_config, self.image_size_source = _config_for_dataset(cfg, tuple(self.demos.image_shape))
         pc = self.policy_config
