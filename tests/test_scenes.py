@@ -34,6 +34,25 @@ def test_distractors_layout_follows_the_spec():
             assert not boxes_overlap(a, b)
 
 
+def test_dev_shift_is_the_training_layout_without_its_back_strip():
+    from causal_act.seeds import DEV_SHIFT_SCENE, ID_SCENE, LOGGED_SCENES, OOD_SCENE
+
+    train, shift = load_scene(ID_SCENE), load_scene(DEV_SHIFT_SCENE)
+    assert shift.name == DEV_SHIFT_SCENE != OOD_SCENE
+    assert shift.distractors == tuple(d for d in train.distractors if d.pos[1] < 0.5)
+    assert len(shift.distractors) == 3 and shift.physical == train.physical
+    assert set(LOGGED_SCENES) == {OOD_SCENE, DEV_SHIFT_SCENE}
+
+
+def test_every_use_of_the_dev_shift_is_logged(tmp_path):
+    from causal_act.evaluation.ledger import log_ood
+
+    log = tmp_path / "ood.jsonl"
+    for name in ("distractors", "distractors-front", "clean"):
+        log_ood(log, name, {"scene": name})
+    assert [json.loads(line)["scene"] for line in log.read_text().splitlines()] == ["distractors-front", "clean"]
+
+
 def test_clean_has_no_distractors():
     assert load_scene("clean").distractors == ()
 

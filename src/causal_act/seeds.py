@@ -9,6 +9,11 @@ from __future__ import annotations
 
 ID_SCENE = "distractors"  # the training scene of ACT and Causal-ACT
 OOD_SCENE = "clean"  # the paper's out-of-distribution test scene
+# The project's development shift (the training layout without its back strip of distractors): configurations
+# are chosen on it besides the training scene's dev seeds, so that clean stays a test scene.
+DEV_SHIFT_SCENE = "distractors-front"
+# Scenes whose every use is logged with a reason (the OOD log): the test scene and the development shift.
+LOGGED_SCENES = (OOD_SCENE, DEV_SHIFT_SCENE)
 
 SEED_RANGES = {
     "data": (0, 100_000),  # demonstrations

@@ -164,7 +164,7 @@ def hue_distance_from_red(rgba) -> float:
 # Loading
 
 
-BUILTIN_SCENES = ("clean", "distractors")
+BUILTIN_SCENES = ("clean", "distractors", "distractors-front")
 _SCENE_KEYS = {"name", "description", "physical", "distractors"}
 _DISTRACTOR_KEYS = {"pos", "size", "color", "rgba"}
 
