@@ -697,3 +697,57 @@ def test_show_out_an_existing_folder_writes_inside_it_and_says_where(tmp_path, c
     assert main(["show", "--scene", "clean", "--out", str(tmp_path), "--image-size", "24x32"]) == 0
     assert (tmp_path / "scene_clean.png").stat().st_size > 500
     assert f"wrote {tmp_path / 'scene_clean.png'}" in capsys.readouterr().out
+
+
+def test_resume_with_another_dataset_policy_or_config_is_refused_naming_what_differs(dataset, tmp_path):
+    run = tmp_path / "run"
+    train(_cfg(dataset, run, steps=3), progress=False)
+    weights = (run / "last" / "model.safetensors").read_bytes()
+    more = _dataset(tmp_path / "more", episodes=4)  # one episode more: the split (and a held-out one) changes
+    moved = tmp_path / "moved"
+    shutil.copytree(dataset, moved)
+    cases = [
+        (dict(data=more), r"dataset differs: episodes 3 \(checkpoint\) vs 4 \(this command\).*seeds"),
+        (dict(policy="causal-act", overrides={k: v for k, v in BLIND.items() if k != "input_mode"}),
+         r"policy 'act' \(checkpoint\) vs 'causal_act' \(this command\)"),
+        (dict(overrides={**BLIND, "hidden_dim": 16}),
+         r"policy config field\(s\) differ: .*hidden_dim 32 \(checkpoint\) vs 16 \(this command\)"),
+    ]
+    for change, message in cases:
+        with pytest.raises(ValueError, match=message):
+            train(_cfg(**{"data": dataset, "out": run, "steps": 6, "resume": True, **change}), progress=False)
+        assert (run / "last" / "model.safetensors").read_bytes() == weights  # nothing trained, nothing written
+    # The same episodes elsewhere (a moved study) are the same dataset: the run continues.
+    assert train(_cfg(moved, run, steps=6, resume=True), progress=False)["steps"] == 6
+
+
+def test_resume_with_changed_model_fields_names_the_field_on_the_command_line(dataset, tmp_path, capsys):
+    run = tmp_path / "run"
+    argv = ["train", "--data", str(dataset), "--out", str(run), "--policy", "act", "--steps", "2", "--threads", "1",
+            "--precision", "fp32"] + [a for k, v in BLIND.items() for a in ("--set", f"{k}={v}")]
+    assert main(argv) == 0
+    capsys.readouterr()
+    assert main(argv[:-1] + ["chunk_size=5", "--resume", "--steps", "4"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "chunk_size 10 (checkpoint) vs 5 (this command)" in err
+    assert "state_dict" not in err and "size mismatch" not in err
+
+
+def test_a_study_training_of_other_episodes_really_trains_again(tmp_path):
+    """`reproduce` rerun with another --episodes marks the trainings "rerun (parameters changed)": the stage
+    must train anew on the new dataset (the old run kept beside), not resume the finished run."""
+    from causal_act.study import stages as S
+
+    data = _dataset(tmp_path / "data", episodes=3)
+    run = tmp_path / "runs" / "act_s0"
+    params = {"run": str(run), "data": str(data), "policy": "act", "preset": "cpu", "seed": 0,
+              "overrides": dict(BLIND), "steps": 3, "precision": "fp32"}
+    assert S.run_train(params, 1)["resumed"] is False
+    assert S.run_train(params, 1)["resumed"] is True  # the same dataset: a finished run, nothing to redo
+    write_episode(data / "episode_3.hdf5", _episode(3))  # the study's record stage, rerun with --episodes 4
+    result = S.run_train(params, 1)
+    assert result["resumed"] is False and result["steps"] == 3
+    assert json.loads((run / "run.json").read_text())["dataset"]["episodes"] == 4
+    assert json.loads((run / "last" / "config.json").read_text())["extra"]["dataset"]["episodes"] == 4
+    (old,) = run.parent.glob("act_s0.superseded-*")
+    assert json.loads((old / "run.json").read_text())["dataset"]["episodes"] == 3

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable
@@ -25,6 +25,7 @@ from causal_act.search.run import run_search
 from causal_act.study.stage import run_trained_config
 from causal_act.study.tables import write_tables
 from causal_act.training import trainer  # the module: a test replaces trainer.train
+from causal_act.training.resume import ResumeMismatch
 from causal_act.utils.io import atomic_path, recover_dir, write_json_atomic
 
 RATES = ("touched", "lifted", "transferred")
@@ -48,10 +49,15 @@ def run_train(p: dict, threads: int) -> dict:
         _supersede(run)  # the preset changed: train anew, keep the old run beside
     recover_dir(run / "last")  # a kill while RUN/last was being replaced: the previous set comes back
     resume = (run / "last" / "config.json").exists()  # a killed (or finished) run continues from RUN/last
-    summary = trainer.train(trainer.TrainConfig(data=Path(p["data"]), out=run, policy=p["policy"], preset=p["preset"],
-                                seed=p["seed"], overrides=dict(p["overrides"]), steps=p["steps"],
-                                precision=p.get("precision", "auto"),
-                                threads=max(1, threads), resume=resume), progress=False)
+    cfg = trainer.TrainConfig(data=Path(p["data"]), out=run, policy=p["policy"], preset=p["preset"], seed=p["seed"],
+                              overrides=dict(p["overrides"]), steps=p["steps"], precision=p.get("precision", "auto"),
+                              threads=max(1, threads), resume=resume)
+    try:
+        summary = trainer.train(cfg, progress=False)
+    except ResumeMismatch:  # RUN trained on other data (the study's --episodes changed): train anew, keep it beside
+        _supersede(run)
+        resume = False
+        summary = trainer.train(replace(cfg, resume=False), progress=False)
     return {**summary, "resumed": resume, "run": str(run)}
 
 

@@ -34,6 +34,7 @@ from causal_act.data.training_set import (
 from causal_act.policies.checkpoint import WEIGHTS_SHA256, load_checkpoint, read_checkpoint_metadata, save_checkpoint
 from causal_act.policies.factory import make_policy, policy_config
 from causal_act.training.presets import Schedule, schedule_preset
+from causal_act.training.resume import check_resume_matches
 from causal_act.training.state import load_training_state, save_training_state
 from causal_act.utils.io import append_jsonl, atomic_dir, read_jsonl, recover_dir, rewrite_jsonl, write_json_atomic
 from causal_act.utils.provenance import git_commit, machine_info, package_versions
@@ -272,7 +273,9 @@ def train(cfg: TrainConfig, dry_run: bool = False, progress: bool = True) -> dic
     if cfg.resume:
         if not (last_dir / "config.json").exists():
             raise ValueError(f"--resume: {out} has no last checkpoint to continue")
-        resumed, _, resumed_extra = load_checkpoint(last_dir)
+        resumed, resumed_config, resumed_extra = load_checkpoint(last_dir)
+        check_resume_matches(last_dir, resumed.policy_type, resumed_config.to_dict(), resumed_extra, cfg.policy,
+                             model.config.to_dict(), plan.dataset_info())  # before torch's state-dict errors
         model.load_state_dict(resumed.state_dict())
         state.update(load_training_state(last_dir, optimizer))
         check_checkpoint_set(last_dir, state["step"], state.pop(WEIGHTS_SHA256, None), resumed_extra, cfg)
