@@ -751,3 +751,33 @@ def test_a_study_training_of_other_episodes_really_trains_again(tmp_path):
     assert json.loads((run / "last" / "config.json").read_text())["extra"]["dataset"]["episodes"] == 4
     (old,) = run.parent.glob("act_s0.superseded-*")
     assert json.loads((old / "run.json").read_text())["dataset"]["episodes"] == 3
+
+
+def test_a_torn_last_line_is_dropped_before_the_next_append(tmp_path):
+    from causal_act.utils.io import append_jsonl
+
+    log = tmp_path / "episodes.jsonl"
+    append_jsonl(log, {"seed": 0})
+    with open(log, "a") as f:
+        f.write('{"seed": 1, "trans')  # a kill during the append of seed 1
+    append_jsonl(log, {"seed": 1})
+    assert log.read_text() == '{"seed": 0}\n{"seed": 1}\n'
+    with open(log, "a") as f:
+        f.write('{"seed": 2}')  # a whole record that lacks only its newline is kept
+    append_jsonl(log, {"seed": 3})
+    assert [r["seed"] for r in read_jsonl(log)] == [0, 1, 2, 3] and log.read_text().endswith('{"seed": 3}\n')
+    torn_only = tmp_path / "torn_only.jsonl"
+    torn_only.write_text('{"se')
+    append_jsonl(torn_only, {"seed": 4})
+    assert torn_only.read_text() == '{"seed": 4}\n'
+
+
+def test_a_torn_line_in_recording_jsonl_does_not_swallow_the_next_record(tmp_path):
+    out = tmp_path / "ds"
+    argv = ["record", "--scene", "clean", "--out", str(out), "--image-size", "24x32"]
+    assert main(argv + ["--episodes", "1"]) == 0
+    with open(out / "recording.jsonl", "a") as f:
+        f.write('{"seed": 1, "succ')  # a kill while seed 1's line was appended
+    assert main(argv + ["--episodes", "2"]) == 0
+    lines = (out / "recording.jsonl").read_text().splitlines()
+    assert [json.loads(line)["seed"] for line in lines] == [0, 1]  # every line whole, seed 1's kept

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import glob
 import hashlib
 import json
@@ -124,12 +125,47 @@ def write_json_atomic(path: str | Path, obj) -> None:
 
 
 def append_jsonl(path: str | Path, record: dict) -> None:
-    """Append one line; a line is written with a single write call, so a kill loses at most that line."""
+    """Append one line; a line is written with a single write call, so a kill loses at most that line.
+
+    A torn last line (a kill during an earlier append) is dropped first, so the new line is not glued onto it
+    and lost with it; a last line that lacks only its newline (a whole record) is kept and ended. Appenders in
+    several processes (the OOD log of a study's parallel stages) take turns under an exclusive lock."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a") as f:
-        f.write(json.dumps(record, default=_jsonable) + "\n")
-        f.flush()
+    line = (json.dumps(record, default=_jsonable) + "\n").encode()
+    with open(path, "ab+") as f:  # "a": every write goes to the end; "+": the tail can be read
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            _end_last_line(f)
+            f.write(line)
+            f.flush()
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _end_last_line(f) -> None:
+    """Make an append-mode file end with a newline: drop a torn last line, or end a whole one."""
+    end = f.seek(0, os.SEEK_END)
+    if end == 0:
+        return
+    f.seek(end - 1)
+    if f.read(1) == b"\n":
+        return
+    start = end
+    while start > 0:  # back to the newline before the last line
+        start = max(0, start - 65536)
+        f.seek(start)
+        newline = f.read(end - start).rfind(b"\n")
+        if newline >= 0:
+            start += newline + 1
+            break
+    f.seek(start)
+    try:
+        json.loads(f.read(end - start))
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        f.truncate(start)  # torn: it was never a record
+    else:
+        f.write(b"\n")
 
 
 def rewrite_jsonl(path: str | Path, records: list[dict]) -> None:
