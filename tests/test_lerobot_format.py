@@ -189,6 +189,15 @@ def test_export_resumes_after_a_kill_and_matches(recording, exported, tmp_path, 
     assert L.export_lerobot(recording, out, progress=False).exported_now == 0  # up to date: nothing redone
 
 
+def test_export_never_replaces_a_folder_it_did_not_write(recording, tmp_path):
+    other = tmp_path / "notes"
+    other.mkdir()
+    (other / "keep.txt").write_text("mine")
+    with pytest.raises(DatasetError, match="not a folder written by `causal-act export`"):
+        L.export_lerobot(recording, other, progress=False)
+    assert (other / "keep.txt").read_text() == "mine"
+
+
 def _edit_info(root, change):
     info = json.loads((root / L.INFO_PATH).read_text())
     change(info)

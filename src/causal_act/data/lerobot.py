@@ -256,6 +256,9 @@ def export_lerobot(data: str | Path, out: str | Path, task: str = TASK, camera: 
     fingerprint = _source_fingerprint(files, task, camera)
     recover_dir(out)
     done = _read_provenance(out)
+    if done is None and out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise DatasetError(f"{out} exists and is not a folder written by `causal-act export`; it would be "
+                           "replaced: choose another --out")
     if done is not None and done.get("source") == fingerprint:
         return _summary(out, done, 0, start)
 
