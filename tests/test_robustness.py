@@ -29,6 +29,7 @@ from causal_act._gl import GL_LIBRARIES
 from causal_act.cli.main import main
 from causal_act.data.hdf5 import DatasetError, Episode, write_episode
 from causal_act.data.training_set import load_demonstrations, split_episodes
+from causal_act.evaluation.rollout import evaluate
 from causal_act.policies.act import ACTConfig, ACTPolicy
 from causal_act.policies.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from causal_act.policies.keys import ACTION, OBS_QPOS
@@ -38,6 +39,7 @@ from causal_act.training.trainer import TrainConfig, train
 from causal_act.utils.io import TMP_SUFFIX, atomic_path, read_jsonl
 
 from conftest import SMALL
+from test_evaluation import EVAL, make_checkpoint, tiny_config
 
 torch.set_num_threads(1)  # the machine is shared; one thread per test process
 
@@ -781,3 +783,56 @@ def test_a_torn_line_in_recording_jsonl_does_not_swallow_the_next_record(tmp_pat
     assert main(argv + ["--episodes", "2"]) == 0
     lines = (out / "recording.jsonl").read_text().splitlines()
     assert [json.loads(line)["seed"] for line in lines] == [0, 1]  # every line whole, seed 1's kept
+
+
+def test_eval_out_of_another_checkpoint_is_refused_and_a_study_moves_it_aside(tmp_path, capsys):
+    from causal_act.study import stages as S
+
+    first, second = make_checkpoint(tmp_path / "a", tiny_config()), make_checkpoint(tmp_path / "b",
+                                                                                     tiny_config(hidden_dim=16))
+    out = tmp_path / "eval"
+    evaluate(first, "distractors", [EVAL], out, videos=0, ood_log=None, progress=False)
+    summary = (out / "summary.json").read_text()
+    argv = ["eval", "--ckpt", str(second), "--scene", "distractors", "--episodes", "1", "--seed-start", str(EVAL),
+            "--out", str(out), "--videos", "0", "--workers", "1"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"{out} holds the evaluation of another checkpoint ({first}" in err and len(err.strip().splitlines()) == 1
+    assert (out / "summary.json").read_text() == summary and len(read_jsonl(out / "episodes.jsonl")) == 1
+    # The same checkpoint resumes there; a study whose model was trained again moves the old folder aside.
+    S._supersede_evaluation_of_another_model(out, first)
+    assert out.is_dir()
+    S._supersede_evaluation_of_another_model(out, second)
+    assert not out.exists() and len(list(tmp_path.glob("eval.superseded-*"))) == 1
+
+
+def test_an_evaluation_resumes_only_with_the_same_weights_and_config_json(tmp_path):
+
+    ckpt = make_checkpoint(tmp_path / "ckpt", tiny_config())
+    out = tmp_path / "eval"
+    evaluate(ckpt, "distractors", [EVAL], out, videos=0, ood_log=None, progress=False)
+    (out / "summary.json").unlink()  # killed before its summary
+    again = evaluate(ckpt, "distractors", [EVAL], out, videos=0, ood_log=None, progress=False)
+    assert again["episodes_resumed"] == 1
+    (out / "summary.json").unlink()
+    meta = json.loads((ckpt / "config.json").read_text())
+    meta["extra"]["step"] = 8  # config.json changed, the weights not
+    (ckpt / "config.json").write_text(json.dumps(meta))
+    changed = evaluate(ckpt, "distractors", [EVAL], out, videos=0, ood_log=None, progress=False)
+    assert changed["episodes_run_now"] == 1 and changed["episodes_resumed"] == 0
+    assert changed["ckpt_config_sha256"] != again["ckpt_config_sha256"]
+
+
+def test_nan_or_edited_normalization_in_config_json_is_refused_naming_the_field(tmp_path, capsys):
+    ckpt = make_checkpoint(tmp_path / "ckpt", tiny_config())
+    meta = json.loads((ckpt / "config.json").read_text())
+    for value, message in ((float("nan"), "holds 1 non-finite value(s) (NaN or Inf), the first at index 2"),
+                           (0.5, "differs from the statistics stored with the weights")):
+        edited = json.loads(json.dumps(meta))
+        edited["normalization"][ACTION]["mean"][2] = value
+        (ckpt / "config.json").write_text(json.dumps(edited))
+        with pytest.raises(CheckpointError, match=re.escape(f"'normalization' {ACTION}.mean {message}")):
+            load_checkpoint(ckpt)
+        assert main(["eval", "--ckpt", str(ckpt), "--scene", "distractors", "--episodes", "1",
+                     "--out", str(tmp_path / "ev")]) == 2
+        assert "config.json: 'normalization'" in capsys.readouterr().err and not (tmp_path / "ev").exists()

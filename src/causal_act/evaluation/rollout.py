@@ -19,6 +19,7 @@ Worker processes use the spawn start method: a GL context must not cross a fork.
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import time
@@ -33,7 +34,7 @@ from causal_act.evaluation.ledger import DEFAULT_OOD_LOG, log_ood, resumed_recor
 from causal_act.evaluation.policy_runner import PolicyRunner
 from causal_act.evaluation.stats import rate_with_interval
 from causal_act.policies.causal_act.graph_io import as_graph_array, describe_graph
-from causal_act.policies.checkpoint import CONFIG_FILE, MODEL_FILE, load_checkpoint
+from causal_act.policies.checkpoint import CONFIG_FILE, MODEL_FILE, load_checkpoint, read_checkpoint_metadata
 from causal_act.seeds import OOD_SCENE, SEED_RANGES, purpose_of
 from causal_act.utils.io import append_jsonl, file_sha256, write_json_atomic
 from causal_act.utils.provenance import provenance
@@ -149,6 +150,25 @@ def make_env(scene, pipeline):
 
     return TransferCubeEnv(scene, image_size=pipeline.image_size, render_size=pipeline.render_size,
                            render_quality=pipeline.quality, cameras=())
+
+
+def checkpoint_identity(ckpt_dir: Path) -> tuple[str, str]:
+    """(weights hash, config hash) of a checkpoint: the SHA-256 of model.safetensors and a settings key of the
+    whole config.json (normalization and extra included), so that no change of either resumes old episodes."""
+    return file_sha256(ckpt_dir / MODEL_FILE)[:16], settings_key(read_checkpoint_metadata(ckpt_dir))
+
+
+def evaluation_of_another_checkpoint(folder: Path, ckpt_sha: str, config_sha: str) -> dict | None:
+    """The summary in ``folder`` if it evaluated another checkpoint (other weights or config.json), else None."""
+    try:
+        summary = json.loads((Path(folder) / SUMMARY_FILE).read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(summary, dict):
+        return None
+    if summary.get("ckpt_sha256") != ckpt_sha or summary.get("ckpt_config_sha256", config_sha) != config_sha:
+        return summary
+    return None
 
 
 def run_episode(env, runner, seed: int, video_path: str | Path | None = None) -> dict:
@@ -319,12 +339,17 @@ def evaluate(
         query["ensemble_k"] = runner.ensemble_k
 
     # What makes two evaluations the same: resuming only reuses episodes with the same key.
-    ckpt_sha = file_sha256(ckpt_dir / MODEL_FILE)[:16]
-    settings = {"ckpt_sha256": ckpt_sha, "scene": scene.to_dict(), "graph": graph_info and graph_info["sha256"],
-                "query": query, "image_pipeline": pipeline.to_dict()}
+    ckpt_sha, config_sha = checkpoint_identity(ckpt_dir)  # the weights and the whole config.json
+    settings = {"ckpt_sha256": ckpt_sha, "ckpt_config_sha256": config_sha, "scene": scene.to_dict(),
+                "graph": graph_info and graph_info["sha256"], "query": query, "image_pipeline": pipeline.to_dict()}
     key = settings_key(settings)
 
     out_dir = Path(out_dir)
+    other = evaluation_of_another_checkpoint(out_dir, ckpt_sha, config_sha)
+    if other is not None:
+        raise ValueError(f"{out_dir} holds the evaluation of another checkpoint ({other.get('ckpt')}, weights "
+                         f"{other.get('ckpt_sha256')}; this one: {ckpt_dir}, weights {ckpt_sha}): choose another "
+                         "--out, or move that folder away")
     out_dir.mkdir(parents=True, exist_ok=True)
     episodes_path = out_dir / EPISODES_FILE
     resumed, others = resumed_records(episodes_path, key, by="seed")
@@ -364,6 +389,7 @@ def evaluate(
     summary = {
         "ckpt": str(ckpt_dir),
         "ckpt_sha256": ckpt_sha,
+        "ckpt_config_sha256": config_sha,
         "policy_type": policy_type,
         "input_mode": config.input_mode,
         "backbone_init": getattr(config, "backbone_init", None),

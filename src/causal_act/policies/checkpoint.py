@@ -25,6 +25,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import safetensors.torch  # called through the module, so that a wrapped save_file is seen (tests do)
 import torch
 from safetensors import SafetensorError
@@ -183,6 +184,36 @@ def load_checkpoint(directory: str | Path, map_location: str | torch.device = "c
                 f"the model built from {config_path} expects {tuple(expected[key].shape)}"
             )
     model.load_state_dict(state, strict=True)
+    _check_normalization_metadata(meta.get("normalization"), model, config_path)
     model.to(map_location)
     model.eval()
     return model, config, meta.get("extra", {})
+
+
+def _check_normalization_metadata(stored: Any, model: nn.Module, config_path: Path) -> None:
+    """config.json's 'normalization' must be finite numbers and the statistics the weights carry (the model
+    normalizes with those: a config.json edited or from another checkpoint would describe another model)."""
+    if stored is None or not hasattr(model, "get_normalization"):
+        return
+    actual = model.get_normalization()
+    if not isinstance(stored, dict):
+        raise CheckpointError(f"checkpoint file {config_path}: 'normalization' must be an object")
+    for key, entry in stored.items():
+        for stat, values in (entry.items() if isinstance(entry, dict) else ()):
+            try:
+                array = np.asarray(values, dtype=np.float64).ravel()
+            except (TypeError, ValueError):
+                raise CheckpointError(f"checkpoint file {config_path}: 'normalization' {key}.{stat} is not a "
+                                      "list of numbers") from None
+            bad = np.flatnonzero(~np.isfinite(array))
+            if bad.size:
+                raise CheckpointError(
+                    f"checkpoint file {config_path}: 'normalization' {key}.{stat} holds {bad.size} non-finite "
+                    f"value(s) (NaN or Inf), the first at index {bad[0]}; a checkpoint's statistics are finite")
+            want = actual.get(key, {}).get(stat)
+            if want is not None and (array.shape != (len(want),) or not np.allclose(array, want, rtol=1e-5,
+                                                                                   atol=1e-7)):
+                raise CheckpointError(
+                    f"checkpoint file {config_path}: 'normalization' {key}.{stat} differs from the statistics "
+                    f"stored with the weights in {config_path.with_name(MODEL_FILE)} (config.json edited, or "
+                    "from another checkpoint)")

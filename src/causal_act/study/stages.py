@@ -17,7 +17,12 @@ from typing import Callable
 import torch
 
 from causal_act.evaluation.graphs import evaluate_graphs, resolve_graphs
-from causal_act.evaluation.rollout import file_sha256, resolve_checkpoint
+from causal_act.evaluation.rollout import (
+    checkpoint_identity,
+    evaluation_of_another_checkpoint,
+    file_sha256,
+    resolve_checkpoint,
+)
 from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE
 from causal_act.policies.checkpoint import MODEL_FILE
 from causal_act.search.run import CONFIG_FILE as SEARCH_CONFIG_FILE
@@ -86,6 +91,7 @@ def run_eval(p: dict, threads: int) -> dict:
     graphs = resolve_graphs(p["graph_spec"], ckpt, run) if p["graph_spec"] else [(None, None)]
     first, last = p["seeds"]
     out = Path(p["eval_dir"])
+    _supersede_evaluation_of_another_model(out, ckpt)
     summaries, _ = evaluate_graphs(ckpt, p["scene"], range(first, last + 1), out, graphs, workers=max(1, threads),
                                    videos=0, ood_log=p["ood_log"], why=p["why"], progress=False)
     first_summary = summaries[0]
@@ -131,6 +137,14 @@ def _supersede_search_of_another_model(search_dir: Path, run: Path) -> None:
         return
     if searched != file_sha256(resolve_checkpoint(run) / MODEL_FILE)[:16]:
         _supersede(search_dir)
+
+
+def _supersede_evaluation_of_another_model(eval_dir: Path, ckpt: Path) -> None:
+    """An evaluation folder (or one of its random:N subfolders) left by a model since retrained is moved aside."""
+    identity = checkpoint_identity(ckpt)
+    folders = [eval_dir, *(d for d in eval_dir.iterdir() if d.is_dir())] if eval_dir.is_dir() else []
+    if any(evaluation_of_another_checkpoint(folder, *identity) for folder in folders):
+        _supersede(eval_dir)
 
 
 def _supersede(path: Path) -> None:
