@@ -594,3 +594,81 @@ def test_graph_p_max_draws_each_graphs_keep_probability_from_the_range():
     for bad in (0.2, 1.5, "x"):
         with pytest.raises(ValueError, match="graph_p_max"):
             tiny_config(graph_p=0.2, graph_p_max=bad).validate()
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Paired designs, fixed proposals and the lcb rule.
+# ----------------------------------------------------------------------------------------------------------
+def seed_dependent_reward(shape, needed, irrelevant_noise=0.0):
+    """A task where each episode needs one of the `needed` bits (its seed says which, as the cube's pose says
+    which cells it lies in) and the rest do nothing; episodes differ a lot in difficulty (a seed offset)."""
+    def reward(pairs):
+        out = []
+        for g, episode in pairs:
+            rng = np.random.default_rng([7, episode])
+            cell = needed[rng.integers(len(needed))]
+            offset = 300.0 * rng.standard_normal()  # how hard this seed is, shared by the graphs that run it
+            noise = np.random.default_rng([8, episode, int(pack_graph(g).encode().hex(), 16) % 2**32])
+            out.append(offset + 100.0 * float(g[cell]) + irrelevant_noise * noise.standard_normal())
+        return out
+    return reward
+
+
+NEEDED = [(1, 1), (1, 2), (2, 1), (2, 2)]
+
+
+def test_paired_search_with_the_lcb_rule_keeps_what_the_task_needs_and_drops_the_rest():
+    shape = (4, 5)
+    search = TargetedInterventionSearch(shape, graphs_per_iteration=4, keep_probability=0.5, rule="lcb:2")
+    diag = search.run(seed_dependent_reward(shape, NEEDED, irrelevant_noise=5.0), iterations=60, batch=True)
+    best = search.best_graph()
+    assert all(best[c] == 1 for c in NEEDED)
+    assert best.sum() <= len(NEEDED) + 1  # at most one bit kept by chance (2 s.e.: ~2% of the 16 others)
+    # Each seed needs one of four bits, so an additive fit can explain about 1/4 of the within-seed variance
+    # (each bit's average effect is a quarter of its effect on the seeds that need it): that, not 0.
+    assert diag["episodes"] == 240 and 0.1 < diag["r2_loo"] < 0.3
+    t = np.asarray(search.effects()["t"])
+    assert min(t[c] for c in NEEDED) > 2 > np.median(np.delete(t.ravel(), [6, 7, 11, 12]))
+    # The proposals are the fixed design's, not the fit's: about half the bits kept throughout.
+    assert np.allclose(search.probabilities(), 0.5) and 0.4 < search.graphs().mean() < 0.6
+
+
+def test_unpaired_authors_search_cannot_see_through_seed_difficulty():
+    # The same task and budget, one graph per seed and 1[w > 0]: the seed offsets drown the effects.
+    shape = (4, 5)
+    search = TargetedInterventionSearch(shape, keep_probability=0.5)
+    reward = seed_dependent_reward(shape, NEEDED, irrelevant_noise=5.0)
+    diag = search.run(lambda g, e: reward([(g, e)])[0], iterations=240)
+    assert diag["r2_loo"] < 0.1
+
+
+def test_paired_search_resumes_from_its_trace_to_the_same_answer(tmp_path):
+    shape = (3, 4)
+    reward = seed_dependent_reward(shape, [(1, 1), (1, 2)], irrelevant_noise=5.0)
+    settings = dict(graphs_per_iteration=3, episodes_per_iteration=2, keep_probability=0.5, rule="lcb:1.5", seed=4)
+    whole = TargetedInterventionSearch(shape, **settings)
+    whole.run(reward, iterations=12, batch=True)
+    trace = tmp_path / "trace.jsonl"
+    TargetedInterventionSearch(shape, **settings).run(reward, iterations=5, trace_path=trace, batch=True)
+    resumed = TargetedInterventionSearch(shape, **settings)
+    resumed.run(reward, iterations=12, trace_path=trace, batch=True)
+    np.testing.assert_array_equal(resumed.w, whole.w)
+    np.testing.assert_array_equal(resumed.best_graph(), whole.best_graph())
+    assert json.loads(trace.read_text().splitlines()[0])["graphs_per_iteration"] == 3
+    with pytest.raises(ValueError, match="rule"):
+        TargetedInterventionSearch(shape, **{**settings, "rule": "lcb:2"}).run(reward, 12, trace, batch=True)
+
+
+def test_search_options_are_validated():
+    for bad in ("lcb", "lcb:-1", "lcb:x", "max"):
+        with pytest.raises(ValueError, match="rule"):
+            TargetedInterventionSearch((3,), rule=bad)
+    for bad in (0, 1, 1.5):
+        with pytest.raises(ValueError, match="keep_probability"):
+            TargetedInterventionSearch((3,), keep_probability=bad)
+    with pytest.raises(ValueError, match="graphs_per_iteration"):
+        TargetedInterventionSearch((3,), graphs_per_iteration=0)
+    with pytest.raises(ValueError, match="primal"):
+        TargetedInterventionSearch((64, 8, 10), graphs_per_iteration=2)
+    with pytest.raises(ValueError, match="record_paired"):
+        TargetedInterventionSearch((3,), graphs_per_iteration=2).record(np.ones(3, np.uint8), 1.0)

@@ -189,6 +189,24 @@ def test_coarse_search_space_on_an_element_policy(tmp_path):
         run_search(run, iterations=1, granularity="grid:5x5", ood_log=None, progress=False)
 
 
+def test_paired_search_runs_every_graph_of_an_iteration_on_its_seeds(tmp_path):
+    # An image-site token policy searched at grid:1x2 (each block a column of cells) with a paired design.
+    run = make_checkpoint(tmp_path / "img", CausalACTPolicy,
+                          CausalACTConfig(**TINY, graph_granularity="token", graph_site="image", graph_encoding="add"))
+    summary = run_search(run, iterations=2, graphs_per_iteration=3, keep_probability=0.5, rule="lcb:1",
+                         granularity="grid:1x2", workers=2, out_dir=tmp_path / "s", ood_log=None, progress=False)
+    episodes = read_jsonl(tmp_path / "s" / "episodes.jsonl")
+    # In job order, although the two workers finish in either order: the graphs of an iteration share its seed.
+    assert [(r["iteration"], r["graph_index"], r["seed"]) for r in episodes] == \
+        [(k, j, SEARCH + k) for k in range(2) for j in range(3)]
+    assert summary["search_episodes"]["n"] == 6 and summary["settings"]["rule"] == "lcb:1"
+    assert summary["graph_shape"] == [1, 2] and len(summary["effects"]["se"][0]) == 2  # 6 rows - 2 seeds - 2 bits
+    header = read_jsonl(tmp_path / "s" / "trace.jsonl")[0]
+    assert header["graphs_per_iteration"] == 3 and header["keep_probability"] == 0.5
+    g, meta = load_graph(tmp_path / "s" / "graph_best_grid1x2.npy", expected_shape=(2, 2))  # the policy's cells
+    np.testing.assert_array_equal(g, np.repeat(np.array(meta["search_graph"], dtype=np.uint8), 2, axis=0))
+
+
 # --------------------------------------------------------------------------------------------------------------
 # eval --graph.
 # --------------------------------------------------------------------------------------------------------------

@@ -38,6 +38,13 @@ def add_subcommands(sub) -> None:
                    help="search space if not the policy's own (only for an element policy): token, channel or "
                         "grid:RxC; writes graph_best_<granularity>.npy (in RUN or --out; use it with eval "
                         "--graph FILE)")
+    p.add_argument("--graphs-per-iteration", type=POSITIVE, default=1,
+                   help="graphs per iteration, all run on the iteration's same seeds and fitted within them "
+                        "(a paired design; 1 in the paper)")
+    p.add_argument("--keep-probability", type=float, default=None,
+                   help="propose every graph iid Bernoulli(P) instead of sigmoid(w / T) (a designed experiment)")
+    p.add_argument("--rule", default="positive",
+                   help="fit -> g*: 'positive' (1[w > 0], the paper) or 'lcb:Z' (keep a bit only if w > Z s.e.)")
     p.add_argument("--why", default="unspecified", help="why the clean (OOD test) scene is used (logged)")
     p.set_defaults(func=cmd_search)
 
@@ -50,7 +57,8 @@ def cmd_search(args) -> int:
         temperature=args.temperature, alpha=args.alpha, seed_start=args.seed_start, search_seed=args.search_seed,
         workers=args.workers, out_dir=args.out, query_every=args.query_every,
         temporal_ensemble=args.temporal_ensemble, allow_test_scene=args.allow_test_scene, ood_log=args.ood_log,
-        why=args.why, granularity=args.granularity,
+        why=args.why, granularity=args.granularity, graphs_per_iteration=args.graphs_per_iteration,
+        keep_probability=args.keep_probability, rule=args.rule,
     )
     d = s["diagnostics"]
     r2 = "n/a" if d["r2_loo"] is None else f"{d['r2_loo']:.3f}"

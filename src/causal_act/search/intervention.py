@@ -6,9 +6,25 @@ returns, and refits w by ridge regression of the return on g (with an intercept,
 far). The answer is g* = 1[w > 0], the mode of p(g) ~ exp<w, g>. This mirrors the authors' code (T = 10,
 Ridge(alpha=1.0), one episode per iteration, 50 iterations).
 
+Paired designs (``graphs_per_iteration = M > 1``). Each iteration then draws M graphs, and every one of them
+runs the iteration's same episodes (the same seeds, so the same cube poses): the fit regresses each return on
+its graph *within* its (iteration, episode) group (the group means are subtracted from returns and graphs, a
+fixed effect per seed), so how hard an episode is cancels out and only what the graph changes is left. That
+fit is ridge in the primal form (d small: token or grid graphs), with standard errors of w (the ridge
+sandwich, sigma^2 from the residuals), and its LOO R^2 is that of the within-group fit. With
+``keep_probability`` set, proposals are iid Bernoulli(keep_probability) instead of sigmoid(w / T): a designed
+experiment that keeps every bit's variance, so every bit stays identifiable (the adaptive proposals fix the
+bits they learn about, and then their effects can no longer be told apart).
+
+Rules from the fit to g* (``rule``): "positive" (the paper, 1[w > 0]) or "lcb:Z" (keep bit i only if
+w_i - Z * se_i > 0: the returns show, at about Z standard errors, that the task needs it; a bit whose effect
+cannot be told from 0, a distractor the task never looks at, is dropped).
+
 Nothing here knows about the simulator or the policy: `run(reward_fn)` calls `reward_fn(graph, episode)`,
 with `graph` a uint8 array of `graph_shape` and `episode` the global 0-based episode index (so the caller
-can pick episode seeds deterministically), and expects the episode's return.
+can pick episode seeds deterministically), and expects the episode's return. In a paired design the M graphs
+of iteration k share episode indices k*E .. k*E + E - 1; `run(..., batch=True)` then passes every (graph,
+episode) pair of an iteration in one call (a list), so that the caller can run them in parallel.
 
 Ridge in the dual form. With n pairs and d bits (n <= 50 << d, up to 153,600), centring X and y and solving
 the n x n system (K + alpha I) a = y_c with K = X_c X_c^T gives w = X_c^T a and intercept = mean(y) - mean(X) w:
@@ -43,8 +59,27 @@ logger = logging.getLogger(__name__)
 
 TRACE_FORMAT = 1
 _HEADER_KEYS = ("graph_shape", "temperature", "alpha", "episodes_per_iteration", "seed")
+# Settings a trace records only when they differ from the defaults (so that older traces still resume).
+_OPTIONAL_KEYS = {"graphs_per_iteration": 1, "keep_probability": None, "rule": "positive"}
+# Largest graph a primal (d x d) fit is run for: paired designs and standard errors need it.
+MAX_PRIMAL_DIM = 4096
 
 RewardFn = Callable[[np.ndarray, int], float]
+BatchRewardFn = Callable[[list[tuple[np.ndarray, int]]], list[float]]
+
+
+def parse_rule(rule: str) -> float | None:
+    """None for "positive" (g* = 1[w > 0]), Z for "lcb:Z" (keep bit i if w_i > Z se_i). ValueError otherwise."""
+    if rule == "positive":
+        return None
+    if isinstance(rule, str) and rule.startswith("lcb:"):
+        try:
+            z = float(rule[4:])
+        except ValueError:
+            z = float("nan")
+        if math.isfinite(z) and z >= 0:
+            return z
+    raise ValueError(f"rule must be 'positive' or 'lcb:Z' with a number Z >= 0 (e.g. 'lcb:2'); got {rule!r}")
 
 
 class TargetedInterventionSearch:
@@ -56,6 +91,10 @@ class TargetedInterventionSearch:
         alpha: ridge penalty on w (the intercept is not penalised). 1.0 in the authors' code.
         episodes_per_iteration: episodes run per sampled graph; each episode is one (g, return) pair of the fit.
         seed: seeds the proposals (see the module docstring).
+        graphs_per_iteration: M graphs per iteration, all on the iteration's same episodes (a paired design,
+            fitted within seeds; see the module docstring). 1 = the authors' search.
+        keep_probability: None (adaptive proposals, sigmoid(w / T)) or p: every proposal iid Bernoulli(p).
+        rule: "positive" (g* = 1[w > 0], the paper) or "lcb:Z" (keep a bit only if w > Z standard errors).
     """
 
     def __init__(
@@ -65,6 +104,9 @@ class TargetedInterventionSearch:
         alpha: float = 1.0,
         episodes_per_iteration: int = 1,
         seed: int = 0,
+        graphs_per_iteration: int = 1,
+        keep_probability: float | None = None,
+        rule: str = "positive",
     ) -> None:
         shape = tuple(int(v) for v in graph_shape)
         if not shape or any(v < 1 for v in shape):
@@ -78,8 +120,23 @@ class TargetedInterventionSearch:
             raise ValueError(f"episodes_per_iteration must be an int >= 1; got {episodes_per_iteration!r}")
         if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
             raise ValueError(f"seed must be an int >= 0; got {seed!r}")
+        if not isinstance(graphs_per_iteration, int) or isinstance(graphs_per_iteration, bool) \
+                or graphs_per_iteration < 1:
+            raise ValueError(f"graphs_per_iteration must be an int >= 1; got {graphs_per_iteration!r}")
+        if keep_probability is not None and (not _finite(keep_probability) or not 0 < keep_probability < 1):
+            raise ValueError(f"keep_probability must be None or a number in (0, 1); got {keep_probability!r}")
+        self.rule_z = parse_rule(rule)
         self.graph_shape = shape
         self.dim = int(np.prod(shape))
+        if (graphs_per_iteration > 1 or self.rule_z is not None) and self.dim > MAX_PRIMAL_DIM:
+            raise ValueError(
+                f"a paired design or an 'lcb' rule needs standard errors from a primal fit, which is limited to "
+                f"graphs of at most {MAX_PRIMAL_DIM} bits; this graph has {self.dim} (search a token or grid space)"
+            )
+        self.graphs_per_iteration = graphs_per_iteration
+        self.keep_probability = None if keep_probability is None else float(keep_probability)
+        self.rule = rule
+        self.w_se: np.ndarray | None = None  # (d,) standard errors of w (primal fits only)
         self.temperature = float(temperature)
         self.alpha = float(alpha)
         self.episodes_per_iteration = episodes_per_iteration
@@ -88,13 +145,14 @@ class TargetedInterventionSearch:
         self.w = np.zeros(self.dim)  # (d,) energy weights
         self.intercept = 0.0
         self.r2_loo: float | None = None
-        self._graphs: list[np.ndarray] = []  # per iteration, (d,) uint8
-        self._returns: list[list[float]] = []  # per iteration, one return per episode
+        self._graphs: list[np.ndarray] = []  # per iteration, (d,) uint8 (M = 1) or (M, d) uint8
+        self._returns: list[list[float]] = []  # per iteration, one return per episode (M = 1) or per (graph, ep.)
         # The fit's design matrix, one row per episode, grown by doubling, and its Gram matrix X X^T kept
         # up to date row by row, so that a refit costs O(n d) instead of O(n^2 d).
         self._x = np.zeros((0, self.dim))  # (capacity, d)
         self._gram = np.zeros((0, 0))  # (n, n)
         self._y: list[float] = []
+        self._groups: list[int] = []  # per row: its (iteration, episode) group, for paired designs
 
     # ------------------------------------------------------------------------------------------------------
     # State.
@@ -105,18 +163,30 @@ class TargetedInterventionSearch:
         return len(self._graphs)
 
     def settings(self) -> dict[str, Any]:
-        return {"graph_shape": list(self.graph_shape), "temperature": self.temperature, "alpha": self.alpha,
-                "episodes_per_iteration": self.episodes_per_iteration, "seed": self.seed}
+        out = {"graph_shape": list(self.graph_shape), "temperature": self.temperature, "alpha": self.alpha,
+               "episodes_per_iteration": self.episodes_per_iteration, "seed": self.seed}
+        mine = {"graphs_per_iteration": self.graphs_per_iteration, "keep_probability": self.keep_probability,
+                "rule": self.rule}
+        return out | {k: v for k, v in mine.items() if v != _OPTIONAL_KEYS[k]}
 
     def probabilities(self) -> np.ndarray:
-        """P(g_i = 1) = sigmoid(w_i / T) of the next proposal, shaped like a graph."""
+        """P(g_i = 1) of the next proposal, shaped like a graph: sigmoid(w_i / T), or keep_probability."""
+        if self.keep_probability is not None:
+            return np.full(self.graph_shape, self.keep_probability)
         return _sigmoid(self.w / self.temperature).reshape(self.graph_shape)
 
-    def propose(self) -> np.ndarray:
-        """The next graph to try (uint8, `graph_shape`). Calling it again before `record` returns the same graph."""
-        rng = np.random.default_rng(np.random.SeedSequence([self.seed, self.iteration]))
+    def propose(self, j: int = 0) -> np.ndarray:
+        """Graph j of the next iteration (uint8, `graph_shape`); the same graph until `record` is called."""
+        if not 0 <= j < self.graphs_per_iteration:
+            raise ValueError(f"propose: j must be in [0, {self.graphs_per_iteration}); got {j!r}")
+        key = [self.seed, self.iteration] if self.graphs_per_iteration == 1 else [self.seed, self.iteration, j]
+        rng = np.random.default_rng(np.random.SeedSequence(key))
         u = rng.random(self.dim)  # (d,)
-        return (u < _sigmoid(self.w / self.temperature)).astype(np.uint8).reshape(self.graph_shape)
+        return (u < self.probabilities().ravel()).astype(np.uint8).reshape(self.graph_shape)
+
+    def propose_all(self) -> list[np.ndarray]:
+        """The `graphs_per_iteration` graphs of the next iteration."""
+        return [self.propose(j) for j in range(self.graphs_per_iteration)]
 
     def record(self, graph: Any, returns: float | Sequence[float]) -> None:
         """Add one iteration: the graph tried and its return(s) (one per episode), then refit w."""
@@ -127,10 +197,34 @@ class TargetedInterventionSearch:
         rs = [float(returns)] if np.isscalar(returns) else [float(r) for r in returns]
         if not rs or not all(math.isfinite(r) for r in rs):
             raise ValueError(f"record: returns must be one or more finite numbers; got {returns!r}")
+        if self.graphs_per_iteration != 1:
+            raise ValueError("record takes one graph; a paired search records an iteration with record_paired")
         self._graphs.append(g.astype(np.uint8).ravel())
         self._returns.append(rs)
         for r in rs:  # one row per episode: several episodes of one graph give repeated rows
             self._add_row(self._graphs[-1], r)
+        self._fit()
+
+    def record_paired(self, graphs: Sequence[Any], returns: Sequence[Sequence[float]]) -> None:
+        """Add one iteration of a paired design: its M graphs and returns[j][e], graph j's return on the
+        iteration's episode e (the same E episodes for every graph), then refit w within the episodes."""
+        m, e = self.graphs_per_iteration, self.episodes_per_iteration
+        gs = [np.asarray(g) for g in graphs]
+        if len(gs) != m or any(g.shape != self.graph_shape for g in gs):
+            raise ValueError(f"record_paired: expected {m} graphs of shape {self.graph_shape}")
+        for g in gs:
+            check_binary(g, "record_paired: graph")
+        rs = [[float(r) for r in row] for row in returns]
+        if len(rs) != m or any(len(row) != e for row in rs) or not all(math.isfinite(r) for row in rs for r in row):
+            raise ValueError(f"record_paired: returns must be {m} rows of {e} finite numbers; got {returns!r}")
+        k = self.iteration
+        stacked = np.stack([g.astype(np.uint8).ravel() for g in gs])  # (M, d)
+        self._graphs.append(stacked)
+        self._returns.append([r for row in rs for r in row])
+        for j in range(m):
+            for ep in range(e):
+                self._add_row(stacked[j], rs[j][ep])
+                self._groups.append(k * e + ep)
         self._fit()
 
     def _add_row(self, g: np.ndarray, r: float) -> None:
@@ -148,6 +242,9 @@ class TargetedInterventionSearch:
         self._y.append(r)
 
     def _fit(self) -> None:
+        if self.graphs_per_iteration > 1:
+            self._fit_within_groups()
+            return
         y = np.asarray(self._y)  # (n,)
         n = y.shape[0]
         # Centred Gram matrix K = X_c X_c^T from X X^T (the design is never centred explicitly).
@@ -162,30 +259,74 @@ class TargetedInterventionSearch:
         self.w = x.T @ a - x_mean * a.sum()  # (d,)
         self.intercept = float(y_mean - x_mean @ self.w)
         self.r2_loo = _loo_r2(k, y, self.alpha)
+        if self.rule_z is not None:
+            self.w_se = _ridge_se(x - x_mean, y - y_mean, self.alpha, self.w, n_absorbed=1)
+
+    def _fit_within_groups(self) -> None:
+        """Ridge of return on graph with a fixed effect per (iteration, episode) group, in the primal form."""
+        y = np.asarray(self._y)  # (n,)
+        n = y.shape[0]
+        x = self._x[:n]  # (n, d)
+        groups = np.asarray(self._groups)  # (n,)
+        _, inverse, counts = np.unique(groups, return_inverse=True, return_counts=True)
+
+        def centred(v: np.ndarray) -> np.ndarray:  # v minus its group's mean, row by row
+            sums = np.zeros((counts.size, *v.shape[1:]))
+            np.add.at(sums, inverse, v)
+            return v - (sums / counts.reshape(-1, *([1] * (v.ndim - 1))))[inverse]
+        xc, yc = centred(x), centred(y)  # (n, d), (n,)
+        a = xc.T @ xc + self.alpha * np.eye(self.dim)  # (d, d)
+        self.w = np.linalg.solve(a, xc.T @ yc)  # (d,)
+        self.intercept = float(y.mean() - x.mean(axis=0) @ self.w)
+        self.w_se = _ridge_se(xc, yc, self.alpha, self.w, n_absorbed=counts.size)
+        # LOO R^2 of the within-group fit (the group means held fixed).
+        hat_diag = np.einsum("ij,ji->i", xc, np.linalg.solve(a, xc.T))  # (n,)
+        sst = float((yc ** 2).sum())
+        denom = 1.0 - hat_diag
+        if n < 3 or sst <= 0.0 or np.any(denom <= 1e-12):
+            self.r2_loo = None
+        else:
+            self.r2_loo = 1.0 - float((((yc - xc @ self.w) / denom) ** 2).sum()) / sst
 
     # ------------------------------------------------------------------------------------------------------
     # Results.
     # ------------------------------------------------------------------------------------------------------
     def best_graph(self) -> np.ndarray:
-        """g* = 1[w > 0] (uint8, `graph_shape`): the most probable graph under p(g) ~ exp<w, g>."""
-        return (self.w > 0).astype(np.uint8).reshape(self.graph_shape)
+        """g* (uint8, `graph_shape`) by the search's rule: 1[w > 0] (the most probable graph under
+        p(g) ~ exp<w, g>) or, for "lcb:Z", 1[w > Z se]."""
+        if self.rule_z is None or self.w_se is None:
+            return (self.w > 0).astype(np.uint8).reshape(self.graph_shape)
+        return (self.w > self.rule_z * self.w_se).astype(np.uint8).reshape(self.graph_shape)
+
+    def effects(self) -> dict[str, Any]:
+        """w, its standard errors (None unless a primal fit ran) and t = w / se, each as a graph-shaped list."""
+        se = self.w_se
+        t = None if se is None else np.divide(self.w, se, out=np.zeros_like(self.w), where=se > 0)
+
+        def shaped(v: np.ndarray | None) -> list | None:
+            return None if v is None else np.asarray(v).reshape(self.graph_shape).round(6).tolist()
+
+        return {"w": shaped(self.w), "se": shaped(se), "t": shaped(t)}
 
     def iteration_returns(self) -> list[float]:
-        """Mean return of each recorded iteration."""
+        """Mean return of each recorded iteration (over its graphs and episodes)."""
         return [float(np.mean(r)) for r in self._returns]
 
     def graphs(self) -> np.ndarray:
-        """(iterations, *graph_shape) uint8: every graph tried so far."""
-        return np.stack(self._graphs).reshape(-1, *self.graph_shape) if self._graphs else \
-            np.zeros((0, *self.graph_shape), dtype=np.uint8)
+        """(graphs tried, *graph_shape) uint8: every graph tried so far, in order."""
+        return np.concatenate([g.reshape(-1, self.dim) for g in self._graphs]).reshape(-1, *self.graph_shape) \
+            if self._graphs else np.zeros((0, *self.graph_shape), dtype=np.uint8)
 
     def best_sampled(self) -> tuple[float, np.ndarray, int] | None:
-        """(mean return, graph, iteration) of the best iteration so far (the first on ties), or None."""
+        """(mean return, graph, iteration) of the best graph tried so far (the first on ties), or None."""
         if not self._graphs:
             return None
-        rets = self.iteration_returns()
-        i = int(np.argmax(rets))
-        return rets[i], self._graphs[i].reshape(self.graph_shape).copy(), i
+        m, e = self.graphs_per_iteration, self.episodes_per_iteration
+        per_graph = [(float(np.mean(r[j * e:(j + 1) * e])), g.reshape(m, -1)[j], k)
+                     for k, (g, r) in enumerate(zip(self._graphs, self._returns)) for j in range(m)]
+        i = int(np.argmax([p[0] for p in per_graph]))
+        ret, g, k = per_graph[i]
+        return ret, g.reshape(self.graph_shape).copy(), k
 
     def diagnostics(self) -> dict[str, Any]:
         """Summary numbers of the search so far (JSON-serialisable)."""
@@ -206,11 +347,13 @@ class TargetedInterventionSearch:
     # ------------------------------------------------------------------------------------------------------
     # The loop.
     # ------------------------------------------------------------------------------------------------------
-    def run(self, reward_fn: RewardFn, iterations: int = 50, trace_path: str | Path | None = None) -> dict[str, Any]:
+    def run(self, reward_fn: RewardFn | BatchRewardFn, iterations: int = 50,
+            trace_path: str | Path | None = None, batch: bool = False) -> dict[str, Any]:
         """Run until `iterations` iterations are recorded; returns `diagnostics()`.
 
         trace_path: JSONL trace (see the module docstring). If it exists the search resumes from it; this
-        object must then be fresh (nothing recorded yet)."""
+        object must then be fresh (nothing recorded yet).
+        batch: reward_fn takes the list of an iteration's (graph, episode) pairs and returns their returns."""
         if not isinstance(iterations, int) or iterations < 0:
             raise ValueError(f"iterations must be an int >= 0; got {iterations!r}")
         trace = Path(trace_path) if trace_path is not None else None
@@ -223,17 +366,24 @@ class TargetedInterventionSearch:
                 with atomic_path(trace) as tmp:
                     tmp.write_text(json.dumps({"type": "header", "format": TRACE_FORMAT, **self.settings()}) + "\n")
 
+        m, e_n = self.graphs_per_iteration, self.episodes_per_iteration
         while self.iteration < iterations:
             k = self.iteration
-            g = self.propose()
-            returns = []
-            for e in range(self.episodes_per_iteration):
-                r = float(reward_fn(g.copy(), k * self.episodes_per_iteration + e))
-                if not math.isfinite(r):
-                    raise ValueError(f"reward_fn returned a non-finite return {r!r} at iteration {k}")
-                returns.append(r)
-            self.record(g, returns)
-            line = self._trace_line(k, g, returns)
+            graphs = self.propose_all()
+            pairs = [(g.copy(), k * e_n + e) for g in graphs for e in range(e_n)]
+            flat = list(reward_fn(pairs)) if batch else [reward_fn(g, e) for g, e in pairs]
+            if len(flat) != len(pairs):
+                raise ValueError(f"reward_fn returned {len(flat)} returns for {len(pairs)} episodes at iteration {k}")
+            flat = [float(r) for r in flat]
+            if not all(math.isfinite(r) for r in flat):
+                raise ValueError(f"reward_fn returned a non-finite return at iteration {k}: {flat}")
+            returns = [flat[j * e_n:(j + 1) * e_n] for j in range(m)]  # (M, E)
+            if m == 1:
+                self.record(graphs[0], returns[0])
+                line = self._trace_line(k, graphs[0], returns[0])
+            else:
+                self.record_paired(graphs, returns)
+                line = self._trace_line_paired(k, graphs, returns)
             logger.info("search iteration %d: return %.3f, running mean %.3f, kept %.3f, LOO R^2 %s", k,
                         line["return"], line["running_mean"], line["kept_fraction"], line["r2_loo"])
             if trace is not None:
@@ -254,6 +404,20 @@ class TargetedInterventionSearch:
             "graph": pack_graph(g),
         }
 
+    def _trace_line_paired(self, k: int, graphs: list[np.ndarray], returns: list[list[float]]) -> dict[str, Any]:
+        rets = self.iteration_returns()
+        return {
+            "type": "iteration",
+            "iteration": k,
+            "returns": returns,
+            "return": rets[-1],
+            "running_mean": float(np.mean(rets)),
+            "kept_fraction": float(np.mean([g.mean() for g in graphs])),
+            "best_graph_kept_fraction": float(self.best_graph().mean()),
+            "r2_loo": self.r2_loo,
+            "graphs": [pack_graph(g) for g in graphs],
+        }
+
     def resume(self, trace_path: str | Path) -> int:
         """Replay a trace written by `run` into this (fresh) search; returns the number of iterations replayed."""
         trace = Path(trace_path)
@@ -266,8 +430,8 @@ class TargetedInterventionSearch:
         if header.get("format") != TRACE_FORMAT:
             raise ValueError(f"search trace {trace} has format {header.get('format')!r}; expected {TRACE_FORMAT}")
         mine = self.settings()
-        for key in _HEADER_KEYS:
-            if header.get(key) != mine[key]:
+        for key in (*_HEADER_KEYS, *_OPTIONAL_KEYS):
+            if header.get(key, _OPTIONAL_KEYS.get(key)) != mine.get(key, _OPTIONAL_KEYS.get(key)):
                 raise ValueError(
                     f"search trace {trace} was written with {key}={header.get(key)!r}, but this search has "
                     f"{key}={mine[key]!r}"
@@ -276,13 +440,18 @@ class TargetedInterventionSearch:
             k = self.iteration
             if line.get("type") != "iteration" or line.get("iteration") != k:
                 raise ValueError(f"search trace {trace}: expected iteration {k}, got {line.get('iteration')!r}")
-            g = unpack_graph(line["graph"], self.graph_shape)
-            if not np.array_equal(g, self.propose()):
+            packed = line["graphs"] if self.graphs_per_iteration > 1 else [line["graph"]]
+            graphs = [unpack_graph(text, self.graph_shape) for text in packed]
+            if len(graphs) != self.graphs_per_iteration or not all(
+                    np.array_equal(g, p) for g, p in zip(graphs, self.propose_all())):
                 raise ValueError(
-                    f"search trace {trace}: the graph recorded at iteration {k} is not the one this search "
+                    f"search trace {trace}: the graph(s) recorded at iteration {k} are not the ones this search "
                     "proposes (a different seed, code version or edited trace)"
                 )
-            self.record(g, line["returns"])
+            if self.graphs_per_iteration > 1:
+                self.record_paired(graphs, line["returns"])
+            else:
+                self.record(graphs[0], line["returns"])
         return self.iteration
 
 
@@ -295,6 +464,22 @@ def _finite(v: Any) -> bool:
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:
     return 0.5 * (1.0 + np.tanh(0.5 * x))  # overflow-free
+
+
+def _ridge_se(xc: np.ndarray, yc: np.ndarray, alpha: float, w: np.ndarray, n_absorbed: int) -> np.ndarray | None:
+    """(d,) standard errors of ridge coefficients w fitted on the centred design xc (n, d) and returns yc (n,):
+    the sandwich A^-1 X^T X A^-1 sigma^2 with A = X^T X + alpha I, sigma^2 = RSS / (n - n_absorbed - d)
+    (n_absorbed: means subtracted, 1 for an intercept, one per group for fixed effects). None when d > the
+    primal limit or there are too few rows for sigma^2."""
+    n, d = xc.shape
+    dof = n - n_absorbed - d
+    if d > MAX_PRIMAL_DIM or dof < 1:
+        return None
+    sigma2 = float(((yc - xc @ w) ** 2).sum()) / dof
+    xtx = xc.T @ xc  # (d, d)
+    a_inv = np.linalg.inv(xtx + alpha * np.eye(d))  # (d, d)
+    cov = sigma2 * a_inv @ xtx @ a_inv  # (d, d)
+    return np.sqrt(np.clip(np.diag(cov), 0.0, None))
 
 
 def _loo_r2(k: np.ndarray, y: np.ndarray, alpha: float) -> float | None:

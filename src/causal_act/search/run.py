@@ -46,7 +46,7 @@ from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, save_graph
 from causal_act.policies.checkpoint import MODEL_FILE, load_checkpoint
 from causal_act.search.intervention import TargetedInterventionSearch
 from causal_act.seeds import OOD_SCENE, SEED_RANGES, purpose_of
-from causal_act.utils.io import append_jsonl, write_json_atomic
+from causal_act.utils.io import append_jsonl, read_jsonl, write_json_atomic
 from causal_act.utils.provenance import provenance
 
 TRACE_FILE = "trace.jsonl"
@@ -120,6 +120,9 @@ def run_search(
     ood_log: str | Path | None = DEFAULT_OOD_LOG,
     why: str = "unspecified",
     granularity: str | None = None,
+    graphs_per_iteration: int = 1,
+    keep_probability: float | None = None,
+    rule: str = "positive",
     progress: bool = True,
 ) -> dict:
     """Run (or resume) the search; returns the summary (also written to out_dir/search_summary.json).
@@ -132,7 +135,9 @@ def run_search(
         episodes_per_iteration: episodes per graph, each one (g, return) pair of the fit.
         temperature, alpha, search_seed: see `TargetedInterventionSearch`.
         seed_start: the seed of episode 0; episode e runs on seed_start + e.
-        workers: processes for the episodes of one iteration (used only when episodes_per_iteration > 1).
+        workers: processes for the episodes of one iteration (used when it has more than one).
+        graphs_per_iteration, keep_probability, rule: the paired design, the fixed proposal probability and the
+            rule from fit to g* (see `TargetedInterventionSearch`); the defaults are the authors' search.
         query_every / temporal_ensemble: the inference mode (see PolicyRunner); use the final evaluation's.
         granularity: the search space, if not the policy's own granularity. Only for an `element` policy, whose
             input any coarser graph expands to (token, channel, grid:RxC): a few bits are identifiable from 50
@@ -162,7 +167,10 @@ def run_search(
     search_granularity, to_policy_graph = _search_space(config, granularity)
     search_shape = graph_shape(search_granularity, model.feature_shape())
     search = TargetedInterventionSearch(search_shape, temperature=temperature, alpha=alpha,
-                                        episodes_per_iteration=episodes_per_iteration, seed=search_seed)
+                                        episodes_per_iteration=episodes_per_iteration, seed=search_seed,
+                                        graphs_per_iteration=graphs_per_iteration,
+                                        keep_probability=keep_probability, rule=rule)
+    per_iteration = graphs_per_iteration * episodes_per_iteration  # episodes run per iteration
     n_episodes = iterations * episodes_per_iteration
     seeds = [seed_start + e for e in range(n_episodes)]
     check_search_seeds(seeds, extra)
@@ -201,31 +209,28 @@ def run_search(
     with ExitStack() as stack:
         stack.callback(bar.close)
         tasks = stack.enter_context(episode_tasks(ckpt_dir, scene, pipeline, runner_kwargs, None,
-                                                  min(workers, episodes_per_iteration)))
+                                                  min(workers, per_iteration)))
 
-        def reward_fn(graph: np.ndarray, episode: int) -> float:
-            # run() asks for the episodes of an iteration one by one, with the same graph: the first call of
-            # an iteration runs all of them (in parallel with a pool) and the others read the results.
-            k, e = divmod(episode, episodes_per_iteration)
-            if e == 0:
-                if state["first_iteration"] is None:
-                    state["first_iteration"] = k
-                bar.update(k - bar.n)  # iterations recorded so far, resumed ones included
-                ep_seeds = [seed_start + k * episodes_per_iteration + i for i in range(episodes_per_iteration)]
-                policy_graph = to_policy_graph(graph)
-                records = sorted(tasks.run(worker_episode, [(s, None, policy_graph) for s in ep_seeds]),
-                                 key=lambda r: r["seed"])
-                for i, rec in enumerate(records):
-                    rec.update(iteration=k, episode=k * episodes_per_iteration + i,
-                               kept_fraction=round(float(graph.mean()), 6), settings_key=key)
-                    append_jsonl(episodes_path, rec)
-                state["iteration"], state["returns"] = k, [r["return"] for r in records]
-                done = search.iteration_returns() + [float(np.mean(state["returns"]))]
-                bar.set_postfix(ret=f"{done[-1]:.0f}", mean=f"{np.mean(done):.1f}")
-            assert state["iteration"] == k, "episodes of an iteration are asked for in order"
-            return state["returns"][e]
+        def reward_fn(pairs: list[tuple[np.ndarray, int]]) -> list[float]:
+            # Every (graph, episode) pair of one iteration at once, in parallel with a pool. In a paired design
+            # the iteration's graphs share its episodes, so row i of the ledger is graph i // E, episode i % E.
+            k = pairs[0][1] // episodes_per_iteration
+            if state["first_iteration"] is None:
+                state["first_iteration"] = k
+            bar.update(k - bar.n)  # iterations recorded so far, resumed ones included
+            jobs = [(i, seed_start + e, to_policy_graph(g)) for i, (g, e) in enumerate(pairs)]
+            records = [rec for _, rec in sorted(tasks.run(_numbered_episode, jobs), key=lambda r: r[0])]
+            for i, ((g, e), rec) in enumerate(zip(pairs, records)):
+                rec.update(iteration=k, episode=e, kept_fraction=round(float(g.mean()), 6), settings_key=key)
+                if graphs_per_iteration > 1:
+                    rec["graph_index"] = i // episodes_per_iteration
+                append_jsonl(episodes_path, rec)
+            returns = [r["return"] for r in records]
+            done = search.iteration_returns() + [float(np.mean(returns))]
+            bar.set_postfix(ret=f"{done[-1]:.0f}", mean=f"{np.mean(done):.1f}")
+            return returns
 
-        diagnostics = search.run(reward_fn, iterations=iterations, trace_path=trace)
+        diagnostics = search.run(reward_fn, iterations=iterations, trace_path=trace, batch=True)
         bar.update(search.iteration - bar.n)
 
         # The picture's frame: the first search episode's scene at reset, through the checkpoint's pipeline.
@@ -240,10 +245,11 @@ def run_search(
     if not np.any(search.w):
         note("warning: every search return was the same, so w = 0 and g* = 1[w > 0] keeps nothing; "
              "the search had no signal (does the policy ever touch the cube?)")
-    episodes = _search_episodes(episodes_path, key, search.iteration * episodes_per_iteration)
-    n_done = search.iteration * episodes_per_iteration
+    episodes = _search_episodes(episodes_path, key, search.iteration * episodes_per_iteration, graphs_per_iteration)
+    n_done = search.iteration * episodes_per_iteration  # seeds used (a paired design reuses each per graph)
     search_settings = {"iterations": search.iteration, "episodes_per_iteration": episodes_per_iteration,
-                       "temperature": temperature, "alpha": alpha, "search_seed": search_seed,
+                       "graphs_per_iteration": graphs_per_iteration, "keep_probability": keep_probability,
+                       "rule": rule, "temperature": temperature, "alpha": alpha, "search_seed": search_seed,
                        "seed_start": seed_start, "seed_last": seed_start + n_done - 1,
                        "scene": scene.name, "query": runner_kwargs}
     diag = {"r2_loo": diagnostics["r2_loo"], "kept_fraction": diagnostics["best_graph_kept_fraction"],
@@ -259,6 +265,7 @@ def run_search(
         "feature_shape": list(model.feature_shape()),
         "checkpoint": str(ckpt_dir), "ckpt_sha256": ckpt_sha, "source": str(trace),
         "search": search_settings, "diagnostics": diag,
+        "effects": search.effects() if best.size <= 4096 else None,
     })
 
     _draw_search(out_dir, frame, search, best, search_granularity, model.feature_shape(), config.backbone_stride,
@@ -279,6 +286,7 @@ def run_search(
                         "seconds_per_new_iteration": round(wall / (search.iteration - resumed), 3)
                         if search.iteration > resumed else None},
         "returns": returns,
+        "effects": search.effects() if best.size <= 4096 else None,
         "search_episodes": {k: int(sum(r[k] for r in episodes)) for k in ("touched", "lifted", "transferred")}
         | {"n": len(episodes)},
         "episode_steps": C.EPISODE_STEPS,
@@ -290,6 +298,12 @@ def run_search(
     }
     write_json_atomic(out_dir / SUMMARY_FILE, summary)
     return summary
+
+
+def _numbered_episode(i: int, seed: int, graph: np.ndarray) -> tuple[int, dict]:
+    """(i, the episode's record): a pool returns results as they finish, and a paired design's episodes share
+    their seeds, so the job's number puts them back in order."""
+    return i, worker_episode(seed, None, graph)
 
 
 def _draw_search(out_dir: Path, frame: np.ndarray, search: TargetedInterventionSearch, best: np.ndarray,
@@ -317,14 +331,18 @@ def _search_space(config, granularity: str | None):
     own = config.graph_granularity
     if granularity is None or granularity == own:
         return own, lambda g: g
-    if own != "element":
+    coarse = granularity.startswith("grid:")
+    if own != "element" and not (own == "token" and coarse):
         raise ValueError(f"--granularity {granularity!r}: a search space other than the policy's own needs an "
-                         f"'element' policy (any graph expands to it); this policy uses {own!r} graphs")
+                         f"'element' policy (any graph expands to it) or a 'token' policy searched at grid:RxC; "
+                         f"this policy uses {own!r} graphs")
     feature_shape = config.feature_shape()
     try:
         graph_shape(granularity, feature_shape)
     except ValueError as exc:
         raise ValueError(f"--granularity {granularity!r}: {exc}") from None
+    if own == "token":  # a block of cells -> its cells
+        return granularity, lambda g: expand_graph(g, granularity, feature_shape)[0, 0]  # (H', W')
     return granularity, lambda g: expand_graph(g, granularity, feature_shape)[0]  # (D, H', W')
 
 
@@ -345,7 +363,14 @@ def _check_or_write_settings(path: Path, settings: dict) -> None:
         write_json_atomic(path, plain)
 
 
-def _search_episodes(path: Path, key: str, n: int) -> list[dict]:
-    """The records of episodes 0..n-1 of this search (the last one of each, if a kill made a rerun repeat it)."""
-    by_episode, _ = resumed_records(path, key, by="episode")
-    return [by_episode[e] for e in range(n) if e in by_episode]
+def _search_episodes(path: Path, key: str, n: int, graphs_per_iteration: int = 1) -> list[dict]:
+    """The records of episodes 0..n-1 of this search, every graph's in a paired design (the last one of each,
+    if a kill made a rerun repeat it)."""
+    if graphs_per_iteration == 1:
+        by_episode, _ = resumed_records(path, key, by="episode")
+        return [by_episode[e] for e in range(n) if e in by_episode]
+    latest: dict[tuple[int, int], dict] = {}
+    for rec in read_jsonl(path):
+        if rec.get("settings_key") == key and rec.get("episode", n) < n:
+            latest[(rec["episode"], rec.get("graph_index", 0))] = rec
+    return [latest[k] for k in sorted(latest)]
