@@ -836,3 +836,21 @@ def test_nan_or_edited_normalization_in_config_json_is_refused_naming_the_field(
         assert main(["eval", "--ckpt", str(ckpt), "--scene", "distractors", "--episodes", "1",
                      "--out", str(tmp_path / "ev")]) == 2
         assert "config.json: 'normalization'" in capsys.readouterr().err and not (tmp_path / "ev").exists()
+
+
+def test_a_zero_length_episode_is_refused_naming_the_file_before_run_json(tmp_path, capsys):
+    import h5py
+
+    data = _dataset(tmp_path / "data", episodes=3)
+    with h5py.File(data / "episode_1.hdf5", "r+") as f:  # the same file, every array cut to zero steps
+        names = []
+        f.visititems(lambda name, obj: names.append(name) if isinstance(obj, h5py.Dataset) and obj.ndim >= 1
+                     and obj.shape[0] == STEPS else None)
+        for name in names:
+            value = f[name][:0]
+            del f[name]
+            f.create_dataset(name, data=value)
+    assert main(["train", "--data", str(data), "--out", str(tmp_path / "run"), "--steps", "2"]) == 2
+    err = capsys.readouterr().err
+    assert f"{data / 'episode_1.hdf5'}: key '/action' has no steps" in err
+    assert not (tmp_path / "run" / "run.json").exists()

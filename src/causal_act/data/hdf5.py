@@ -92,6 +92,8 @@ def read_episode(path: str | Path, cameras: tuple[str, ...] | None = None, load_
                 raise DatasetError(f"{path}: missing key '{key}'")
         qpos, qvel, action = (_read(path, f, k) for k in (QPOS, QVEL, ACTION))
         steps = len(action)
+        if steps == 0:
+            raise DatasetError(f"{path}: key '{ACTION}' has no steps (a zero-length episode cannot be trained on)")
         for key, arr, width in ((QPOS, qpos, STATE_DIM), (QVEL, qvel, STATE_DIM), (ACTION, action, ACTION_DIM)):
             if arr.ndim != 2 or arr.shape != (steps, width):
                 raise DatasetError(f"{path}: key '{key}' has shape {arr.shape}, expected ({steps}, {width})")
