@@ -672,3 +672,12 @@ def test_search_options_are_validated():
         TargetedInterventionSearch((64, 8, 10), graphs_per_iteration=2)
     with pytest.raises(ValueError, match="record_paired"):
         TargetedInterventionSearch((3,), graphs_per_iteration=2).record(np.ones(3, np.uint8), 1.0)
+
+
+@pytest.mark.parametrize("image_hw,cells_hw", [((120, 160), (8, 10)), ((480, 640), (15, 20)), ((96, 128), (3, 4))])
+def test_pictures_map_pixels_to_cells_as_the_image_site_policy_blanks_them(image_hw, cells_hw):
+    from causal_act.visualize.graphs import cells_to_image
+
+    cells = torch.arange(cells_hw[0] * cells_hw[1], dtype=torch.float32).reshape(1, 1, *cells_hw)
+    policy_map = torch.nn.functional.interpolate(cells, size=image_hw, mode="nearest")[0, 0].numpy()
+    np.testing.assert_array_equal(cells_to_image(cells[0, 0].numpy(), image_hw, None), policy_map)

@@ -201,6 +201,8 @@ def test_paired_search_runs_every_graph_of_an_iteration_on_its_seeds(tmp_path):
         [(k, j, SEARCH + k) for k in range(2) for j in range(3)]
     assert summary["search_episodes"]["n"] == 6 and summary["settings"]["rule"] == "lcb:1"
     assert summary["graph_shape"] == [1, 2] and len(summary["effects"]["se"][0]) == 2  # 6 rows - 2 seeds - 2 bits
+    for name in ("graph_view.png", "search_fit.png", "graph_heatmap.png"):
+        assert (tmp_path / "s" / name).stat().st_size > 0
     header = read_jsonl(tmp_path / "s" / "trace.jsonl")[0]
     assert header["graphs_per_iteration"] == 3 and header["keep_probability"] == 0.5
     g, meta = load_graph(tmp_path / "s" / "graph_best_grid1x2.npy", expected_shape=(2, 2))  # the policy's cells

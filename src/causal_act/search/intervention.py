@@ -298,6 +298,20 @@ class TargetedInterventionSearch:
             return (self.w > 0).astype(np.uint8).reshape(self.graph_shape)
         return (self.w > self.rule_z * self.w_se).astype(np.uint8).reshape(self.graph_shape)
 
+    def fitted(self) -> tuple[np.ndarray, np.ndarray]:
+        """(predicted, observed) return of every episode under the current fit; in a paired design both are
+        within their seed's group (its mean subtracted), which is what the fit explains."""
+        n = len(self._y)
+        x, y = self._x[:n], np.asarray(self._y)
+        if self.graphs_per_iteration == 1:
+            return x @ self.w + self.intercept, y
+        _, inverse = np.unique(np.asarray(self._groups), return_inverse=True)
+        pred = x @ self.w
+
+        def centred(v: np.ndarray) -> np.ndarray:
+            return v - (np.bincount(inverse, v) / np.bincount(inverse))[inverse]
+        return centred(pred), centred(y)
+
     def effects(self) -> dict[str, Any]:
         """w, its standard errors (None unless a primal fit ran) and t = w / se, each as a graph-shaped list."""
         se = self.w_se

@@ -55,6 +55,8 @@ CONFIG_FILE = "search_config.json"
 SUMMARY_FILE = "search_summary.json"
 HEATMAP_FILE = "graph_heatmap.png"
 CURVE_FILE = "search_curve.png"
+FIT_FILE = "search_fit.png"
+VIEW_FILE = "graph_view.png"  # image-site policies: the camera frame as the policy sees it under g*
 
 
 def run_folder(ckpt_dir: Path) -> Path:
@@ -268,8 +270,9 @@ def run_search(
         "effects": search.effects() if best.size <= 4096 else None,
     })
 
-    _draw_search(out_dir, frame, search, best, search_granularity, model.feature_shape(), config.backbone_stride,
-                 scene.name, episodes_per_iteration)
+    image_site = getattr(config, "graph_site", "features") == "image"
+    _draw_search(out_dir, frame, search, best, search_granularity, model.feature_shape(),
+                 None if image_site else config.backbone_stride, scene.name, episodes_per_iteration, image_site)
 
     summary = {
         "ckpt": str(ckpt_dir),
@@ -292,7 +295,8 @@ def run_search(
         "episode_steps": C.EPISODE_STEPS,
         "best_graph": str(best_path),
         "files": {"trace": str(trace), "episodes": str(episodes_path), "heatmap": str(out_dir / HEATMAP_FILE),
-                  "curve": str(out_dir / CURVE_FILE)},
+                  "curve": str(out_dir / CURVE_FILE), "fit": str(out_dir / FIT_FILE)}
+        | ({"view": str(out_dir / VIEW_FILE)} if image_site else {}),
         "settings_key": key,
         **provenance(),
     }
@@ -307,10 +311,13 @@ def _numbered_episode(i: int, seed: int, graph: np.ndarray) -> tuple[int, dict]:
 
 
 def _draw_search(out_dir: Path, frame: np.ndarray, search: TargetedInterventionSearch, best: np.ndarray,
-                 granularity: str, feature_shape, stride: int, scene_name: str, episodes_per_iteration: int) -> None:
-    """out_dir/graph_heatmap.png (g* and the next proposal's P(keep), per cell, over `frame`) and
-    out_dir/search_curve.png (the return of every iteration)."""
-    from causal_act.visualize.graphs import graph_heatmap, search_curve  # matplotlib: only for the pictures
+                 granularity: str, feature_shape, stride: int | None, scene_name: str, episodes_per_iteration: int,
+                 image_site: bool = False) -> None:
+    """out_dir/graph_heatmap.png (g* and the next proposal's P(keep), per cell, over `frame`; stride None for an
+    image-site policy, whose cells split the image evenly), out_dir/search_curve.png (the return of every
+    iteration), out_dir/search_fit.png (observed against predicted returns) and, for an image-site policy,
+    out_dir/graph_view.png (the frame as the policy sees it under g*)."""
+    from causal_act.visualize.graphs import graph_heatmap, graph_view, search_curve, search_fit  # matplotlib
 
     def cells(g):  # (H', W') fraction of the feature entries kept (or kept with probability p) per cell
         return graph_to_cells(expand_graph(g, granularity, feature_shape)[0])
@@ -321,6 +328,17 @@ def _draw_search(out_dir: Path, frame: np.ndarray, search: TargetedInterventionS
                   stride=stride, labels=["fraction kept per cell", "mean P(keep) per cell"],
                   suptitle=f"{scene_name}, {granularity} graph {tuple(best.shape)}, {search.iteration} iterations")
     r2 = search.r2_loo
+    r2_text = "n/a" if r2 is None else f"{r2:.2f}"
+    paired = search.graphs_per_iteration > 1
+    predicted, observed = search.fitted()
+    search_fit(out_dir / FIT_FILE, predicted, observed,
+               title=f"{scene_name}: {len(observed)} episodes; LOO R^2 {r2_text}"
+                     + (" (within seeds)" if paired else ""),
+               xlabel="predicted return" + (" - the seed's mean" if paired else ""),
+               ylabel="observed return" + (" - the seed's mean" if paired else ""))
+    if image_site:
+        graph_view(out_dir / VIEW_FILE, [frame], cells(best), [scene_name],
+                   suptitle=f"g* ({search.rule}): {best.mean():.0%} of the {granularity} graph kept")
     search_curve(out_dir / CURVE_FILE, search.iteration_returns(),
                  title=f"search in {scene_name}: {search.iteration} iterations x {episodes_per_iteration} episode(s)"
                        f"; LOO R^2 {'n/a' if r2 is None else f'{r2:.2f}'}")

@@ -13,21 +13,37 @@ import numpy as np  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 
-def cells_to_image(cells: np.ndarray, image_hw: Sequence[int], stride: int) -> np.ndarray:
-    """(H, W) nearest-neighbour upsampling of an (H', W') map of feature cells to the image.
+def pixel_cells(n_pixels: int, n_cells: int, stride: int | None) -> np.ndarray:
+    """(n_pixels,) the cell of each pixel row (or column).
 
-    Pixel row y belongs to cell y // stride (the backbone's output stride), clipped to the last cell: the
-    cells of a strided ResNet cover stride x stride blocks from the top-left corner, the last row / column
-    also taking any remainder."""
+    stride given (a feature-site graph): pixel y belongs to cell y // stride (the backbone's output stride),
+    clipped to the last cell: the cells of a strided ResNet cover stride x stride blocks from the top-left
+    corner, the last row / column also taking any remainder. stride None (an image-site graph): the image
+    is split evenly, pixel y in cell floor(y * n_cells / n_pixels), as the policy blanks its patches
+    (nearest-neighbour upsampling of the cell mask)."""
+    y = np.arange(n_pixels)
+    if stride is None:
+        return y * n_cells // n_pixels
+    return np.minimum(y // stride, n_cells - 1)
+
+
+def cells_to_image(cells: np.ndarray, image_hw: Sequence[int], stride: int | None) -> np.ndarray:
+    """(H, W) nearest-neighbour upsampling of an (H', W') map of cells to the image (see `pixel_cells`)."""
     h, w = (int(v) for v in image_hw)
     ch, cw = cells.shape
-    rows = np.minimum(np.arange(h) // stride, ch - 1)
-    cols = np.minimum(np.arange(w) // stride, cw - 1)
+    rows, cols = pixel_cells(h, ch, stride), pixel_cells(w, cw, stride)
     return np.asarray(cells)[rows[:, None], cols[None, :]]  # (H, W)
 
 
+def _cell_edges(n_pixels: int, n_cells: int, stride: int | None) -> list[int]:
+    """The first pixel of each cell after the first."""
+    idx = pixel_cells(n_pixels, n_cells, stride)
+    return [int(np.flatnonzero(idx == c)[0]) for c in range(1, n_cells) if (idx == c).any()]
+
+
 def graph_heatmap(out: str | Path, frame: np.ndarray, cell_maps: Sequence[np.ndarray], titles: Sequence[str],
-                  stride: int, suptitle: str = "", labels: Sequence[str] | None = None, alpha: float = 0.55) -> Path:
+                  stride: int | None, suptitle: str = "", labels: Sequence[str] | None = None,
+                  alpha: float = 0.55) -> Path:
     """One panel per (H', W') map in `cell_maps` (values in [0, 1], e.g. the fraction of a graph's entries kept
     per cell), each upsampled to the (H, W, 3) frame and overlaid on it; `labels` name the colour bars."""
     frame = np.asarray(frame)
@@ -41,10 +57,10 @@ def graph_heatmap(out: str | Path, frame: np.ndarray, cell_maps: Sequence[np.nda
         im = ax.imshow(cells_to_image(cells, (h, w), stride), cmap="viridis", vmin=0.0, vmax=1.0, alpha=alpha,
                        interpolation="nearest")
         # Cell boundaries, so that a coarse grid reads as cells rather than as a blur.
-        for y in range(1, cells.shape[0]):
-            ax.axhline(min(y * stride, h) - 0.5, color="white", lw=0.4, alpha=0.6)
-        for x in range(1, cells.shape[1]):
-            ax.axvline(min(x * stride, w) - 0.5, color="white", lw=0.4, alpha=0.6)
+        for y in _cell_edges(h, cells.shape[0], stride):
+            ax.axhline(y - 0.5, color="white", lw=0.4, alpha=0.6)
+        for x in _cell_edges(w, cells.shape[1], stride):
+            ax.axvline(x - 0.5, color="white", lw=0.4, alpha=0.6)
         ax.set_title(title, fontsize=9)
         ax.axis("off")
         fig.colorbar(im, ax=ax, fraction=0.035, pad=0.02, label=label)
@@ -65,6 +81,44 @@ def search_curve(out: str | Path, returns: Sequence[float], title: str = "") -> 
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("iteration (sampled graph)")
     ax.set_ylabel("episode return (sum of staged rewards)")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    return _save(fig, out)
+
+
+def graph_view(out: str | Path, frames: Sequence[np.ndarray], cells: np.ndarray, titles: Sequence[str],
+               suptitle: str = "", blank: Sequence[float] = (0.485, 0.456, 0.406)) -> Path:
+    """What an image-site policy sees under a graph: each (H, W, 3) uint8 frame as is (top row) and with the
+    patches of the dropped cells blanked to `blank` (the ImageNet mean colour the policy uses; bottom row)."""
+    n = len(frames)
+    h, w = np.asarray(frames[0]).shape[:2]
+    keep = cells_to_image(np.asarray(cells, dtype=np.float64), (h, w), None)[..., None]  # (H, W, 1)
+    fill = np.asarray(blank, dtype=np.float64) * 255.0
+    fig, axes = plt.subplots(2, n, figsize=(4.2 * n, 2 * 4.2 * h / w + 0.8), dpi=110, squeeze=False)
+    for j, (frame, title) in enumerate(zip(frames, titles)):
+        frame = np.asarray(frame, dtype=np.float64)
+        seen = frame * keep + fill * (1.0 - keep)
+        for i, (img, what) in enumerate(((frame, "camera"), (seen, "what the policy sees"))):
+            axes[i, j].imshow(img.astype(np.uint8), interpolation="nearest")
+            axes[i, j].set_title(f"{title}: {what}", fontsize=8)
+            axes[i, j].axis("off")
+    if suptitle:
+        fig.suptitle(suptitle, fontsize=10)
+    return _save(fig, out)
+
+
+def search_fit(out: str | Path, predicted: Sequence[float], observed: Sequence[float], title: str = "",
+               xlabel: str = "predicted return", ylabel: str = "observed return") -> Path:
+    """The search's fit: each episode's observed return against the linear model's prediction."""
+    p, o = np.asarray(predicted, dtype=np.float64), np.asarray(observed, dtype=np.float64)
+    fig, ax = plt.subplots(figsize=(4.8, 4.4), dpi=110)
+    ax.plot(p, o, "o", ms=3.0, alpha=0.5)
+    if len(p):
+        lo, hi = float(min(p.min(), o.min())), float(max(p.max(), o.max()))
+        ax.plot([lo, hi], [lo, hi], "k--", lw=0.8, label="observed = predicted")
+        ax.legend(fontsize=8, loc="best")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
     return _save(fig, out)
