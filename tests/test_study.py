@@ -574,6 +574,38 @@ def test_the_masking_only_row_is_an_extra_on_seed_0_outside_the_papers_tables(tm
     assert "Causal-ACT (masking only)" not in {r["method"] for r in table2}
 
 
+def test_the_image_site_rows_train_their_options_and_search_with_theirs(tmp_path, fake_stages):
+    cfg = _cfg(tmp_path, methods=("Causal-ACT", "img", "random_img", "full_img"), train_seeds=(0,))
+    stages = {s.name: s for s in plan_stages(cfg)}
+    train = stages["train-causal_img_s0"].params
+    assert train["policy_config"]["graph_site"] == "image" and train["policy_config"]["graph_encoding"] == "add"
+    search = stages["search-causal_img_s0"]
+    assert search.params["search_options"] == {"graphs_per_iteration": 4, "keep_probability": 0.5, "rule": "lcb:2"}
+    assert search.cost_s == pytest.approx(4 * stages["search-causal_s0"].cost_s)  # 4 graphs an iteration
+    assert "search_options" not in stages["search-causal_s0"].params  # the paper's search keeps its parameters
+    assert {n for n in stages if n.startswith("eval-")} == {
+        "eval-causal_s0-id", "eval-causal_s0-ood", "eval-img_s0-id", "eval-img_s0-ood", "eval-random_img_s0-ood",
+        "eval-full_img_s0-ood"}
+    assert run_study(cfg, pool="inline", **QUIET).ok
+    extras = {r["method"] for r in json.loads((cfg.out / "extras.json").read_text())["rows"]}
+    assert extras == {"Causal-ACT, image site (searched graph)", "Causal-ACT, image site (random graph)",
+                      "Causal-ACT, image site (full graph)"}
+
+
+def test_a_training_from_before_a_config_field_existed_is_unchanged_at_the_fields_default(tmp_path, fake_stages):
+    cfg = _cfg(tmp_path, methods=("Causal-ACT",), train_seeds=(0,))
+    run_study(cfg, pool="inline", **QUIET)
+    stage_file = cfg.out / "stages" / "train-causal_s0.json"
+    record = json.loads(stage_file.read_text())
+    for name in ("graph_site", "graph_p_max"):  # fields added after the committed study trained
+        del record["params"]["policy_config"][name]
+    stage_file.write_text(json.dumps(record))
+    assert [s.name for s in needed_stages(plan_stages(cfg))] == ["tables"]
+    record["params"]["policy_config"]["graph_p"] = 0.4  # a field that did change still counts
+    stage_file.write_text(json.dumps(record))
+    assert plan_status(plan_stages(cfg))["train-causal_s0"] == CHANGED
+
+
 def test_the_extra_row_is_read_against_causal_act_and_act_on_the_seeds_they_share(tmp_path):
     """extras.md/json: the masking-only row minus Causal-ACT and minus ACT, paired by training seed (the mask row
     has seed 0 only), split by split; a split the other row lacks is 'not run yet', not a number."""

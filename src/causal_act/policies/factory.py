@@ -69,6 +69,11 @@ def policy_config(policy: str, preset: str, overrides: dict[str, Any] | None = N
     return config.replace(**overrides)
 
 
+def policy_config_class(policy: str) -> type:
+    """The config dataclass of a policy type (or alias)."""
+    return policy_class(policy).config_class
+
+
 def make_policy(policy: str, config):
     """A new policy of type `policy` built from `config` (backbone weights loaded as the config says)."""
     return policy_class(policy)(config)

@@ -7,6 +7,13 @@ from dataclasses import dataclass
 from causal_act.seeds import ID_SCENE
 
 DR_KS = ("inf", "6", "3", "0")  # the paper's domain-randomization exponents, in its table order
+# Causal-ACT with image-site graphs (issue 27; docs/journal/causal_act_image_site.md): the policy's options ...
+IMAGE_SITE_OVERRIDES: tuple[tuple[str, object], ...] = (
+    ("graph_site", "image"), ("graph_granularity", "token"), ("graph_encoding", "add"), ("graph_p", 0.5))
+# ... and its search's: four graphs on each iteration's seed, every bit kept with probability 0.5, g* = the bits
+# whose effect is above two standard errors.
+IMAGE_SITE_SEARCH: tuple[tuple[str, object], ...] = (
+    ("graphs_per_iteration", 4), ("keep_probability", 0.5), ("rule", "lcb:2"))
 
 
 @dataclass(frozen=True)
@@ -17,6 +24,7 @@ class ModelSpec:
     policy: str
     scene: str
     overrides: tuple[tuple[str, object], ...] = ()  # config fields on top of the preset's (an ablation's change)
+    search: tuple[tuple[str, object], ...] = ()  # options of its graph search on top of the authors' (run_search's)
 
 
 @dataclass(frozen=True)
@@ -39,6 +47,10 @@ MODELS: dict[str, ModelSpec] = {
     "causal": ModelSpec("causal", "causal-act", ID_SCENE),
     **{f"dr{k}": ModelSpec(f"dr{k}", "act", f"randomized:{k}") for k in DR_KS},
     "mask": ModelSpec("mask", "causal-act", ID_SCENE, overrides=(("graph_encoding", "none"),)),
+    # Issue 27's configuration (docs/causal_act.md): the graph blanks image patches, one bit per cell, told to the
+    # model by addition; searched with a paired design and the lcb:2 rule.
+    "causal_img": ModelSpec("causal_img", "causal-act", ID_SCENE, overrides=IMAGE_SITE_OVERRIDES,
+                            search=IMAGE_SITE_SEARCH),
 }
 METHODS: tuple[MethodSpec, ...] = (  # the paper's rows, in its table order
     MethodSpec("ACT", "act", "act"),
@@ -53,11 +65,18 @@ METHODS: tuple[MethodSpec, ...] = (  # the paper's rows, in its table order
 EXTRA_METHODS: tuple[MethodSpec, ...] = (
     MethodSpec("Causal-ACT (masking only)", "mask", "mask", graph="best", seeds=(0,),
                compare_to=("Causal-ACT", "ACT")),
+    # Issue 27's configuration, its three rows beside the paper's (`reproduce --only img random_img full_img`).
+    MethodSpec("Causal-ACT, image site (searched graph)", "img", "causal_img", graph="best",
+               compare_to=("Causal-ACT", "ACT", "ACT + DR (k=0)")),
+    MethodSpec("Causal-ACT, image site (random graph)", "random_img", "causal_img", graph="random", with_id=False,
+               compare_to=("Causal-ACT (random graph)",)),
+    MethodSpec("Causal-ACT, image site (full graph)", "full_img", "causal_img", graph="full", with_id=False,
+               compare_to=("Causal-ACT (full graph)",)),
 )
 ALL_METHODS = METHODS + EXTRA_METHODS
 # The order the study runs its rows in (the tables keep the paper's): the headline first, ACT and Causal-ACT
 # with the rows that only re-evaluate Causal-ACT's models, then the ends of the DR sweep, then its middle.
-RUN_ORDER = ("act", "causal", "random", "full", "dr0", "drinf", "dr6", "dr3", "mask")
+RUN_ORDER = ("act", "causal", "random", "full", "dr0", "drinf", "dr6", "dr3", "mask", "img", "random_img", "full_img")
 TABLE1_METHODS = ("ACT", "Causal-ACT")
 METHOD_NAMES = tuple(m.name for m in METHODS)
 EXTRA_METHOD_NAMES = tuple(m.name for m in EXTRA_METHODS)

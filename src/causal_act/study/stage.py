@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import glob
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
-from causal_act.policies.factory import policy_config
+from causal_act.policies.factory import policy_config, policy_config_class
 from causal_act.training.presets import schedule_preset
 
 KINDS = ("record", "train", "search", "eval", "tables")
@@ -47,7 +47,7 @@ class Stage:
         except (OSError, ValueError):
             return True
         if self.kind == "train":
-            old = _with_trained_config(old)
+            old = _with_new_field_defaults(_with_trained_config(old), self.params)
             if "precision" not in old and "precision" in record.get("result", {}):
                 old = {**old, "precision": record["result"]["precision"]}  # from before precision was a parameter
         return _what(old) != _what(json.loads(json.dumps(self.params)))
@@ -92,6 +92,18 @@ def _with_trained_config(params: dict) -> dict:
     if "policy_config" in params:
         return params
     return {**params, **(run_trained_config(params["run"]) or {})}
+
+
+def _with_new_field_defaults(old: dict, params: dict) -> dict:
+    """A training result from before some policy config fields existed: those fields, where the plan has them at
+    their defaults (which reproduce what the run trained, e.g. graph_site="features"), count as unchanged."""
+    old_config, new_config = old.get("policy_config"), params.get("policy_config")
+    if not isinstance(old_config, dict) or not isinstance(new_config, dict):
+        return old
+    defaults = {f.name: f.default for f in fields(policy_config_class(params["policy"]))}
+    added = {k: v for k, v in new_config.items()
+             if k not in old_config and k in defaults and json.loads(json.dumps(defaults[k])) == v}
+    return {**old, "policy_config": {**old_config, **added}} if added else old
 
 
 # Status of a stage in a plan.

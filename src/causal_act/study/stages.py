@@ -71,11 +71,15 @@ def run_search_stage(p: dict, threads: int) -> dict:
     run = Path(p["run"])
     _supersede_search_of_another_model(Path(p["search_dir"]), run)
     summary = run_search(run, iterations=p["iterations"], seed_start=p["seed_start"], out_dir=p["search_dir"],
-                         ood_log=p["ood_log"], why="study graph search (training scene)", progress=False)
+                         ood_log=p["ood_log"], why="study graph search (training scene)", progress=False,
+                         workers=max(1, threads), **p.get("search_options", {}))
     graph = Path(p["graph"])  # the committed copy under OUT/graphs, which evaluations read
     _copy_graph(Path(summary["best_graph"]), graph)
-    with atomic_path(graph.with_name(f"{graph.stem}_heatmap.png")) as tmp:  # what g* looks like, committed too
-        shutil.copyfile(summary["files"]["heatmap"], tmp)
+    # The pictures, committed too: what g* looks like, and (searches that have them) the fit and the policy's view.
+    for picture in ("heatmap", "fit", "view") if p.get("search_options") else ("heatmap",):
+        if picture in summary["files"]:
+            with atomic_path(graph.with_name(f"{graph.stem}_{picture}.png")) as tmp:
+                shutil.copyfile(summary["files"][picture], tmp)
     keep = ("ckpt_sha256", "graph_granularity", "graph_shape", "settings", "diagnostics", "returns",
             "search_episodes")
     return {k: summary[k] for k in keep} | {"graph": p["graph"]}
