@@ -657,6 +657,18 @@ def test_search_vs_random_places_the_searched_graph_among_the_random_ones(tmp_pa
     assert percentile(0.5, [0.1, 0.2]) == 1.0 and percentile(0.0, [0.1, 0.2]) == 0.0
     figure([rec], tmp_path / "search_vs_random.png", "cpu")
     assert (tmp_path / "search_vs_random.png").read_bytes()[:4] == b"\x89PNG"
+    # The image-site configuration is placed among its own random graphs, with its own search's diagnostics.
+    from causal_act.study.search_vs_random import CONFIGURATIONS
+
+    (_, _, _), (img, random_img, stem) = CONFIGURATIONS
+    assert (img.alias, random_img.alias, stem) == ("img", "random_img", "search_vs_random_img")
+    (tmp_path / "stages" / "search-causal_img_s0.json").write_text(json.dumps(
+        {"result": {"diagnostics": {"r2_loo": 0.4, "best_graph_kept_fraction": 0.3}}}))
+    img_rows = [{**r, "method": {"Causal-ACT": img.name, "Causal-ACT (random graph)": random_img.name}[r["method"]]}
+                for r in rows]
+    assert search_vs_random(img_rows, tmp_path / "stages") == []  # not the paper's rows
+    [rec_img] = search_vs_random(img_rows, tmp_path / "stages", img, random_img)
+    assert rec_img["percentile"] == 0.75 and rec_img["search_r2_loo"] == 0.4 and rec_img["kept_fraction"] == 0.3
 
 
 def test_stage_times_count_a_resumed_training_by_its_own_time(tmp_path):

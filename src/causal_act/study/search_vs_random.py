@@ -19,6 +19,9 @@ from causal_act.study.methods import method_by_name
 from causal_act.utils.io import atomic_path
 
 SEARCHED, RANDOM = method_by_name("causal"), method_by_name("random")
+# (searched row, its random-graph row, file stem) for each configuration of Causal-ACT the study has.
+CONFIGURATIONS = ((SEARCHED, RANDOM, "search_vs_random"),
+                  (method_by_name("img"), method_by_name("random_img"), "search_vs_random_img"))
 
 
 def percentile(value: float, others: list[float]) -> float:
@@ -31,17 +34,18 @@ def _load(path: Path | None) -> dict | None:
     return json.loads(path.read_text()) if path is not None and path.is_file() else None
 
 
-def search_vs_random(rows: list[dict], stages_dir: Path) -> list[dict]:
+def search_vs_random(rows: list[dict], stages_dir: Path, searched=SEARCHED, random=RANDOM) -> list[dict]:
     """One record per training seed that has g*'s and the random graphs' OOD evaluation (``rows``: the tables'
-    planned evaluation files: method, train_seed, split, file; ``stages_dir``: the study's stage results)."""
+    planned evaluation files: method, train_seed, split, file; ``stages_dir``: the study's stage results;
+    ``searched`` / ``random``: the two rows of one configuration, the paper's by default)."""
     files = {(r["method"], r["train_seed"], r["split"]): Path(r["file"]) for r in rows}
     out = []
-    for seed in sorted({r["train_seed"] for r in rows if r["method"] == SEARCHED.name}):
-        best, rand = _load(files.get((SEARCHED.name, seed, "ood"))), _load(files.get((RANDOM.name, seed, "ood")))
+    for seed in sorted({r["train_seed"] for r in rows if r["method"] == searched.name}):
+        best, rand = _load(files.get((searched.name, seed, "ood"))), _load(files.get((random.name, seed, "ood")))
         if best is None or rand is None or not rand.get("per_graph"):
             continue
         values = [g["transferred"] for g in rand["per_graph"]]
-        search = (_load(stages_dir / f"search-{SEARCHED.alias}_s{seed}.json") or {}).get("result", {})
+        search = (_load(stages_dir / f"search-{searched.model}_s{seed}.json") or {}).get("result", {})
         diagnostics = search.get("diagnostics", {})
         g_star = best["transferred"]["rate"]
         out.append({
@@ -54,8 +58,8 @@ def search_vs_random(rows: list[dict], stages_dir: Path) -> list[dict]:
     return out
 
 
-def markdown(records: list[dict], preset: str) -> str:
-    lines = [f"### Does the search matter? ({preset} preset, OOD transfer in `clean`)", "",
+def markdown(records: list[dict], preset: str, row: str = SEARCHED.name) -> str:
+    lines = [f"### Does the search matter? {row} ({preset} preset, OOD transfer in `clean`)", "",
              "| train seed | g* transfer (episodes) | random graphs | random mean [min, max] | percentile of g* "
              "| search LOO R^2 | g* keeps |", "|---|---|---|---|---|---|---|"]
     for r in records:

@@ -21,6 +21,7 @@ from causal_act.study.costs import format_duration
 from causal_act.study.findings import Term, difference, findings_markdown, judge_findings
 from causal_act.study.methods import EXTRA_METHOD_NAMES, EXTRA_METHODS, METHOD_NAMES, TABLE1_METHODS
 from causal_act.study.plan import STAGES_DIR
+from causal_act.study.search_vs_random import CONFIGURATIONS as SEARCH_CONFIGURATIONS
 from causal_act.study.search_vs_random import figure as search_vs_random_figure
 from causal_act.study.search_vs_random import markdown as search_vs_random_markdown
 from causal_act.study.search_vs_random import search_vs_random
@@ -318,13 +319,14 @@ def write_tables(out: Path, rows: list[dict], preset: str) -> dict:
         write_json_atomic(out / "extras.json", {"preset": preset, "note": NOISE_NOTE, "rows": extras,
                                                 "comparisons": comparisons})
         written += [str(out / "extras.md"), str(out / "extras.json")]
-    searched = search_vs_random(rows, out / STAGES_DIR)
-    if searched:
-        with atomic_path(out / "search_vs_random.md") as tmp:
-            tmp.write_text(search_vs_random_markdown(searched, preset))
-        write_json_atomic(out / "search_vs_random.json", {"preset": preset, "seeds": searched})
-        search_vs_random_figure(searched, out / "search_vs_random.png", preset)
-        written += [str(out / f"search_vs_random{ext}") for ext in (".md", ".json", ".png")]
+    for searched_row, random_row, stem in SEARCH_CONFIGURATIONS:
+        searched = search_vs_random(rows, out / STAGES_DIR, searched_row, random_row)
+        if searched:
+            with atomic_path(out / f"{stem}.md") as tmp:
+                tmp.write_text(search_vs_random_markdown(searched, preset, searched_row.name))
+            write_json_atomic(out / f"{stem}.json", {"preset": preset, "seeds": searched})
+            search_vs_random_figure(searched, out / f"{stem}.png", preset)
+            written += [str(out / f"{stem}{ext}") for ext in (".md", ".json", ".png")]
     findings = judge_findings(paper_rows)
     with atomic_path(out / "findings.md") as tmp:
         tmp.write_text(findings_markdown(findings, preset))
