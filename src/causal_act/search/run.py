@@ -304,6 +304,9 @@ def run_search(
     return summary
 
 
+RULE_TEXT = {"positive": "1[w > 0]"}  # how the pictures name a rule (others by their own name, e.g. lcb:2)
+
+
 def _numbered_episode(i: int, seed: int, graph: np.ndarray) -> tuple[int, dict]:
     """(i, the episode's record): a pool returns results as they finish, and a paired design's episodes share
     their seeds, so the job's number puts them back in order."""
@@ -324,7 +327,9 @@ def _draw_search(out_dir: Path, frame: np.ndarray, search: TargetedInterventionS
 
     temperature = search.temperature
     graph_heatmap(out_dir / HEATMAP_FILE, frame, [cells(best), cells(search.probabilities())],
-                  [f"g* = 1[w > 0]: {best.mean():.0%} kept", f"P(keep) of the next proposal (T = {temperature:g})"],
+                  [f"g* = {RULE_TEXT.get(search.rule, search.rule)}: {best.mean():.0%} kept",
+                   "P(keep) of the next proposal" + (f" (T = {temperature:g})" if search.keep_probability is None
+                                                     else " (fixed)")],
                   stride=stride, labels=["fraction kept per cell", "mean P(keep) per cell"],
                   suptitle=f"{scene_name}, {granularity} graph {tuple(best.shape)}, {search.iteration} iterations")
     r2 = search.r2_loo
