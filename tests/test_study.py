@@ -581,7 +581,8 @@ def test_the_image_site_rows_train_their_options_and_search_with_theirs(tmp_path
     assert train["policy_config"]["graph_site"] == "image" and train["policy_config"]["graph_encoding"] == "add"
     search = stages["search-causal_img_s0"]
     assert search.params["search_options"] == {"graphs_per_iteration": 4, "keep_probability": 0.5, "rule": "lcb:2"}
-    assert search.cost_s == pytest.approx(4 * stages["search-causal_s0"].cost_s)  # 4 graphs an iteration
+    assert search.params["iterations"] == 5 * cfg.search_iterations
+    assert search.cost_s == pytest.approx(20 * stages["search-causal_s0"].cost_s)  # 4 graphs, 5x the iterations
     assert "search_options" not in stages["search-causal_s0"].params  # the paper's search keeps its parameters
     assert {n for n in stages if n.startswith("eval-")} == {
         "eval-causal_s0-id", "eval-causal_s0-ood", "eval-img_s0-id", "eval-img_s0-ood", "eval-random_img_s0-ood",

@@ -11,9 +11,10 @@ DR_KS = ("inf", "6", "3", "0")  # the paper's domain-randomization exponents, in
 IMAGE_SITE_OVERRIDES: tuple[tuple[str, object], ...] = (
     ("graph_site", "image"), ("graph_granularity", "token"), ("graph_encoding", "add"), ("graph_p", 0.5))
 # ... and its search's: four graphs on each iteration's seed, every bit kept with probability 0.5, g* = the bits
-# whose effect is above two standard errors.
+# whose effect is above two standard errors; 5x the study's iterations (250 x 4 = 1,000 episodes at the default
+# 50, about 4 minutes on 2 cores: an episode takes about 0.45 s).
 IMAGE_SITE_SEARCH: tuple[tuple[str, object], ...] = (
-    ("graphs_per_iteration", 4), ("keep_probability", 0.5), ("rule", "lcb:2"))
+    ("graphs_per_iteration", 4), ("keep_probability", 0.5), ("rule", "lcb:2"), ("iterations_scale", 5))
 
 
 @dataclass(frozen=True)

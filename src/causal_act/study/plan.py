@@ -102,12 +102,14 @@ def plan_stages(cfg: StudyConfig) -> list[Stage]:
     def search(model: ModelSpec, seed: int) -> str:
         name = model_name(model.key, seed)
         graph = out / GRAPHS_DIR / f"{name}.npy"
-        params = {"model": name, "run": str(work / "runs" / name), "iterations": cfg.search_iterations,
+        options = dict(model.search)
+        iterations = cfg.search_iterations * options.pop("iterations_scale", 1)
+        params = {"model": name, "run": str(work / "runs" / name), "iterations": iterations,
                   "seed_start": cfg.search_seeds()[0], "search_dir": str(work / "search" / name),
                   "graph": str(graph), "ood_log": str(out / OOD_LOG_FILE)}
-        if model.search:  # only then: the paper's searches keep their parameters (and so their results)
-            params["search_options"] = dict(model.search)
-        episodes = cfg.search_iterations * dict(model.search).get("graphs_per_iteration", 1)
+        if options:  # only then: the paper's searches keep their parameters (and so their results)
+            params["search_options"] = options
+        episodes = iterations * options.get("graphs_per_iteration", 1)
         return add(f"search-{name}", "search", params, deps=[train(model, seed)], cost=episode_s * episodes,
                    outputs=[graph])
 
