@@ -1,4 +1,4 @@
-"""Training-step cost of the cpu preset's candidates, in one run (docs/cpu_preset.md, section 2).
+"""Training-step cost of the cpu preset's candidates, in one run (docs/journal/cpu_preset.md, section 2).
 
     python bench/preset_candidates.py [--threads 1] [--steps 6]
 

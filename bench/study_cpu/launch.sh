@@ -1,11 +1,11 @@
 #!/bin/bash
-# Issue 14: the study on the frozen cpu preset (12,000 steps; docs/cpu_preset.md section 8), run from a fixed
+# Issue 14: the study on the frozen cpu preset (12,000 steps; docs/journal/cpu_preset.md section 8), run from a fixed
 # worktree of the freeze commit so that work on main cannot change a running job. Small outputs go straight to
 # main's results/cpu (committed as they come), big ones (datasets, checkpoints, rollouts) to /work/study_cpu.
 # Rerun this script to resume: finished stages (results/cpu/stages/*.json) are skipped and a killed training
 # continues from RUN/last.
 #
-# The third round's 12,000-step runs (docs/cpu_preset.md section 7: Causal-ACT seed 0 with per-sample graphs,
+# The third round's 12,000-step runs (docs/journal/cpu_preset.md section 7: Causal-ACT seed 0 with per-sample graphs,
 # ACT seed 1) trained with exactly the frozen preset's configuration (policy config, schedule, seed) on the
 # same demonstrations (the study's recording of distractors seeds 0-49 equals data/distractors_120x160,
 # checked episode by episode), so they are copied in instead of trained again; the study's train stage then

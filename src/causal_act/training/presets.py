@@ -56,14 +56,15 @@ class Schedule:
 SCHEDULES = {
     # The paper / ACT: 2000 epochs, constant learning rate.
     "paper": Schedule(epochs=2000, lr_schedule="constant", val_every=500, ckpt_every=500),
-    # The cpu preset (docs/cpu_preset.md, sections 7-8): 12,000 steps of the 4.6x cheaper model, the same shape;
+    # The cpu preset (docs/journal/cpu_preset.md, sections 7-8): 12,000 steps of the 4.6x cheaper model, the same shape;
     # frozen by section 8's rule (a 20,000-step Causal-ACT ended lower under random graphs, 0.72 vs 0.79).
     "cpu": Schedule(steps=12000, lr_schedule="cosine", warmup_steps=500, min_lr_ratio=0.05,
                     val_every=500, ckpt_every=250, snapshot_steps=(3000, 6000, 9000)),
     # The previous cpu preset: 6000 steps (its ACT learned, its Causal-ACT did not; sections 6-7).
     "cpu-6k": Schedule(steps=6000, lr_schedule="cosine", warmup_steps=500, min_lr_ratio=0.05,
                        val_every=500, ckpt_every=250, snapshot_steps=(1500, 3000, 4500)),
-    # The first cpu preset, chosen on development seeds with its model (docs/cpu_preset.md); results/cpu-3k.
+    # The first cpu preset, chosen on development seeds with its model (docs/journal/cpu_preset.md, section 0);
+    # results/cpu-3k.
     "cpu-3k": Schedule(steps=3000, lr_schedule="cosine", warmup_steps=100, min_lr_ratio=0.05,
                        val_every=250, ckpt_every=250, snapshot_steps=(1000, 2000)),
 }

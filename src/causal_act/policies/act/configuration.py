@@ -306,7 +306,7 @@ def _paper_preset() -> ACTConfig:
 
 
 def _cpu_3k_preset() -> ACTConfig:
-    # The first cpu preset (candidate B of docs/cpu_preset.md, frozen at commit 023a064; the study in
+    # The first cpu preset (candidate B of docs/journal/cpu_preset.md, frozen at commit 023a064; the study in
     # results/cpu-3k): the paper's model scaled down, with a from-scratch backbone (no ImageNet weights can be
     # downloaded on such machines) and therefore GroupNorm. layer3 gives an 8 x 10 feature grid at 120 x 160;
     # 2 CVAE-encoder layers pay for its 80 tokens. Its policies did not learn the task (ID transfer 0.17).
@@ -327,7 +327,7 @@ def _cpu_3k_preset() -> ACTConfig:
 
 def _cpu_6k_preset() -> ACTConfig:
     # A step 4.6x cheaper than cpu-3k's (bench/train_speed.py), so that a 2-core CPU affords several times
-    # more steps (docs/cpu_preset.md): a ResNet-10 at width 32 (torchvision's BasicBlocks, one per stage) to
+    # more steps (docs/journal/cpu_preset.md): a ResNet-10 at width 32 (torchvision's BasicBlocks, one per stage) to
     # layer3 (128 channels, the same 8 x 10 grid at 120 x 160), a 128-wide transformer with 2 encoder layers,
     # and 50-step chunks (the policy looks again at t = 250, after the right arm reaches the hand-over point).
     return _cpu_3k_preset().replace(
@@ -343,7 +343,7 @@ def _cpu_6k_preset() -> ACTConfig:
 
 
 # cpu is cpu-6k's model; what changed is the schedule (training/presets.py) and Causal-ACT's graph sampling
-# (docs/cpu_preset.md, section 8).
+# (docs/journal/cpu_preset.md, section 8).
 _PRESETS = {"paper": _paper_preset, "cpu": _cpu_6k_preset, "cpu-6k": _cpu_6k_preset, "cpu-3k": _cpu_3k_preset}
 PRESET_NAMES = tuple(_PRESETS)
 

@@ -6,7 +6,7 @@
 - ``"paper"``: element graph (D x H' x W' = 512 x 15 x 20), graph tokens in the encoder, one Bernoulli(0.5)
   graph per minibatch (what the authors' code does).
 - ``"cpu"``: the paper's graph settings on ACT's cpu preset (128 x 8 x 10 features), except one graph per
-  sample (de Haan's), with which Causal-ACT learned the reach on the longer schedule (docs/cpu_preset.md 7-8).
+  sample (de Haan's), with which Causal-ACT learned the reach on the longer schedule (docs/journal/cpu_preset.md 7-8).
 - ``"cpu-6k"``: the paper's graph settings on the previous 6000-step cpu preset.
 - ``"cpu-3k"``: the same on the first cpu preset (256 x 8 x 10). Token graphs were trained and compared there on
   development seeds (docs, "Why Causal-ACT fails at cpu scale"): no better (transfer 0.00 for both, lifted
@@ -115,9 +115,9 @@ class CausalACTConfig(ACTConfig):
 _GRAPH_PRESETS: dict[str, dict[str, Any]] = {
     # The paper / the authors' code.
     "paper": dict(graph_granularity="element", graph_encoding="tokens", graph_sampling="per_batch", graph_p=0.5),
-    # The paper's graph settings (token graphs were no better on cpu-3k's development seeds, docs/results.md).
-    # One graph per sample (de Haan's) on the cpu preset: with it Causal-ACT learned the reach (docs/cpu_preset.md
-    # sections 7-8; not separated from the longer schedule).
+    # The paper's graph settings (token graphs were no better on cpu-3k's development seeds, docs/results_cpu3k.md).
+    # One graph per sample (de Haan's) on the cpu preset: with it Causal-ACT learned the reach
+    # (docs/journal/cpu_preset.md sections 7-8; not separated from the longer schedule).
     "cpu": dict(graph_granularity="element", graph_encoding="tokens", graph_sampling="per_sample", graph_p=0.5),
     "cpu-6k": dict(graph_granularity="element", graph_encoding="tokens", graph_sampling="per_batch", graph_p=0.5),
     "cpu-3k": dict(graph_granularity="element", graph_encoding="tokens", graph_sampling="per_batch", graph_p=0.5),
