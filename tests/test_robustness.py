@@ -854,3 +854,71 @@ def test_a_zero_length_episode_is_refused_naming_the_file_before_run_json(tmp_pa
     err = capsys.readouterr().err
     assert f"{data / 'episode_1.hdf5'}: key '/action' has no steps" in err
     assert not (tmp_path / "run" / "run.json").exists()
+
+
+def _old_checkpoint(directory: Path, action_std: float) -> Path:
+    """A tiny random ACT (make_checkpoint's weights) whose action std is `action_std`, saved as a checkpoint from
+    before the checksum: config.json without `weights_sha256`, so nothing says whether its weights are the ones
+    trained."""
+    torch.manual_seed(0)
+    model = ACTPolicy(tiny_config())
+    model.set_normalization({OBS_QPOS: {"mean": torch.zeros(14), "std": torch.ones(14)},
+                             ACTION: {"mean": torch.zeros(14), "std": torch.full((14,), action_std)}})
+    extra = {"dataset": {"scene": {"name": "distractors"}, "seeds": [0, 1, 2],
+                         "image_pipeline": ImagePipeline(SMALL).to_dict()}, "step": 7, "train_seed": 3}
+    save_checkpoint(directory, model, extra=extra)
+    meta = json.loads((directory / "config.json").read_text())
+    del meta["weights_sha256"]
+    (directory / "config.json").write_text(json.dumps(meta))
+    load_checkpoint(directory)  # an old checkpoint: it loads
+    return directory
+
+
+def test_the_environment_refuses_a_non_finite_action_and_a_step_mujoco_flags_unstable():
+    from causal_act.sim import SimulationUnstable, TransferCubeEnv
+
+    env = TransferCubeEnv("clean", image_size=SMALL, cameras=())
+    _, info = env.reset(seed=5)
+    env.step(np.zeros(14))
+    bad = np.zeros(14)
+    bad[3] = np.nan
+    with pytest.raises(SimulationUnstable, match=re.escape(
+            "seed 5, step 1: the action holds 1 non-finite value(s) (NaN or Inf), the first at index 3")):
+        env.step(bad)
+    bad[3] = np.inf  # MuJoCo would clip an Inf target to the joint's range without a word
+    with pytest.raises(SimulationUnstable, match="seed 5, step 1: the action holds 1 non-finite"):
+        env.step(bad)
+    env.reset(seed=5)
+    bang_bang = np.where(np.arange(14) % 2, 1e3, -1e3)  # every joint driven to its limits, reversed every step
+    with pytest.raises(SimulationUnstable, match=r"seed 5, step \d+: the simulation became unstable \(MuJoCo's "
+                                                 r"mjWARN_BADQACC: NaN, Inf or huge value in QACC at DOF \d+"):
+        for t in range(200):  # MuJoCo resets the state (and warns) and would go on as if nothing happened
+            env.step(bang_bang * (-1) ** t)
+
+
+def test_an_old_checkpoint_that_makes_the_simulation_unstable_fails_the_evaluation(tmp_path, capsys):
+    """An old checkpoint (no checksum) with a huge action std: its actions slam the joints from limit to limit
+    until MuJoCo flags the simulation unstable (and silently resets it), or they overflow to Inf. The evaluation
+    fails naming the seed and the step, writes no summary, and keeps the episodes finished before."""
+    from causal_act.sim import SimulationUnstable
+
+    ckpt = _old_checkpoint(tmp_path / "huge_std", 1e6)
+    out = tmp_path / "eval"
+    with pytest.raises(SimulationUnstable, match=r"seed 300000, step \d+: the simulation became unstable \(MuJoCo's "
+                                                 r"mjWARN_BADQACC.* no summary\.json written \(1 of 2 episodes"):
+        evaluate(ckpt, "distractors", [EVAL + 1, EVAL], out, videos=0, ood_log=None, progress=False, workers=1)
+    assert [r["seed"] for r in read_jsonl(out / "episodes.jsonl")] == [EVAL + 1]  # the stable episode stays
+    assert not (out / "summary.json").exists()
+
+    overflow = _old_checkpoint(tmp_path / "overflow", 3e38)  # finite, but std * (a policy output > 1.2) is Inf
+    ood_log = tmp_path / "ood_log.jsonl"
+    argv = ["eval", "--ckpt", str(overflow), "--scene", "clean", "--episodes", "2", "--workers", "2",
+            "--videos", "2", "--out", str(tmp_path / "ev"), "--ood-log", str(ood_log), "--why", "a test"]
+    assert main(argv) == 2
+    *bar, err = capsys.readouterr().err.strip().splitlines()  # the progress bar's lines, then one line of error
+    assert all(line.startswith("eval clean:") for line in bar) and "Traceback" not in err, (bar, err)
+    assert re.match(r"causal-act eval: error: seed 30000[01], step \d+: the action holds \d+ non-finite value\(s\) "
+                    r"\(NaN or Inf\)", err), err
+    assert not (tmp_path / "ev" / "summary.json").exists() and not list(tmp_path.rglob("*.partial.mp4"))
+    (logged,) = read_jsonl(ood_log)  # the look at the test scene is on record, as a failure
+    assert logged["why"] == "a test" and "non-finite" in logged["failed"] and "transferred" not in logged

@@ -23,6 +23,7 @@ import json
 import os
 import sys
 import time
+from datetime import datetime, timezone
 from pathlib import Path
 
 import imageio.v2 as imageio
@@ -303,6 +304,7 @@ def evaluate(
         why: the reason for an OOD evaluation, written to ood_log.
     """
     from causal_act.sim import constants as C  # MuJoCo: imported only when needed
+    from causal_act.sim.env import SimulationUnstable  # MuJoCo: imported only when needed
     from causal_act.sim.scene import load_scene  # MuJoCo: imported only when needed
 
     wall_start = time.perf_counter()
@@ -377,9 +379,22 @@ def evaluate(
     del runner, model  # the job's processes load their own copy
     runner_kwargs = {"query_every": query["query_every"], "temporal_ensemble": temporal_ensemble}
     if todo:
-        with episode_tasks(ckpt_dir, scene, pipeline, runner_kwargs, graph, min(workers, len(todo))) as tasks:
-            for record in tasks.run(worker_episode, [(seed, video_for(seed)) for seed in todo]):
-                account(record)
+        try:
+            with episode_tasks(ckpt_dir, scene, pipeline, runner_kwargs, graph, min(workers, len(todo))) as tasks:
+                for record in tasks.run(worker_episode, [(seed, video_for(seed)) for seed in todo]):
+                    account(record)
+        except SimulationUnstable as exc:  # a failure, not a result: no summary; the finished episodes stay
+            bar.close()
+            finished = len(records)
+            log_ood(ood_log, scene.name, {
+                "time": datetime.now(timezone.utc).isoformat(timespec="seconds"), "ckpt": str(ckpt_dir),
+                "ckpt_sha256": ckpt_sha, "scene": scene.name,
+                "seeds": {"first": min(seeds), "last": max(seeds), "count": len(seeds)},
+                "why": why, "failed": str(exc), "episodes_finished": finished, "out_dir": str(out_dir),
+            })  # the episodes run before the failure were looked at
+            raise SimulationUnstable(
+                f"{exc}; {ckpt_dir} was not evaluated: no {SUMMARY_FILE} written ({finished} of {len(seeds)} "
+                f"episodes finished, in {episodes_path})") from None
     bar.close()
     run_seconds = time.perf_counter() - run_start
 

@@ -24,6 +24,15 @@ from causal_act.sim.rendering import make_renderer
 from causal_act.sim.scene import Scene, load_scene
 
 DOWNSAMPLE_METHODS = ("area", "none")
+# What MuJoCo flags, and then silently undoes (it resets the state, or zeroes the controls), when a simulation
+# goes unstable: (warning, the quantity, what its index names, what MuJoCo did).
+_RESET = "reset the state"
+_INSTABILITY_WARNINGS = (
+    (mujoco.mjtWarning.mjWARN_BADQACC, "QACC", "DOF", _RESET),
+    (mujoco.mjtWarning.mjWARN_BADQVEL, "QVEL", "DOF", _RESET),
+    (mujoco.mjtWarning.mjWARN_BADQPOS, "QPOS", "DOF", _RESET),
+    (mujoco.mjtWarning.mjWARN_BADCTRL, "CTRL", "actuator", "zeroed the controls"),
+)
 _OPEN_ENVS: "weakref.WeakSet[TransferCubeEnv]" = weakref.WeakSet()
 
 
@@ -86,6 +95,11 @@ def area_downsample(image: np.ndarray, factor: int) -> np.ndarray:
     sums = rows.reshape(hh, ww, factor, c).sum(axis=2, dtype=np.uint32)
     area = factor * factor
     return ((sums + area // 2) // area).astype(np.uint8)
+
+
+class SimulationUnstable(RuntimeError):
+    """An episode that cannot go on: an action that is not finite, or a step MuJoCo flagged as unstable (it
+    then resets the state or zeroes the controls, so the rest of the episode would measure nothing)."""
 
 
 class TransferCubeEnv(gym.Env):
@@ -163,12 +177,20 @@ class TransferCubeEnv(gym.Env):
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (C.ACTION_DIM,):
             raise ValueError(f"action must have shape ({C.ACTION_DIM},), got {action.shape}")
+        bad = np.flatnonzero(~np.isfinite(action))
+        if bad.size:
+            raise SimulationUnstable(
+                f"seed {self._seed}, step {self._t}: the action holds {bad.size} non-finite value(s) (NaN or Inf), "
+                f"the first at index {bad[0]} ({action[bad[0]]}); the episode cannot be simulated"
+            )
         self.data.ctrl[:16] = action_to_ctrl(action)
+        before = [self.data.warning[w[0]].number for w in _INSTABILITY_WARNINGS]
         mujoco.mj_step(self.model, self.data, nstep=C.SUBSTEPS)
         # mj_step leaves positions-derived quantities (poses, contacts) one substep stale; recompute them so
         # images, contacts and rewards all describe the state we return (and re-rendering a saved state
         # gives exactly the same pixels).
         mujoco.mj_forward(self.model, self.data)
+        self._check_stable(before)
         self._t += 1
         reward = self._staged_reward()
         self._max_reward = max(self._max_reward, reward)
@@ -177,6 +199,18 @@ class TransferCubeEnv(gym.Env):
 
     def render(self):
         return self.render_camera(C.TOP_CAMERA)
+
+    def _check_stable(self, before: list[int]) -> None:
+        """SimulationUnstable if MuJoCo flagged an instability since ``before`` (its warning counters)."""
+        for (warning, quantity, index, undone), count in zip(_INSTABILITY_WARNINGS, before):
+            stat = self.data.warning[warning]
+            if stat.number > count:
+                raise SimulationUnstable(
+                    f"seed {self._seed}, step {self._t}: the simulation became unstable (MuJoCo's {warning.name}: "
+                    f"NaN, Inf or huge value in {quantity} at {index} {stat.lastinfo}, and it {undone}); "
+                    "the actions drove the robot beyond what can be simulated (weights or normalization "
+                    "statistics that do not fit the task?), so the episode has no result"
+                )
 
     def close(self):
         if self._renderer is not None:

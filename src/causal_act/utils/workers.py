@@ -129,5 +129,9 @@ class TaskRunner:
             if not pending:
                 return
             finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for future in finished:
-                yield future.result()
+            failed = [future for future in finished if future.exception() is not None]
+            for future in finished:  # the results that came back first: a failure beside them loses none
+                if future not in failed:
+                    yield future.result()
+            if failed:
+                failed[0].result()  # raises the task's exception
