@@ -221,7 +221,9 @@ def test_estimates_are_scaled_by_the_stages_measured_on_this_cpu(tmp_path, fake_
 
 
 def test_a_changed_preset_reruns_its_models_and_everything_downstream(tmp_path, fake_stages, monkeypatch):
-    from causal_act.policies.causal_act import configuration as C
+    import dataclasses
+
+    from causal_act.presets import PRESETS
 
     cfg = _cfg(tmp_path, methods=("ACT", "Causal-ACT"), train_seeds=(0,))
     run_study(cfg, pool="inline", **QUIET)
@@ -236,7 +238,8 @@ def test_a_changed_preset_reruns_its_models_and_everything_downstream(tmp_path, 
     assert [s.name for s in needed_stages(plan_stages(cfg))] == ["tables"]
 
     # Causal-ACT's cpu preset changes: its training, search and evaluations rerun; ACT's stay done.
-    monkeypatch.setitem(C._GRAPH_PRESETS, "cpu", {**C._GRAPH_PRESETS["cpu"], "graph_granularity": "token"})
+    cpu = PRESETS["cpu"]
+    monkeypatch.setitem(PRESETS, "cpu", dataclasses.replace(cpu, graph={**cpu.graph, "graph_granularity": "token"}))
     status = plan_status(plan_stages(cfg))
     assert status["train-causal_s0"] == status["search-causal_s0"] == status["eval-causal_s0-id"] == CHANGED
     assert status["train-act_s0"] == status["eval-act_s0-ood"] == DONE and status["record-distractors"] == DONE

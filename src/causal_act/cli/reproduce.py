@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from causal_act.cli.options import NON_NEGATIVE, OUT_FOLDER, POSITIVE
+from causal_act.presets import PRESET_NAMES, presets_help
 from causal_act.study.config import (
     DEFAULT_EPISODES,
     DEFAULT_EVAL_EPISODES,
@@ -13,7 +14,7 @@ from causal_act.study.config import (
     STUDY_RANDOM_GRAPHS,
     StudyConfig,
 )
-from causal_act.study.costs import TRAIN_SECONDS_PER_STEP, format_duration
+from causal_act.study.costs import format_duration
 from causal_act.study.methods import EXTRA_METHODS, METHOD_NAMES, METHODS, method_by_name
 from causal_act.study.plan import format_plan, plan_stages
 from causal_act.study.runner import run_study
@@ -29,7 +30,7 @@ def add_subcommands(sub) -> None:
         description="Record, train, search and evaluate everything Tables 1 and 2 need, then write the tables. "
                     "Rerun the same command to resume: finished stages (OUT/stages/*.json) are skipped.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--preset", default="cpu", choices=sorted(TRAIN_SECONDS_PER_STEP))
+    p.add_argument("--preset", default="cpu", choices=PRESET_NAMES, help=presets_help())
     p.add_argument("--seeds", type=NON_NEGATIVE, nargs="+", default=[0, 1, 2], metavar="SEED", help="training seeds")
     p.add_argument("--out", type=OUT_FOLDER, default=None,
                    help="small, committed outputs: tables, stage results, graphs, eval summaries, OOD log "

@@ -6,8 +6,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from causal_act.policies.factory import policy_config
+from causal_act.presets import PRESETS
 from causal_act.seeds import SEED_RANGES
-from causal_act.study.costs import TRAIN_SECONDS_PER_STEP
 from causal_act.study.methods import METHOD_NAMES, method_by_name
 from causal_act.training.presets import schedule_preset
 
@@ -19,15 +19,15 @@ DEFAULT_SEARCH_ITERATIONS = 50
 # within the distribution of random graphs of the training distribution (its percentile), not only against
 # their mean (search_vs_random.md).
 STUDY_RANDOM_GRAPHS = 20  # (`eval --graph random` alone defaults to fewer)
-# The precision every training of a study runs at, fixed per preset so that its models are trained alike on any
-# machine: `--precision auto` would pick bf16 on a CPU with AMX (3.5x fp32's matmul speed there) and fp32
-# elsewhere, and a study's seeds would then differ in more than their seed. The cpu studies train in fp32, as
-# every finished training of results/cpu did; the paper preset runs on CUDA, where auto means bf16.
-STUDY_PRECISION = {"paper": "auto"}  # any other preset: fp32
 
 
 def study_precision(preset: str) -> str:
-    return STUDY_PRECISION.get(preset, "fp32")
+    """The precision every training of a study runs at (the preset record's `study_precision`), fixed per preset
+    so that its models are trained alike on any machine: `--precision auto` would pick bf16 on a CPU with AMX
+    (3.5x fp32's matmul speed there) and fp32 elsewhere, and a study's seeds would then differ in more than their
+    seed. The cpu studies train in fp32, as every finished training of results/cpu did; the paper preset runs on
+    CUDA, where auto means bf16."""
+    return PRESETS[preset].study_precision if preset in PRESETS else "fp32"
 
 
 def recording_pipeline(preset: str, overrides: dict | None = None) -> dict:
@@ -69,8 +69,8 @@ class StudyConfig:
                 raise ValueError(f"{name} must be >= 1; got {getattr(self, name)}")
         if self.steps is not None and self.steps < 1:
             raise ValueError(f"steps must be >= 1; got {self.steps}")
-        if self.preset not in TRAIN_SECONDS_PER_STEP:
-            raise ValueError(f"unknown preset {self.preset!r}; one of {sorted(TRAIN_SECONDS_PER_STEP)}")
+        if self.preset not in PRESETS:
+            raise ValueError(f"unknown preset {self.preset!r}; one of {sorted(PRESETS)}")
         if self.eval_episodes > SEED_RANGES["eval"][1] - SEED_RANGES["eval"][0]:
             raise ValueError(f"eval_episodes {self.eval_episodes} exceeds the final-evaluation seed range")
 

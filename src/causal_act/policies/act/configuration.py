@@ -4,15 +4,9 @@
 dataclass that validates itself on construction and round-trips through JSON (`to_dict` / `from_dict`), so a
 checkpoint's config.json fully describes how to rebuild the model.
 
-Four presets are provided by `act_preset`:
-
-- ``"paper"``: Table 3 of the Causal-ACT paper (the ACT defaults): ~84 M parameters, 480x640 images.
-- ``"cpu"``: the scaled-down configuration chosen on development seeds of the training scene
-  (docs/cpu_preset.md): a 1.4 M-parameter model whose step is 4.6x cheaper than cpu-3k's, trained for 12,000
-  steps (training/presets.py).
-- ``"cpu-6k"``: the same model on the previous 6000-step schedule (its ACT learned the task, its Causal-ACT not).
-- ``"cpu-3k"``: the first cpu preset (3000 steps of an 8.7 M-parameter model), kept so that the study in
-  results/cpu-3k reproduces; its policies did not learn the task.
+`act_preset(name)` builds the model fields of a preset; the presets themselves (``"paper"``, ``"cpu"``,
+``"cpu-6k"``, ``"cpu-3k"``: model, graph settings, schedule and study costs in one record each) are in
+`causal_act.presets`.
 """
 
 from __future__ import annotations
@@ -21,6 +15,8 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any
+
+from causal_act.presets import PRESET_NAMES, PRESETS
 
 # Valid values of the enumerated fields.
 # resnet10: torchvision's ResNet with one BasicBlock per stage (half of ResNet-18's convolutions; no ImageNet weights)
@@ -272,88 +268,13 @@ class ACTConfig:
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Presets.
+# Presets: the records are in causal_act/presets.py (model, graph settings, schedule and study costs together).
 # ----------------------------------------------------------------------------------------------------------
-def _paper_preset() -> ACTConfig:
-    # Table 3 of the Causal-ACT paper (= the ACT defaults). ImageNet weights are used when found locally
-    # (backbone_init is resolved when the model is built); otherwise the model falls back to scratch+GroupNorm.
-    return ACTConfig(
-        image_size=(480, 640),
-        backbone_layer="layer4",
-        backbone_weights=BACKBONE_WEIGHTS_AUTO,
-        backbone_init=None,
-        norm="frozen_bn",
-        hidden_dim=512,
-        n_heads=8,
-        dim_feedforward=3200,
-        n_encoder_layers=4,
-        n_vae_encoder_layers=4,
-        n_decoder_layers=7,
-        use_all_decoder_layers=False,
-        dropout=0.1,
-        pre_norm=False,
-        use_vae=True,
-        latent_dim=32,
-        kl_weight=10.0,
-        chunk_size=100,
-        loss="l1",
-        lr=1e-5,
-        lr_backbone=1e-5,
-        weight_decay=1e-4,
-        betas=(0.9, 0.999),
-        batch_size=8,
-    )
-
-
-def _cpu_3k_preset() -> ACTConfig:
-    # The first cpu preset (candidate B of docs/journal/cpu_preset.md, frozen at commit 023a064; the study in
-    # results/cpu-3k): the paper's model scaled down, with a from-scratch backbone (no ImageNet weights can be
-    # downloaded on such machines) and therefore GroupNorm. layer3 gives an 8 x 10 feature grid at 120 x 160;
-    # 2 CVAE-encoder layers pay for its 80 tokens. Its policies did not learn the task (ID transfer 0.17).
-    return _paper_preset().replace(
-        image_size=(120, 160),
-        backbone_layer="layer3",
-        backbone_weights=None,
-        backbone_init="scratch",
-        norm="group_norm",
-        hidden_dim=256,
-        dim_feedforward=1024,
-        n_vae_encoder_layers=2,
-        n_decoder_layers=1,
-        lr=1e-4,
-        lr_backbone=1e-4,
-    )
-
-
-def _cpu_6k_preset() -> ACTConfig:
-    # A step 4.6x cheaper than cpu-3k's (bench/train_speed.py), so that a 2-core CPU affords several times
-    # more steps (docs/journal/cpu_preset.md): a ResNet-10 at width 32 (torchvision's BasicBlocks, one per stage) to
-    # layer3 (128 channels, the same 8 x 10 grid at 120 x 160), a 128-wide transformer with 2 encoder layers,
-    # and 50-step chunks (the policy looks again at t = 250, after the right arm reaches the hand-over point).
-    return _cpu_3k_preset().replace(
-        backbone="resnet10",
-        backbone_width=32,
-        hidden_dim=128,
-        dim_feedforward=512,
-        n_encoder_layers=2,
-        chunk_size=50,
-        lr=2e-4,
-        lr_backbone=2e-4,
-    )
-
-
-# cpu is cpu-6k's model; what changed is the schedule (training/presets.py) and Causal-ACT's graph sampling
-# (docs/journal/cpu_preset.md, section 8).
-_PRESETS = {"paper": _paper_preset, "cpu": _cpu_6k_preset, "cpu-6k": _cpu_6k_preset, "cpu-3k": _cpu_3k_preset}
-PRESET_NAMES = tuple(_PRESETS)
-
-
 def act_preset(name: str) -> ACTConfig:
-    """A fresh `ACTConfig` for a named preset ("paper", "cpu", "cpu-6k" or "cpu-3k")."""
-    try:
-        return _PRESETS[name]()
-    except (KeyError, TypeError):
-        raise ValueError(f"unknown ACT preset {name!r}; valid presets are {list(PRESET_NAMES)}") from None
+    """A fresh `ACTConfig` for a named preset (`causal_act.presets.PRESET_NAMES`)."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown ACT preset {name!r}; valid presets are {list(PRESET_NAMES)}")
+    return ACTConfig(**PRESETS[name].act)
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -1,16 +1,9 @@
 """Configuration of the Causal-ACT policy: ACT plus the causal graph that masks its image features.
 
-`CausalACTConfig` extends `ACTConfig` with four fields (see its docstring). Presets come from
-`causal_act_preset(name)`: the ACT preset of the same name plus the graph defaults.
-
-- ``"paper"``: element graph (D x H' x W' = 512 x 15 x 20), graph tokens in the encoder, one Bernoulli(0.5)
-  graph per minibatch (what the authors' code does).
-- ``"cpu"``: the paper's graph settings on ACT's cpu preset (128 x 8 x 10 features), except one graph per
-  sample (de Haan's), with which Causal-ACT learned the reach on the longer schedule (docs/journal/cpu_preset.md 7-8).
-- ``"cpu-6k"``: the paper's graph settings on the previous 6000-step cpu preset.
-- ``"cpu-3k"``: the same on the first cpu preset (256 x 8 x 10). Token graphs were trained and compared there on
-  development seeds (docs, "Why Causal-ACT fails at cpu scale"): no better (transfer 0.00 for both, lifted
-  0.20 vs 0.16, the same validation loss), so the paper's element graphs stay.
+`CausalACTConfig` extends `ACTConfig` with the graph fields (see its docstring). Presets come from
+`causal_act_preset(name)`: the ACT preset of the same name plus the preset's graph settings, both held by the
+preset's record in `causal_act.presets` (the paper's: element graph, graph tokens in the encoder, one
+Bernoulli(0.5) graph per minibatch; the cpu preset's: the same with one graph per sample).
 """
 
 from __future__ import annotations
@@ -20,6 +13,7 @@ from typing import Any
 
 from causal_act.policies.act.configuration import ACTConfig, _is_number, act_preset
 from causal_act.policies.causal_act.graph import GRANULARITIES, graph_shape, parse_granularity
+from causal_act.presets import PRESET_NAMES, PRESETS
 
 GRAPH_ENCODINGS = ("tokens", "add", "none")
 GRAPH_SAMPLINGS = ("per_batch", "per_sample")
@@ -112,21 +106,8 @@ class CausalACTConfig(ACTConfig):
         return cls(**act.to_dict(), **graph_fields)
 
 
-_GRAPH_PRESETS: dict[str, dict[str, Any]] = {
-    # The paper / the authors' code.
-    "paper": dict(graph_granularity="element", graph_encoding="tokens", graph_sampling="per_batch", graph_p=0.5),
-    # The paper's graph settings (token graphs were no better on cpu-3k's development seeds, docs/results_cpu3k.md).
-    # One graph per sample (de Haan's) on the cpu preset: with it Causal-ACT learned the reach
-    # (docs/journal/cpu_preset.md sections 7-8; not separated from the longer schedule).
-    "cpu": dict(graph_granularity="element", graph_encoding="tokens", graph_sampling="per_sample", graph_p=0.5),
-    "cpu-6k": dict(graph_granularity="element", graph_encoding="tokens", graph_sampling="per_batch", graph_p=0.5),
-    "cpu-3k": dict(graph_granularity="element", graph_encoding="tokens", graph_sampling="per_batch", graph_p=0.5),
-}
-PRESET_NAMES = tuple(_GRAPH_PRESETS)
-
-
 def causal_act_preset(name: str) -> CausalACTConfig:
-    """A fresh `CausalACTConfig`: ACT's preset `name` ("paper", "cpu", "cpu-6k", "cpu-3k") plus its graph settings."""
-    if name not in _GRAPH_PRESETS:
+    """A fresh `CausalACTConfig`: ACT's preset `name` plus its graph settings (both from `causal_act.presets`)."""
+    if name not in PRESETS:
         raise ValueError(f"unknown Causal-ACT preset {name!r}; valid presets are {list(PRESET_NAMES)}")
-    return CausalACTConfig.from_act_config(act_preset(name), **_GRAPH_PRESETS[name])
+    return CausalACTConfig.from_act_config(act_preset(name), **PRESETS[name].graph)
