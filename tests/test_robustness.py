@@ -607,10 +607,24 @@ def test_show_and_quickstart_scenes_render_in_a_fresh_headless_process(tmp_path)
 
 
 def test_record_renders_in_a_fresh_headless_process(tmp_path):
-    result = subprocess.run([CLI, "record", "--scene", "distractors", "--episodes", "1", "--image-size", "24x32",
-                             "--out", str(tmp_path / "ds")], env=_headless_env(), capture_output=True, text=True)
+    """`causal-act record` in a fresh process with MUJOCO_GL unset, and again after a module of the package that
+    imports mujoco before anything in sim/ does (expert/ik.py, as `show` does): the backend does not depend on
+    the import order inside the package."""
+    argv = ["record", "--scene", "distractors", "--episodes", "1", "--image-size", "24x32"]
+    result = subprocess.run([CLI, *argv, "--out", str(tmp_path / "ds")], env=_headless_env(), capture_output=True,
+                            text=True)
     assert result.returncode == 0, result.stderr
     assert (tmp_path / "ds" / "episode_0.hdf5").is_file()
+    code = textwrap.dedent("""
+        import sys
+        import causal_act.expert.ik  # imports mujoco first
+        from causal_act.cli.main import main
+        sys.exit(main(sys.argv[1:]))
+    """)
+    result = subprocess.run([sys.executable, "-c", code, *argv, "--out", str(tmp_path / "ik_first")],
+                            env=_headless_env(), capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / "ik_first" / "episode_0.hdf5").is_file() and "mujoco was imported before" not in result.stderr
 
 
 def test_gl_error_says_what_was_tried_and_blames_no_present_package(tmp_path):
