@@ -33,7 +33,7 @@ class RecordConfig:
     episodes: int
     out: Path
     seed_start: int = 0
-    image_size: tuple[int, int] = (480, 640)
+    image_size: tuple[int, int] = C.CAMERA_SIZE
     render_size: tuple[int, int] | None = None
     quality: str = "fast"
     physical: bool = False

@@ -19,6 +19,10 @@ ARM_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wris
 STATE_DIM = 14  # per arm: 6 joints + normalized gripper
 ACTION_DIM = 14
 
+# (H, W) of the top camera (gym-aloha's, the paper's images): what the simulator renders by default, and the size
+# every preset renders at before area-downsampling to its policy's image size.
+CAMERA_SIZE = (480, 640)
+
 # Rest pose of the 16 robot joints (per arm: 6 joints, then the two finger slides).
 START_ARM_POSE = np.array(
     [0, -0.96, 1.16, 0, -0.3, 0, 0.02239, -0.02239] * 2, dtype=np.float64

@@ -48,7 +48,7 @@ def _close_renderers() -> None:
 class ImagePipeline:
     """How a stored or policy image is made from the simulator: part of every dataset and checkpoint."""
 
-    image_size: tuple[int, int] = (480, 640)  # (H, W) the policy sees
+    image_size: tuple[int, int] = C.CAMERA_SIZE  # (H, W) the policy sees
     render_size: tuple[int, int] | None = None  # (H, W) MuJoCo renders; None = image_size
     quality: str = "fast"  # "fast": no shadows / multisampling; "full": gym-aloha's look
 
@@ -108,7 +108,7 @@ class TransferCubeEnv(gym.Env):
     def __init__(
         self,
         scene: str | Scene = "distractors",
-        image_size: tuple[int, int] = (480, 640),
+        image_size: tuple[int, int] = C.CAMERA_SIZE,
         render_size: tuple[int, int] | None = None,
         render_quality: str = "fast",
         cameras: tuple[str, ...] = (C.TOP_CAMERA,),

@@ -14,7 +14,7 @@ import mujoco
 import numpy as np
 
 from causal_act.sim.assets import transfer_cube_xml
-from causal_act.sim.constants import CUBE_HALF_SIZE
+from causal_act.sim.constants import CAMERA_SIZE, CUBE_HALF_SIZE
 from causal_act.sim.scene import Distractor, Scene
 
 RENDER_QUALITIES = ("fast", "full")
@@ -31,15 +31,15 @@ class CompiledScene:
     distractor_bodies: tuple[int, ...]
 
 
-def build_model(scene: Scene | None = None, quality: str = "fast", offscreen_size=(480, 640)) -> CompiledScene:
+def build_model(scene: Scene | None = None, quality: str = "fast", offscreen_size=CAMERA_SIZE) -> CompiledScene:
     if quality not in RENDER_QUALITIES:
         raise ValueError(f"render quality must be one of {RENDER_QUALITIES}, got '{quality}'")
     spec = mujoco.MjSpec.from_file(str(transfer_cube_xml()))
     if quality == "fast":
         spec.visual.quality.shadowsize = 0
         spec.visual.quality.offsamples = 0
-    spec.visual.global_.offheight = max(int(offscreen_size[0]), 480)
-    spec.visual.global_.offwidth = max(int(offscreen_size[1]), 640)
+    spec.visual.global_.offheight = max(int(offscreen_size[0]), CAMERA_SIZE[0])
+    spec.visual.global_.offwidth = max(int(offscreen_size[1]), CAMERA_SIZE[1])
 
     for arm, site in TOOL_SITES.items():
         gripper = spec.body(f"vx300s_{arm}/gripper_link")

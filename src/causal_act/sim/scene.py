@@ -169,6 +169,15 @@ _SCENE_KEYS = {"name", "description", "physical", "distractors"}
 _DISTRACTOR_KEYS = {"pos", "size", "color", "rgba"}
 
 
+def scene_tag(spec: "str | Path", scene: Scene | None = None) -> str:
+    """A scene as part of a file or folder name: a scene file's stem, else its name with ':' as '_'
+    (randomized:3 -> randomized_3); the name of the loaded `scene` when given (its canonical spelling)."""
+    text = str(spec)
+    if text.endswith(".json"):
+        return Path(text).stem
+    return (scene.name if scene is not None else text).replace(":", "_")
+
+
 def load_scene(spec: "str | Path | Scene", physical: bool | None = None) -> Scene:
     """``clean`` | ``distractors`` | ``randomized:K`` (K a number or ``inf``) | path to a JSON scene file."""
     if isinstance(spec, Scene):
