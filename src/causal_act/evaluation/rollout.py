@@ -70,6 +70,13 @@ def resolve_checkpoint(path: str | Path) -> Path:
     )
 
 
+def run_folder(ckpt: str | Path) -> Path:
+    """Where a checkpoint's default outputs go: the run folder RUN for RUN, RUN/best or RUN/last; else the
+    checkpoint directory itself."""
+    ckpt = Path(ckpt)
+    return ckpt.parent if ckpt.name in ("best", "last") else ckpt
+
+
 def checkpoint_pipeline(extra: dict, config, requested=None, fallback: dict | None = None):
     """The ImagePipeline to evaluate with: the one of the checkpoint's training data.
 

@@ -39,6 +39,7 @@ from causal_act.evaluation.rollout import (
     make_env,
     note,
     resolve_checkpoint,
+    run_folder,
     worker_episode,
 )
 from causal_act.policies.causal_act.graph import expand_graph, graph_shape, graph_to_cells
@@ -57,11 +58,6 @@ HEATMAP_FILE = "graph_heatmap.png"
 CURVE_FILE = "search_curve.png"
 FIT_FILE = "search_fit.png"
 VIEW_FILE = "graph_view.png"  # image-site policies: the camera frame as the policy sees it under g*
-
-
-def run_folder(ckpt_dir: Path) -> Path:
-    """The run folder of a resolved checkpoint directory (RUN for RUN/best or RUN/last)."""
-    return ckpt_dir.parent if ckpt_dir.name in ("best", "last") else ckpt_dir
 
 
 def training_scene(extra: dict):
