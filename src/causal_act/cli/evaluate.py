@@ -5,8 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from causal_act.cli.main import parse_hw
-from causal_act.cli.options import NON_NEGATIVE, OUT_FILE, OUT_FOLDER, POSITIVE
+from causal_act.cli.options import NON_NEGATIVE, OUT_FILE, OUT_FOLDER, POSITIVE, parse_hw
 from causal_act.evaluation.graph_spec import graph_tag
 
 
@@ -55,17 +54,12 @@ def add_subcommands(sub) -> None:
     p.set_defaults(func=cmd_sensitivity)
 
 
-def _run_folder(ckpt: Path) -> Path:
-    """Where default outputs go: the run folder for RUN, RUN/best or RUN/last; else the checkpoint itself."""
-    return ckpt.parent if ckpt.name in ("best", "last") else ckpt
-
-
 def cmd_eval(args) -> int:
     # torch and MuJoCo: each command imports what it runs (`causal-act --help` loads neither)
     from causal_act.evaluation.graphs import RANDOM_SUMMARY_FILE, evaluate_graphs, resolve_graphs
-    from causal_act.evaluation.rollout import markdown_table, resolve_checkpoint
+    from causal_act.evaluation.rollout import markdown_table, resolve_checkpoint, run_folder
     from causal_act.policies.checkpoint import read_checkpoint_metadata
-    from causal_act.sim.scene import load_scene
+    from causal_act.sim.scene import load_scene, scene_tag
 
     scene = load_scene(args.scene)  # fail fast on a bad scene name or file
     ckpt_dir = resolve_checkpoint(args.ckpt)
@@ -75,14 +69,14 @@ def cmd_eval(args) -> int:
                              "(best: the graph found by `causal-act search`)")
         graphs = [(None, None)]
     else:
-        graphs = resolve_graphs(args.graph, ckpt_dir, _run_folder(args.ckpt))
-    name = Path(args.scene).stem if args.scene.endswith(".json") else scene.name.replace(":", "_")
+        graphs = resolve_graphs(args.graph, ckpt_dir, run_folder(args.ckpt))
+    name = scene_tag(args.scene, scene)
     # The default folder names every setting that changes the result, so that runs do not share a summary.
     folder = f"{name}_{args.seed_start}_{args.episodes}"
     folder += "_te" if args.temporal_ensemble else ""
     folder += f"_q{args.query_every}" if args.query_every else ""
     folder += f"_graph-{graph_tag(args.graph)}" if args.graph else ""
-    out = args.out or _run_folder(args.ckpt) / "eval" / folder
+    out = args.out or run_folder(args.ckpt) / "eval" / folder
     requested = {"image_size": args.image_size, "render_size": args.render_size, "quality": args.quality}
 
     def report(folder: Path, summary: dict) -> None:
@@ -104,9 +98,10 @@ def cmd_eval(args) -> int:
 
 
 def cmd_sensitivity(args) -> int:
+    from causal_act.evaluation.rollout import run_folder
     from causal_act.evaluation.sensitivity import sensitivity  # torch and MuJoCo: only when run
 
-    out = args.out or _run_folder(args.ckpt) / "sensitivity" / args.data.name
+    out = args.out or run_folder(args.ckpt) / "sensitivity" / args.data.name
     s = sensitivity(args.ckpt, args.data, out, episodes=args.episodes, every=args.every, graph=args.graph,
                     graph_name=args.graph and Path(args.graph).name)
     print(f"{s['scene']['name']} vs clean over {s['states']} states: mean |delta action| "

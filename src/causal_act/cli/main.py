@@ -6,22 +6,21 @@ import argparse
 import sys
 from pathlib import Path
 
-from causal_act.cli.options import NON_NEGATIVE, OUT_FOLDER, POSITIVE, OneLineErrorParser, out_file_or_folder
+from causal_act.cli import evaluate, export, search, train
+from causal_act.cli.options import (
+    NON_NEGATIVE,
+    OUT_FOLDER,
+    POSITIVE,
+    OneLineErrorParser,
+    out_file_or_folder,
+    parse_hw,
+)
 from causal_act.cli.reproduce import add_subcommands as add_reproduce_subcommands
 from causal_act.cli.reproduce import finish_report
+from causal_act.presets import PRESET_NAMES
+from causal_act.sim.constants import CAMERA_SIZE
 from causal_act.study.config import QUICKSTART_STUDY, StudyConfig, recording_pipeline
 from causal_act.study.runner import run_study
-
-
-def parse_hw(text: str) -> tuple[int, int]:
-    """'120x160' -> (120, 160)."""
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected HxW such as 120x160, got '{text}'") from None
-    if h <= 0 or w <= 0:
-        raise argparse.ArgumentTypeError(f"image size must be positive, got '{text}'")
-    return h, w
 
 
 def warn_final_eval_seeds(option: str, seed_start: int, episodes: int) -> None:
@@ -36,9 +35,12 @@ def warn_final_eval_seeds(option: str, seed_start: int, episodes: int) -> None:
               "(data seeds are 0..99999)", file=sys.stderr)
 
 
-def _add_image_args(p: argparse.ArgumentParser, default_size="480x640") -> None:
-    p.add_argument("--image-size", type=parse_hw, default=parse_hw(default_size), metavar="HxW",
-                   help=f"image size stored / shown (default {default_size}, the paper's top camera)")
+CAMERA = "{}x{}".format(*CAMERA_SIZE)  # 480x640
+
+
+def _add_image_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--image-size", type=parse_hw, default=CAMERA_SIZE, metavar="HxW",
+                   help=f"image size stored / shown (default {CAMERA}, the paper's top camera)")
     p.add_argument("--render-size", type=parse_hw, default=None, metavar="HxW",
                    help="render larger and area-downsample to --image-size (an integer multiple of it)")
     p.add_argument("--quality", choices=("fast", "full"), default="fast",
@@ -58,10 +60,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--physical", action="store_true", help="distractors collide (default: visual only)")
     p.add_argument("--keep-failed", action="store_true", help="also keep episodes that did not reach reward 4")
     _add_image_args(p)
-    p.add_argument("--preset", default=None, metavar="NAME",
-                   help="record what preset NAME (as in `train --preset`) trains on: its image size, rendered at "
-                        "the camera's 480x640 and area-downsampled; in place of --image-size / --render-size")
-    p.set_defaults(func=cmd_record, image_size=None)  # None: --image-size not given (480x640 unless --preset)
+    p.add_argument("--preset", default=None, choices=PRESET_NAMES,
+                   help="record what the preset (as in `train --preset`) trains on: its image size, rendered at "
+                        f"the camera's {CAMERA} and area-downsampled; in place of --image-size / --render-size")
+    p.set_defaults(func=cmd_record, image_size=None)  # None: --image-size not given (the camera's unless --preset)
 
     p = sub.add_parser("show", help="write a PNG of a scene (and an MP4 of a scripted episode)")
     p.add_argument("--scene", default="all", help="a scene name or file, or 'all' for an overview")
@@ -79,8 +81,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_quickstart)
 
     # Later stages live in their own modules, each adding its subcommands.
-    from causal_act.cli import evaluate, export, search, train  # they import parse_hw from here: a cycle at the top
-
     train.add_subcommands(sub)
     export.add_subcommands(sub)
     evaluate.add_subcommands(sub)
@@ -107,7 +107,7 @@ def cmd_record(args) -> int:
 
     load_scene(args.scene)  # fail fast on a bad scene name or file
     warn_final_eval_seeds("--seed-start", args.seed_start, args.episodes)
-    image_size, render_size = args.image_size or parse_hw("480x640"), args.render_size
+    image_size, render_size = args.image_size or CAMERA_SIZE, args.render_size
     if args.preset is not None:
         if args.image_size is not None or args.render_size is not None:
             raise ValueError("--preset sets the image size: give --preset or --image-size / --render-size, not both")
@@ -129,6 +129,7 @@ def cmd_record(args) -> int:
 
 
 def cmd_show(args) -> int:
+    from causal_act.sim.scene import scene_tag
     from causal_act.visualize.scenes import scene_overview, scene_video, single_scene_picture  # MuJoCo
 
     outputs = Path("outputs")
@@ -137,7 +138,7 @@ def cmd_show(args) -> int:
         out = out / "scenes.png" if out.is_dir() else out  # an existing folder: the picture goes inside
         scene_overview(out, seed=args.seed, image_size=args.image_size, quality=args.quality)
     else:
-        name = Path(args.scene).stem if args.scene.endswith(".json") else args.scene.replace(":", "_")
+        name = scene_tag(args.scene)
         out = args.out or outputs / f"scene_{name}.png"
         out = out / f"scene_{name}.png" if out.is_dir() else out
         single_scene_picture(args.scene, out, seed=args.seed, image_size=args.image_size,

@@ -1,6 +1,6 @@
-"""argparse ``type=`` validators shared by every subcommand: a bad value is refused while the options are parsed,
-as one line naming the option (``causal-act CMD: error: argument --steps: must be >= 1, got 0``), before any
-file is written."""
+"""argparse ``type=`` validators shared by every subcommand (counts, seeds, image sizes, output paths): a bad
+value is refused while the options are parsed, as one line naming the option (``causal-act CMD: error: argument
+--steps: must be >= 1, got 0``), before any file is written."""
 
 from __future__ import annotations
 
@@ -31,6 +31,17 @@ def int_at_least(minimum: int) -> Callable[[str], int]:
         return value
 
     return parse
+
+
+def parse_hw(text: str) -> tuple[int, int]:
+    """'120x160' -> (120, 160)."""
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HxW such as 120x160, got '{text}'") from None
+    if h <= 0 or w <= 0:
+        raise argparse.ArgumentTypeError(f"image size must be positive, got '{text}'")
+    return h, w
 
 
 POSITIVE = int_at_least(1)  # counts, steps, workers, threads

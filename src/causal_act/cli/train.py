@@ -8,6 +8,7 @@ import logging
 from pathlib import Path
 
 from causal_act.cli.options import NON_NEGATIVE, OUT_FOLDER, POSITIVE
+from causal_act.policies.factory import POLICY_TYPES
 from causal_act.presets import PRESET_NAMES, presets_help
 
 
@@ -33,7 +34,7 @@ def add_subcommands(sub) -> None:
                    help="a LeRobot dataset's feature for state, action, image, velocity (default: observation.state, "
                         "action, observation.images.top, observation.velocity; velocity=none skips it)")
     p.add_argument("--out", type=OUT_FOLDER, required=True, help="run folder (checkpoints, metrics.jsonl)")
-    p.add_argument("--policy", default="act", help="act")
+    p.add_argument("--policy", default="act", choices=POLICY_TYPES, help="the policy to train")
     p.add_argument("--preset", default="cpu", choices=PRESET_NAMES, help=presets_help())
     p.add_argument("--seed", type=NON_NEGATIVE, default=0, help="training seed (model init, sampling, dropout)")
     p.add_argument("--input-mode", choices=("image", "blind", "oracle"), default=None,
