@@ -12,6 +12,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
+from causal_act.visualize.figure import save_figure  # noqa: E402
+
 
 def pixel_cells(n_pixels: int, n_cells: int, stride: int | None) -> np.ndarray:
     """(n_pixels,) the cell of each pixel row (or column).
@@ -66,7 +68,7 @@ def graph_heatmap(out: str | Path, frame: np.ndarray, cell_maps: Sequence[np.nda
         fig.colorbar(im, ax=ax, fraction=0.035, pad=0.02, label=label)
     if suptitle:
         fig.suptitle(suptitle, fontsize=10)
-    return _save(fig, out)
+    return save_figure(fig, out)
 
 
 def search_curve(out: str | Path, returns: Sequence[float], title: str = "") -> Path:
@@ -83,7 +85,7 @@ def search_curve(out: str | Path, returns: Sequence[float], title: str = "") -> 
     ax.set_ylabel("episode return (sum of staged rewards)")
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
-    return _save(fig, out)
+    return save_figure(fig, out)
 
 
 def graph_view(out: str | Path, frames: Sequence[np.ndarray], cells: np.ndarray, titles: Sequence[str],
@@ -104,7 +106,7 @@ def graph_view(out: str | Path, frames: Sequence[np.ndarray], cells: np.ndarray,
             axes[i, j].axis("off")
     if suptitle:
         fig.suptitle(suptitle, fontsize=10)
-    return _save(fig, out)
+    return save_figure(fig, out)
 
 
 def search_fit(out: str | Path, predicted: Sequence[float], observed: Sequence[float], title: str = "",
@@ -121,13 +123,4 @@ def search_fit(out: str | Path, predicted: Sequence[float], observed: Sequence[f
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
-    return _save(fig, out)
-
-
-def _save(fig, out: str | Path) -> Path:
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)

@@ -14,6 +14,7 @@ import numpy as np  # noqa: E402
 from causal_act.expert.scripted import ScriptedExpert  # noqa: E402
 from causal_act.sim import TransferCubeEnv  # noqa: E402
 from causal_act.sim import constants as C  # noqa: E402
+from causal_act.visualize.figure import save_figure  # noqa: E402
 
 OVERVIEW_SCENES = ("distractors", "clean", "randomized:0", "randomized:3", "randomized:6", "randomized:inf")
 OVERVIEW_TITLES = {
@@ -41,7 +42,7 @@ def single_scene_picture(scene: str, out: Path, seed: int = 0, **env_kwargs) -> 
     obs, _ = env.reset(seed=seed)
     fig, ax = plt.subplots(figsize=(6.4, 4.8 + 0.3), dpi=100)
     _draw(ax, env, obs["images"][C.TOP_CAMERA], f"{env.scene.name}  (seed {seed}; dashed: cube sampling square)")
-    _save(fig, out)
+    save_figure(fig, out)
     env.close()
     return out
 
@@ -56,7 +57,7 @@ def scene_overview(out: Path, seed: int = 0, scenes=OVERVIEW_SCENES, **env_kwarg
         _draw(ax, env, obs["images"][C.TOP_CAMERA], title)
         env.close()
     fig.suptitle("Top camera at reset; dashed red: where the target cube is sampled", fontsize=10)
-    _save(fig, out)
+    save_figure(fig, out)
     return out
 
 
@@ -83,9 +84,3 @@ def _env_kwargs(kwargs: dict) -> dict:
     return out
 
 
-def _save(fig, out: Path) -> None:
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(out)
-    plt.close(fig)
