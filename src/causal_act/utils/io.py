@@ -13,8 +13,6 @@ import shutil
 import threading
 from pathlib import Path
 
-import numpy as np
-
 TMP_SUFFIX = ".partial"
 OLD_SUFFIX = ".old"  # a complete folder being replaced, kept until its successor is in place
 
@@ -121,7 +119,7 @@ def file_sha256(path: str | Path) -> str:
 
 def write_json_atomic(path: str | Path, obj) -> None:
     with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(obj, indent=2, default=_jsonable) + "\n")
+        tmp.write_text(json.dumps(obj, indent=2, default=json_default) + "\n")
 
 
 def append_jsonl(path: str | Path, record: dict) -> None:
@@ -132,7 +130,7 @@ def append_jsonl(path: str | Path, record: dict) -> None:
     several processes (the OOD log of a study's parallel stages) take turns under an exclusive lock."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    line = (json.dumps(record, default=_jsonable) + "\n").encode()
+    line = (json.dumps(record, default=json_default) + "\n").encode()
     with open(path, "ab+") as f:  # "a": every write goes to the end; "+": the tail can be read
         fcntl.flock(f, fcntl.LOCK_EX)
         try:
@@ -171,7 +169,7 @@ def _end_last_line(f) -> None:
 def rewrite_jsonl(path: str | Path, records: list[dict]) -> None:
     """Replace a JSONL file's lines by ``records`` (atomically: a kill leaves the old file or the new one)."""
     with atomic_path(path) as tmp:
-        tmp.write_text("".join(json.dumps(r, default=_jsonable) + "\n" for r in records))
+        tmp.write_text("".join(json.dumps(r, default=json_default) + "\n" for r in records))
 
 
 def read_jsonl(path: str | Path) -> list[dict]:
@@ -188,10 +186,10 @@ def read_jsonl(path: str | Path) -> list[dict]:
     return records
 
 
-def _jsonable(obj):
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
+def json_default(obj):
+    """The ``default=`` of every ``json.dumps`` of the package: numpy arrays and scalars and torch tensors (anything
+    with ``tolist``) as lists and numbers, paths as strings."""
+    if hasattr(obj, "tolist"):
         return obj.tolist()
     if isinstance(obj, Path):
         return str(obj)
