@@ -242,7 +242,7 @@ def test_masked_features_get_zero_gradient(encoding):
         output.retain_grad()
         captured["feats"] = output
 
-    handle = model.input_proj.register_forward_hook(keep_grad)
+    handle = model.network.input_proj.register_forward_hook(keep_grad)
     loss, _ = model.compute_loss(batch, graph=g)
     loss.backward()
     handle.remove()
@@ -267,12 +267,12 @@ def test_masked_out_inputs_do_not_change_the_output(encoding):
             return output + noise * where.expand_as(output)
         return hook
 
-    handle = model.input_proj.register_forward_hook(perturb(~cell_mask))
+    handle = model.network.input_proj.register_forward_hook(perturb(~cell_mask))
     masked_noise = model.predict_chunk(obs, graph=g)
     handle.remove()
     torch.testing.assert_close(masked_noise, base, rtol=0, atol=0)
     # Sanity: the same noise on kept cells does change the output.
-    handle = model.input_proj.register_forward_hook(perturb(cell_mask))
+    handle = model.network.input_proj.register_forward_hook(perturb(cell_mask))
     kept_noise = model.predict_chunk(obs, graph=g)
     handle.remove()
     assert (kept_noise - base).abs().max() > 1e-4
@@ -286,7 +286,7 @@ def test_graph_tokens_tell_the_model_the_graph():
     for encoding, differs in (("tokens", True), ("add", True), ("none", False)):
         model = make_model(tiny_config(graph_encoding=encoding, graph_granularity="token")).eval()
         obs = obs_only(make_batch(model.config))
-        handle = model.input_proj.register_forward_hook(lambda m, i, o: torch.zeros_like(o))
+        handle = model.network.input_proj.register_forward_hook(lambda m, i, o: torch.zeros_like(o))
         a, b = model.predict_chunk(obs, graph=g1), model.predict_chunk(obs, graph=g2)
         handle.remove()
         assert ((a - b).abs().max() > 1e-5) == differs
@@ -298,9 +298,10 @@ def test_added_graph_encoding_keeps_acts_encoder_length():
         model = make_model(tiny_config(graph_encoding=encoding, graph_granularity="token")).eval()
         batch = obs_only(make_batch(model.config))
         mask = model.expand_graph(model.full_graph())
-        qpos = model._z(batch[OBS_QPOS], model.qpos_mean, model.qpos_std)
+        obs = model.preprocess(batch)  # the network's normalised inputs
+        qpos = obs[OBS_QPOS]
         latent = torch.zeros(qpos.shape[0], model.config.hidden_dim)
-        x, pos = model.build_encoder_input(batch, qpos, latent, mask)  # (B, N, D), (1, N, D)
+        x, pos = model.network.build_encoder_input(obs, qpos, latent, mask)  # (B, N, D), (1, N, D)
         assert x.shape[1] == pos.shape[1]
         lengths[encoding] = x.shape[1]
     cells = 3 * 4  # the tiny config's feature grid
@@ -539,7 +540,7 @@ def test_trainer_runs_causal_act_deterministically(tmp_path):
 
     (sa, wa), (sb, wb) = run("a"), run("b")
     assert np.isfinite(sa["best_val_loss"]) and sa["best_val_loss"] == sb["best_val_loss"]
-    assert "graph_proj.weight" in wa and all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert "network.graph_proj.weight" in wa and all(torch.equal(wa[k], wb[k]) for k in wa)
     model, config, _ = load_checkpoint(tmp_path / "a" / "best")
     # layer3: stride 16
     assert isinstance(model, CausalACTPolicy) and config.graph_shape() == config.feature_grid() == (3, 4)
@@ -681,3 +682,15 @@ def test_pictures_map_pixels_to_cells_as_the_image_site_policy_blanks_them(image
     cells = torch.arange(cells_hw[0] * cells_hw[1], dtype=torch.float32).reshape(1, 1, *cells_hw)
     policy_map = torch.nn.functional.interpolate(cells, size=image_hw, mode="nearest")[0, 0].numpy()
     np.testing.assert_array_equal(cells_to_image(cells[0, 0].numpy(), image_hw, None), policy_map)
+
+
+def test_paired_r2_is_cross_validated_by_seed_and_near_zero_without_signal():
+    # Returns that do not depend on the graph: a held-out seed's deviations are not predictable, so the
+    # leave-one-seed-out R^2 is about 0 or below, at few seeds (where a row-wise LOO that keeps the held-out
+    # row in its group's mean says ~0.96) as at many.
+    rng = np.random.default_rng(0)
+    for iterations in (3, 60):
+        search = TargetedInterventionSearch((8, 10), graphs_per_iteration=4, keep_probability=0.5, rule="lcb:2")
+        diag = search.run(lambda pairs: [float(rng.normal(0.0, 100.0)) for _ in pairs], iterations=iterations,
+                          batch=True)
+        assert diag["r2_loo"] < 0.05

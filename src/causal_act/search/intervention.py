@@ -11,7 +11,8 @@ runs the iteration's same episodes (the same seeds, so the same cube poses): the
 its graph *within* its (iteration, episode) group (the group means are subtracted from returns and graphs, a
 fixed effect per seed), so how hard an episode is cancels out and only what the graph changes is left. That
 fit is ridge in the primal form (d small: token or grid graphs), with standard errors of w (the ridge
-sandwich, sigma^2 from the residuals), and its LOO R^2 is that of the within-group fit. With
+sandwich, sigma^2 from the residuals), and its cross-validated R^2 ("r2_loo") leaves out one seed (group) at
+a time: how much of the within-seed variation of held-out seeds the graph's bits predict. With
 ``keep_probability`` set, proposals are iid Bernoulli(keep_probability) instead of sigmoid(w / T): a designed
 experiment that keeps every bit's variance, so every bit stays identifiable (the adaptive proposals fix the
 bits they learn about, and then their effects can no longer be told apart).
@@ -279,14 +280,7 @@ class TargetedInterventionSearch:
         self.w = np.linalg.solve(a, xc.T @ yc)  # (d,)
         self.intercept = float(y.mean() - x.mean(axis=0) @ self.w)
         self.w_se = _ridge_se(xc, yc, self.alpha, self.w, n_absorbed=counts.size)
-        # LOO R^2 of the within-group fit (the group means held fixed).
-        hat_diag = np.einsum("ij,ji->i", xc, np.linalg.solve(a, xc.T))  # (n,)
-        sst = float((yc ** 2).sum())
-        denom = 1.0 - hat_diag
-        if n < 3 or sst <= 0.0 or np.any(denom <= 1e-12):
-            self.r2_loo = None
-        else:
-            self.r2_loo = 1.0 - float((((yc - xc @ self.w) / denom) ** 2).sum()) / sst
+        self.r2_loo = _leave_one_group_out_r2(xc, yc, inverse, counts.size, self.alpha)
 
     # ------------------------------------------------------------------------------------------------------
     # Results.
@@ -494,6 +488,28 @@ def _ridge_se(xc: np.ndarray, yc: np.ndarray, alpha: float, w: np.ndarray, n_abs
     a_inv = np.linalg.inv(xtx + alpha * np.eye(d))  # (d, d)
     cov = sigma2 * a_inv @ xtx @ a_inv  # (d, d)
     return np.sqrt(np.clip(np.diag(cov), 0.0, None))
+
+
+def _leave_one_group_out_r2(xc: np.ndarray, yc: np.ndarray, group: np.ndarray, n_groups: int,
+                            alpha: float) -> float | None:
+    """R^2 of a within-group ridge fit, cross-validated by leaving out one group (one seed) at a time: each
+    group's deviations from its own mean are predicted by the w fitted on all the other groups. (Leaving out
+    one row would not do: its group's mean, which every other row of the group was centred with, holds it.)
+    None with fewer than 3 groups or no within-group variance."""
+    sst = float((yc ** 2).sum())
+    if n_groups < 3 or sst <= 0.0:
+        return None
+    d = xc.shape[1]
+    xtx, xty = xc.T @ xc, xc.T @ yc  # (d, d), (d,)
+    order = np.argsort(group, kind="stable")
+    bounds = np.searchsorted(group[order], np.arange(n_groups + 1))
+    press = 0.0
+    for g in range(n_groups):
+        rows = order[bounds[g]:bounds[g + 1]]
+        xg, yg = xc[rows], yc[rows]  # (n_g, d), (n_g,)
+        w = np.linalg.solve(xtx - xg.T @ xg + alpha * np.eye(d), xty - xg.T @ yg)  # fitted without group g
+        press += float(((yg - xg @ w) ** 2).sum())
+    return 1.0 - press / sst
 
 
 def _loo_r2(k: np.ndarray, y: np.ndarray, alpha: float) -> float | None:
