@@ -37,6 +37,7 @@ from causal_act.evaluation.rollout import evaluate  # noqa: E402
 from causal_act.evaluation.stats import rate_with_interval  # noqa: E402
 from causal_act.policies import keys as K  # noqa: E402
 from causal_act.policies.checkpoint import load_checkpoint  # noqa: E402
+from causal_act.policies.factory import takes_graph  # noqa: E402
 from causal_act.seeds import seed_range  # noqa: E402
 from causal_act.utils.io import read_jsonl, write_json_atomic  # noqa: E402
 
@@ -76,7 +77,7 @@ def handover_error_rad(ckpt: Path, data: Path, every: int = 5, batch_size: int =
 def evaluate_point(ckpt: Path, run: Path, step: int, seeds: list[int], graphs: int, workers: int) -> dict:
     meta = json.loads((ckpt / "config.json").read_text())
     out = run / "dev_eval" / f"step_{step}"
-    if meta["policy_type"] != "causal_act":
+    if not takes_graph(meta["policy_type"]):
         return evaluate(ckpt, "distractors", seeds, out, workers=workers, videos=0, progress=False)
     named = resolve_graphs(f"random:{graphs}", ckpt, run)
     summaries = [evaluate(ckpt, "distractors", seeds, out / name, workers=workers, videos=0, graph=g,

@@ -76,7 +76,7 @@ def build_causal_act(args):
     opt = model.make_optimizer()  # the trainer's optimizer (torch's default AdamW)
     info = {"code": os.path.dirname(os.path.dirname(os.path.abspath(causal_act.__file__))),
             "config": cfg.to_dict(), "parameters": model.num_parameters(),
-            "backbone_parameters": n_params(model.backbone),
+            "backbone_parameters": n_params(getattr(model, "network", model).backbone),  # older code: no network
             "optimizer": {k: v for k, v in opt.defaults.items() if k in ("fused", "foreach")}}
     return model, (lambda: model.compute_loss(batch)[0]), opt, info
 

@@ -126,9 +126,9 @@ def test_paper_preset_parameter_count_and_one_step():
     loss.backward()
     print(f"paper preset forward+backward at batch 1: {time.perf_counter() - t0:.2f} s, {info}")
     assert torch.isfinite(loss)
-    assert model.input_proj.weight.grad is not None
+    assert model.network.input_proj.weight.grad is not None
     # The known ACT bug: decoder layers 1..6 exist but get no gradient.
-    assert all(p.grad is None for p in model.decoder.layers[1].parameters())
+    assert all(p.grad is None for p in model.network.decoder.layers[1].parameters())
 
 
 def test_presets_and_unknown_preset():
@@ -182,7 +182,7 @@ def test_without_vae_there_is_no_kl():
     model = make_model(config)
     loss, info = model.compute_loss(make_batch(config))
     assert info["kl"] == 0.0 and info["loss"] == pytest.approx(info["l1"])
-    assert not any(name.startswith("vae_") for name, _ in model.named_parameters())
+    assert not any(name.startswith("vae_") for name, _ in model.network.named_parameters())
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -240,7 +240,7 @@ def test_masked_feature_entries_get_zero_gradient():
         output.retain_grad()
         captured["features"] = output
 
-    handle = model.input_proj.register_forward_hook(keep)
+    handle = model.network.input_proj.register_forward_hook(keep)
     d, h, w = model.feature_shape()
     mask = (torch.rand(2, d, h, w, generator=torch.Generator().manual_seed(5)) < 0.5).float()  # (B, D, H', W')
     loss, _ = model.compute_loss(batch, feature_mask=mask)
@@ -379,7 +379,7 @@ def test_bf16_autocast_and_channels_last():
         loss, info = model.compute_loss(batch)
     loss.backward()
     assert torch.isfinite(loss)
-    assert model.backbone.conv1.weight.grad is not None
+    assert model.network.backbone.conv1.weight.grad is not None
     model.eval()
     with torch.autocast("cpu", dtype=torch.bfloat16):
         out = model.predict_chunk(batch)
@@ -405,7 +405,7 @@ def test_decoder_bug_switch():
         model = make_model(tiny_config(use_all_decoder_layers=use_all)).eval()
         before = model.predict_chunk(batch)
         with torch.no_grad():
-            for p in model.decoder.layers[1].parameters():
+            for p in model.network.decoder.layers[1].parameters():
                 p.add_(0.5)
         changed = not torch.allclose(before, model.predict_chunk(batch))
         assert changed == use_all
@@ -417,8 +417,8 @@ def test_cvae_cls_only_last_layer_is_exact():
     x = torch.randn(2, 12, 64)
     mask = torch.zeros(2, 12, dtype=torch.bool)
     mask[:, -3:] = True
-    full = model.vae_encoder(x, model.vae_pos, mask)[:, :1]
-    cls_only = model.vae_encoder(x, model.vae_pos, mask, n_out=1)
+    full = model.network.vae_encoder(x, model.network.vae_pos, mask)[:, :1]
+    cls_only = model.network.vae_encoder(x, model.network.vae_pos, mask, n_out=1)
     torch.testing.assert_close(cls_only, full, rtol=1e-5, atol=1e-6)
 
 
@@ -455,9 +455,9 @@ def test_auto_backbone_weights_from_torch_hub_cache(tmp_path, monkeypatch, caplo
         model = make_model(config)
     assert model.config.backbone_init == "imagenet" and model.config.norm == "frozen_bn"
     assert len([r for r in caplog.records if "ACT backbone" in r.getMessage()]) == 1
-    assert torch.equal(model.backbone.bn1.running_mean, state["bn1.running_mean"])
-    assert torch.equal(model.backbone.layer4[0].conv1.weight, state["layer4.0.conv1.weight"])
-    assert not any(name.startswith("backbone") and "bn" in name for name, _ in model.named_parameters())
+    assert torch.equal(model.network.backbone.bn1.running_mean, state["bn1.running_mean"])
+    assert torch.equal(model.network.backbone.layer4[0].conv1.weight, state["layer4.0.conv1.weight"])
+    assert not any(name.startswith("backbone") and "bn" in name for name, _ in model.network.named_parameters())
 
 
 def test_backbone_weights_from_safetensors_path_layer3(tmp_path):
@@ -470,8 +470,8 @@ def test_backbone_weights_from_safetensors_path_layer3(tmp_path):
     model = make_model(config)
     assert model.config.backbone_init == "imagenet"
     assert model.feature_shape() == (64, 4, 4)
-    assert not hasattr(model.backbone, "layer4")
-    assert torch.equal(model.backbone.layer3[1].conv2.weight, state["layer3.1.conv2.weight"])
+    assert not hasattr(model.network.backbone, "layer4")
+    assert torch.equal(model.network.backbone.layer3[1].conv2.weight, state["layer3.1.conv2.weight"])
 
 
 def test_missing_backbone_weights_fall_back_to_scratch(tmp_path, monkeypatch, caplog):
@@ -482,7 +482,7 @@ def test_missing_backbone_weights_fall_back_to_scratch(tmp_path, monkeypatch, ca
     assert model.config.backbone_init == "scratch" and model.config.norm == "group_norm"
     lines = [r.getMessage() for r in caplog.records if "ACT backbone" in r.getMessage()]
     assert len(lines) == 1 and "scratch" in lines[0]
-    assert isinstance(model.backbone.bn1, torch.nn.GroupNorm)
+    assert isinstance(model.network.backbone.bn1, torch.nn.GroupNorm)
 
 
 def test_cpu_3k_preset_is_the_first_cpu_preset():
@@ -504,9 +504,9 @@ def test_backbone_depth_and_width(backbone, width):
     config = tiny_config(backbone=backbone, backbone_width=width, backbone_layer="layer3")
     model = make_model(config)
     blocks = {"resnet10": 1, "resnet18": 2}[backbone]
-    assert len(model.backbone.layer3) == blocks and model.backbone.conv1.out_channels == width
+    assert len(model.network.backbone.layer3) == blocks and model.network.backbone.conv1.out_channels == width
     assert model.feature_shape()[0] == config.hidden_dim and config.backbone_channels == 4 * width
-    feats = model.backbone(torch.randn(2, 3, *config.image_size))
+    feats = model.network.backbone(torch.randn(2, 3, *config.image_size))
     assert feats.shape[1] == 4 * width and tuple(feats.shape[2:]) == config.feature_grid()
 
 

@@ -81,3 +81,27 @@ def test_checkpoint_saved_before_the_split_loads_bit_for_bit(name):
     want = torch.tensor(json.loads((folder / "expected_chunk.json").read_text()))
     assert chunk.shape == want.shape
     torch.testing.assert_close(chunk, want, rtol=1e-6, atol=1e-6)
+
+
+def test_takes_graph_is_a_property_of_the_policy_class():
+    from causal_act.policies.act import ACTPolicy
+    from causal_act.policies.causal_act import CausalACTPolicy
+    from causal_act.policies.factory import POLICY_TYPES, policy_class, takes_graph
+
+    assert ACTPolicy.takes_graph is False and CausalACTPolicy.takes_graph is True
+    assert {p: takes_graph(p) for p in POLICY_TYPES} == {"act": False, "causal_act": True, "causal-act": True}
+    assert all(takes_graph(p) == policy_class(p).takes_graph for p in POLICY_TYPES)
+
+
+def test_a_state_dict_of_the_old_names_loads_through_load_state_dict():
+    # The network's tensors were the policy's own before it became the `network` submodule; normalization
+    # statistics stay the policy's. load_state_dict maps the old names, as load_checkpoint does.
+    stored = load_file(FIXTURES / "causal_act_tiny" / "model.safetensors")
+    assert "backbone.conv1.weight" in stored and "qpos_mean" in stored  # saved by the old code
+    model, _, _ = load_checkpoint(FIXTURES / "causal_act_tiny")
+    fresh = type(model)(model.config, load_backbone_weights=False)
+    fresh.load_state_dict(stored, strict=True)
+    assert all(torch.equal(v, model.state_dict()[k]) for k, v in fresh.state_dict().items())
+    assert torch.equal(fresh.network.backbone.conv1.weight, stored["backbone.conv1.weight"])
+    assert torch.equal(fresh.qpos_mean, stored["qpos_mean"])
+    assert "network.backbone.conv1.weight" in fresh.state_dict() and "qpos_mean" in fresh.state_dict()

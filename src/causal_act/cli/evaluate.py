@@ -59,12 +59,13 @@ def cmd_eval(args) -> int:
     from causal_act.evaluation.graphs import RANDOM_SUMMARY_FILE, evaluate_graphs, resolve_graphs
     from causal_act.evaluation.rollout import markdown_table, resolve_checkpoint, run_folder
     from causal_act.policies.checkpoint import read_checkpoint_metadata
+    from causal_act.policies.factory import takes_graph
     from causal_act.sim.scene import load_scene, scene_tag
 
     scene = load_scene(args.scene)  # fail fast on a bad scene name or file
     ckpt_dir = resolve_checkpoint(args.ckpt)
     if args.graph is None:
-        if read_checkpoint_metadata(ckpt_dir)["policy_type"] == "causal_act":
+        if takes_graph(read_checkpoint_metadata(ckpt_dir)["policy_type"]):
             raise ValueError("a causal_act policy needs --graph best|full|random[:N]|FILE.npy "
                              "(best: the graph found by `causal-act search`)")
         graphs = [(None, None)]

@@ -27,6 +27,7 @@ from causal_act.policies.causal_act.configuration import CausalACTConfig
 from causal_act.policies.causal_act.graph import sample_graph
 from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, as_graph_array, load_graph
 from causal_act.policies.checkpoint import MODEL_FILE, read_checkpoint_metadata
+from causal_act.policies.factory import takes_graph
 from causal_act.utils.io import write_json_atomic
 
 RANDOM_SUMMARY_FILE = "random_summary.json"
@@ -38,7 +39,7 @@ def resolve_graphs(spec: str, ckpt_dir: Path, run_dir: Path) -> list[tuple[str, 
     ValueError for a checkpoint whose policy takes no graph; FileNotFoundError for a missing file."""
     kind, n = parse_graph_spec(spec)
     meta = read_checkpoint_metadata(ckpt_dir)
-    if meta["policy_type"] != "causal_act":
+    if not takes_graph(meta["policy_type"]):
         raise ValueError(f"--graph needs a causal_act checkpoint; {ckpt_dir} holds a {meta['policy_type']!r} "
                          "policy, which has no causal graph")
     config = CausalACTConfig.from_dict(meta["config"])

@@ -330,7 +330,7 @@ def evaluate(
              "say why (--why) so that the OOD log stays meaningful")
     pipeline = checkpoint_pipeline(extra, config, image_pipeline)
     graph = as_graph_array(graph)
-    if graph is None and policy_type == "causal_act":
+    if graph is None and model.takes_graph:
         raise ValueError(
             f"a causal_act policy needs a graph: its compact graph has shape {tuple(model.graph_shape())} "
             f"({config.graph_granularity!r} granularity); pass the searched g* or an all-ones graph"
@@ -340,7 +340,7 @@ def evaluate(
     except ValueError as exc:  # name the graph (file) at fault, not only its shape
         raise ValueError(f"graph {graph_name!r}: {exc}" if graph_name else str(exc)) from None
     graph_info = describe_graph(graph, graph_name)
-    if graph_info is not None and policy_type == "causal_act" and tuple(graph.shape) == tuple(model.graph_shape()):
+    if graph_info is not None and model.takes_graph and tuple(graph.shape) == tuple(model.graph_shape()):
         graph_info["granularity"] = config.graph_granularity  # a compact graph; absent for an expanded mask
     query = {"mode": "temporal_ensemble" if runner.temporal_ensemble else "chunk",
              "query_every": runner.query_every, "chunk_size": runner.chunk_size}

@@ -15,7 +15,10 @@ SHA-256 of model.safetensors: loading refuses weights changed or damaged since (
 config.json with a top-level key it does not know. Checkpoints saved before the checksum existed still load.
 
 A policy class usable here has: class attributes `policy_type` (str) and `config_class` (with to_dict /
-from_dict), a constructor `(config, load_backbone_weights: bool)`, `.config` and `get_normalization()`.
+from_dict), a constructor `(config, load_backbone_weights: bool)`, `.config` and `get_normalization()`, and
+optionally a classmethod `upgrade_state_dict(state)` mapping the tensor names of older checkpoints to today's
+(ACT's: those saved before its network became the `network` submodule, commit 98f7d75 and earlier, load
+bit-for-bit; tests/test_pinned.py).
 The policy types are those of `causal_act.policies.factory.POLICIES`.
 """
 
@@ -168,6 +171,8 @@ def load_checkpoint(directory: str | Path, map_location: str | torch.device = "c
                                   "(NaN or Inf); a diverged or damaged model cannot be used")
 
     model = policy_cls(config, load_backbone_weights=False)
+    if hasattr(policy_cls, "upgrade_state_dict"):  # a checkpoint saved before the network was a submodule
+        state = policy_cls.upgrade_state_dict(state)
     expected = model.state_dict()
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))

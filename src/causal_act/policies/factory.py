@@ -69,6 +69,11 @@ def policy_config(policy: str, preset: str, overrides: dict[str, Any] | None = N
     return config.replace(**overrides)
 
 
+def takes_graph(policy: str) -> bool:
+    """Whether a policy type (or alias) takes a causal graph: its class's `takes_graph` (imports its module)."""
+    return bool(getattr(policy_class(policy), "takes_graph", False))
+
+
 def policy_config_class(policy: str) -> type:
     """The config dataclass of a policy type (or alias)."""
     return policy_class(policy).config_class

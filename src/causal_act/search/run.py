@@ -150,7 +150,7 @@ def run_search(
     wall_start = time.perf_counter()
     ckpt_dir = resolve_checkpoint(ckpt)
     model, config, extra = load_checkpoint(ckpt_dir)
-    if model.policy_type != "causal_act":
+    if not model.takes_graph:
         raise ValueError(f"the graph search needs a causal_act checkpoint; {ckpt_dir} holds a "
                          f"{model.policy_type!r} policy, which takes no graph")
     if not isinstance(iterations, int) or iterations < 1:

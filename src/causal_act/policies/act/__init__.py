@@ -1,6 +1,6 @@
-"""ACT: Action Chunking Transformer policy (Zhao et al. 2023), pure torch."""
+"""ACT: Action Chunking Transformer policy (Zhao et al. 2023), pure torch: the network `ACT`, the policy `ACTPolicy`."""
 
 from causal_act.policies.act.configuration import PRESET_NAMES, ACTConfig, act_preset
-from causal_act.policies.act.modeling import ACTPolicy, FrozenBatchNorm2d, resolve_backbone
+from causal_act.policies.act.modeling import ACT, ACTPolicy, FrozenBatchNorm2d, resolve_backbone
 
-__all__ = ["ACTConfig", "ACTPolicy", "FrozenBatchNorm2d", "PRESET_NAMES", "act_preset", "resolve_backbone"]
+__all__ = ["ACT", "ACTConfig", "ACTPolicy", "FrozenBatchNorm2d", "PRESET_NAMES", "act_preset", "resolve_backbone"]

@@ -10,9 +10,11 @@ Image tokens come from a ResNet-18 truncated after `layer4` (or `layer3`), a 1x1
 2D sine position embedding (DETR). The latent and qpos tokens have learned position embeddings. As in DETR/ACT,
 position embeddings are added to the queries and keys (never the values) of every attention layer.
 
-All batch tensors are RAW (un-normalised) values; the policy z-scores qpos / actions (/ cube pose) with its own
-buffers (`set_normalization`) and divides uint8 images by 255 and applies ImageNet mean/std. `forward` returns
-NORMALISED action predictions; `predict_chunk` returns un-normalised ones.
+The network (`ACT`) is apart from the policy (`ACTPolicy`), as in LeRobot: the network sees only normalised
+tensors; the policy's pre-processing z-scores qpos / actions (/ cube pose) with its own buffers
+(`set_normalization`) and divides uint8 images by 255 and applies ImageNet mean/std, and its post-processing
+un-normalises the predicted actions. All batch tensors given to the policy are RAW (un-normalised) values;
+`forward` returns NORMALISED action predictions; `predict_chunk` returns un-normalised ones.
 
 The model never imports the simulator: it only sees tensors.
 """
@@ -434,35 +436,23 @@ def _xavier_init_(module: nn.Module) -> None:
 
 
 # ==========================================================================================================
-# The policy.
+# The network.
 # ==========================================================================================================
-class ACTPolicy(nn.Module):
-    """ACT policy. See the module docstring for the architecture and the batch conventions.
+class ACT(nn.Module):
+    """The ACT network (LeRobot's `ACT`): backbone, CVAE encoder, transformer and action head, on NORMALISED
+    inputs. `ACTPolicy` wraps it with the normalisation, the loss, the optimizer groups and the backbone weights.
 
-    Args:
-        config: the configuration; if `config.backbone_init` is None it is resolved here (see
-            `resolve_backbone`) and the resolved config is kept in `self.config`.
-        load_backbone_weights: load the ImageNet weights when `backbone_init == "imagenet"`. Pass False when
-            the weights will come from a checkpoint anyway (`load_checkpoint` does).
+    `forward(obs, feature_mask)` takes a normalised observation batch: OBS_QPOS (B, state_dim) z-scored; for
+    input_mode "image" OBS_IMAGE (B, 3, H, W) float, ImageNet-normalised; for "oracle" OBS_CUBE_POSE (B, 7)
+    z-scored; ACTION (B, S, A) z-scored and ACTION_IS_PAD (B, S) when the CVAE encoder is to run. It returns
+    the normalised action chunk and (mu, logvar). `feature_mask` (broadcastable to (B, D, H', W')) multiplies the
+    projected image features.
     """
 
-    policy_type = "act"
-    config_class = ACTConfig
-
-    def __init__(self, config: ACTConfig, load_backbone_weights: bool = True) -> None:
+    def __init__(self, config: ACTConfig) -> None:
         super().__init__()
-        config = resolve_backbone(config)
         self.config = config
         d = config.hidden_dim
-
-        # --- Normalisation buffers (persistent: saved in checkpoints). inf = "not set yet".
-        self.register_buffer("qpos_mean", torch.full((config.state_dim,), math.inf))
-        self.register_buffer("qpos_std", torch.full((config.state_dim,), math.inf))
-        self.register_buffer("action_mean", torch.full((config.action_dim,), math.inf))
-        self.register_buffer("action_std", torch.full((config.action_dim,), math.inf))
-        if config.input_mode == "oracle":
-            self.register_buffer("cube_pose_mean", torch.full((CUBE_POSE_DIM,), math.inf))
-            self.register_buffer("cube_pose_std", torch.full((CUBE_POSE_DIM,), math.inf))
 
         # --- CVAE encoder: [CLS, qpos, actions] -> (mu, logvar).
         if config.use_vae:
@@ -486,8 +476,6 @@ class ACTPolicy(nn.Module):
             self.register_buffer(
                 "image_pos", sine_position_embedding_2d(h, w, d).flatten(1).T.contiguous()[None], persistent=False
             )  # (1, h*w, D)
-            self.register_buffer("image_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-            self.register_buffer("image_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         elif config.input_mode == "oracle":
             self.cube_pose_proj = nn.Linear(CUBE_POSE_DIM, d)
         # Learned position embeddings of the non-image tokens: latent, qpos (+ cube pose for the oracle).
@@ -505,6 +493,135 @@ class ACTPolicy(nn.Module):
         if config.use_vae:
             _xavier_init_(self.vae_encoder)
 
+    def _backbone_input(self, image: Tensor) -> Tensor:
+        """A normalised image (B, 3, H, W) in the backbone's memory format (channels_last if its weights are)."""
+        if self.backbone.conv1.weight.is_contiguous(memory_format=torch.channels_last):
+            image = image.contiguous(memory_format=torch.channels_last)
+        return image
+
+    def image_features(self, image: Tensor, feature_mask: Tensor | None = None) -> Tensor:
+        """Projected (and optionally masked) feature map (B, D, H', W') of a normalised image (B, 3, H, W)."""
+        feats = self.input_proj(self.backbone(self._backbone_input(image)))  # (B, D, H', W')
+        if feature_mask is not None:
+            check_feature_mask(feature_mask, feats.shape)
+            feats = feats * feature_mask.to(device=feats.device, dtype=feats.dtype)
+        return feats
+
+    def encode_latent(self, qpos: Tensor, actions: Tensor, is_pad: Tensor) -> tuple[Tensor, Tensor]:
+        """CVAE posterior from normalised qpos (B, state_dim) and actions (B, S, A): mu, logvar (B, L)."""
+        b = qpos.shape[0]
+        cls = self.vae_cls_embed.weight[None].expand(b, -1, -1)  # (B, 1, D)
+        qpos_tok = self.vae_qpos_proj(qpos)[:, None]  # (B, 1, D)
+        action_tok = self.vae_action_proj(actions)  # (B, S, D)
+        x = torch.cat([cls.to(qpos_tok.dtype), qpos_tok, action_tok.to(qpos_tok.dtype)], dim=1)  # (B, 2+S, D)
+        key_padding_mask = torch.cat(
+            [torch.zeros(b, 2, dtype=torch.bool, device=is_pad.device), is_pad.bool()], dim=1
+        )  # (B, 2+S)
+        out = self.vae_encoder(x, self.vae_pos, key_padding_mask, n_out=1)  # (B, 1, D): the CLS token only
+        stats = self.vae_latent_proj(out[:, 0]).float()  # (B, 2L)
+        mu, logvar = stats.chunk(2, dim=-1)  # (B, L) each
+        return mu, logvar
+
+    def build_encoder_input(
+        self, obs: Mapping[str, Tensor], qpos: Tensor, latent_token: Tensor, feature_mask: Tensor | None
+    ) -> tuple[Tensor, Tensor]:
+        """Tokens (B, N, D) and position embeddings (1 or B, N, D) of the observation encoder, from a normalised
+        observation batch. Subclasses (Causal-ACT) may extend this to append tokens."""
+        if feature_mask is not None and self.config.input_mode != "image":
+            raise ValueError(f"feature_mask given but input_mode={self.config.input_mode!r} has no image features")
+        qpos_token = self.qpos_proj(qpos)  # (B, D)
+        tokens = [latent_token[:, None], qpos_token[:, None]]  # each (B, 1, D)
+        pos = [self.token_pos_embed.weight[None]]  # (1, 2 or 3, D)
+        if self.config.input_mode == "oracle":
+            tokens.append(self.cube_pose_proj(obs[OBS_CUBE_POSE])[:, None])  # (B, 1, D)
+        elif self.config.input_mode == "image":
+            feats = self.image_features(obs[OBS_IMAGE], feature_mask)  # (B, D, H', W')
+            tokens.append(feats.flatten(2).transpose(1, 2))  # (B, H'*W', D)
+            pos.append(self.image_pos)  # (1, H'*W', D)
+        dtype = tokens[-1].dtype  # bf16 under autocast
+        x = torch.cat([t.to(dtype) for t in tokens], dim=1)  # (B, N, D)
+        return x, torch.cat(pos, dim=1)  # (B, N, D), (1, N, D)
+
+    def forward(
+        self, obs: Mapping[str, Tensor], feature_mask: Tensor | None = None
+    ) -> tuple[Tensor, tuple[Tensor | None, Tensor | None]]:
+        """Normalised action chunk (B, S, A) and (mu, logvar) (None, None without the CVAE encoder).
+
+        The CVAE encoder runs when `config.use_vae` and `obs` holds ACTION; z is then sampled in train mode and
+        is the posterior mean in eval mode. Without actions z = 0."""
+        qpos = obs[OBS_QPOS]  # (B, state_dim)
+        b = qpos.shape[0]
+        mu = logvar = None
+        if self.config.use_vae and ACTION in obs:
+            actions = obs[ACTION]  # (B, S, A)
+            is_pad = obs.get(ACTION_IS_PAD)
+            if is_pad is None:
+                is_pad = torch.zeros(actions.shape[:2], dtype=torch.bool, device=actions.device)
+            mu, logvar = self.encode_latent(qpos, actions, is_pad)
+            z = mu + torch.randn_like(mu) * (0.5 * logvar).exp() if self.training else mu  # (B, L)
+        else:
+            z = qpos.new_zeros(b, self.config.latent_dim)  # (B, L)
+        latent_token = self.latent_out_proj(z)  # (B, D)
+
+        tokens, pos = self.build_encoder_input(obs, qpos, latent_token, feature_mask)  # (B, N, D)
+        memory = self.encoder(tokens, pos)  # (B, N, D)
+        queries = torch.zeros(b, self.config.chunk_size, self.config.hidden_dim, device=memory.device,
+                              dtype=memory.dtype)  # (B, S, D)
+        hs = self.decoder(queries, memory, self.query_embed.weight[None], pos)  # (B, S, D)
+        return self.action_head(hs), (mu, logvar)  # (B, S, A)
+
+
+# ==========================================================================================================
+# The policy.
+# ==========================================================================================================
+# Prefix of the network's tensors in a policy's state dict ("network.backbone.conv1.weight"); checkpoints saved
+# before the network was its own module (commit 98f7d75 and earlier) name them without it.
+NETWORK_PREFIX = "network."
+
+
+class ACTPolicy(nn.Module):
+    """ACT policy: the `ACT` network plus what turns raw batches into its inputs and its outputs into actions.
+
+    Pre-processing (`preprocess`) and post-processing (`postprocess`) are the one home of normalisation: qpos,
+    actions (and the oracle's cube pose) are z-scored with the statistics the policy carries (`set_normalization`;
+    persistent buffers, saved in checkpoints) and uint8 images are divided by 255 and ImageNet-normalised. The
+    policy also holds the loss (`compute_loss`), the optimizer's parameter groups and the backbone's ImageNet
+    weights. See the module docstring for the architecture and the batch conventions.
+
+    Args:
+        config: the configuration; if `config.backbone_init` is None it is resolved here (see
+            `resolve_backbone`) and the resolved config is kept in `self.config`.
+        load_backbone_weights: load the ImageNet weights when `backbone_init == "imagenet"`. Pass False when
+            the weights will come from a checkpoint anyway (`load_checkpoint` does).
+    """
+
+    policy_type = "act"
+    config_class = ACTConfig
+    network_class = ACT
+    # Whether the policy takes a causal graph (Causal-ACT's): asked as `type(policy).takes_graph` or through
+    # `causal_act.policies.factory.takes_graph(policy_type)`, never by the policy's name.
+    takes_graph = False
+
+    def __init__(self, config: ACTConfig, load_backbone_weights: bool = True) -> None:
+        super().__init__()
+        config = resolve_backbone(config)
+        self.config = config
+
+        # --- Normalisation buffers (persistent: saved in checkpoints). inf = "not set yet".
+        self.register_buffer("qpos_mean", torch.full((config.state_dim,), math.inf))
+        self.register_buffer("qpos_std", torch.full((config.state_dim,), math.inf))
+        self.register_buffer("action_mean", torch.full((config.action_dim,), math.inf))
+        self.register_buffer("action_std", torch.full((config.action_dim,), math.inf))
+        if config.input_mode == "oracle":
+            self.register_buffer("cube_pose_mean", torch.full((CUBE_POSE_DIM,), math.inf))
+            self.register_buffer("cube_pose_std", torch.full((CUBE_POSE_DIM,), math.inf))
+        if config.input_mode == "image":
+            self.register_buffer("image_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+            self.register_buffer("image_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+        self.network = self.network_class(config)
+        self._register_load_state_dict_pre_hook(self._upgrade_state_dict_hook)
+
         if config.input_mode == "image" and config.backbone_init == "imagenet" and load_backbone_weights:
             path = find_backbone_weights(config.backbone_weights)
             if path is None:
@@ -512,7 +629,30 @@ class ACTPolicy(nn.Module):
                     "ACTConfig.backbone_init='imagenet' but no weights file was found for "
                     f"backbone_weights={config.backbone_weights!r}"
                 )
-            self.backbone.load_torchvision_weights(path)
+            self.network.backbone.load_torchvision_weights(path)
+
+    # ------------------------------------------------------------------------------------------------------
+    # Checkpoints saved before the network was a submodule.
+    # ------------------------------------------------------------------------------------------------------
+    @classmethod
+    def upgrade_state_dict(cls, state: dict[str, Tensor], prefix: str = "") -> dict[str, Tensor]:
+        """A state dict in today's names: a checkpoint saved before the network was the `network` submodule
+        names its tensors without NETWORK_PREFIX ("backbone.conv1.weight"); they get it. The normalisation
+        buffers stay on the policy. Tensors are not copied or changed; a current state dict is returned as is."""
+        own = {"qpos_mean", "qpos_std", "action_mean", "action_std", "cube_pose_mean", "cube_pose_std"}
+        out = {}
+        for key, value in state.items():
+            name = key[len(prefix):] if key.startswith(prefix) else None
+            if name is None or name in own or name.startswith(NETWORK_PREFIX):
+                out[key] = value
+            else:
+                out[prefix + NETWORK_PREFIX + name] = value
+        return out
+
+    def _upgrade_state_dict_hook(self, state_dict, prefix, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003
+        upgraded = self.upgrade_state_dict(dict(state_dict), prefix)
+        state_dict.clear()
+        state_dict.update(upgraded)
 
     # ------------------------------------------------------------------------------------------------------
     # Shapes and parameters.
@@ -540,7 +680,7 @@ class ACTPolicy(nn.Module):
     def optim_param_groups(self) -> list[dict[str, Any]]:
         """AdamW parameter groups: the backbone at `lr_backbone`, everything else at `lr`."""
         backbone, rest = [], []
-        for name, p in self.named_parameters():
+        for name, p in self.network.named_parameters():
             if p.requires_grad:
                 (backbone if name.startswith("backbone.") else rest).append(p)
         groups: list[dict[str, Any]] = [{"params": rest, "lr": self.config.lr}]
@@ -559,7 +699,7 @@ class ACTPolicy(nn.Module):
         )
 
     # ------------------------------------------------------------------------------------------------------
-    # Normalisation.
+    # Normalisation: pre- and post-processing.
     # ------------------------------------------------------------------------------------------------------
     def _norm_entries(self) -> dict[str, tuple[str, str, int]]:
         """batch key -> (mean buffer name, std buffer name, dim)."""
@@ -608,6 +748,14 @@ class ACTPolicy(nn.Module):
     def _z(x: Tensor, mean: Tensor, std: Tensor) -> Tensor:
         return (x.float() - mean) / std
 
+    def normalize_actions(self, actions: Tensor) -> Tensor:
+        """Raw actions (B, S, A) z-scored (the network's targets), checked against the chunk's shape."""
+        actions = self._z(actions, self.action_mean, self.action_std)
+        expected = (self.config.chunk_size, self.config.action_dim)
+        if actions.ndim != 3 or tuple(actions.shape[1:]) != expected:
+            raise ValueError(f"batch[{ACTION!r}] must be (B, {expected[0]}, {expected[1]}); got {tuple(actions.shape)}")
+        return actions
+
     def unnormalize_actions(self, actions: Tensor) -> Tensor:
         return actions.float() * self.action_std + self.action_mean
 
@@ -625,67 +773,43 @@ class ACTPolicy(nn.Module):
             x = image.float()
         else:
             raise ValueError(f"batch[{OBS_IMAGE!r}] must be uint8 or float; got {image.dtype}")
-        x = (x - self.image_mean) / self.image_std  # (B, 3, H, W)
-        if self.backbone.conv1.weight.is_contiguous(memory_format=torch.channels_last):
-            x = x.contiguous(memory_format=torch.channels_last)
-        return x
+        return (x - self.image_mean) / self.image_std  # (B, 3, H, W)
+
+    def preprocess(self, batch: Mapping[str, Tensor]) -> dict[str, Tensor]:
+        """The network's inputs from a raw batch: qpos (and actions, cube pose) z-scored, the image scaled and
+        ImageNet-normalised, each checked; ACTION_IS_PAD passed on. Keys the policy does not read are dropped."""
+        self._check_normalization()
+        if OBS_QPOS not in batch:
+            raise KeyError(f"batch lacks {OBS_QPOS!r}")
+        qpos = self._z(batch[OBS_QPOS], self.qpos_mean, self.qpos_std)  # (B, state_dim)
+        if qpos.ndim != 2 or qpos.shape[1] != self.config.state_dim:
+            raise ValueError(f"batch[{OBS_QPOS!r}] must be (B, {self.config.state_dim}); got {tuple(qpos.shape)}")
+        obs = {OBS_QPOS: qpos}
+        if self.config.use_vae and ACTION in batch:
+            obs[ACTION] = self.normalize_actions(batch[ACTION])  # (B, S, A)
+            if batch.get(ACTION_IS_PAD) is not None:
+                obs[ACTION_IS_PAD] = batch[ACTION_IS_PAD]
+        if self.config.input_mode == "oracle":
+            if OBS_CUBE_POSE not in batch:
+                raise KeyError(f"input_mode='oracle' needs batch[{OBS_CUBE_POSE!r}]")
+            obs[OBS_CUBE_POSE] = self._z(batch[OBS_CUBE_POSE], self.cube_pose_mean, self.cube_pose_std)  # (B, 7)
+        elif self.config.input_mode == "image":
+            if OBS_IMAGE not in batch:
+                raise KeyError(f"input_mode='image' needs batch[{OBS_IMAGE!r}]")
+            obs[OBS_IMAGE] = self._preprocess_image(batch[OBS_IMAGE])  # (B, 3, H, W)
+        return obs
+
+    def postprocess(self, actions: Tensor) -> Tensor:
+        """The network's normalised action chunk (B, S, A) in raw action units, float32."""
+        return self.unnormalize_actions(actions)
 
     # ------------------------------------------------------------------------------------------------------
     # Forward.
     # ------------------------------------------------------------------------------------------------------
-    def image_features(self, image: Tensor, feature_mask: Tensor | None = None) -> Tensor:
-        """Projected (and optionally masked) feature map: (B, D, H', W')."""
-        feats = self.input_proj(self.backbone(self._preprocess_image(image)))  # (B, D, H', W')
-        if feature_mask is not None:
-            check_feature_mask(feature_mask, feats.shape)
-            feats = feats * feature_mask.to(device=feats.device, dtype=feats.dtype)
-        return feats
-
-    def encode_latent(self, qpos: Tensor, actions: Tensor, is_pad: Tensor) -> tuple[Tensor, Tensor]:
-        """CVAE posterior from normalised qpos (B, state_dim) and actions (B, S, A): mu, logvar (B, L)."""
-        b = qpos.shape[0]
-        cls = self.vae_cls_embed.weight[None].expand(b, -1, -1)  # (B, 1, D)
-        qpos_tok = self.vae_qpos_proj(qpos)[:, None]  # (B, 1, D)
-        action_tok = self.vae_action_proj(actions)  # (B, S, D)
-        x = torch.cat([cls.to(qpos_tok.dtype), qpos_tok, action_tok.to(qpos_tok.dtype)], dim=1)  # (B, 2+S, D)
-        key_padding_mask = torch.cat(
-            [torch.zeros(b, 2, dtype=torch.bool, device=is_pad.device), is_pad.bool()], dim=1
-        )  # (B, 2+S)
-        out = self.vae_encoder(x, self.vae_pos, key_padding_mask, n_out=1)  # (B, 1, D): the CLS token only
-        stats = self.vae_latent_proj(out[:, 0]).float()  # (B, 2L)
-        mu, logvar = stats.chunk(2, dim=-1)  # (B, L) each
-        return mu, logvar
-
-    def build_encoder_input(
-        self, batch: Mapping[str, Tensor], qpos: Tensor, latent_token: Tensor, feature_mask: Tensor | None
-    ) -> tuple[Tensor, Tensor]:
-        """Tokens (B, N, D) and position embeddings (1 or B, N, D) of the observation encoder.
-
-        Subclasses (Causal-ACT) may extend this to append tokens."""
-        if feature_mask is not None and self.config.input_mode != "image":
-            raise ValueError(f"feature_mask given but input_mode={self.config.input_mode!r} has no image features")
-        qpos_token = self.qpos_proj(qpos)  # (B, D)
-        tokens = [latent_token[:, None], qpos_token[:, None]]  # each (B, 1, D)
-        pos = [self.token_pos_embed.weight[None]]  # (1, 2 or 3, D)
-        if self.config.input_mode == "oracle":
-            if OBS_CUBE_POSE not in batch:
-                raise KeyError(f"input_mode='oracle' needs batch[{OBS_CUBE_POSE!r}]")
-            cube = self._z(batch[OBS_CUBE_POSE], self.cube_pose_mean, self.cube_pose_std)  # (B, 7)
-            tokens.append(self.cube_pose_proj(cube)[:, None])  # (B, 1, D)
-        elif self.config.input_mode == "image":
-            if OBS_IMAGE not in batch:
-                raise KeyError(f"input_mode='image' needs batch[{OBS_IMAGE!r}]")
-            feats = self.image_features(batch[OBS_IMAGE], feature_mask)  # (B, D, H', W')
-            tokens.append(feats.flatten(2).transpose(1, 2))  # (B, H'*W', D)
-            pos.append(self.image_pos)  # (1, H'*W', D)
-        dtype = tokens[-1].dtype  # bf16 under autocast
-        x = torch.cat([t.to(dtype) for t in tokens], dim=1)  # (B, N, D)
-        return x, torch.cat(pos, dim=1)  # (B, N, D), (1, N, D)
-
     def forward(
         self, batch: Mapping[str, Tensor], feature_mask: Tensor | None = None
     ) -> tuple[Tensor, tuple[Tensor | None, Tensor | None]]:
-        """Predict a normalised action chunk.
+        """Predict a normalised action chunk from a raw batch.
 
         The CVAE encoder is used when `config.use_vae` and the batch holds ACTION (training / validation);
         z is then sampled in train mode and is the posterior mean in eval mode. Without actions z = 0.
@@ -694,38 +818,9 @@ class ACTPolicy(nn.Module):
             actions: (B, S, action_dim), normalised.
             (mu, logvar): (B, latent_dim) each, or (None, None) when the CVAE encoder was not used.
         """
-        self._check_normalization()
-        if OBS_QPOS not in batch:
-            raise KeyError(f"batch lacks {OBS_QPOS!r}")
-        qpos = self._z(batch[OBS_QPOS], self.qpos_mean, self.qpos_std)  # (B, state_dim)
-        if qpos.ndim != 2 or qpos.shape[1] != self.config.state_dim:
-            raise ValueError(f"batch[{OBS_QPOS!r}] must be (B, {self.config.state_dim}); got {tuple(qpos.shape)}")
-        b = qpos.shape[0]
-
-        mu = logvar = None
-        if self.config.use_vae and ACTION in batch:
-            actions = self._z(batch[ACTION], self.action_mean, self.action_std)  # (B, S, A)
-            self._check_chunk(actions)
-            is_pad = batch.get(ACTION_IS_PAD)
-            if is_pad is None:
-                is_pad = torch.zeros(actions.shape[:2], dtype=torch.bool, device=actions.device)
-            mu, logvar = self.encode_latent(qpos, actions, is_pad)
-            z = mu + torch.randn_like(mu) * (0.5 * logvar).exp() if self.training else mu  # (B, L)
-        else:
-            z = qpos.new_zeros(b, self.config.latent_dim)  # (B, L)
-        latent_token = self.latent_out_proj(z)  # (B, D)
-
-        tokens, pos = self.build_encoder_input(batch, qpos, latent_token, feature_mask)  # (B, N, D)
-        memory = self.encoder(tokens, pos)  # (B, N, D)
-        queries = torch.zeros(b, self.config.chunk_size, self.config.hidden_dim, device=memory.device,
-                              dtype=memory.dtype)  # (B, S, D)
-        hs = self.decoder(queries, memory, self.query_embed.weight[None], pos)  # (B, S, D)
-        return self.action_head(hs), (mu, logvar)  # (B, S, A)
-
-    def _check_chunk(self, actions: Tensor) -> None:
-        expected = (self.config.chunk_size, self.config.action_dim)
-        if actions.ndim != 3 or tuple(actions.shape[1:]) != expected:
-            raise ValueError(f"batch[{ACTION!r}] must be (B, {expected[0]}, {expected[1]}); got {tuple(actions.shape)}")
+        if feature_mask is not None and self.config.input_mode != "image":
+            raise ValueError(f"feature_mask given but input_mode={self.config.input_mode!r} has no image features")
+        return self.network(self.preprocess(batch), feature_mask)
 
     def compute_loss(
         self, batch: Mapping[str, Tensor], feature_mask: Tensor | None = None
@@ -737,8 +832,7 @@ class ACTPolicy(nn.Module):
         if ACTION not in batch:
             raise KeyError(f"compute_loss needs batch[{ACTION!r}]")
         pred, (mu, logvar) = self.forward(batch, feature_mask)
-        target = self._z(batch[ACTION], self.action_mean, self.action_std)  # (B, S, A)
-        self._check_chunk(target)
+        target = self.normalize_actions(batch[ACTION])  # (B, S, A)
         is_pad = batch.get(ACTION_IS_PAD)
         if is_pad is None:
             valid = torch.ones(target.shape[:2], dtype=torch.float32, device=target.device)
@@ -762,4 +856,4 @@ class ACTPolicy(nn.Module):
         Does not change train/eval mode: call `.eval()` first for inference without dropout."""
         obs = {k: v for k, v in batch.items() if k not in (ACTION, ACTION_IS_PAD)}
         pred, _ = self.forward(obs, feature_mask)
-        return self.unnormalize_actions(pred)  # (B, S, A)
+        return self.postprocess(pred)  # (B, S, A)

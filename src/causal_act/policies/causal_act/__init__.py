@@ -8,9 +8,10 @@ from causal_act.policies.causal_act.graph import (
     graph_to_cells,
     sample_graph,
 )
-from causal_act.policies.causal_act.modeling import CausalACTPolicy
+from causal_act.policies.causal_act.modeling import CausalACT, CausalACTPolicy
 
 __all__ = [
+    "CausalACT",
     "CausalACTConfig",
     "CausalACTPolicy",
     "PRESET_NAMES",

@@ -35,6 +35,9 @@ seeded training step is reproducible and resumable); in eval mode (validation) o
 generator with a fixed seed, so validation losses are comparable across steps. `forward` and `predict_chunk`
 require a graph; inference uses z = 0 as in ACT.
 
+The network (`CausalACT`, ACT's network plus the graph's projection) takes only the expanded mask; the policy
+(`CausalACTPolicy`) is the one home of graph handling: shapes, drawing training graphs, expanding, checking.
+
 `graph` is keyword-only because ACT's `compute_loss` calls `self.forward(batch, feature_mask)` positionally:
 keeping ACT's positional signature means a positional second argument always means an element-level mask.
 """
@@ -48,7 +51,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from causal_act.policies.act.modeling import ACTPolicy, as_float_tensor, check_feature_mask
+from causal_act.policies.act.modeling import ACT, ACTPolicy, as_float_tensor, check_feature_mask
 from causal_act.policies.causal_act.configuration import CausalACTConfig
 from causal_act.policies.causal_act.graph import expand_graph, full_graph, sample_graph, split_batch
 from causal_act.policies.keys import GRAPH, OBS_QPOS
@@ -57,8 +60,54 @@ from causal_act.policies.keys import GRAPH, OBS_QPOS
 VALIDATION_GRAPH_SEED = 0
 
 
+class CausalACT(ACT):
+    """The Causal-ACT network: ACT's, whose image features are masked by an expanded graph (B' or 1, D, H', W')
+    and which is told the graph as `graph_encoding` says (module docstring). Inputs are normalised, as for ACT."""
+
+    def __init__(self, config: CausalACTConfig) -> None:
+        super().__init__(config)
+        self.config: CausalACTConfig
+        d = config.hidden_dim
+        if config.graph_encoding in ("tokens", "add"):
+            self.graph_proj = nn.Linear(d, d)
+        if config.graph_encoding == "tokens":
+            self.graph_token_embed = nn.Embedding(1, d)
+
+    def image_features(self, image: Tensor, feature_mask: Tensor | None = None) -> Tensor:
+        """ACT's masked feature map (B, D, H', W'); with ``graph_site="image"`` the image patch of every dropped
+        cell is blanked before the backbone too, so nothing of it reaches the kept cells."""
+        if self.config.graph_site != "image" or feature_mask is None:
+            return super().image_features(image, feature_mask)
+        x = image  # (B, 3, H, W), normalised: 0 is the ImageNet mean colour
+        cells = feature_mask[:, :1].to(device=x.device, dtype=x.dtype)  # (B' or 1, 1, H', W'): one bit per cell
+        pixels = nn.functional.interpolate(cells, size=x.shape[-2:], mode="nearest")  # (B' or 1, 1, H, W)
+        x = x * pixels  # (B, 3, H, W)
+        feats = self.input_proj(self.backbone(self._backbone_input(x)))  # (B, D, H', W')
+        check_feature_mask(feature_mask, feats.shape)
+        return feats * feature_mask.to(device=feats.device, dtype=feats.dtype)
+
+    def build_encoder_input(
+        self, obs: Mapping[str, Tensor], qpos: Tensor, latent_token: Tensor, feature_mask: Tensor | None
+    ) -> tuple[Tensor, Tensor]:
+        """ACT's tokens (with the image features masked), told g as graph_encoding says (module docstring)."""
+        if feature_mask is None:
+            raise ValueError("CausalACT.build_encoder_input needs the expanded graph (feature_mask)")
+        x, pos = super().build_encoder_input(obs, qpos, latent_token, feature_mask)  # (B, N, D), (1, N, D)
+        if self.config.graph_encoding == "none":
+            return x, pos
+        cols = feature_mask.flatten(2).transpose(1, 2)  # (B' or 1, H'*W', D): the D-bit column of each cell
+        tokens = self.graph_proj(cols.float()).to(x.dtype).expand(x.shape[0], -1, -1)  # (B, H'*W', D)
+        if self.config.graph_encoding == "add":  # the image tokens are the last H'*W' of x
+            n = tokens.shape[1]
+            return torch.cat([x[:, :-n], x[:, -n:] + tokens], dim=1), pos  # (B, N, D), (1, N, D)
+        # Same cell position as the image token it masks, plus a marker that this is a graph token.
+        graph_pos = self.image_pos + self.graph_token_embed.weight[None]  # (1, H'*W', D)
+        return torch.cat([x, tokens], dim=1), torch.cat([pos, graph_pos.to(pos.dtype)], dim=1)
+
+
 class CausalACTPolicy(ACTPolicy):
-    """Causal-ACT policy. See the module docstring for how the graph enters the model.
+    """Causal-ACT policy: the `CausalACT` network, ACT's pre- and post-processing, and the graphs (their shapes,
+    training draws, expansion and checks). See the module docstring for how the graph enters the model.
 
     Args:
         config: a `CausalACTConfig` (input_mode must be "image").
@@ -67,17 +116,14 @@ class CausalACTPolicy(ACTPolicy):
 
     policy_type = "causal_act"
     config_class = CausalACTConfig
+    network_class = CausalACT
+    takes_graph = True
 
     def __init__(self, config: CausalACTConfig, load_backbone_weights: bool = True) -> None:
         if not isinstance(config, CausalACTConfig):
             raise TypeError(f"CausalACTPolicy needs a CausalACTConfig; got {type(config).__name__}")
         super().__init__(config, load_backbone_weights=load_backbone_weights)
         self.config: CausalACTConfig
-        d = config.hidden_dim
-        if config.graph_encoding in ("tokens", "add"):
-            self.graph_proj = nn.Linear(d, d)
-        if config.graph_encoding == "tokens":
-            self.graph_token_embed = nn.Embedding(1, d)
 
     # ------------------------------------------------------------------------------------------------------
     # Graphs.
@@ -178,39 +224,6 @@ class CausalACTPolicy(ACTPolicy):
     # ------------------------------------------------------------------------------------------------------
     # Forward.
     # ------------------------------------------------------------------------------------------------------
-    def image_features(self, image: Tensor, feature_mask: Tensor | None = None) -> Tensor:
-        """ACT's masked feature map (B, D, H', W'); with ``graph_site="image"`` the image patch of every dropped
-        cell is blanked before the backbone too, so nothing of it reaches the kept cells."""
-        if self.config.graph_site != "image" or feature_mask is None:
-            return super().image_features(image, feature_mask)
-        x = self._preprocess_image(image)  # (B, 3, H, W), normalised: 0 is the ImageNet mean colour
-        cells = feature_mask[:, :1].to(device=x.device, dtype=x.dtype)  # (B' or 1, 1, H', W'): one bit per cell
-        pixels = nn.functional.interpolate(cells, size=x.shape[-2:], mode="nearest")  # (B' or 1, 1, H, W)
-        x = x * pixels  # (B, 3, H, W)
-        if self.backbone.conv1.weight.is_contiguous(memory_format=torch.channels_last):
-            x = x.contiguous(memory_format=torch.channels_last)
-        feats = self.input_proj(self.backbone(x))  # (B, D, H', W')
-        check_feature_mask(feature_mask, feats.shape)
-        return feats * feature_mask.to(device=feats.device, dtype=feats.dtype)
-
-    def build_encoder_input(
-        self, batch: Mapping[str, Tensor], qpos: Tensor, latent_token: Tensor, feature_mask: Tensor | None
-    ) -> tuple[Tensor, Tensor]:
-        """ACT's tokens (with the image features masked), told g as graph_encoding says (module docstring)."""
-        if feature_mask is None:
-            raise ValueError("CausalACTPolicy.build_encoder_input needs the expanded graph (feature_mask)")
-        x, pos = super().build_encoder_input(batch, qpos, latent_token, feature_mask)  # (B, N, D), (1, N, D)
-        if self.config.graph_encoding == "none":
-            return x, pos
-        cols = feature_mask.flatten(2).transpose(1, 2)  # (B' or 1, H'*W', D): the D-bit column of each cell
-        tokens = self.graph_proj(cols.float()).to(x.dtype).expand(x.shape[0], -1, -1)  # (B, H'*W', D)
-        if self.config.graph_encoding == "add":  # the image tokens are the last H'*W' of x
-            n = tokens.shape[1]
-            return torch.cat([x[:, :-n], x[:, -n:] + tokens], dim=1), pos  # (B, N, D), (1, N, D)
-        # Same cell position as the image token it masks, plus a marker that this is a graph token.
-        graph_pos = self.image_pos + self.graph_token_embed.weight[None]  # (1, H'*W', D)
-        return torch.cat([x, tokens], dim=1), torch.cat([pos, graph_pos.to(pos.dtype)], dim=1)
-
     def forward(
         self, batch: Mapping[str, Tensor], feature_mask: Any = None, *, graph: Any = None
     ) -> tuple[Tensor, tuple[Tensor | None, Tensor | None]]:
