@@ -557,7 +557,8 @@ def test_the_headline_rows_run_first_and_the_tables_keep_the_papers_order(tmp_pa
     assert names.index("eval-full_s2-ood") < names.index("train-dr0_s0")  # Causal-ACT's rows before the DR sweep
     rows = next(s for s in stages if s.kind == "tables").params["rows"]
     assert [r["method"] for r in rows if r["train_seed"] == 0 and r["split"] == "ood"] == [
-        *METHOD_NAMES, "Causal-ACT (masking only)"]  # the paper's order, then the rows outside its tables
+        *METHOD_NAMES, "Causal-ACT (masking only)", "Causal-ACT, image site (searched graph)",
+        "Causal-ACT, image site (random graph)", "Causal-ACT, image site (full graph)"]  # the paper's, then the extras
 
 
 def test_the_masking_only_row_is_an_extra_on_seed_0_outside_the_papers_tables(tmp_path, fake_stages):
