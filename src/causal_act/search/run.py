@@ -145,7 +145,7 @@ def run_search(
             in RUN (where `eval --graph best` looks).
     """
     from causal_act.sim import constants as C  # MuJoCo: imported only when needed
-    from causal_act.sim.scene import load_scene  # MuJoCo: imported only when needed
+    from causal_act.sim.scene import load_scene, scene_tag  # MuJoCo: imported only when needed
 
     wall_start = time.perf_counter()
     ckpt_dir = resolve_checkpoint(ckpt)
@@ -177,10 +177,10 @@ def run_search(
     runner_kwargs = {"query_every": probe.query_every, "temporal_ensemble": probe.temporal_ensemble}
 
     run_dir = run_folder(ckpt_dir)
-    scene_tag = scene.name.replace(":", "_")
+    tag = scene_tag(scene.name, scene)
     space_tag = "" if search_granularity == config.graph_granularity else "_" + _granularity_tag(search_granularity)
     explicit_out = out_dir
-    out_dir = Path(out_dir) if out_dir is not None else run_dir / f"search_{scene_tag}{space_tag}"
+    out_dir = Path(out_dir) if out_dir is not None else run_dir / f"search_{tag}{space_tag}"
     out_dir.mkdir(parents=True, exist_ok=True)
     ckpt_sha = file_sha256(ckpt_dir / MODEL_FILE)[:16]
     # Everything besides the trace header that a resumed search must share (iterations may grow).

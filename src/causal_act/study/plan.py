@@ -20,6 +20,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from causal_act.seeds import OOD_SCENE
+from causal_act.sim.scene import scene_tag
 from causal_act.study.config import DEFAULT_EPISODES, DEFAULT_EVAL_EPISODES, StudyConfig, study_precision
 from causal_act.study.costs import (
     EPISODE_SECONDS,
@@ -38,10 +39,6 @@ GRAPHS_DIR = "graphs"
 EVALS_DIR = "evals"
 OOD_LOG_FILE = "ood_log.jsonl"
 STUDY_FILE = "study.json"
-
-
-def scene_tag(scene: str) -> str:
-    return scene.replace(":", "_")
 
 
 def build_plan(preset: str, train_seeds, out, work, episodes: int = DEFAULT_EPISODES,

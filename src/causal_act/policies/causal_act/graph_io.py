@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from causal_act.policies.causal_act.graph import check_binary
-from causal_act.utils.io import atomic_path
+from causal_act.utils.io import atomic_path, json_default
 
 BEST_GRAPH_FILE = "graph_best.npy"  # the searched g*, in the run folder (where `eval --graph best` looks)
 SIDECAR_SUFFIX = ".json"
@@ -42,7 +42,7 @@ def save_graph(path: str | Path, graph: Any, meta: dict[str, Any] | None = None)
     side = {SIDE_SHAPE: list(g.shape), SIDE_KEPT_FRACTION: float(g.mean()) if g.size else 0.0,
             SIDE_META: meta or {}}
     try:
-        text = json.dumps(side, indent=2, allow_nan=False, default=_json_default)
+        text = json.dumps(side, indent=2, allow_nan=False, default=json_default)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"save_graph: meta is not JSON-serialisable: {exc}") from exc
     with atomic_path(path) as tmp:
@@ -105,9 +105,3 @@ def describe_graph(graph: np.ndarray | None, name: str | None = None) -> dict[st
     }
 
 
-def _json_default(value: Any) -> Any:
-    if hasattr(value, "tolist"):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"{type(value).__name__} is not JSON-serialisable")
