@@ -8,6 +8,18 @@ os.environ.setdefault("TQDM_DISABLE", "1")
 SMALL = (48, 64)  # image size for fast tests
 
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """torch at one thread (CAUSAL_ACT_TEST_THREADS) for a module's tests, restored after it: other jobs share the
+    2 cores, and one thread avoids oversubscription stalls. Use: pytestmark = pytest.mark.usefixtures(...)."""
+    import torch  # only the modules that use it pay for the import
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(int(os.environ.get("CAUSAL_ACT_TEST_THREADS", "1")))
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="session")
 def expert():
     from causal_act.expert.scripted import ScriptedExpert

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 
 import numpy as np
 import pytest
@@ -28,14 +27,7 @@ from causal_act.policies.keys import ACTION, ACTION_IS_PAD, GRAPH, OBS_IMAGE, OB
 from causal_act.search import TargetedInterventionSearch
 from causal_act.search.intervention import _loo_r2
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # Other jobs share the 2 cores: one thread avoids oversubscription stalls. Restored for other test files.
-    before = torch.get_num_threads()
-    torch.set_num_threads(int(os.environ.get("CAUSAL_ACT_TEST_THREADS", "1")))
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 GRANULARITIES = ["element", "token", "channel", "grid:2x3"]
