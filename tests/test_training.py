@@ -213,3 +213,51 @@ def test_unknown_option_is_a_clear_error(dataset, tmp_path):
         train(_cfg(dataset, tmp_path / "x", overrides={"hidden_dimm": 3}), progress=False)
     with pytest.raises(ValueError, match="precision"):
         _cfg(dataset, tmp_path / "x", precision="fp8")
+
+
+IMAGE_SITE = {"graph_site": "image", "graph_granularity": "token", "graph_encoding": "add"}
+
+
+def test_init_from_starts_causal_act_as_the_act_it_came_from(dataset, tmp_path):
+    from causal_act.policies.checkpoint import load_checkpoint
+    from causal_act.training.init_from import init_from_checkpoint
+
+    train(_cfg(dataset, tmp_path / "act"), progress=False)
+    act, _, _ = load_checkpoint(tmp_path / "act" / "last")
+    sampler = ChunkSampler(load_demonstrations(dataset), [0], act.config.chunk_size)
+    batch = sampler.batch(sampler.sample_indices(2, np.random.default_rng(0)))
+
+    train(_cfg(dataset, tmp_path / "causal", policy="causal-act", overrides={**TINY, **IMAGE_SITE}, steps=3,
+               init_from=tmp_path / "act" / "last"), progress=False)
+    run = json.loads((tmp_path / "causal" / "run.json").read_text())
+    assert run["init_from"]["path"] == str(tmp_path / "act" / "last") and run["init_from"]["step"] == 6
+    assert run["init_from"]["zeroed"] == ["network.graph_proj.bias", "network.graph_proj.weight"]
+
+    # At step 0 (before any fine-tuning step) the new model under the full graph is the ACT it came from.
+    from causal_act.policies.factory import make_policy
+    causal = make_policy("causal-act", load_checkpoint(tmp_path / "causal" / "last")[1])
+    causal.set_normalization(act.get_normalization())
+    init_from_checkpoint(causal, tmp_path / "act" / "last")
+    causal.eval()
+    with torch.no_grad():
+        expected = act.predict_chunk(batch)
+        got = causal.predict_chunk(batch, graph=causal.full_graph())
+    assert torch.allclose(got, expected, atol=1e-5)
+
+
+def test_init_from_another_network_or_dataset_is_a_clear_error(dataset, tmp_path):
+    from causal_act.training.init_from import InitFromMismatch
+
+    train(_cfg(dataset, tmp_path / "act"), progress=False)
+    wider = _cfg(dataset, tmp_path / "wide", policy="causal-act", overrides={**TINY, **IMAGE_SITE, "hidden_dim": 64},
+                 init_from=tmp_path / "act" / "last")
+    with pytest.raises(InitFromMismatch, match=r"--init-from .*hidden_dim 32 \(checkpoint\) vs 64"):
+        train(wider, progress=False)
+    assert not (tmp_path / "wide" / "last").exists()
+
+    other = tmp_path / "other_ds"
+    record_dataset(RecordConfig(scene="distractors", episodes=2, out=other, image_size=SMALL, seed_start=7),
+                   progress=False)
+    with pytest.raises(InitFromMismatch, match="normalization .* other episodes"):
+        train(_cfg(other, tmp_path / "o", policy="causal-act", overrides={**TINY, **IMAGE_SITE},
+                   init_from=tmp_path / "act" / "last"), progress=False)

@@ -50,6 +50,9 @@ def add_subcommands(sub) -> None:
                    help="auto: bf16 autocast on CUDA, and on CPUs where a matmul probe finds bf16 faster; else fp32")
     p.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None)
     p.add_argument("--threads", type=POSITIVE, default=None, help="torch CPU threads")
+    p.add_argument("--init-from", type=Path, default=None, metavar="CKPT",
+                   help="start from this checkpoint's weights (fine-tuning; same network and data; weights only the "
+                        "new policy has start at zero), e.g. Causal-ACT from the ACT of the same data")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     p.add_argument("--dry-run", action="store_true", help="print the plan and its estimated time; train nothing")
     p.set_defaults(func=cmd_train)
@@ -67,7 +70,7 @@ def cmd_train(args) -> int:
         overrides=overrides, steps=args.steps, precision=args.precision, channels_last=args.channels_last,
         threads=args.threads, val_every=args.val_every, ckpt_every=args.ckpt_every,
         snapshot_steps=tuple(args.snapshots) if args.snapshots else None, resume=args.resume,
-        lerobot_keys=args.lerobot_keys,
+        lerobot_keys=args.lerobot_keys, init_from=args.init_from,
     )
     train(cfg, dry_run=args.dry_run)
     return 0

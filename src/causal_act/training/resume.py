@@ -24,7 +24,7 @@ def _plain(value):
     return json.loads(json.dumps(value))
 
 
-def _differences(trained: dict, wanted: dict, skip: tuple[str, ...] = ()) -> list[str]:
+def differences(trained: dict, wanted: dict, skip: tuple[str, ...] = ()) -> list[str]:
     trained, wanted = _plain(trained), _plain(wanted)
     return [f"{key} {trained.get(key)!r} (checkpoint) vs {wanted.get(key)!r} (this command)"
             for key in sorted(set(trained) | set(wanted)) if key not in skip and trained.get(key) != wanted.get(key)]
@@ -37,11 +37,11 @@ def resume_mismatches(policy_type: str, trained_config: dict, extra: dict, polic
     if policy_type != canonical_policy(policy):
         problems.append(f"policy {policy_type!r} (checkpoint) vs {canonical_policy(policy)!r} (this command)")
     else:
-        config = _differences(trained_config, policy_config)
+        config = differences(trained_config, policy_config)
         if config:
             problems.append("policy config field(s) differ: " + "; ".join(config))
     if isinstance(extra.get("dataset"), dict):  # checkpoints of every trainer version record their dataset
-        data = _differences(extra["dataset"], dataset, skip=(DATASET_PATH_KEY,))
+        data = differences(extra["dataset"], dataset, skip=(DATASET_PATH_KEY,))
         if data:
             problems.append("dataset differs: " + "; ".join(data))
     return problems

@@ -33,6 +33,7 @@ from causal_act.data.training_set import (
 )
 from causal_act.policies.checkpoint import WEIGHTS_SHA256, load_checkpoint, read_checkpoint_metadata, save_checkpoint
 from causal_act.policies.factory import make_policy, policy_config
+from causal_act.training.init_from import init_from_checkpoint
 from causal_act.training.presets import Schedule, schedule_preset
 from causal_act.training.resume import check_resume_matches
 from causal_act.training.state import load_training_state, save_training_state
@@ -60,9 +61,11 @@ class TrainConfig:
     snapshot_steps: tuple[int, ...] | None = None  # override the preset's snapshot steps (learning curves)
     resume: bool = False
     lerobot_keys: str | None = None  # a LeRobot dataset's features, e.g. "image=observation.images.cam_high"
+    init_from: Path | None = None  # a checkpoint whose weights the training starts from (training/init_from.py)
 
     def __post_init__(self):
         self.data, self.out = Path(self.data), Path(self.out)
+        self.init_from = Path(self.init_from) if self.init_from is not None else None
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got '{self.precision}'")
 
@@ -257,6 +260,9 @@ def train(cfg: TrainConfig, dry_run: bool = False, progress: bool = True) -> dic
                               cpu=not torch.cuda.is_available())
     main = accelerator.is_main_process
     model = _build(plan, cfg.seed)
+    started_from = None
+    if cfg.init_from is not None and not cfg.resume:  # a resumed run's weights come from its last checkpoint
+        started_from = init_from_checkpoint(model, cfg.init_from)
     sampler = plan.sampler(plan.train_eps)
     val_sampler = plan.sampler(plan.val_eps)
     val_indices = val_sampler.fixed_indices(every=20)
@@ -289,9 +295,13 @@ def train(cfg: TrainConfig, dry_run: bool = False, progress: bool = True) -> dic
             "plan": plan.describe(), "policy_config": model.config.to_dict(), "train_config": _jsonable_cfg(cfg),
             "parameters": n_params, "backbone_init": backbone_init, "dataset": plan.dataset_info(),
             "commit": git_commit(), "machine": machine_info(), "versions": package_versions(),
+            "init_from": started_from,
         })
         print(f"training {cfg.policy} ({cfg.preset}, {n_params / 1e6:.1f} M parameters, backbone {backbone_init}, "
               f"{plan.precision}) for {plan.total_steps} steps -> {out}")
+        if started_from is not None:
+            print(f"starting from {cfg.init_from} (step {started_from['step']}); zero-initialised: "
+                  f"{', '.join(started_from['zeroed']) or 'none'}")
         if model.config.input_mode == "image":
             h, w = model.config.image_size
             print(f"images {h}x{w}: {plan.image_size_source}")
@@ -448,6 +458,7 @@ def _dry_run(plan, model, optimizer, sampler, rng, n_params, backbone_init) -> d
 def _jsonable_cfg(cfg: TrainConfig) -> dict:
     d = asdict(cfg)
     d["data"], d["out"] = str(cfg.data), str(cfg.out)
+    d["init_from"] = str(cfg.init_from) if cfg.init_from is not None else None
     return d
 
 
