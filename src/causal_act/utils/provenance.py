@@ -24,17 +24,25 @@ def package_versions() -> dict[str, str]:
     return out
 
 
+# The CPU features that decide a training step's speed (fp32 vs bf16 kernels), recorded with every result.
+SPEED_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
+
+
 @lru_cache(maxsize=1)
 def machine_info() -> dict:
-    cpu = platform.processor() or platform.machine()
+    cpu, flags = platform.processor() or platform.machine(), None
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
+            key = line.split(":", 1)[0].strip()
+            if key == "model name":
                 cpu = line.split(":", 1)[1].strip()
-                break
+            elif key == "flags":
+                present = set(line.split(":", 1)[1].split())
+                flags = [f for f in SPEED_FLAGS if f in present]
+                break  # the first processor's block: its model name comes before its flags
     except OSError:
         pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform()}
+    return {"cpu": cpu, "cores": os.cpu_count(), "cpu_flags": flags or [], "platform": platform.platform()}
 
 
 @lru_cache(maxsize=1)
