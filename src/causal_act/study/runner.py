@@ -20,6 +20,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import Callable
 
 from causal_act.policies.factory import policy_config
 from causal_act.seeds import SEED_RANGES
@@ -67,13 +68,17 @@ def execute_stage(stage: dict, threads: int, env: dict[str, str]) -> dict:
 
 
 def run_study(cfg: StudyConfig, jobs: int = 1, pool: str = "process", gpus: tuple[str, ...] = (),
-              threads: int | None = None, ray_address: str | None = None, log=log_line) -> StudyRun:
-    """Plan ``cfg``, record the study's provenance in OUT/study.json, and run what is needed."""
+              threads: int | None = None, ray_address: str | None = None, log=log_line,
+              progress: Callable[[int, int], None] | None = None) -> StudyRun:
+    """Plan ``cfg``, record the study's provenance in OUT/study.json, and run what is needed.
+
+    progress(settled, total): called whenever a stage is done, failed or skipped (e.g. to move a progress bar)."""
     stages = plan_stages(cfg)
     log(format_plan(stages, jobs=jobs, threads=threads))
     todo = needed_stages(calibrate(stages, threads or threads_per_stage(jobs))[0])  # for its ETAs
     started = _now()
-    report = run_stages(todo, jobs=jobs, pool=pool, gpus=gpus, threads=threads, ray_address=ray_address, log=log)
+    report = run_stages(todo, jobs=jobs, pool=pool, gpus=gpus, threads=threads, ray_address=ray_address, log=log,
+                        progress=progress)
     write_study_json(cfg, {"started": started, "finished": _now(), "wall_seconds": report.wall_seconds,
                            "jobs": jobs, "gpus": list(gpus), "pool": pool, "stages_run": report.ran,
                            "failed": report.failed, "skipped": report.skipped})
@@ -81,11 +86,13 @@ def run_study(cfg: StudyConfig, jobs: int = 1, pool: str = "process", gpus: tupl
 
 
 def run_stages(todo: list[Stage], jobs: int = 1, pool: str = "process", gpus: tuple[str, ...] = (),
-               threads: int | None = None, ray_address: str | None = None, log=log_line) -> StudyRun:
+               threads: int | None = None, ray_address: str | None = None, log=log_line,
+               progress: Callable[[int, int], None] | None = None) -> StudyRun:
     """Run ``todo`` (topologically ordered) respecting the dependencies among them.
 
     threads: CPU threads (and worker processes) per job; default cores // jobs (the cluster's with Ray).
-    ray_address: the Ray cluster of ``pool="ray"`` (None starts a local one)."""
+    ray_address: the Ray cluster of ``pool="ray"`` (None starts a local one).
+    progress(settled, total): called after each stage is done, failed or skipped."""
     if pool not in POOLS:
         raise ValueError(f"pool must be one of {POOLS}; got {pool!r}")
     if jobs < 1:
@@ -116,7 +123,7 @@ def run_stages(todo: list[Stage], jobs: int = 1, pool: str = "process", gpus: tu
             return len(settled) == len(names) - 1
         return all(d in settled for d in deps)
 
-    def finish(stage: Stage, record: dict | None, error: str | None) -> None:
+    def settle(stage: Stage, record: dict | None, error: str | None) -> None:
         settled.add(stage.name)
         if error is not None:
             report.failed[stage.name] = error
@@ -131,6 +138,11 @@ def run_stages(todo: list[Stage], jobs: int = 1, pool: str = "process", gpus: tu
         report.ran.append(stage.name)
         log(f"[{_clock()}] done {stage.name} in {format_duration(record['wall_seconds'])} "
             f"({len(settled)}/{len(names)})")
+
+    def finish(stage: Stage, record: dict | None, error: str | None) -> None:
+        settle(stage, record, error)
+        if progress is not None:
+            progress(len(settled), len(names))
 
     try:
         while waiting or running:

@@ -121,19 +121,19 @@ def contact_sheet(rollouts: list[Rollout], out: str | Path, frames: int = 6, sca
     (each headed by its time). `colors`: quantize to that many palette colours (a smaller file)."""
     if frames < 2:
         raise ValueError(f"a contact sheet needs at least 2 frames a rollout; got {frames}")
+    label_width = max(_text_width(line, font_size) for r in rollouts for line, _ in _tile_label(r)) + font_size
     rows, times = [], None
     for rollout in rollouts:
         video, fps = read_frames(rollout.video)
         picks = np.linspace(0, len(video) - 1, frames).round().astype(int)
         times = picks / fps if times is None else times
         shots = _upscale(video[picks], scale)
-        rows.append([label_bar(_tile_label(rollout), shots.shape[2], font_size), *shots])
-    height, width = rows[0][1].shape[:2]
-    label_width = max(_text_width(line, font_size) for r in rollouts for line, _ in _tile_label(r)) + font_size
+        rows.append([_fit(label_bar(_tile_label(rollout), label_width, font_size), shots.shape[1], label_width),
+                     *shots])
+    width = rows[0][1].shape[1]
     header = [_blank(font_size * 2, label_width)] + [
-        label_bar([(f"t = {t:.1f} s", INK)], width, font_size) for t in times]
-    body = [[_fit(row[0], height, label_width), *row[1:]] for row in rows]
-    sheet = _grid([[_fit(h, font_size * 2, h.shape[1]) for h in header], *body], border=3)
+        _fit(label_bar([(f"t = {t:.1f} s", INK)], width, font_size), font_size * 2, width) for t in times]
+    sheet = _grid([header, *rows], border=3)
     if title:
         sheet = np.concatenate([label_bar([(title, INK)], sheet.shape[1], font_size), sheet], axis=0)
     out = Path(out)
