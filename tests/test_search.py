@@ -236,6 +236,19 @@ def test_eval_full_random_best(run_dir, searched, tmp_path):
     assert s["graph"]["name"] == "best" and s["graph"]["shape"] == [2, 2]
 
 
+def test_eval_reads_the_checkpoint_once_for_every_graph(run_dir, tmp_path, monkeypatch):
+    # `eval --graph random:3` with one worker: one read of the checkpoint in this process, not one to resolve the
+    # graphs, one per evaluation and one per job.
+    from causal_act.evaluation import rollout
+
+    reads = []
+    real = rollout.load_checkpoint
+    monkeypatch.setattr(rollout, "load_checkpoint", lambda path, *a, **k: reads.append(path) or real(path, *a, **k))
+    assert main(eval_argv(run_dir, tmp_path / "rand", "random:3")) == 0
+    assert len(reads) == 1
+    assert len(list((tmp_path / "rand").glob("random_*/summary.json"))) == 3
+
+
 def test_eval_graph_errors(run_dir, tmp_path, capsys):
     np.save(tmp_path / "wrong.npy", np.ones((3, 3), np.float32))
     assert main(eval_argv(run_dir, tmp_path / "w", str(tmp_path / "wrong.npy"))) == 2

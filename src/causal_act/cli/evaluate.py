@@ -57,34 +57,32 @@ def add_subcommands(sub) -> None:
 def cmd_eval(args) -> int:
     # torch and MuJoCo: each command imports what it runs (`causal-act --help` loads neither)
     from causal_act.evaluation.graphs import RANDOM_SUMMARY_FILE, evaluate_graphs, resolve_graphs
-    from causal_act.evaluation.rollout import markdown_table, resolve_checkpoint, run_folder
-    from causal_act.policies.checkpoint import read_checkpoint_metadata
-    from causal_act.policies.factory import takes_graph
+    from causal_act.evaluation.rollout import load_policy, markdown_table
     from causal_act.sim.scene import load_scene, scene_tag
 
     scene = load_scene(args.scene)  # fail fast on a bad scene name or file
-    ckpt_dir = resolve_checkpoint(args.ckpt)
+    policy = load_policy(args.ckpt)  # read once: the graphs and every evaluation below use this copy
     if args.graph is None:
-        if takes_graph(read_checkpoint_metadata(ckpt_dir)["policy_type"]):
+        if policy.takes_graph:
             raise ValueError("a causal_act policy needs --graph best|full|random[:N]|FILE.npy "
                              "(best: the graph found by `causal-act search`)")
         graphs = [(None, None)]
     else:
-        graphs = resolve_graphs(args.graph, ckpt_dir, run_folder(args.ckpt))
+        graphs = resolve_graphs(args.graph, policy)
     name = scene_tag(args.scene, scene)
     # The default folder names every setting that changes the result, so that runs do not share a summary.
     folder = f"{name}_{args.seed_start}_{args.episodes}"
     folder += "_te" if args.temporal_ensemble else ""
     folder += f"_q{args.query_every}" if args.query_every else ""
     folder += f"_graph-{graph_tag(args.graph)}" if args.graph else ""
-    out = args.out or run_folder(args.ckpt) / "eval" / folder
+    out = args.out or policy.run_dir / "eval" / folder
     requested = {"image_size": args.image_size, "render_size": args.render_size, "quality": args.quality}
 
     def report(folder: Path, summary: dict) -> None:
         print(f"wrote {folder / 'summary.json'} ({summary['seconds_per_episode']:.1f} s per episode)")
 
     summaries, combined = evaluate_graphs(
-        ckpt_dir, scene, range(args.seed_start, args.seed_start + args.episodes), out, graphs, report=report,
+        policy, scene, range(args.seed_start, args.seed_start + args.episodes), out, graphs, report=report,
         workers=args.workers, query_every=args.query_every, temporal_ensemble=args.temporal_ensemble,
         videos=args.videos, image_pipeline=requested, allow_seed_overlap=args.allow_seed_overlap,
         ood_log=args.ood_log, why=args.why,

@@ -22,27 +22,25 @@ import numpy as np
 import torch
 
 from causal_act.evaluation.graph_spec import parse_graph_spec
-from causal_act.evaluation.rollout import evaluate, file_sha256, note
-from causal_act.policies.causal_act.configuration import CausalACTConfig
+from causal_act.evaluation.rollout import LoadedPolicy, evaluate, load_policy, note
 from causal_act.policies.causal_act.graph import sample_graph
 from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, as_graph_array, load_graph
-from causal_act.policies.checkpoint import MODEL_FILE, read_checkpoint_metadata
-from causal_act.policies.factory import takes_graph
 from causal_act.utils.io import write_json_atomic
 
 RANDOM_SUMMARY_FILE = "random_summary.json"
 
 
-def resolve_graphs(spec: str, ckpt_dir: Path, run_dir: Path) -> list[tuple[str, np.ndarray]]:
-    """(name, graph) pairs to evaluate for a --graph spec and a resolved causal_act checkpoint directory.
+def resolve_graphs(spec: str, policy: "LoadedPolicy | str | Path") -> list[tuple[str, np.ndarray]]:
+    """(name, graph) pairs to evaluate for a --graph spec and a Causal-ACT policy (a `LoadedPolicy`, or a
+    checkpoint or run folder to load); ``best`` is read from the policy's run folder (`LoadedPolicy.run_dir`).
 
-    ValueError for a checkpoint whose policy takes no graph; FileNotFoundError for a missing file."""
+    ValueError for a policy that takes no graph; FileNotFoundError for a missing file."""
     kind, n = parse_graph_spec(spec)
-    meta = read_checkpoint_metadata(ckpt_dir)
-    if not takes_graph(meta["policy_type"]):
-        raise ValueError(f"--graph needs a causal_act checkpoint; {ckpt_dir} holds a {meta['policy_type']!r} "
+    policy = load_policy(policy)
+    ckpt_dir, run_dir, config = policy.ckpt_dir, policy.run_dir, policy.config
+    if not policy.takes_graph:
+        raise ValueError(f"--graph needs a causal_act checkpoint; {ckpt_dir} holds a {policy.model.policy_type!r} "
                          "policy, which has no causal graph")
-    config = CausalACTConfig.from_dict(meta["config"])
     shape = config.graph_shape()
     if kind == "full":
         return [("full", np.ones(shape, np.float32))]
@@ -61,13 +59,13 @@ def resolve_graphs(spec: str, ckpt_dir: Path, run_dir: Path) -> list[tuple[str, 
         raise ValueError(f"--graph best: {path} is a {side['granularity']!r} graph but the policy in {ckpt_dir} "
                          f"uses {config.graph_granularity!r} graphs of shape {shape}")
     searched = side.get("ckpt_sha256")
-    if searched is not None and searched != file_sha256(ckpt_dir / MODEL_FILE)[:16]:
+    if searched is not None and searched != policy.weights_sha:
         note(f"warning: {path} was searched with another checkpoint ({side.get('checkpoint')}) than {ckpt_dir}")
     return [("best", g.astype(np.float32))]
 
 
 def evaluate_graphs(
-    ckpt: str | Path,
+    ckpt: "LoadedPolicy | str | Path",
     scene: Any,
     seeds: Iterable[int],
     out: str | Path,
@@ -82,11 +80,12 @@ def evaluate_graphs(
     Returns (the per-graph summaries, the combined summary or None)."""
     out = Path(out)
     seeds = list(seeds)
+    policy = load_policy(ckpt)  # read once for all the graphs
     several = len(graphs) > 1  # random:N: one subfolder per graph, the combined summary beside them
     summaries = []
     for name, graph in graphs:
         folder = out / name if several else out
-        summaries.append(evaluate(ckpt, scene, seeds, folder, graph=graph, graph_name=name, **options))
+        summaries.append(evaluate(policy, scene, seeds, folder, graph=graph, graph_name=name, **options))
         if report is not None:
             report(folder, summaries[-1])
     if not several:

@@ -23,12 +23,15 @@ import json
 import os
 import sys
 import time
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import Any
 
 import imageio.v2 as imageio
 import numpy as np
 import torch
+from torch import nn
 from tqdm import tqdm
 
 from causal_act.evaluation.ledger import DEFAULT_OOD_LOG, log_ood, resumed_records, settings_key
@@ -166,6 +169,41 @@ def checkpoint_identity(ckpt_dir: Path) -> tuple[str, str]:
     return file_sha256(ckpt_dir / MODEL_FILE)[:16], settings_key(read_checkpoint_metadata(ckpt_dir))
 
 
+@dataclass(frozen=True)
+class LoadedPolicy:
+    """A checkpoint read once: what every rollout job (evaluation, search, sensitivity) needs of it.
+
+    `load_policy` makes one; `evaluate`, `evaluate_graphs`, `resolve_graphs`, `run_search` and `sensitivity` take
+    one (or a path, which they load), so a command that runs several jobs of one checkpoint reads it once, and a
+    job that runs here (one worker) reuses this process's copy instead of loading its own."""
+
+    ckpt_dir: Path  # the checkpoint directory (RUN/best for a run folder)
+    model: nn.Module  # the policy, in eval mode
+    config: Any  # its config (ACTConfig / CausalACTConfig)
+    extra: dict  # its training metadata (step, seed, dataset)
+    weights_sha: str  # checkpoint_identity: the weights' and the whole config.json's hashes, which resumed
+    config_sha: str  # results must share
+
+    @property
+    def run_dir(self) -> Path:
+        """Where the checkpoint's default outputs go (`run_folder`)."""
+        return run_folder(self.ckpt_dir)
+
+    @property
+    def takes_graph(self) -> bool:
+        return self.model.takes_graph
+
+
+def load_policy(ckpt: "str | Path | LoadedPolicy") -> LoadedPolicy:
+    """Read a checkpoint directory or run folder (its best/) once; a LoadedPolicy is returned as it is."""
+    if isinstance(ckpt, LoadedPolicy):
+        return ckpt
+    ckpt_dir = resolve_checkpoint(ckpt)
+    model, config, extra = load_checkpoint(ckpt_dir)  # fails early, with the file named, on a bad checkpoint
+    weights_sha, config_sha = checkpoint_identity(ckpt_dir)
+    return LoadedPolicy(ckpt_dir, model, config, extra, weights_sha, config_sha)
+
+
 def evaluation_of_another_checkpoint(folder: Path, ckpt_sha: str, config_sha: str) -> dict | None:
     """The summary in ``folder`` if it evaluated another checkpoint (other weights or config.json), else None."""
     try:
@@ -234,15 +272,17 @@ def run_episode(env, runner, seed: int, video_path: str | Path | None = None) ->
 _WORKER: dict = {}
 
 
-def init_worker(ckpt_dir: str, scene, pipeline_dict: dict, runner_kwargs: dict, graph=None,
+def init_worker(policy: "str | LoadedPolicy", scene, pipeline_dict: dict, runner_kwargs: dict, graph=None,
                 threads: int | None = None) -> None:
-    """Load the checkpoint and make the environment of this process; `graph` is the one of every episode that
-    does not bring its own (see `worker_episode`). threads: torch's threads (pool workers share the cores)."""
+    """Make the policy and the environment of this process: a pool worker loads the checkpoint directory it is
+    given (once, for all its episodes); a job run here is given the caller's LoadedPolicy. `graph` is the one of
+    every episode that does not bring its own (see `worker_episode`). threads: torch's threads (pool workers
+    share the cores)."""
     from causal_act.sim.env import ImagePipeline  # MuJoCo: imported only when needed
 
     if threads:
         torch.set_num_threads(threads)  # workers share the cores; oversubscribed threads stall every op
-    model, _, _ = load_checkpoint(ckpt_dir)
+    model = policy.model if isinstance(policy, LoadedPolicy) else load_checkpoint(policy)[0]
     close_worker()
     _WORKER.update(model=model, runner_kwargs=runner_kwargs,
                    runner=PolicyRunner(model, graph=graph, **runner_kwargs),
@@ -264,10 +304,14 @@ def worker_episode(seed: int, video_path: str | None = None, graph=None) -> dict
     return run_episode(_WORKER["env"], runner, seed, video_path)
 
 
-def episode_tasks(ckpt_dir: Path, scene, pipeline, runner_kwargs: dict, graph, workers: int) -> TaskRunner:
-    """The `TaskRunner` of a rollout job: `worker_episode` tasks in `workers` processes (or here)."""
-    threads = 1 if workers > 1 else None  # pool workers share the cores; here, keep the caller's threads
-    return TaskRunner(workers, init_worker, (str(ckpt_dir), scene, pipeline.to_dict(), runner_kwargs, graph, threads),
+def episode_tasks(policy: LoadedPolicy, scene, pipeline, runner_kwargs: dict, graph, workers: int) -> TaskRunner:
+    """The `TaskRunner` of a rollout job: `worker_episode` tasks in `workers` processes (each loads the
+    checkpoint once), or here (with `policy` as it is)."""
+    if workers > 1:  # pool workers share the cores: one thread each
+        source, threads = str(policy.ckpt_dir), 1
+    else:  # here: this process's copy and the caller's threads
+        source, threads = policy, None
+    return TaskRunner(workers, init_worker, (source, scene, pipeline.to_dict(), runner_kwargs, graph, threads),
                       close=close_worker)
 
 
@@ -275,7 +319,7 @@ def episode_tasks(ckpt_dir: Path, scene, pipeline, runner_kwargs: dict, graph, w
 # The evaluation.
 # ----------------------------------------------------------------------------------------------------------
 def evaluate(
-    ckpt: str | Path,
+    ckpt: "str | Path | LoadedPolicy",
     scene,
     seeds,
     out_dir: str | Path,
@@ -294,7 +338,7 @@ def evaluate(
     """Run (or resume) an evaluation and return its summary (also written to out_dir/summary.json).
 
     Args:
-        ckpt: a checkpoint directory or a run folder (its best/ checkpoint).
+        ckpt: a `LoadedPolicy`, or a checkpoint directory or run folder (its best/ checkpoint) to load.
         scene: a scene name (clean, distractors, randomized:K), a JSON file or a Scene.
         seeds: the episode seeds (one episode each).
         out_dir: where episodes.jsonl, summary.json and videos/ go.
@@ -315,8 +359,8 @@ def evaluate(
     from causal_act.sim.scene import load_scene  # MuJoCo: imported only when needed
 
     wall_start = time.perf_counter()
-    ckpt_dir = resolve_checkpoint(ckpt)
-    model, config, extra = load_checkpoint(ckpt_dir)  # fails early, with the file named, on a bad checkpoint
+    policy = load_policy(ckpt)
+    ckpt_dir, model, config, extra = policy.ckpt_dir, policy.model, policy.config, policy.extra
     policy_type = model.policy_type
     scene = load_scene(scene)
     seeds = [int(s) for s in seeds]
@@ -348,7 +392,7 @@ def evaluate(
         query["ensemble_k"] = runner.ensemble_k
 
     # What makes two evaluations the same: resuming only reuses episodes with the same key.
-    ckpt_sha, config_sha = checkpoint_identity(ckpt_dir)  # the weights and the whole config.json
+    ckpt_sha, config_sha = policy.weights_sha, policy.config_sha  # the weights and the whole config.json
     settings = {"ckpt_sha256": ckpt_sha, "ckpt_config_sha256": config_sha, "scene": scene.to_dict(),
                 "graph": graph_info and graph_info["sha256"], "query": query, "image_pipeline": pipeline.to_dict()}
     key = settings_key(settings)
@@ -383,11 +427,11 @@ def evaluate(
 
     run_start = time.perf_counter()
     bar = tqdm(total=len(todo), desc=f"eval {scene.name}", unit="ep", disable=not progress)
-    del runner, model  # the job's processes load their own copy
+    del runner  # validated the graph and the query mode; the job's processes make their own
     runner_kwargs = {"query_every": query["query_every"], "temporal_ensemble": temporal_ensemble}
     if todo:
         try:
-            with episode_tasks(ckpt_dir, scene, pipeline, runner_kwargs, graph, min(workers, len(todo))) as tasks:
+            with episode_tasks(policy, scene, pipeline, runner_kwargs, graph, min(workers, len(todo))) as tasks:
                 for record in tasks.run(worker_episode, [(seed, video_for(seed)) for seed in todo]):
                     account(record)
         except SimulationUnstable as exc:  # a failure, not a result: no summary; the finished episodes stay

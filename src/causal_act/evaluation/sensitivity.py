@@ -20,9 +20,8 @@ import torch
 from tqdm import tqdm
 
 from causal_act.data.hdf5 import DatasetError, episode_files, read_attrs, read_episode
-from causal_act.evaluation.rollout import checkpoint_pipeline, make_env, note, resolve_checkpoint
+from causal_act.evaluation.rollout import checkpoint_pipeline, load_policy, make_env, note
 from causal_act.policies.causal_act.graph_io import as_graph_array
-from causal_act.policies.checkpoint import load_checkpoint
 from causal_act.policies.keys import ACTION, OBS_IMAGE, OBS_QPOS
 from causal_act.utils.io import write_json_atomic
 from causal_act.utils.provenance import git_commit, machine_info, package_versions
@@ -54,7 +53,7 @@ def sensitivity(ckpt, data_dir, out_dir, episodes: int | None = None, every: int
     """Measure the change of the predicted chunk between the dataset's scene and the clean scene.
 
     Args:
-        ckpt: a checkpoint directory or run folder (best/).
+        ckpt: a `LoadedPolicy`, or a checkpoint directory or run folder (best/) to load.
         data_dir: a recorded dataset (needs /sim/qpos and /sim/qvel, which causal-act recordings have).
         out_dir: where sensitivity.json and sensitivity.png go.
         episodes: use the first this-many episodes (None = all).
@@ -67,8 +66,8 @@ def sensitivity(ckpt, data_dir, out_dir, episodes: int | None = None, every: int
     start = time.perf_counter()
     if every < 1:
         raise ValueError(f"every must be >= 1; got {every}")
-    ckpt_dir = resolve_checkpoint(ckpt)
-    model, config, extra = load_checkpoint(ckpt_dir)
+    policy = load_policy(ckpt)
+    ckpt_dir, model, config, extra = policy.ckpt_dir, policy.model, policy.config, policy.extra
     if config.input_mode != "image":
         raise ValueError(f"the policy's input_mode is {config.input_mode!r}: it reads no image, so the scene "
                          "cannot change its actions")

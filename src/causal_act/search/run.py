@@ -33,18 +33,16 @@ from tqdm import tqdm
 from causal_act.evaluation.ledger import DEFAULT_OOD_LOG, log_ood, resumed_records, settings_key
 from causal_act.evaluation.policy_runner import PolicyRunner
 from causal_act.evaluation.rollout import (
+    LoadedPolicy,
     checkpoint_pipeline,
     episode_tasks,
-    file_sha256,
+    load_policy,
     make_env,
     note,
-    resolve_checkpoint,
-    run_folder,
     worker_episode,
 )
 from causal_act.policies.causal_act.graph import expand_graph, graph_shape, graph_to_cells
 from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, save_graph
-from causal_act.policies.checkpoint import MODEL_FILE, load_checkpoint
 from causal_act.search.intervention import TargetedInterventionSearch
 from causal_act.seeds import OOD_SCENE, SEED_RANGES, purpose_of
 from causal_act.utils.io import append_jsonl, read_jsonl, write_json_atomic
@@ -102,7 +100,7 @@ def check_search_seeds(seeds: list[int], extra: dict) -> None:
 
 
 def run_search(
-    ckpt: str | Path,
+    ckpt: "str | Path | LoadedPolicy",
     scene=None,
     iterations: int = 50,
     episodes_per_iteration: int = 1,
@@ -126,7 +124,7 @@ def run_search(
     """Run (or resume) the search; returns the summary (also written to out_dir/search_summary.json).
 
     Args:
-        ckpt: a Causal-ACT checkpoint directory or run folder (its best/ checkpoint).
+        ckpt: a Causal-ACT `LoadedPolicy`, or a checkpoint directory or run folder (its best/ checkpoint).
         scene: where the episodes run; default the checkpoint's training scene (the authors searched there).
             The clean (OOD test) scene is refused unless allow_test_scene, and then logged to ood_log with why.
         iterations: sampled graphs (the search resumes from and extends an existing trace).
@@ -148,8 +146,8 @@ def run_search(
     from causal_act.sim.scene import load_scene, scene_tag  # MuJoCo: imported only when needed
 
     wall_start = time.perf_counter()
-    ckpt_dir = resolve_checkpoint(ckpt)
-    model, config, extra = load_checkpoint(ckpt_dir)
+    policy = load_policy(ckpt)
+    ckpt_dir, model, config, extra = policy.ckpt_dir, policy.model, policy.config, policy.extra
     if not model.takes_graph:
         raise ValueError(f"the graph search needs a causal_act checkpoint; {ckpt_dir} holds a "
                          f"{model.policy_type!r} policy, which takes no graph")
@@ -176,13 +174,13 @@ def run_search(
     probe = PolicyRunner(model, query_every=query_every, temporal_ensemble=temporal_ensemble)  # validates the mode
     runner_kwargs = {"query_every": probe.query_every, "temporal_ensemble": probe.temporal_ensemble}
 
-    run_dir = run_folder(ckpt_dir)
+    run_dir = policy.run_dir
     tag = scene_tag(scene.name, scene)
     space_tag = "" if search_granularity == config.graph_granularity else "_" + _granularity_tag(search_granularity)
     explicit_out = out_dir
     out_dir = Path(out_dir) if out_dir is not None else run_dir / f"search_{tag}{space_tag}"
     out_dir.mkdir(parents=True, exist_ok=True)
-    ckpt_sha = file_sha256(ckpt_dir / MODEL_FILE)[:16]
+    ckpt_sha = policy.weights_sha
     # Everything besides the trace header that a resumed search must share (iterations may grow).
     settings = {"ckpt_sha256": ckpt_sha, "scene": scene.to_dict(), "seed_start": seed_start,
                 "graph_granularity": config.graph_granularity, "search_granularity": search_granularity,
@@ -206,7 +204,7 @@ def run_search(
 
     with ExitStack() as stack:
         stack.callback(bar.close)
-        tasks = stack.enter_context(episode_tasks(ckpt_dir, scene, pipeline, runner_kwargs, None,
+        tasks = stack.enter_context(episode_tasks(policy, scene, pipeline, runner_kwargs, None,
                                                   min(workers, per_iteration)))
 
         def reward_fn(pairs: list[tuple[np.ndarray, int]]) -> list[float]:

@@ -21,6 +21,7 @@ from causal_act.evaluation.rollout import (
     checkpoint_identity,
     evaluation_of_another_checkpoint,
     file_sha256,
+    load_policy,
     resolve_checkpoint,
 )
 from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE
@@ -89,14 +90,14 @@ def run_eval(p: dict, threads: int) -> dict:
     """One table cell source: the rates of one model in one scene (for random:N, pooled over the N graphs)."""
     _set_threads(threads)
     run = Path(p["run"])
-    ckpt = resolve_checkpoint(run)
     if p.get("graph_file"):  # the committed copy of the searched graph: evals rerun without the search
         _copy_graph(Path(p["graph_file"]), run / BEST_GRAPH_FILE)
-    graphs = resolve_graphs(p["graph_spec"], ckpt, run) if p["graph_spec"] else [(None, None)]
+    policy = load_policy(run)  # read once for the graphs and every evaluation
+    graphs = resolve_graphs(p["graph_spec"], policy) if p["graph_spec"] else [(None, None)]
     first, last = p["seeds"]
     out = Path(p["eval_dir"])
-    _supersede_evaluation_of_another_model(out, ckpt)
-    summaries, _ = evaluate_graphs(ckpt, p["scene"], range(first, last + 1), out, graphs, workers=max(1, threads),
+    _supersede_evaluation_of_another_model(out, policy.ckpt_dir)
+    summaries, _ = evaluate_graphs(policy, p["scene"], range(first, last + 1), out, graphs, workers=max(1, threads),
                                    videos=0, ood_log=p["ood_log"], why=p["why"], progress=False)
     first_summary = summaries[0]
     record = {
