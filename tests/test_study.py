@@ -89,6 +89,24 @@ def test_only_plans_what_the_rows_need(tmp_path):
         _cfg(tmp_path, methods=("nope",))
 
 
+def test_a_fine_tuned_model_trains_after_the_model_it_starts_from(tmp_path, monkeypatch):
+    from causal_act.study import methods, plan
+
+    tuned = methods.ModelSpec("tuned", "causal-act", "distractors", overrides=methods.IMAGE_SITE_OVERRIDES,
+                              init_from="act", steps_fraction=0.5)
+    row = methods.MethodSpec("tuned row", "tuned", "tuned", graph="full", with_id=False)
+    monkeypatch.setitem(methods.MODELS, "tuned", tuned)
+    monkeypatch.setattr(methods, "ALL_METHODS", methods.ALL_METHODS + (row,))
+    monkeypatch.setattr(plan, "RUN_ORDER", methods.RUN_ORDER + ("tuned",))
+    cfg = _cfg(tmp_path, methods=("tuned row",), train_seeds=(1,))
+    by = {s.name: s for s in plan_stages(cfg)}
+    assert list(by) == ["record-distractors", "train-act_s1", "train-tuned_s1", "eval-tuned_s1-ood", "tables"]
+    assert by["train-tuned_s1"].deps == ("record-distractors", "train-act_s1")
+    assert by["train-tuned_s1"].params["init_from"] == str(tmp_path / "work" / "runs" / "act_s1" / "best")
+    assert by["train-tuned_s1"].params["steps"] == cfg.train_steps() // 2
+    assert "init_from" not in by["train-act_s1"].params and by["train-act_s1"].params["steps"] is None
+
+
 # Fake stages: instant, and writing exactly the outputs the real ones do.
 def _fake_record(p, threads):
     Path(p["data"]).mkdir(parents=True, exist_ok=True)

@@ -26,6 +26,8 @@ class ModelSpec:
     scene: str
     overrides: tuple[tuple[str, object], ...] = ()  # config fields on top of the preset's (an ablation's change)
     search: tuple[tuple[str, object], ...] = ()  # options of its graph search on top of the authors' (run_search's)
+    init_from: str | None = None  # fine-tuned from this model's best checkpoint of the same training seed ...
+    steps_fraction: float = 1.0  # ... for this fraction of the study's training steps
 
 
 @dataclass(frozen=True)

@@ -87,12 +87,17 @@ def plan_stages(cfg: StudyConfig) -> list[Stage]:
         run = work / "runs" / name
         steps = cfg.train_steps()
         overrides = {**cfg.overrides, **dict(model.overrides)}
-        return add(f"train-{name}", "train",
-                   {"model": name, "policy": model.policy, "preset": preset, "seed": seed, "steps": cfg.steps,
-                    "precision": study_precision(preset),
-                    "data": str(work / "data" / scene_tag(model.scene)), "run": str(run),
-                    "overrides": overrides, **trained_config(model.policy, preset, overrides)},
-                   deps=[record(model.scene)],
+        params = {"model": name, "policy": model.policy, "preset": preset, "seed": seed, "steps": cfg.steps,
+                  "precision": study_precision(preset),
+                  "data": str(work / "data" / scene_tag(model.scene)), "run": str(run),
+                  "overrides": overrides, **trained_config(model.policy, preset, overrides)}
+        deps = [record(model.scene)]
+        if model.init_from is not None:  # fine-tuned from another model of the same seed (`train --init-from`)
+            source = MODELS[model.init_from]
+            deps.append(train(source, seed))
+            steps = max(1, round(steps * model.steps_fraction))
+            params.update(steps=steps, init_from=str(work / "runs" / model_name(source.key, seed) / "best"))
+        return add(f"train-{name}", "train", params, deps=deps,
                    cost=TRAIN_SECONDS_PER_STEP[preset] * POLICY_STEP_FACTOR.get(model.policy, 1.0) * steps,
                    outputs=[run / "best" / "config.json", run / "summary.json"])
 

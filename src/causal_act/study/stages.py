@@ -57,7 +57,7 @@ def run_train(p: dict, threads: int) -> dict:
     resume = (run / "last" / "config.json").exists()  # a killed (or finished) run continues from RUN/last
     cfg = trainer.TrainConfig(data=Path(p["data"]), out=run, policy=p["policy"], preset=p["preset"], seed=p["seed"],
                               overrides=dict(p["overrides"]), steps=p["steps"], precision=p.get("precision", "auto"),
-                              threads=max(1, threads), resume=resume)
+                              threads=max(1, threads), resume=resume, init_from=p.get("init_from"))
     try:
         summary = trainer.train(cfg, progress=False)
     except ResumeMismatch:  # RUN trained on other data (the study's --episodes changed): train anew, keep it beside
