@@ -40,6 +40,7 @@ from causal_act.utils.io import TMP_SUFFIX, atomic_path, read_jsonl
 
 from conftest import SMALL
 from test_evaluation import EVAL, make_checkpoint, tiny_config
+from test_models import write_tiny_models
 
 torch.set_num_threads(1)  # the machine is shared; one thread per test process
 
@@ -583,27 +584,22 @@ def _headless_env() -> dict:
     return env | {"OMP_NUM_THREADS": "1", "TQDM_DISABLE": "1"}
 
 
-def test_show_and_quickstart_scenes_render_in_a_fresh_headless_process(tmp_path):
+def test_show_and_quickstart_render_in_a_fresh_headless_process(tmp_path):
     """`causal-act show` (its modules import mujoco through expert/ik.py before sim/) and quickstart's first
-    part, each in a fresh process with MUJOCO_GL and PYOPENGL_PLATFORM unset."""
+    part (rollouts of the shipped models, here tiny ones), each in a fresh process with MUJOCO_GL and
+    PYOPENGL_PLATFORM unset."""
     png = tmp_path / "clean.png"
     show = subprocess.run([CLI, "show", "--scene", "clean", "--out", str(png), "--image-size", "48x64"],
                           env=_headless_env(), capture_output=True, text=True, cwd=tmp_path)
     assert show.returncode == 0, show.stderr
     assert png.stat().st_size > 1000 and "mujoco was imported before" not in show.stderr
-    # quickstart's scene overview, then stop before its study (the study's stages are tested in test_study.py)
-    code = textwrap.dedent("""
-        import sys
-        import causal_act.cli.main as cli
-        def stop(cfg, jobs):
-            print("study reached"); sys.exit(0)
-        cli.run_study = stop
-        sys.exit(cli.main(["quickstart", "--out", sys.argv[1]]))
-    """)
-    quick = subprocess.run([sys.executable, "-c", code, str(tmp_path / "qs")], env=_headless_env(),
+    # quickstart's first part at one episode, without its study (the study's stages are tested in test_study.py)
+    models = write_tiny_models(tmp_path)
+    quick = subprocess.run([CLI, "quickstart", "--out", str(tmp_path / "qs"), "--models", str(models), "--episodes",
+                            "1", "--workers", "1", "--no-videos", "--no-pipeline"], env=_headless_env(),
                            capture_output=True, text=True, cwd=tmp_path)
-    assert quick.returncode == 0 and "study reached" in quick.stdout, quick.stderr
-    assert (tmp_path / "qs" / "scenes.png").stat().st_size > 1000
+    assert quick.returncode == 0 and "| Causal-ACT (" in quick.stdout, quick.stderr
+    assert "mujoco was imported before" not in quick.stderr
 
 
 def test_record_renders_in_a_fresh_headless_process(tmp_path):

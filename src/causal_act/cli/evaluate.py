@@ -18,8 +18,8 @@ def add_subcommands(sub) -> None:
                    help="first seed (final-eval seeds: 300000..399999)")
     p.add_argument("--workers", type=POSITIVE, default=os.cpu_count() or 1, help="parallel worker processes")
     p.add_argument("--out", type=OUT_FOLDER, default=None,
-                   help="output folder (default RUN/eval/<scene>_<seed-start>_<episodes>[_te][_qN][_graph-NAME]); "
-                        "rerun to resume")
+                   help="output folder (default RUN/eval/<scene>_<seed-start>_<episodes>[_te][_qN][_graph-NAME]; "
+                        "for a shipped model models/NAME: outputs/models/NAME/eval/...); rerun to resume")
     p.add_argument("--query-every", type=POSITIVE, default=None,
                    help="steps between policy queries (default: the chunk size; 1 with --temporal-ensemble)")
     p.add_argument("--temporal-ensemble", action="store_true",
@@ -47,7 +47,8 @@ def add_subcommands(sub) -> None:
     p.add_argument("--ckpt", type=Path, required=True, help="run folder (uses RUN/best) or checkpoint directory")
     p.add_argument("--data", type=Path, required=True, help="a recorded dataset in a scene with distractors")
     p.add_argument("--out", type=OUT_FOLDER, default=None,
-                   help="output folder (default RUN/sensitivity/<dataset name>)")
+                   help="output folder (default RUN/sensitivity/<dataset name>; for a shipped model models/NAME: "
+                        "outputs/models/NAME/sensitivity/...)")
     p.add_argument("--every", type=POSITIVE, default=20, help="use every N-th step of each episode")
     p.add_argument("--episodes", type=POSITIVE, default=None, help="use the first N episodes (default all)")
     p.add_argument("--graph", default=None, help="feature mask: a .npy file of the policy's feature shape")
@@ -58,6 +59,7 @@ def cmd_eval(args) -> int:
     # torch and MuJoCo: each command imports what it runs (`causal-act --help` loads neither)
     from causal_act.evaluation.graphs import RANDOM_SUMMARY_FILE, evaluate_graphs, resolve_graphs
     from causal_act.evaluation.rollout import load_policy, markdown_table
+    from causal_act.evaluation.shipped import outputs_folder
     from causal_act.sim.scene import load_scene, scene_tag
 
     scene = load_scene(args.scene)  # fail fast on a bad scene name or file
@@ -75,7 +77,7 @@ def cmd_eval(args) -> int:
     folder += "_te" if args.temporal_ensemble else ""
     folder += f"_q{args.query_every}" if args.query_every else ""
     folder += f"_graph-{graph_tag(args.graph)}" if args.graph else ""
-    out = args.out or policy.run_dir / "eval" / folder
+    out = args.out or outputs_folder(policy.ckpt_dir) / "eval" / folder  # a shipped model's: outside models/
     requested = {"image_size": args.image_size, "render_size": args.render_size, "quality": args.quality}
 
     def report(folder: Path, summary: dict) -> None:
@@ -97,10 +99,10 @@ def cmd_eval(args) -> int:
 
 
 def cmd_sensitivity(args) -> int:
-    from causal_act.evaluation.rollout import run_folder
     from causal_act.evaluation.sensitivity import sensitivity  # torch and MuJoCo: only when run
+    from causal_act.evaluation.shipped import outputs_folder
 
-    out = args.out or run_folder(args.ckpt) / "sensitivity" / args.data.name
+    out = args.out or outputs_folder(args.ckpt) / "sensitivity" / args.data.name
     s = sensitivity(args.ckpt, args.data, out, episodes=args.episodes, every=args.every, graph=args.graph,
                     graph_name=args.graph and Path(args.graph).name)
     print(f"{s['scene']['name']} vs clean over {s['states']} states: mean |delta action| "

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from causal_act.cli import evaluate, export, search, train
+from causal_act.cli import evaluate, export, quickstart, search, train
 from causal_act.cli.options import (
     NON_NEGATIVE,
     OUT_FOLDER,
@@ -16,11 +16,9 @@ from causal_act.cli.options import (
     parse_hw,
 )
 from causal_act.cli.reproduce import add_subcommands as add_reproduce_subcommands
-from causal_act.cli.reproduce import finish_report
 from causal_act.presets import PRESET_NAMES
 from causal_act.sim.constants import CAMERA_SIZE
-from causal_act.study.config import QUICKSTART_STUDY, StudyConfig, recording_pipeline
-from causal_act.study.runner import run_study
+from causal_act.study.config import recording_pipeline
 
 
 def warn_final_eval_seeds(option: str, seed_start: int, episodes: int) -> None:
@@ -75,12 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_image_args(p)
     p.set_defaults(func=cmd_show)
 
-    p = sub.add_parser("quickstart", help="the whole study at a tiny size (~10 min on 2 cores): prints its Table 1")
-    p.add_argument("--out", type=OUT_FOLDER, default="outputs/quickstart")
-    p.add_argument("--jobs", type=POSITIVE, default=2, help="stages run in parallel")
-    p.set_defaults(func=cmd_quickstart)
-
-    # Later stages live in their own modules, each adding its subcommands.
+    # The quickstart and the later stages live in their own modules, each adding its subcommands.
+    quickstart.add_subcommands(sub)
     train.add_subcommands(sub)
     export.add_subcommands(sub)
     evaluate.add_subcommands(sub)
@@ -150,21 +144,6 @@ def cmd_show(args) -> int:
             print(f"wrote {video} (expert max reward {result['max_reward']})")
     print(f"wrote {out}")
     return 0
-
-
-def cmd_quickstart(args) -> int:
-    from causal_act.visualize.scenes import scene_overview  # MuJoCo, matplotlib: only when run
-
-    out: Path = args.out
-    print(f"1/2 scene overview -> {out / 'scenes.png'}")
-    scene_overview(out / "scenes.png", image_size=(240, 320))
-    cfg = StudyConfig(**QUICKSTART_STUDY, out=out / "results", work=out / "work")
-    print(f"2/2 a tiny study (record, train, search, evaluate, tables) -> {cfg.out}")
-    report = run_study(cfg, jobs=args.jobs)
-    status = finish_report(cfg, report)
-    print("NOTE: a tiny study (a few demonstrations, a few training steps, a few evaluation episodes): its numbers "
-          "are noise and say nothing about the methods. `causal-act reproduce --preset cpu` runs the real one.")
-    return status
 
 
 if __name__ == "__main__":

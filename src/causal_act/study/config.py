@@ -8,10 +8,10 @@ from pathlib import Path
 from causal_act.policies.factory import policy_config
 from causal_act.presets import PRESETS
 from causal_act.seeds import SEED_RANGES
+from causal_act.sim.constants import CAMERA_SIZE  # every preset renders at the camera's size, then area-downsamples
 from causal_act.study.methods import METHOD_NAMES, method_by_name
 from causal_act.training.presets import schedule_preset
 
-CAMERA_SIZE = (480, 640)  # the paper's top camera: every preset renders at this size, then area-downsamples
 DEFAULT_EPISODES = 50
 DEFAULT_EVAL_EPISODES = 200
 DEFAULT_SEARCH_ITERATIONS = 50
@@ -106,8 +106,13 @@ class StudyConfig:
         return d
 
 
-# The quickstart's study: every kind of stage, small enough for ~10 minutes on 2 CPU cores. Its numbers are noise.
+# The quickstart's second part: every kind of stage at the smallest sizes that run them (2 demonstrations: one to
+# train on, one to validate), rendered directly at the cpu preset's 120 x 160 (the study renders 480 x 640 and
+# downsamples), so that with the shipped policies' part 1 the quickstart fits 10 minutes on the slowest 2-core
+# machine (here: about 65 s of CPU, against 136 s at 3 demonstrations, 100 steps and 5 episodes). Its numbers are
+# noise.
 QUICKSTART_STUDY = dict(
-    preset="cpu", train_seeds=(0,), episodes=3, eval_episodes=5, steps=100, search_iterations=5, random_graphs=2,
+    preset="cpu", train_seeds=(0,), episodes=2, eval_episodes=3, steps=20, search_iterations=3, random_graphs=2,
     methods=("ACT", "Causal-ACT", "ACT + DR (k=0)", "Causal-ACT (random graph)", "Causal-ACT (full graph)"),
+    pipeline={"image_size": (120, 160), "render_size": (120, 160), "quality": "fast"},
 )
