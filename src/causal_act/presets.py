@@ -26,6 +26,8 @@ from dataclasses import asdict, dataclass, field
 from types import MappingProxyType
 from typing import Any, Mapping
 
+from causal_act.sim.constants import CAMERA_SIZE  # no MuJoCo: the camera's size, the paper's image size
+
 
 @dataclass(frozen=True)
 class Schedule:
@@ -113,7 +115,7 @@ class Preset:
 # Table 3 of the Causal-ACT paper (= the ACT defaults). ImageNet weights are used when found locally
 # (backbone_init is resolved when the model is built); otherwise the model falls back to scratch + GroupNorm.
 _PAPER_ACT = dict(
-    image_size=(480, 640), backbone_layer="layer4", backbone_weights="auto", backbone_init=None, norm="frozen_bn",
+    image_size=CAMERA_SIZE, backbone_layer="layer4", backbone_weights="auto", backbone_init=None, norm="frozen_bn",
     hidden_dim=512, n_heads=8, dim_feedforward=3200, n_encoder_layers=4, n_vae_encoder_layers=4, n_decoder_layers=7,
     use_all_decoder_layers=False, dropout=0.1, pre_norm=False, use_vae=True, latent_dim=32, kl_weight=10.0,
     chunk_size=100, loss="l1", lr=1e-5, lr_backbone=1e-5, weight_decay=1e-4, betas=(0.9, 0.999), batch_size=8,
