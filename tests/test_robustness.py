@@ -596,7 +596,7 @@ def test_show_and_quickstart_render_in_a_fresh_headless_process(tmp_path):
     # quickstart's first part at one episode, without its study (the study's stages are tested in test_study.py)
     models = write_tiny_models(tmp_path)
     quick = subprocess.run([CLI, "quickstart", "--out", str(tmp_path / "qs"), "--models", str(models), "--episodes",
-                            "1", "--workers", "1", "--no-videos", "--no-pipeline"], env=_headless_env(),
+                            "1", "--workers", "2", "--no-videos", "--no-pipeline"], env=_headless_env(),
                            capture_output=True, text=True, cwd=tmp_path)
     assert quick.returncode == 0 and "| Causal-ACT (" in quick.stdout, quick.stderr
     assert "mujoco was imported before" not in quick.stderr

@@ -333,7 +333,7 @@ def evaluate(
     allow_seed_overlap: bool = False,
     ood_log: str | Path | None = DEFAULT_OOD_LOG,
     why: str = "unspecified",
-    progress: "bool | tqdm" = True,
+    progress: bool = True,
 ) -> dict:
     """Run (or resume) an evaluation and return its summary (also written to out_dir/summary.json).
 
@@ -353,9 +353,6 @@ def evaluate(
         allow_seed_overlap: allow seeds the checkpoint's training data used.
         ood_log: JSONL file that records every evaluation in the clean (OOD) scene; None = do not record.
         why: the reason for an OOD evaluation, written to ood_log.
-        progress: True: a progress bar of its own, and the rates' table printed at the end; a tqdm bar: advance
-            that one by each episode, resumed ones included (one bar over several evaluations), print nothing;
-            False: silent.
     """
     from causal_act.sim import constants as C  # MuJoCo: imported only when needed
     from causal_act.sim.env import SimulationUnstable  # MuJoCo: imported only when needed
@@ -429,11 +426,7 @@ def evaluate(
         bar.set_postfix(transferred=f"{sum(r['transferred'] for r in records.values())}/{len(records)}")
 
     run_start = time.perf_counter()
-    shared_bar = progress if isinstance(progress, tqdm) else None
-    bar = shared_bar or tqdm(total=len(todo), desc=f"eval {scene.name}", unit="ep", disable=not progress)
-    close_bar = bar.close if shared_bar is None else lambda: None  # a caller's bar outlives this evaluation
-    if shared_bar is not None:
-        shared_bar.update(len(seeds) - len(todo))  # the resumed episodes count on a bar over several evaluations
+    bar = tqdm(total=len(todo), desc=f"eval {scene.name}", unit="ep", disable=not progress)
     del runner  # validated the graph and the query mode; the job's processes make their own
     runner_kwargs = {"query_every": query["query_every"], "temporal_ensemble": temporal_ensemble}
     if todo:
@@ -442,7 +435,7 @@ def evaluate(
                 for record in tasks.run(worker_episode, [(seed, video_for(seed)) for seed in todo]):
                     account(record)
         except SimulationUnstable as exc:  # a failure, not a result: no summary; the finished episodes stay
-            close_bar()
+            bar.close()
             finished = len(records)
             log_ood(ood_log, scene.name, {
                 "time": datetime.now(timezone.utc).isoformat(timespec="seconds"), "ckpt": str(ckpt_dir),
@@ -453,7 +446,7 @@ def evaluate(
             raise SimulationUnstable(
                 f"{exc}; {ckpt_dir} was not evaluated: no {SUMMARY_FILE} written ({finished} of {len(seeds)} "
                 f"episodes finished, in {episodes_path})") from None
-    close_bar()
+    bar.close()
     run_seconds = time.perf_counter() - run_start
 
     # The summary covers every requested seed, whether run now or resumed.
@@ -500,7 +493,7 @@ def evaluate(
         "seeds": {"first": min(seeds), "last": max(seeds), "count": n}, "why": why,
         "transferred": summary["transferred"]["rate"], "episodes_run_now": len(todo), "out_dir": str(out_dir),
     })
-    if progress is True:
+    if progress:
         print(markdown_table([summary]))
     return summary
 

@@ -14,6 +14,7 @@ seed of each is filmed, and the four films make one side-by-side MP4 and one con
 from __future__ import annotations
 
 import json
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -22,8 +23,10 @@ from tqdm import tqdm
 from causal_act.evaluation.graphs import resolve_graphs
 from causal_act.evaluation.rollout import EPISODES_FILE, VIDEO_DIR, evaluate, load_policy
 from causal_act.evaluation.shipped import MODELS_DIR, SHIPPED_POLICIES, ShippedPolicy
+from causal_act.policies.checkpoint import read_checkpoint_metadata
 from causal_act.seeds import ID_SCENE, OOD_SCENE, SEED_RANGES
 from causal_act.utils.io import read_jsonl, write_json_atomic
+from causal_act.utils.workers import TaskRunner
 
 DEFAULT_EPISODES = 50  # a scene and policy: ACT's ID and OOD intervals (about 0.88 vs 0.19) do not overlap
 SCENES = ((ID_SCENE, "ID"), (OOD_SCENE, "OOD"))
@@ -53,32 +56,33 @@ def run_showcase(out: str | Path, episodes: int = DEFAULT_EPISODES, workers: int
     """Evaluate every shipped policy in both scenes on the same seeds; write the table, the MP4 and the contact
     sheet under `out`; return {"table", "rows", "seeds", "video", "sheet"} (also in out/showcase.json).
 
+    The four evaluations are the tasks of `workers` processes (one episode at a time each: a worker's start, its
+    imports and environment, costs seconds, so each does whole evaluations rather than a share of every one).
     results_root: where the committed studies are (ROOT/<preset>/table1.json; default the results/ folder beside
     models_dir); a missing one shows n/a. first_seed: see `showcase_seeds`. ood_log (default out/ood_log.jsonl)
     and why: the log of the clean evaluations and the reason written there."""
     out = Path(out)
     results_root = Path(models_dir).parent / "results" if results_root is None else Path(results_root)
-    ood_log = out / OOD_LOG if ood_log is None else ood_log
     seeds = showcase_seeds(episodes, first_seed)
-    policies = [(shipped, _load_shipped(shipped, models_dir)) for shipped in SHIPPED_POLICIES]
-    bar = tqdm(total=len(policies) * len(SCENES) * len(seeds), desc="part 1: shipped policies", unit="ep",
-               disable=not progress)
+    paths = {shipped.folder: _shipped_path(shipped, models_dir) for shipped in SHIPPED_POLICIES}
+    jobs = [(str(paths[shipped.folder]), shipped.graph, scene, seeds, str(out / shipped.folder / scene),
+             1 if videos else 0, str(out / OOD_LOG if ood_log is None else ood_log), why)
+            for shipped in SHIPPED_POLICIES for scene, _ in SCENES]
+    workers = min(workers, len(jobs))
+    pin = (torch_threads, (1,)) if workers > 1 else (None, ())  # pool workers share the cores: one thread each
+    summaries = {}
+    with TaskRunner(workers, *pin) as tasks, EpisodesProgress(
+            [Path(job[4]) / EPISODES_FILE for job in jobs], len(jobs) * len(seeds),
+            "part 1: shipped policies", progress):
+        for summary in tasks.run(evaluate_shipped, jobs):
+            summaries[summary["out_dir"]] = summary
     rows = []
-    with bar:
-        for shipped, policy in policies:
-            graphs = [(None, None)] if shipped.graph is None else resolve_graphs(shipped.graph, policy)
-            graph_name, graph = graphs[0]
-            rates = {}
-            for scene, split in SCENES:
-                bar.set_description(f"part 1: {shipped.label} in {scene}")
-                summary = evaluate(policy, scene, seeds, out / shipped.folder / scene, workers=workers,
-                                   videos=1 if videos else 0, graph=graph, graph_name=graph_name,
-                                   ood_log=ood_log, why=why, progress=bar if progress else False)
-                rates[split] = summary["transferred"]
-            preset = policy.extra.get("preset")
-            rows.append({"policy": shipped.label, "model": str(shipped.path(models_dir)), "graph": graph_name,
-                         "preset": preset, **rates,
-                         "committed": committed_study(results_root / str(preset), shipped.study_row)})
+    for shipped in SHIPPED_POLICIES:
+        done = {split: summaries[str(out / shipped.folder / scene)] for scene, split in SCENES}
+        preset = (read_checkpoint_metadata(paths[shipped.folder]).get("extra") or {}).get("preset")
+        rows.append({"policy": shipped.label, "model": str(paths[shipped.folder]), "graph": shipped.graph,
+                     "preset": preset, **{split: s["transferred"] for split, s in done.items()},
+                     "committed": committed_study(results_root / str(preset), shipped.study_row)})
     table = showcase_table(rows, seeds)
     result: dict[str, Any] = {"table": table, "rows": rows, "seeds": {"first": seeds[0], "count": len(seeds)}}
     if videos:
@@ -93,12 +97,70 @@ def run_showcase(out: str | Path, episodes: int = DEFAULT_EPISODES, workers: int
     return result
 
 
-def _load_shipped(shipped: ShippedPolicy, models_dir: str | Path):
+def _shipped_path(shipped: ShippedPolicy, models_dir: str | Path) -> Path:
     path = shipped.path(models_dir)
     if not path.is_dir():
         raise FileNotFoundError(f"{path} not found: the shipped models are in the repository's {MODELS_DIR}/ "
                                 "folder; run the quickstart from the repository's root")
-    return load_policy(path)  # checks the weights' sha256
+    return path
+
+
+def torch_threads(threads: int) -> None:
+    """A pool worker's initializer: torch at `threads` threads."""
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+def evaluate_shipped(ckpt: str, graph_spec: str | None, scene: str, seeds: list[int], out_dir: str, videos: int,
+                     ood_log: str, why: str) -> dict:
+    """One shipped policy in one scene, here (a task of `run_showcase`): `evaluate` under its graph, one episode
+    at a time, silently."""
+    policy = load_policy(ckpt)  # checks the weights' sha256
+    graph_name, graph = (None, None) if graph_spec is None else resolve_graphs(graph_spec, policy)[0]
+    return evaluate(policy, scene, seeds, out_dir, workers=1, videos=videos, graph=graph, graph_name=graph_name,
+                    ood_log=ood_log, why=why, progress=False)
+
+
+class EpisodesProgress:
+    """A progress bar over evaluations that run elsewhere (pool workers): a thread counts the lines of their
+    episodes.jsonl files, one per finished episode, every `every` seconds (resumed ones included).
+
+        with EpisodesProgress(files, total, "part 1"):
+            ...  # run the evaluations
+    """
+
+    def __init__(self, files: list[Path], total: int, desc: str, enabled: bool = True, every: float = 0.5):
+        self.files, self.every = files, every
+        self.bar = tqdm(total=total, desc=desc, unit="ep", disable=not enabled)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="episodes-progress", daemon=True)
+
+    def __enter__(self) -> "EpisodesProgress":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        self._update()
+        self.bar.close()
+
+    def _watch(self) -> None:
+        while not self._stop.wait(self.every):
+            self._update()
+
+    def _update(self) -> None:
+        done = min(self.bar.total, sum(_line_count(f) for f in self.files))
+        self.bar.update(done - self.bar.n)
+
+
+def _line_count(path: Path) -> int:
+    try:
+        with open(path, "rb") as f:
+            return sum(1 for _ in f)
+    except OSError:
+        return 0
 
 
 def filmed_rollouts(out: str | Path, seed: int) -> list:
