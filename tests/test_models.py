@@ -7,7 +7,6 @@ checkpoints laid out as shipped models in a temporary models/ folder.
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
@@ -139,8 +138,7 @@ def test_quickstart_without_the_models_is_a_clear_error(tmp_path, capsys):
     assert "act-cpu not found" in capsys.readouterr().err
 
 
-def test_quickstart_part_two_plans_every_kind_of_stage_and_moves_its_bar(tmp_path, monkeypatch, capsys):
-    from causal_act.cli import quickstart
+def test_quickstart_part_two_plans_every_kind_of_stage_and_moves_its_bar(models, tmp_path, monkeypatch, capsys):
     from causal_act.study import runner
     from causal_act.study.config import QUICKSTART_STUDY, StudyConfig
     from causal_act.study.plan import plan_stages
@@ -156,5 +154,9 @@ def test_quickstart_part_two_plans_every_kind_of_stage_and_moves_its_bar(tmp_pat
         return runner.StudyRun(ran=["a", "b"])
 
     monkeypatch.setattr(runner, "run_study", fake_study)
-    assert quickstart.pipeline(argparse.Namespace(out=tmp_path, jobs=2), parts=2) == 0
-    assert settled == [1, 2] and "its numbers are noise" in capsys.readouterr().out
+    monkeypatch.setattr(C, "EPISODE_STEPS", SHORT_EPISODE)
+    assert main(["quickstart", "--out", str(tmp_path), "--episodes", "1", "--workers", "1", "--models", str(models),
+                 "--no-videos"]) == 0
+    printed = capsys.readouterr().out
+    assert settled == [1, 2] and "its numbers are noise" in printed
+    assert printed.rindex("| Causal-ACT (") > printed.index("its numbers are noise")  # part 1's table, last

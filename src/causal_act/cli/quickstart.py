@@ -35,13 +35,18 @@ def add_subcommands(sub) -> None:
 
 
 def cmd_quickstart(args) -> int:
-    parts = 2 if args.pipeline else 1
-    showcase(args, parts)
-    return pipeline(args, parts) if args.pipeline else 0
+    if not args.pipeline:
+        showcase(args, parts=1)
+        return 0
+    table = showcase(args, parts=2)
+    status = pipeline(args, parts=2)
+    print(f"\nPart 1, the shipped policies (what trained ones do):\n\n{table}")
+    return status
 
 
-def showcase(args, parts: int) -> None:
-    """Part 1: the shipped policies in both scenes, the table beside the committed study, the pictures."""
+def showcase(args, parts: int) -> str:
+    """Part 1: the shipped policies in both scenes, the table beside the committed study, the pictures; returns
+    the table."""
     from causal_act.evaluation.showcase import DEFAULT_EPISODES, run_showcase  # torch, MuJoCo: only when run
 
     out = args.out / PART1_FOLDER
@@ -52,6 +57,7 @@ def showcase(args, parts: int) -> None:
     print(result["table"])
     if args.videos:
         print(f"wrote {result['video']} and {result['sheet']} (the first seed: both policies, both scenes)")
+    return result["table"]
 
 
 def pipeline(args, parts: int) -> int:
