@@ -213,7 +213,7 @@ def showcase_table(rows: list[dict], seeds: list[int]) -> str:
         cells = [_rate(row[s]["rate"], row[s]["wilson95"]) for s in ("ID", "OOD")]
         cells += [_rate((committed.get(s) or {}).get("rate"), (committed.get(s) or {}).get("t95"))
                   for s in ("ID", "OOD")]
-        graph = "" if row["graph"] is None else f", {row['graph']} graph"
+        graph = {None: "", "best": ", searched graph"}.get(row["graph"], f", graph {row['graph']}")
         lines.append(f"| {row['policy']} (`{row['model']}`{graph}) | " + " | ".join(cells) + " |")
         if committed:
             ident = committed["ID"]
