@@ -201,6 +201,7 @@ class Plan:
             "precision": self.precision, "precision_reason": self.precision_reason,
             "channels_last": self.channels_last,
             "schedule": self.schedule.to_dict(),
+            **({"init_from": str(self.cfg.init_from)} if self.cfg.init_from is not None else {}),
         }
 
 
