@@ -15,6 +15,11 @@ IMAGE_SITE_OVERRIDES: tuple[tuple[str, object], ...] = (
 # 50, about 4 minutes on 2 cores: an episode takes about 0.45 s).
 IMAGE_SITE_SEARCH: tuple[tuple[str, object], ...] = (
     ("graphs_per_iteration", 4), ("keep_probability", 0.5), ("rule", "lcb:2"), ("iterations_scale", 5))
+# Issue 27's round-2 configuration, chosen on development seeds (docs/causal_act.md): the same image-site graphs
+# (every bit kept with probability 0.5), fine-tuned for half the study's steps from the ACT of the same seed,
+# searched by the same paired design, g* = the paper's rule 1[w > 0].
+FINE_TUNED_SEARCH: tuple[tuple[str, object], ...] = tuple(
+    (key, "positive" if key == "rule" else value) for key, value in IMAGE_SITE_SEARCH)
 
 
 @dataclass(frozen=True)
@@ -54,6 +59,8 @@ MODELS: dict[str, ModelSpec] = {
     # model by addition; searched with a paired design and the lcb:2 rule.
     "causal_img": ModelSpec("causal_img", "causal-act", ID_SCENE, overrides=IMAGE_SITE_OVERRIDES,
                             search=IMAGE_SITE_SEARCH),
+    "causal_ft": ModelSpec("causal_ft", "causal-act", ID_SCENE, overrides=IMAGE_SITE_OVERRIDES,
+                           search=FINE_TUNED_SEARCH, init_from="act", steps_fraction=0.5),
 }
 METHODS: tuple[MethodSpec, ...] = (  # the paper's rows, in its table order
     MethodSpec("ACT", "act", "act"),
@@ -75,11 +82,19 @@ EXTRA_METHODS: tuple[MethodSpec, ...] = (
                compare_to=("Causal-ACT (random graph)",)),
     MethodSpec("Causal-ACT, image site (full graph)", "full_img", "causal_img", graph="full", with_id=False,
                compare_to=("Causal-ACT (full graph)",)),
+    # Round 2, the configuration chosen on development seeds (`reproduce --only ft random_ft full_ft`).
+    MethodSpec("Causal-ACT, image site from ACT (searched graph)", "ft", "causal_ft", graph="best",
+               compare_to=("Causal-ACT", "ACT", "ACT + DR (k=0)")),
+    MethodSpec("Causal-ACT, image site from ACT (random graph)", "random_ft", "causal_ft", graph="random",
+               with_id=False, compare_to=("Causal-ACT (random graph)",)),
+    MethodSpec("Causal-ACT, image site from ACT (full graph)", "full_ft", "causal_ft", graph="full", with_id=False,
+               compare_to=("Causal-ACT (full graph)",)),
 )
 ALL_METHODS = METHODS + EXTRA_METHODS
 # The order the study runs its rows in (the tables keep the paper's): the headline first, ACT and Causal-ACT
 # with the rows that only re-evaluate Causal-ACT's models, then the ends of the DR sweep, then its middle.
-RUN_ORDER = ("act", "causal", "random", "full", "dr0", "drinf", "dr6", "dr3", "mask", "img", "random_img", "full_img")
+RUN_ORDER = ("act", "causal", "random", "full", "dr0", "drinf", "dr6", "dr3", "mask", "img", "random_img", "full_img",
+             "ft", "random_ft", "full_ft")
 TABLE1_METHODS = ("ACT", "Causal-ACT")
 METHOD_NAMES = tuple(m.name for m in METHODS)
 EXTRA_METHOD_NAMES = tuple(m.name for m in EXTRA_METHODS)
