@@ -19,7 +19,7 @@ from causal_act.evaluation.graphs import resolve_graphs
 from causal_act.evaluation.policy_runner import PolicyRunner
 from causal_act.evaluation.rollout import checkpoint_pipeline, make_env
 from causal_act.evaluation.shipped import SHIPPED_POLICIES, is_shipped_model, outputs_folder
-from causal_act.evaluation.showcase import committed_study, run_showcase
+from causal_act.evaluation.showcase import committed_study, preset_differences, run_showcase
 from causal_act.policies.act import ACTConfig, ACTPolicy
 from causal_act.policies.causal_act import CausalACTConfig, CausalACTPolicy
 from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, save_graph
@@ -160,3 +160,12 @@ def test_quickstart_part_two_plans_every_kind_of_stage_and_moves_its_bar(models,
     printed = capsys.readouterr().out
     assert settled == [1, 2] and "its numbers are noise" in printed
     assert printed.rindex("| Causal-ACT (") > printed.index("its numbers are noise")  # part 1's table, last
+
+
+def test_preset_differences_name_what_sets_a_model_apart_from_its_preset():
+    from causal_act.policies.factory import policy_config
+
+    config = json.loads(json.dumps(policy_config("act", "cpu").to_dict()))
+    meta = {"policy_type": "act", "config": {**config, "hidden_dim": 64}, "extra": {"preset": "cpu"}}
+    assert preset_differences(meta) == {"hidden_dim": [64, config["hidden_dim"]]}
+    assert preset_differences({**meta, "extra": {}}) == {}

@@ -79,9 +79,11 @@ def run_showcase(out: str | Path, episodes: int = DEFAULT_EPISODES, workers: int
     rows = []
     for shipped in SHIPPED_POLICIES:
         done = {split: summaries[str(out / shipped.folder / scene)] for scene, split in SCENES}
-        preset = (read_checkpoint_metadata(paths[shipped.folder]).get("extra") or {}).get("preset")
+        meta = read_checkpoint_metadata(paths[shipped.folder])
+        preset = (meta.get("extra") or {}).get("preset")
         rows.append({"policy": shipped.label, "model": str(paths[shipped.folder]), "graph": shipped.graph,
-                     "preset": preset, **{split: s["transferred"] for split, s in done.items()},
+                     "preset": preset, "differs_from_preset": preset_differences(meta),
+                     **{split: s["transferred"] for split, s in done.items()},
                      "committed": committed_study(results_root / str(preset), shipped.study_row)})
     table = showcase_table(rows, seeds)
     result: dict[str, Any] = {"table": table, "rows": rows, "seeds": {"first": seeds[0], "count": len(seeds)}}
@@ -197,6 +199,20 @@ def committed_study(study_dir: Path, method: str) -> dict | None:
     return {"file": str(study_dir / STUDY_TABLE), "method": method, **cells}
 
 
+def preset_differences(meta: dict) -> dict[str, list]:
+    """The config fields in which a checkpoint (its config.json, parsed) differs from its preset's config, as
+    {field: [checkpoint's value, preset's value]}: what sets a shipped model apart from the committed study's row
+    of its preset. {} for a checkpoint without a preset or of an unknown one."""
+    from causal_act.policies.factory import policy_config
+
+    try:
+        preset = json.loads(json.dumps(policy_config(meta["policy_type"], (meta.get("extra") or {})["preset"])
+                                       .to_dict()))
+    except (KeyError, ValueError):
+        return {}
+    return {k: [v, preset.get(k)] for k, v in meta["config"].items() if preset.get(k) != v}
+
+
 def _rate(rate: float | None, interval: list[float] | None) -> str:
     if rate is None:
         return "n/a"
@@ -225,4 +241,9 @@ def showcase_table(rows: list[dict], seeds: list[int]) -> str:
     if sources:
         lines.append("Committed study: mean over training seeds, 95% t-interval over them, from "
                      + "; ".join(dict.fromkeys(sources)) + f", on seeds from {seeds[0]}.")
+    for row in rows:
+        if row.get("differs_from_preset") and row["committed"]:
+            fields = ", ".join(f"{k} {v!r} (study: {p!r})" for k, (v, p) in row["differs_from_preset"].items())
+            lines.append(f"The shipped {row['policy']} is not the configuration of the study's row: {fields}; "
+                         f"its own rates are in {row['model']}/README.md.")
     return "\n".join(lines)
