@@ -79,11 +79,11 @@ def model_card(name: str, run: Path, dest: Path, results: list[tuple[str, dict]]
     command = ["causal-act", "train", "--data", "DATA", "--out", "RUN", "--policy", tc["policy"], "--preset",
                tc["preset"], "--seed", str(tc["seed"]), "--precision", info["plan"]["precision"]]
     for key, value in (tc.get("overrides") or {}).items():
-        command += ["--set", f"{key}={json.dumps(value)}"]
+        command += ["--set", f"{key}={value if isinstance(value, str) else json.dumps(value)}"]
     if tc.get("steps"):
         command += ["--steps", str(tc["steps"])]
     if tc.get("init_from"):
-        command += ["--init-from", tc["init_from"]]
+        command += ["--init-from", "SOURCE"]
     seeds = ds["seeds"]
     lines = [
         f"# {name}",
@@ -104,10 +104,24 @@ def model_card(name: str, run: Path, dest: Path, results: list[tuple[str, dict]]
         f"{', '.join(machine.get('cpu_flags') or results[0][1]['machine'].get('cpu_flags') or ['not recorded'])}; "
         f"precision {info['plan']['precision']}, {tc.get('threads') or 'default'} thread(s)",
     ]
+    if info.get("init_from"):
+        source = info["init_from"]
+        shipped = {p.parent.name: p.parent for p in (REPO / "models").glob("*/config.json")
+                   if json.loads(p.read_text()).get("weights_sha256") == source.get("weights_sha256")}
+        lines += [f"- SOURCE: {', '.join(f'`models/{n}`' for n in shipped) or '`' + source['path'] + '`'} "
+                  f"(step {source.get('step')}, weights sha256 `{(source.get('weights_sha256') or '?')[:16]}`); "
+                  f"zero-initialised: {', '.join(source.get('zeroed') or []) or 'none'}"]
     if graph:
         g = json.loads((dest / "graph_best.json").read_text())
-        lines += [f"- graph: `graph_best.npy`, searched in `distractors` (search seeds from 200,000); keeps "
-                  f"{g.get('kept_fraction', float('nan')):.1%} of its bits; `graph_view.png`, `search_fit.png`"]
+        search = json.loads((dest / "search_summary.json").read_text()) if (dest / "search_summary.json").is_file() \
+            else {}
+        settings, diag = search.get("settings") or {}, search.get("diagnostics") or {}
+        rule = (g.get("meta") or {}).get("rule") or settings.get("rule")
+        lines += [f"- graph: `graph_best.npy` (rule `{rule}`), keeps {g.get('kept_fraction', float('nan')):.1%} of "
+                  f"its bits, from a search in `distractors` (search seeds from 200,000; {diag.get('episodes')} "
+                  f"episodes, {settings.get('graphs_per_iteration')} graphs an iteration, keep probability "
+                  f"{settings.get('keep_probability')}; leave-one-seed-out R^2 "
+                  f"{diag.get('r2_loo', float('nan')):.2f}); `graph_view.png`, `search_fit.png`"]
     lines += ["", "## Measured rates", "",
               "Transfer rate [95% Wilson interval], touched and lifted rates; one episode per seed.", "",
               "| seeds | scene | episodes | transfer | touched | lifted |", "|---|---|---|---|---|---|"]
