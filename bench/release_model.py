@@ -26,6 +26,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 MAX_BYTES = 6_500_000
+RATES_FILE = "rates.json"
 EVALS = (  # (label, scene, first seed, episodes)
     ("development, training scene", "distractors", 100_000, 200),
     ("final, training scene (ID)", "distractors", 300_000, 200),
@@ -137,6 +138,14 @@ def model_card(name: str, run: Path, dest: Path, results: list[tuple[str, dict]]
     return "\n".join(lines)
 
 
+def write_rates(dest: Path, results: list[tuple[str, dict]]) -> None:
+    """models/NAME/rates.json: the card's rates, machine-readable (the quickstart prints them beside its own)."""
+    rates = [{"label": label, "scene": s["scene"]["name"], "first_seed": s["seeds"]["first"], "episodes": s["n"],
+              **{k: {"rate": s[k]["rate"], "wilson95": s[k]["wilson95"]} for k in ("touched", "lifted", "transferred")}}
+             for label, s in results]
+    (dest / RATES_FILE).write_text(json.dumps({"evaluations": rates}, indent=1) + "\n")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run", type=Path, required=True, help="a training run folder (RUN/best is shipped)")
@@ -148,6 +157,7 @@ def main() -> None:
     copy_model(args.run, dest, graph=args.graph is not None)
     results = evaluate(dest, args.work or Path("/tmp/release") / args.name, graph=args.graph is not None)
     (dest / "README.md").write_text(model_card(args.name, args.run, dest, results, graph=args.graph is not None))
+    write_rates(dest, results)
     print(f"wrote {dest}")
 
 

@@ -131,6 +131,23 @@ def test_committed_study_numbers_are_read_from_the_results():
     assert act["ID"]["rate"] == row["id"]["transfer"]
     assert act["OOD"]["t95"] == row["ood_intervals"]["transfer"]["seed_t95"]
     assert committed_study(ROOT / "results" / "none", "ACT") is None
+    extras = json.loads((ROOT / "results" / "cpu" / "extras.json").read_text())
+    mask = next(r for r in extras["rows"] if r["method"] == "Causal-ACT (masking only)")
+    assert committed_study(ROOT / "results" / "cpu", "Causal-ACT (masking only)")["OOD"]["rate"] == \
+        mask["ood"]["transfer"]  # a row outside the paper's tables: from extras.json
+
+
+def test_the_model_cards_rates_are_read_for_the_quickstart():
+    from causal_act.evaluation.showcase import card_rates
+
+    for name in ("act-cpu", "causal-act-cpu"):
+        card = card_rates(ROOT / "models" / name)
+        evaluations = json.loads((ROOT / "models" / name / "rates.json").read_text())["evaluations"]
+        final = {e["scene"]: e["transferred"]["rate"] for e in evaluations if e["first_seed"] == 300_000}
+        assert card["ID"]["rate"] == final["distractors"] and card["OOD"]["rate"] == final["clean"]
+        assert card["ID"]["episodes"] == 200
+        readme = (ROOT / "models" / name / "README.md").read_text()
+        assert f"{final['clean']:.3f}" in readme  # the card and its rates.json tell the same numbers
 
 
 def test_quickstart_without_the_models_is_a_clear_error(tmp_path, capsys):

@@ -40,7 +40,8 @@ class ShippedPolicy:
 
 SHIPPED_POLICIES = (
     ShippedPolicy("ACT", "act-cpu", None, "ACT"),
-    ShippedPolicy("Causal-ACT", "causal-act-cpu", "best", "Causal-ACT"),
+    # Issue 27's configuration chosen on development seeds; its study rows are the extras of that name.
+    ShippedPolicy("Causal-ACT", "causal-act-cpu", "best", "Causal-ACT, image site from ACT (searched graph)"),
 )
 
 

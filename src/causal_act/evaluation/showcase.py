@@ -37,6 +37,8 @@ SHEET_FILE = "contact_sheet.png"
 TABLE_FILE = "table.md"
 RESULT_FILE = "showcase.json"
 STUDY_TABLE = "table1.json"  # the committed study's Table 1, in results/<preset>/
+STUDY_EXTRAS = "extras.json"  # its rows outside the paper's tables, beside it
+CARD_RATES = "rates.json"  # in a shipped model's folder: its model card's rates
 
 
 def showcase_seeds(episodes: int, first: int | None = None) -> list[int]:
@@ -84,7 +86,8 @@ def run_showcase(out: str | Path, episodes: int = DEFAULT_EPISODES, workers: int
         rows.append({"policy": shipped.label, "model": str(paths[shipped.folder]), "graph": shipped.graph,
                      "preset": preset, "differs_from_preset": preset_differences(meta),
                      **{split: s["transferred"] for split, s in done.items()},
-                     "committed": committed_study(results_root / str(preset), shipped.study_row)})
+                     "committed": committed_study(results_root / str(preset), shipped.study_row),
+                     "card": card_rates(paths[shipped.folder])})
     table = showcase_table(rows, seeds)
     result: dict[str, Any] = {"table": table, "rows": rows, "seeds": {"first": seeds[0], "count": len(seeds)}}
     if videos:
@@ -182,12 +185,17 @@ def filmed_rollouts(out: str | Path, seed: int) -> list:
 
 def committed_study(study_dir: Path, method: str) -> dict | None:
     """The committed study's transfer rates of row `method` (mean over training seeds, 95% t-interval over
-    them) from study_dir/table1.json, or None when the file or the row is missing."""
-    try:
-        table = json.loads((study_dir / STUDY_TABLE).read_text())
-    except (OSError, ValueError):
-        return None
-    row = next((r for r in table.get("rows", []) if r.get("method") == method), None)
+    them) from study_dir/table1.json, or extras.json for a row outside the paper's tables; None when the files
+    or the row are missing."""
+    row, source = None, study_dir / STUDY_TABLE
+    for source in (study_dir / STUDY_TABLE, study_dir / STUDY_EXTRAS):
+        try:
+            table = json.loads(source.read_text())
+        except (OSError, ValueError):
+            continue
+        row = next((r for r in table.get("rows", []) if r.get("method") == method), None)
+        if row is not None:
+            break
     if row is None:
         return None
     cells = {}
@@ -196,7 +204,20 @@ def committed_study(study_dir: Path, method: str) -> dict | None:
         cells[split.upper()] = {"rate": (row.get(split) or {}).get("transfer"), "t95": interval.get("seed_t95"),
                                 "seeds": len(row.get(f"{split}_seeds") or []),
                                 "episodes": (row.get(f"{split}_episodes_per_seed") or [None])[0]}
-    return {"file": str(study_dir / STUDY_TABLE), "method": method, **cells}
+    return {"file": str(source), "method": method, **cells}
+
+
+def card_rates(model: Path) -> dict | None:
+    """The shipped model's own final-seed transfer rates from its rates.json (written with its model card by
+    bench/release_model.py): {"ID": {...}, "OOD": {...}} with rate, wilson95 and episodes; None without one."""
+    try:
+        evaluations = json.loads((Path(model) / CARD_RATES).read_text())["evaluations"]
+    except (OSError, ValueError, KeyError):
+        return None
+    final = {e["scene"]: e for e in evaluations if e["first_seed"] == SEED_RANGES["eval"][0]}
+    if ID_SCENE not in final or OOD_SCENE not in final:
+        return None
+    return {split: {**final[scene]["transferred"], "episodes": final[scene]["episodes"]} for scene, split in SCENES}
 
 
 def preset_differences(meta: dict) -> dict[str, list]:
@@ -221,12 +242,13 @@ def _rate(rate: float | None, interval: list[float] | None) -> str:
 
 def showcase_table(rows: list[dict], seeds: list[int]) -> str:
     """Markdown: each policy's ID and OOD transfer rates beside the committed study's."""
-    lines = ["| policy | ID transfer (`distractors`) | OOD transfer (`clean`) | committed study ID | "
-             "committed study OOD |", "|---|---|---|---|---|"]
+    lines = ["| policy | ID transfer (`distractors`) | OOD transfer (`clean`) | model card ID | model card OOD | "
+             "committed study ID | committed study OOD |", "|---|---|---|---|---|---|---|"]
     sources = []
     for row in rows:
-        committed = row["committed"] or {}
+        committed, card = row["committed"] or {}, row.get("card") or {}
         cells = [_rate(row[s]["rate"], row[s]["wilson95"]) for s in ("ID", "OOD")]
+        cells += [_rate((card.get(s) or {}).get("rate"), (card.get(s) or {}).get("wilson95")) for s in ("ID", "OOD")]
         cells += [_rate((committed.get(s) or {}).get("rate"), (committed.get(s) or {}).get("t95"))
                   for s in ("ID", "OOD")]
         graph = {None: "", "best": ", searched graph"}.get(row["graph"], f", graph {row['graph']}")
@@ -237,7 +259,8 @@ def showcase_table(rows: list[dict], seeds: list[int]) -> str:
                            f"{ident['episodes']} episodes)")
     n = len(seeds)
     lines += ["", f"This run: {n} paired episodes a scene (seeds {seeds[0]}..{seeds[-1]}, the same in both scenes "
-                  "and for both policies), 95% Wilson intervals over episodes."]
+                  "and for both policies), 95% Wilson intervals over episodes. Model card: the same model on the "
+                  "200 final seeds from 300000 (its README.md), Wilson intervals."]
     if sources:
         lines.append("Committed study: mean over training seeds, 95% t-interval over them, from "
                      + "; ".join(dict.fromkeys(sources)) + f", on seeds from {seeds[0]}.")
