@@ -1,12 +1,12 @@
 """The README's frame strip (issue 29): the shipped ACT and Causal-ACT on one final-evaluation seed, in
 `distractors` (ID) and `clean` (OOD), a few frames each, as one small PNG.
 
-    .venv/bin/python bench/readme_strip.py                  # seed 300000 -> docs/shipped_policies.png
-    .venv/bin/python bench/readme_strip.py --seed 300002    # another seed (say which in the README)
+    .venv/bin/python bench/readme_strip.py        # -> docs/shipped_policies.png
 
-Each of the four rollouts is the quickstart's (`run_showcase` at one episode, filmed), so the strip shows what
-`causal-act quickstart` films on that seed; the clean rollouts are logged in results/ood_log.jsonl like every
-look at the test scene. The evaluations go to --work (default /tmp/readme_strip), never into models/.
+The seed and its four rollouts are the quickstart's (`run_showcase`, 50 paired episodes: the first seed on which
+ACT transfers the cube with the distractors and not without, filmed in all four), so the strip shows what
+`causal-act quickstart` films; by default it resumes the quickstart's outputs/quickstart/shipped. Its looks at
+the test scene are logged in results/ood_log.jsonl. Nothing is written into models/.
 """
 
 from __future__ import annotations
@@ -15,8 +15,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from causal_act.evaluation.showcase import filmed_rollouts, run_showcase
-from causal_act.seeds import SEED_RANGES
+from causal_act.evaluation.showcase import FILM_DIR, filmed_rollouts, run_showcase
 from causal_act.visualize.side_by_side import contact_sheet
 
 REPO = Path(__file__).resolve().parents[1]
@@ -26,19 +25,20 @@ MAX_BYTES = 300_000  # a committed picture stays small
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seed", type=int, default=SEED_RANGES["eval"][0], help="the final-evaluation seed shown")
     ap.add_argument("--frames", type=int, default=5, help="frames a rollout, evenly spaced over the episode")
-    ap.add_argument("--scale", type=int, default=2, help="enlargement of the policy's 120 x 160 images")
-    ap.add_argument("--colors", type=int, default=128, help="palette colours of the PNG (a smaller file)")
-    ap.add_argument("--work", type=Path, default=Path("/tmp/readme_strip"), help="the four evaluations")
+    ap.add_argument("--scale", type=int, default=1, help="enlargement of the policy's 120 x 160 images")
+    ap.add_argument("--colors", type=int, default=None, help="palette colours of the PNG (a smaller file)")
+    ap.add_argument("--work", type=Path, default=REPO / "outputs" / "quickstart" / "shipped",
+                    help="the evaluations (default the quickstart's part 1, which this then resumes)")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
-    run_showcase(args.work, episodes=1, workers=2, models_dir=REPO / "models", first_seed=args.seed,
-                 ood_log=REPO / "results" / "ood_log.jsonl", why="the README's frame strip (bench/readme_strip.py)")
-    films = filmed_rollouts(args.work, args.seed)
-    contact_sheet(films, args.out, frames=args.frames, scale=args.scale, font_size=13 * args.scale,
-                  colors=args.colors, title=f"seed {args.seed}: the shipped ACT and Causal-ACT, same episode, "
-                                           "with and without the distractors")
+    result = run_showcase(args.work, models_dir=REPO / "models", ood_log=REPO / "results" / "ood_log.jsonl",
+                          why="the README's frame strip (bench/readme_strip.py)")
+    seed = result["film"]["seed"]
+    contact_sheet(filmed_rollouts(args.work / FILM_DIR, seed), args.out, frames=args.frames, scale=args.scale,
+                  font_size=13 * args.scale, colors=args.colors,
+                  title=f"seed {seed} ({result['film']['chosen_by']} of {result['seeds']['count']}): the shipped "
+                        "policies on the same episode with and without the distractors")
     size = args.out.stat().st_size
     print(f"wrote {args.out} ({size / 1e3:.0f} KB)")
     if size > MAX_BYTES:

@@ -116,7 +116,8 @@ def test_quickstart_part_one_at_one_episode(models, tmp_path, monkeypatch, capsy
     sheet = imageio.imread(result["sheet"])
     assert sheet.shape[0] > 4 * SMALL[0] and sheet.shape[1] > 6 * SMALL[1]  # 4 rollouts x 6 frames
     log = [json.loads(line) for line in (out / "shipped" / "ood_log.jsonl").read_text().splitlines()]
-    assert [r["scene"] for r in log] == ["clean", "clean"]  # the quickstart's own log, not results/
+    assert [r["scene"] for r in log] == ["clean"] * 4  # 2 evaluations, 2 films; the quickstart's own log
+    assert result["film"]["seed"] == 300_000  # these policies never transfer: the rule falls back to the first
     assert "| ACT (" in result["table"] and (out / "shipped" / "table.md").is_file()
     # The command: part 1 only, on the same (resumed) evaluations.
     assert main(["quickstart", "--out", str(out), "--episodes", "1", "--workers", "1", "--models", str(models),

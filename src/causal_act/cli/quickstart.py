@@ -56,7 +56,9 @@ def showcase(args, parts: int) -> str:
     result = run_showcase(out, episodes=episodes, workers=args.workers, models_dir=args.models, videos=args.videos)
     print(result["table"])
     if args.videos:
-        print(f"wrote {result['video']} and {result['sheet']} (the first seed: both policies, both scenes)")
+        film = result["film"]
+        print(f"wrote {result['video']} and {result['sheet']}: both policies in both scenes on seed {film['seed']}, "
+              f"{film['chosen_by']}")
     return result["table"]
 
 

@@ -7,8 +7,9 @@ ACT and Causal-ACT (under its shipped searched graph) each run the same paired e
 and `clean` (OOD): the first seeds of the final-evaluation range, the seeds the committed study evaluated on, so
 that the table's 95% Wilson intervals sit beside the committed study's numbers (read from
 results/<preset>/table1.json, not written here). Every run is an ordinary `evaluate` (resumable, one folder per
-policy and scene, clean runs logged to OUT/ood_log.jsonl rather than the repository's results/ log). The first
-seed of each is filmed, and the four films make one side-by-side MP4 and one contact-sheet PNG.
+policy and scene, clean runs logged to OUT/ood_log.jsonl rather than the repository's results/ log). Then one
+seed is filmed in all four (the first on which ACT transfers the cube with the distractors and not without), and
+the four films make one side-by-side MP4 and one contact-sheet PNG.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from typing import Any
 from tqdm import tqdm
 
 from causal_act.evaluation.graphs import resolve_graphs
+from causal_act.evaluation.ledger import resumed_records
 from causal_act.evaluation.rollout import EPISODES_FILE, VIDEO_DIR, evaluate, load_policy
 from causal_act.evaluation.shipped import MODELS_DIR, SHIPPED_POLICIES, ShippedPolicy
 from causal_act.policies.checkpoint import read_checkpoint_metadata
@@ -32,6 +34,7 @@ DEFAULT_EPISODES = 50  # a scene and policy: ACT's ID and OOD intervals (about 0
 SCENES = ((ID_SCENE, "ID"), (OOD_SCENE, "OOD"))
 OOD_LOG = "ood_log.jsonl"  # in the showcase's folder: its clean runs are not the study's looks at the test scene
 WHY = "quickstart: the shipped policies in the OOD test scene"
+FILM_DIR = "film"  # the filmed seed's evaluations (one episode each), apart from the 50-episode ones
 VIDEO_FILE = "side_by_side.mp4"
 SHEET_FILE = "contact_sheet.png"
 TABLE_FILE = "table.md"
@@ -56,50 +59,75 @@ def run_showcase(out: str | Path, episodes: int = DEFAULT_EPISODES, workers: int
                  first_seed: int | None = None, ood_log: str | Path | None = None, why: str = WHY,
                  progress: bool = True) -> dict[str, Any]:
     """Evaluate every shipped policy in both scenes on the same seeds; write the table, the MP4 and the contact
-    sheet under `out`; return {"table", "rows", "seeds", "video", "sheet"} (also in out/showcase.json).
+    sheet under `out`; return {"table", "rows", "seeds", "film", "video", "sheet"} (also in out/showcase.json).
 
     The four evaluations are the tasks of `workers` processes (one episode at a time each: a worker's start, its
     imports and environment, costs seconds, so each does whole evaluations rather than a share of every one).
-    results_root: where the committed studies are (ROOT/<preset>/table1.json; default the results/ folder beside
-    models_dir); a missing one shows n/a. first_seed: see `showcase_seeds`. ood_log (default out/ood_log.jsonl)
-    and why: the log of the clean evaluations and the reason written there."""
+    Then the four rollouts of one seed are filmed (`film_seed`: the first on which ACT transfers the cube with
+    the distractors and not without) in out/film/. results_root: where the committed studies are
+    (ROOT/<preset>/table1.json; default the results/ folder beside models_dir); a missing one shows n/a.
+    first_seed: see `showcase_seeds`. ood_log (default out/ood_log.jsonl) and why: the log of the clean
+    evaluations and the reason written there."""
     out = Path(out)
     results_root = Path(models_dir).parent / "results" if results_root is None else Path(results_root)
+    ood_log = str(out / OOD_LOG if ood_log is None else ood_log)
     seeds = showcase_seeds(episodes, first_seed)
     paths = {shipped.folder: _shipped_path(shipped, models_dir) for shipped in SHIPPED_POLICIES}
-    jobs = [(str(paths[shipped.folder]), shipped.graph, scene, seeds, str(out / shipped.folder / scene),
-             1 if videos else 0, str(out / OOD_LOG if ood_log is None else ood_log), why)
-            for shipped in SHIPPED_POLICIES for scene, _ in SCENES]
-    workers = min(workers, len(jobs))
+
+    def jobs(folder: Path, job_seeds: list[int], filmed: int, reason: str) -> list[tuple]:
+        return [(str(paths[shipped.folder]), shipped.graph, scene, job_seeds, str(folder / shipped.folder / scene),
+                 filmed, ood_log, reason) for shipped in SHIPPED_POLICIES for scene, _ in SCENES]
+
+    evaluations = jobs(out, seeds, 0, why)
+    workers = min(workers, len(evaluations))
     pin = (torch_threads, (1,)) if workers > 1 else (None, ())  # pool workers share the cores: one thread each
-    summaries = {}
-    with TaskRunner(workers, *pin) as tasks, EpisodesProgress(
-            [Path(job[4]) / EPISODES_FILE for job in jobs], len(jobs) * len(seeds),
-            "part 1: shipped policies", progress):
-        for summary in tasks.run(evaluate_shipped, jobs):
-            summaries[summary["out_dir"]] = summary
-    rows = []
-    for shipped in SHIPPED_POLICIES:
-        done = {split: summaries[str(out / shipped.folder / scene)] for scene, split in SCENES}
-        meta = read_checkpoint_metadata(paths[shipped.folder])
-        preset = (meta.get("extra") or {}).get("preset")
-        rows.append({"policy": shipped.label, "model": str(paths[shipped.folder]), "graph": shipped.graph,
-                     "preset": preset, "differs_from_preset": preset_differences(meta),
-                     **{split: s["transferred"] for split, s in done.items()},
-                     "committed": committed_study(results_root / str(preset), shipped.study_row),
-                     "card": card_rates(paths[shipped.folder])})
+    with TaskRunner(workers, *pin) as tasks:
+        with EpisodesProgress([Path(job[4]) / EPISODES_FILE for job in evaluations],
+                              len(evaluations) * len(seeds), "part 1: shipped policies", progress):
+            summaries = {s["out_dir"]: s for s in tasks.run(evaluate_shipped, evaluations)}
+        seed, chosen_by = film_seed(summaries, out, seeds)
+        if videos:
+            list(tasks.run(evaluate_shipped, jobs(out / FILM_DIR, [seed], 1, f"{why}: the film of seed {seed}")))
+    rows = [_row(shipped, paths[shipped.folder], summaries, out, results_root) for shipped in SHIPPED_POLICIES]
     table = showcase_table(rows, seeds)
-    result: dict[str, Any] = {"table": table, "rows": rows, "seeds": {"first": seeds[0], "count": len(seeds)}}
+    result: dict[str, Any] = {"table": table, "rows": rows, "seeds": {"first": seeds[0], "count": len(seeds)},
+                              "film": {"seed": seed, "chosen_by": chosen_by}}
     if videos:
         from causal_act.visualize.side_by_side import contact_sheet, grid_video  # Pillow, imageio
 
-        films = filmed_rollouts(out, seeds[0])
-        result["video"] = str(grid_video(films, out / VIDEO_FILE))
-        result["sheet"] = str(contact_sheet(films, out / SHEET_FILE, scale=2, font_size=18, title=(
-            f"seed {seeds[0]}: the same episode for both policies in both scenes")))
+        films = filmed_rollouts(out / FILM_DIR, seed)
+        title = f"seed {seed}: both policies, both scenes, the same episode\n(seed {seed} is {chosen_by})"
+        result["video"] = str(grid_video(films, out / VIDEO_FILE, title=title))
+        result["sheet"] = str(contact_sheet(films, out / SHEET_FILE, scale=2, font_size=18, title=title))
     (out / TABLE_FILE).write_text(table + "\n")
     write_json_atomic(out / RESULT_FILE, result)
     return result
+
+
+def _row(shipped: ShippedPolicy, path: Path, summaries: dict[str, dict], out: Path, results_root: Path) -> dict:
+    """A policy's line of the table: this run's rates, its model card's and the committed study's."""
+    done = {split: summaries[str(out / shipped.folder / scene)] for scene, split in SCENES}
+    meta = read_checkpoint_metadata(path)
+    preset = (meta.get("extra") or {}).get("preset")
+    return {"policy": shipped.label, "model": str(path), "graph": shipped.graph, "preset": preset,
+            "differs_from_preset": preset_differences(meta),
+            **{split: s["transferred"] for split, s in done.items()},
+            "committed": committed_study(results_root / str(preset), shipped.study_row), "card": card_rates(path)}
+
+
+def film_seed(summaries: dict[str, dict], out: Path, seeds: list[int]) -> tuple[int, str]:
+    """The seed filmed, and why: the first on which the first shipped policy (ACT) transfers the cube in the
+    training scene and not in the test scene (the drop the project is about), else the first seed."""
+    first = SHIPPED_POLICIES[0]
+    outcomes = {}
+    for scene, _ in SCENES:
+        summary = summaries[str(out / first.folder / scene)]
+        records, _ = resumed_records(out / first.folder / scene / EPISODES_FILE, summary["settings_key"], by="seed")
+        outcomes[scene] = {seed: records[seed]["transferred"] for seed in seeds}
+    drops = [seed for seed in seeds if outcomes[ID_SCENE][seed] and not outcomes[OOD_SCENE][seed]]
+    if not drops:
+        return seeds[0], "the first seed"
+    return drops[0], f"the first on which {first.label} transfers the cube in {ID_SCENE} but not in {OOD_SCENE}"
 
 
 def _shipped_path(shipped: ShippedPolicy, models_dir: str | Path) -> Path:

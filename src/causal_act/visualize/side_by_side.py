@@ -94,9 +94,11 @@ def _layout(rollouts: list[Rollout]) -> tuple[list[str], list[str]]:
     return policies, scenes
 
 
-def grid_video(rollouts: list[Rollout], out: str | Path, scale: int = 2, font_size: int = 15) -> Path:
+def grid_video(rollouts: list[Rollout], out: str | Path, scale: int = 2, font_size: int = 15,
+               title: str | None = None) -> Path:
     """One MP4 of the rollouts played together: rows = policies, columns = scenes, each tile labelled (policy,
-    scene, outcome), enlarged `scale` times. Shorter videos hold their last frame."""
+    scene, outcome), enlarged `scale` times, under an optional title (lines split at newlines). Shorter videos
+    hold their last frame."""
     policies, scenes = _layout(rollouts)
     by_pair = {(r.policy, r.scene): r for r in rollouts}
     videos = {pair: read_frames(r.video) for pair, r in by_pair.items()}
@@ -107,18 +109,22 @@ def grid_video(rollouts: list[Rollout], out: str | Path, scale: int = 2, font_si
     length = max(len(f) for f in frames.values())
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    heading = None  # the title's bar, made once for the width of the grid
     with imageio.get_writer(out, fps=fps, macro_block_size=MACRO_BLOCK) as writer:
         for t in range(length):
             rows = [[np.concatenate([labels[p, s], frames[p, s][min(t, len(frames[p, s]) - 1)]], axis=0)
                      for s in scenes] for p in policies]
-            writer.append_data(_whole_blocks(_grid(rows, border=4)))
+            frame = _grid(rows, border=4)
+            heading = _title_bar(title, frame.shape[1], font_size) if heading is None else heading
+            writer.append_data(_whole_blocks(np.concatenate([heading, frame], axis=0)))
     return out
 
 
 def contact_sheet(rollouts: list[Rollout], out: str | Path, frames: int = 6, scale: int = 1, font_size: int = 13,
                   title: str | None = None, colors: int | None = None) -> Path:
     """A PNG with one row per rollout: its label, then `frames` frames evenly spaced from the first to the last
-    (each headed by its time). `colors`: quantize to that many palette colours (a smaller file)."""
+    (each headed by its time), under an optional title (lines split at newlines). `colors`: quantize to that
+    many palette colours (a smaller file)."""
     if frames < 2:
         raise ValueError(f"a contact sheet needs at least 2 frames a rollout; got {frames}")
     label_width = max(_text_width(line, font_size) for r in rollouts for line, _ in _tile_label(r)) + font_size
@@ -134,8 +140,7 @@ def contact_sheet(rollouts: list[Rollout], out: str | Path, frames: int = 6, sca
     header = [_blank(font_size * 2, label_width)] + [
         _fit(label_bar([(f"t = {t:.1f} s", INK)], width, font_size), font_size * 2, width) for t in times]
     sheet = _grid([header, *rows], border=3)
-    if title:
-        sheet = np.concatenate([label_bar([(title, INK)], sheet.shape[1], font_size), sheet], axis=0)
+    sheet = np.concatenate([_title_bar(title, sheet.shape[1], font_size), sheet], axis=0)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     image = Image.fromarray(sheet)
@@ -143,6 +148,13 @@ def contact_sheet(rollouts: list[Rollout], out: str | Path, frames: int = 6, sca
         image = image.quantize(colors=colors, dither=Image.Dither.NONE)
     image.save(out, optimize=True)
     return out
+
+
+def _title_bar(title: str | None, width: int, font_size: int) -> np.ndarray:
+    """A bar with `title`, one line per line of it; empty (height 0) without a title."""
+    if not title:
+        return np.zeros((0, width, 3), np.uint8)
+    return label_bar([(line, INK) for line in title.split("\n")], width, font_size)
 
 
 def _text_width(text: str, font_size: int) -> int:
