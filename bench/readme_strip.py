@@ -5,8 +5,8 @@
 
 The seed and its four rollouts are the quickstart's (`run_showcase`, 50 paired episodes: the first seed on which
 ACT transfers the cube with the distractors and not without, filmed in all four), so the strip shows what
-`causal-act quickstart` films; by default it resumes the quickstart's outputs/quickstart/shipped. Its looks at
-the test scene are logged in results/ood_log.jsonl. Nothing is written into models/.
+`causal-act quickstart` films; by default it resumes the quickstart's outputs/quickstart/shipped, whose OOD log
+(ood_log.jsonl there) records its looks at the test scene. Nothing is written into models/.
 """
 
 from __future__ import annotations
@@ -32,13 +32,12 @@ def main() -> int:
                     help="the evaluations (default the quickstart's part 1, which this then resumes)")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
-    result = run_showcase(args.work, models_dir=REPO / "models", ood_log=REPO / "results" / "ood_log.jsonl",
-                          why="the README's frame strip (bench/readme_strip.py)")
-    seed = result["film"]["seed"]
+    result = run_showcase(args.work, models_dir=REPO / "models", why="the README's frame strip (bench/readme_strip.py)")
+    seed, n = result["film"]["seed"], result["seeds"]["count"]
     contact_sheet(filmed_rollouts(args.work / FILM_DIR, seed), args.out, frames=args.frames, scale=args.scale,
                   font_size=13 * args.scale, colors=args.colors,
-                  title=f"seed {seed} ({result['film']['chosen_by']} of {result['seeds']['count']}): the shipped "
-                        "policies on the same episode with and without the distractors")
+                  title=f"The shipped policies on the same episode (seed {seed}), with and without the distractors\n"
+                        f"(seed {seed} is {result['film']['chosen_by']}, of the quickstart's {n})")
     size = args.out.stat().st_size
     print(f"wrote {args.out} ({size / 1e3:.0f} KB)")
     if size > MAX_BYTES:
