@@ -156,6 +156,14 @@ def fake_stages(monkeypatch):
     return calls
 
 
+def test_progress_is_told_each_settled_stage(tmp_path, fake_stages):
+    cfg = _cfg(tmp_path, methods=("ACT",))
+    settled = []
+    report = run_study(cfg, pool="inline", progress=lambda done, total: settled.append((done, total)), **QUIET)
+    n = len(plan_stages(cfg))
+    assert report.ok and settled == [(k, n) for k in range(1, n + 1)]
+
+
 def test_rerun_skips_finished_stages_and_a_fresh_clone_retrains_only_what_a_missing_row_needs(tmp_path, fake_stages,
                                                                                               capsys):
     cfg = _cfg(tmp_path, methods=("ACT", "Causal-ACT"))
