@@ -584,7 +584,9 @@ def test_the_headline_rows_run_first_and_the_tables_keep_the_papers_order(tmp_pa
     rows = next(s for s in stages if s.kind == "tables").params["rows"]
     assert [r["method"] for r in rows if r["train_seed"] == 0 and r["split"] == "ood"] == [
         *METHOD_NAMES, "Causal-ACT (masking only)", "Causal-ACT, image site (searched graph)",
-        "Causal-ACT, image site (random graph)", "Causal-ACT, image site (full graph)"]  # the paper's, then the extras
+        "Causal-ACT, image site (random graph)", "Causal-ACT, image site (full graph)",
+        "Causal-ACT, image site from ACT (searched graph)", "Causal-ACT, image site from ACT (random graph)",
+        "Causal-ACT, image site from ACT (full graph)"]  # the paper's, then the extras
 
 
 def test_the_masking_only_row_is_an_extra_on_seed_0_outside_the_papers_tables(tmp_path, fake_stages):
