@@ -17,7 +17,6 @@ from pathlib import Path
 
 import torch
 from torch.profiler import ProfilerActivity, profile
-
 from train_speed import build, synthetic_batch  # noqa: E402  (bench/ is the script's folder)
 
 from causal_act.policies.factory import policy_config
