@@ -50,32 +50,13 @@ def add_subcommands(sub) -> None:
     p.set_defaults(func=cmd_search)
 
 
-def shipped_model_out(args) -> Path | None:
-    """The default --out of a search of a shipped model (models/NAME, read-only): everything, its graph
-    included, in outputs/models/NAME/search_<scene>[_<granularity>]; None for any other checkpoint (the search's
-    own default: RUN/search_<scene>, the graph in RUN)."""
-    from causal_act.evaluation.rollout import resolve_checkpoint
-    from causal_act.evaluation.shipped import is_shipped_model, outputs_folder
-    from causal_act.policies.checkpoint import read_checkpoint_metadata
-    from causal_act.search.run import training_scene
-    from causal_act.sim.scene import load_scene, scene_tag
-
-    if not is_shipped_model(args.ckpt):
-        return None
-    extra = read_checkpoint_metadata(resolve_checkpoint(args.ckpt)).get("extra") or {}
-    scene = training_scene(extra) if args.scene is None else load_scene(args.scene)
-    folder = f"search_{scene_tag(args.scene or scene.name, scene)}"
-    folder += f"_{args.granularity.replace(':', '_')}" if args.granularity else ""
-    return outputs_folder(args.ckpt) / folder
-
-
 def cmd_search(args) -> int:
     from causal_act.search.run import run_search  # torch and MuJoCo: only when run
 
     s = run_search(
         args.ckpt, scene=args.scene, iterations=args.iterations, episodes_per_iteration=args.episodes_per_iteration,
         temperature=args.temperature, alpha=args.alpha, seed_start=args.seed_start, search_seed=args.search_seed,
-        workers=args.workers, out_dir=args.out or shipped_model_out(args), query_every=args.query_every,
+        workers=args.workers, out_dir=args.out, query_every=args.query_every,
         temporal_ensemble=args.temporal_ensemble, allow_test_scene=args.allow_test_scene, ood_log=args.ood_log,
         why=args.why, granularity=args.granularity, graphs_per_iteration=args.graphs_per_iteration,
         keep_probability=args.keep_probability, rule=args.rule,

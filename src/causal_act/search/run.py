@@ -41,6 +41,7 @@ from causal_act.evaluation.rollout import (
     note,
     worker_episode,
 )
+from causal_act.evaluation.shipped import is_shipped_model, outputs_folder
 from causal_act.policies.causal_act.graph import expand_graph, graph_shape, graph_to_cells
 from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, save_graph
 from causal_act.search.intervention import TargetedInterventionSearch
@@ -140,7 +141,8 @@ def run_search(
             episodes where D*H'*W' bits are not. The best graph is then saved expanded to element level, as
             `graph_best_<granularity>.npy`, beside the default search's `graph_best.npy`.
         out_dir: where everything goes, the best graph included; default RUN/search_<scene>, with the best graph
-            in RUN (where `eval --graph best` looks).
+            in RUN (where `eval --graph best` looks); for a shipped model (models/NAME, read-only) everything in
+            outputs/models/NAME/search_<scene>.
     """
     from causal_act.sim import constants as C  # MuJoCo: imported only when needed
     from causal_act.sim.scene import load_scene, scene_tag  # MuJoCo: imported only when needed
@@ -177,6 +179,8 @@ def run_search(
     run_dir = policy.run_dir
     tag = scene_tag(scene.name, scene)
     space_tag = "" if search_granularity == config.graph_granularity else "_" + _granularity_tag(search_granularity)
+    if out_dir is None and is_shipped_model(ckpt_dir):  # read-only: everything, its graph too, outside models/
+        out_dir = outputs_folder(ckpt_dir) / f"search_{tag}{space_tag}"
     explicit_out = out_dir
     out_dir = Path(out_dir) if out_dir is not None else run_dir / f"search_{tag}{space_tag}"
     out_dir.mkdir(parents=True, exist_ok=True)

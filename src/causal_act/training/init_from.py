@@ -32,7 +32,7 @@ def init_from_checkpoint(model: nn.Module, source: Path) -> dict:
     only ``model`` has. Returns what run.json records: the source, its weights' checksum and the new weights."""
     source = Path(source)
     where = f"--init-from {source}"
-    trained, trained_config, _ = load_checkpoint(source)  # CheckpointError names the file when it is unreadable
+    trained, trained_config, extra = load_checkpoint(source)  # CheckpointError names the file when it is unreadable
     common = set(trained_config.to_dict()) & set(model.config.to_dict())
     config = differences({k: v for k, v in trained_config.to_dict().items() if k in common},
                          {k: v for k, v in model.config.to_dict().items() if k in common},
@@ -59,6 +59,5 @@ def init_from_checkpoint(model: nn.Module, source: Path) -> dict:
     for key in new:
         merged[key] = torch.zeros_like(target[key])
     model.load_state_dict(merged, strict=True)
-    meta = read_checkpoint_metadata(source)
-    return {"path": str(source), WEIGHTS_SHA256: meta.get(WEIGHTS_SHA256), "step": meta.get("extra", {}).get("step"),
-            "zeroed": new}
+    return {"path": str(source), WEIGHTS_SHA256: read_checkpoint_metadata(source).get(WEIGHTS_SHA256),
+            "step": extra.get("step"), "zeroed": new}
