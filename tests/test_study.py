@@ -693,8 +693,9 @@ def test_search_vs_random_places_the_searched_graph_among_the_random_ones(tmp_pa
     # The image-site configuration is placed among its own random graphs, with its own search's diagnostics.
     from causal_act.study.search_vs_random import CONFIGURATIONS
 
-    (_, _, _), (img, random_img, stem) = CONFIGURATIONS
+    (_, _, _), (img, random_img, stem), (ft, random_ft, ft_stem) = CONFIGURATIONS
     assert (img.alias, random_img.alias, stem) == ("img", "random_img", "search_vs_random_img")
+    assert (ft.alias, random_ft.alias, ft_stem) == ("ft", "random_ft", "search_vs_random_ft")
     (tmp_path / "stages" / "search-causal_img_s0.json").write_text(json.dumps(
         {"result": {"diagnostics": {"r2_loo": 0.4, "best_graph_kept_fraction": 0.3}}}))
     img_rows = [{**r, "method": {"Causal-ACT": img.name, "Causal-ACT (random graph)": random_img.name}[r["method"]]}
@@ -702,6 +703,31 @@ def test_search_vs_random_places_the_searched_graph_among_the_random_ones(tmp_pa
     assert search_vs_random(img_rows, tmp_path / "stages") == []  # not the paper's rows
     [rec_img] = search_vs_random(img_rows, tmp_path / "stages", img, random_img)
     assert rec_img["percentile"] == 0.75 and rec_img["search_r2_loo"] == 0.4 and rec_img["kept_fraction"] == 0.3
+
+
+def test_targets_of_a_configuration_follow_their_fixed_rules():
+    from causal_act.study.targets import judge_targets, targets_markdown
+
+    def cell(per_seed):  # a table cell of transfer rates over training seeds, 200 episodes each
+        counts = {str(s): [round(r * 200), 200] for s, r in per_seed.items()}
+        k = sum(c[0] for c in counts.values())
+        return {"transfer": {"mean": sum(per_seed.values()) / len(per_seed), "seed_t95": None,
+                             "successes": k, "episodes": 200 * len(per_seed),
+                             "per_seed": {str(s): r for s, r in per_seed.items()}, "per_seed_counts": counts}}
+
+    rows = {"g*": {"method": "g*", "seeds": [0, 1], "ood_intervals": cell({0: 0.85, 1: 0.79}),
+                   "id_intervals": cell({0: 0.90, 1: 0.92})}}
+    per_seed = [{"train_seed": 0, "search_r2_loo": 0.35, "percentile": 1.0},
+                {"train_seed": 1, "search_r2_loo": 0.25, "percentile": 0.975}]
+    got = {t["key"]: t for t in judge_targets(rows, "g*", per_seed)}
+    assert got["ood"]["ours"] == pytest.approx(0.82) and got["ood"]["met"] is True  # the mean over seeds
+    assert got["ood"]["interval_verdict"] == "not shown"  # 0.80 lies inside its interval
+    assert got["id"]["met"] is True and got["gap"]["ours"] == pytest.approx(-0.09) and got["gap"]["met"] is False
+    assert got["r2"]["met"] is False and got["r2"]["ours"] == 0.25  # seed 1 misses: every seed must reach it
+    assert got["percentile"]["met"] is True and got["percentile"]["ours"] == 0.975
+    assert judge_targets(rows, "not evaluated", per_seed) == []
+    text = targets_markdown([("g*", list(got.values()))], "cpu")
+    assert "| OOD transfer >= 0.8 | 0.820 | 0.850 / 0.790 |" in text and "**no**" in text
 
 
 def test_stage_times_count_a_resumed_training_by_its_own_time(tmp_path):

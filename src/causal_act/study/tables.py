@@ -26,6 +26,7 @@ from causal_act.study.search_vs_random import figure as search_vs_random_figure
 from causal_act.study.search_vs_random import markdown as search_vs_random_markdown
 from causal_act.study.search_vs_random import search_vs_random
 from causal_act.study.stage import KINDS
+from causal_act.study.targets import judge_targets, targets_markdown
 from causal_act.utils.io import atomic_path, write_json_atomic
 
 METRICS = ("touched", "lifted", "transfer")  # the paper's column names
@@ -319,14 +320,24 @@ def write_tables(out: Path, rows: list[dict], preset: str) -> dict:
         write_json_atomic(out / "extras.json", {"preset": preset, "note": NOISE_NOTE, "rows": extras,
                                                 "comparisons": comparisons})
         written += [str(out / "extras.md"), str(out / "extras.json")]
+    by_name = {r["method"]: r for r in paper_rows + extras}
+    targets = []
     for searched_row, random_row, stem in SEARCH_CONFIGURATIONS:
         searched = search_vs_random(rows, out / STAGES_DIR, searched_row, random_row)
+        judged = judge_targets(by_name, searched_row.name, searched)
+        if judged:
+            targets.append((searched_row.name, judged))
         if searched:
             with atomic_path(out / f"{stem}.md") as tmp:
                 tmp.write_text(search_vs_random_markdown(searched, preset, searched_row.name))
             write_json_atomic(out / f"{stem}.json", {"preset": preset, "seeds": searched})
             search_vs_random_figure(searched, out / f"{stem}.png", preset)
             written += [str(out / f"{stem}{ext}") for ext in (".md", ".json", ".png")]
+    if targets:
+        with atomic_path(out / "targets.md") as tmp:
+            tmp.write_text(targets_markdown(targets, preset))
+        write_json_atomic(out / "targets.json", {"preset": preset, "configurations": dict(targets)})
+        written += [str(out / "targets.md"), str(out / "targets.json")]
     findings = judge_findings(paper_rows)
     with atomic_path(out / "findings.md") as tmp:
         tmp.write_text(findings_markdown(findings, preset))
