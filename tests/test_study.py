@@ -446,7 +446,8 @@ def test_findings_from_fixtures(tmp_path):
     assert full["ours"] == 0.0 and full["verdict"] == "not shown"
     md = (cfg.out / "findings.md").read_text()
     assert "| ACT's OOD transfer is well below its ID transfer | ACT ID - ACT OOD > 0 | +0.66 | +0.600 | 0 1 |" in md
-    assert "| Causal-ACT OOD - random-graph OOD > 0 | +0.34 | missing | - |" in md  # the paper's gap, no row
+    # the paper's gap, no row
+    assert "| Causal-ACT OOD - Causal-ACT (random graph) OOD > 0 | +0.34 | missing | - |" in md
 
 
 def test_verdict_rules_and_newcombe_interval():
@@ -691,11 +692,14 @@ def test_search_vs_random_places_the_searched_graph_among_the_random_ones(tmp_pa
     figure([rec], tmp_path / "search_vs_random.png", "cpu")
     assert (tmp_path / "search_vs_random.png").read_bytes()[:4] == b"\x89PNG"
     # The image-site configuration is placed among its own random graphs, with its own search's diagnostics.
-    from causal_act.study.search_vs_random import CONFIGURATIONS
+    from causal_act.study.methods import CONFIGURATIONS
 
-    (_, _, _), (img, random_img, stem), (ft, random_ft, ft_stem) = CONFIGURATIONS
+    paper, image_site, fine_tuned = CONFIGURATIONS
+    assert (paper.searched.alias, paper.random.alias, paper.full.alias) == ("causal", "random", "full")
+    img, random_img, stem = image_site.searched, image_site.random, image_site.stem
     assert (img.alias, random_img.alias, stem) == ("img", "random_img", "search_vs_random_img")
-    assert (ft.alias, random_ft.alias, ft_stem) == ("ft", "random_ft", "search_vs_random_ft")
+    ft = fine_tuned
+    assert (ft.searched.alias, ft.full.alias, ft.stem) == ("ft", "full_ft", "search_vs_random_ft")
     (tmp_path / "stages" / "search-causal_img_s0.json").write_text(json.dumps(
         {"result": {"diagnostics": {"r2_loo": 0.4, "best_graph_kept_fraction": 0.3}}}))
     img_rows = [{**r, "method": {"Causal-ACT": img.name, "Causal-ACT (random graph)": random_img.name}[r["method"]]}
@@ -705,16 +709,36 @@ def test_search_vs_random_places_the_searched_graph_among_the_random_ones(tmp_pa
     assert rec_img["percentile"] == 0.75 and rec_img["search_r2_loo"] == 0.4 and rec_img["kept_fraction"] == 0.3
 
 
+def _transfer_cell(per_seed: dict[int, float]) -> dict:
+    """A table cell's intervals of transfer rates over training seeds, 200 episodes each (no seed interval)."""
+    counts = {str(s): [round(r * 200), 200] for s, r in per_seed.items()}
+    return {"transfer": {"mean": sum(per_seed.values()) / len(per_seed), "seed_t95": None,
+                         "successes": sum(c[0] for c in counts.values()), "episodes": 200 * len(per_seed),
+                         "per_seed": {str(s): r for s, r in per_seed.items()}, "per_seed_counts": counts}}
+
+
+def test_findings_read_on_another_configurations_rows():
+    from causal_act.study.findings import judge_findings
+
+    cell = _transfer_cell
+    rows = [{"method": "ACT", "ood_intervals": cell({0: 0.2}), "id_intervals": cell({0: 0.9})},
+            {"method": "Causal-ACT", "ood_intervals": cell({0: 0.3})},  # the paper's: must not be read
+            {"method": "g*", "ood_intervals": cell({0: 0.7}), "id_intervals": cell({0: 0.8})},
+            {"method": "random", "ood_intervals": cell({0: 0.4})}, {"method": "full", "ood_intervals": cell({0: 0.05})}]
+    got = {f["key"]: f for f in judge_findings(rows, "g*", "random", "full")}
+    assert got["causal_closes_drop"]["ours"] == pytest.approx(0.5) and got["causal_closes_drop"]["verdict"] == "holds"
+    assert got["searched_above_random"]["ours"] == pytest.approx(0.3) and "g* OOD - random OOD" in got[
+        "searched_above_random"]["test"]
+    assert got["full_graph_near_zero"]["ours"] == pytest.approx(0.05)
+    assert got["causal_near_best_dr"]["verdict"] == "not testable"  # no DR row
+    paper = {f["key"]: f for f in judge_findings(rows)}
+    assert paper["causal_closes_drop"]["ours"] == pytest.approx(0.1)
+
+
 def test_targets_of_a_configuration_follow_their_fixed_rules():
     from causal_act.study.targets import judge_targets, targets_markdown
 
-    def cell(per_seed):  # a table cell of transfer rates over training seeds, 200 episodes each
-        counts = {str(s): [round(r * 200), 200] for s, r in per_seed.items()}
-        k = sum(c[0] for c in counts.values())
-        return {"transfer": {"mean": sum(per_seed.values()) / len(per_seed), "seed_t95": None,
-                             "successes": k, "episodes": 200 * len(per_seed),
-                             "per_seed": {str(s): r for s, r in per_seed.items()}, "per_seed_counts": counts}}
-
+    cell = _transfer_cell
     rows = {"g*": {"method": "g*", "seeds": [0, 1], "ood_intervals": cell({0: 0.85, 1: 0.79}),
                    "id_intervals": cell({0: 0.90, 1: 0.92})}}
     per_seed = [{"train_seed": 0, "search_r2_loo": 0.35, "percentile": 1.0},

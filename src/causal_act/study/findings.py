@@ -92,8 +92,9 @@ def verdict(stat: dict, threshold: float, above: bool = True) -> str:
     return "not shown"
 
 
-def judge_findings(table_rows: list[dict]) -> list[dict]:
-    """The paper's findings on rows from ``tables.build_rows`` (both splits), each with its verdict."""
+def judge_findings(table_rows: list[dict], causal: str = CAUSAL, random: str = RANDOM, full: str = FULL) -> list[dict]:
+    """The paper's findings on rows from ``tables.build_rows`` (both splits), each with its verdict; ``causal``,
+    ``random`` and ``full``: the rows that play Causal-ACT's (another configuration's, under the same rules)."""
     rows = {r["method"]: r for r in table_rows}
     findings = []
 
@@ -108,16 +109,16 @@ def judge_findings(table_rows: list[dict]) -> list[dict]:
     f1 = add("act_drop", "ACT's OOD transfer is well below its ID transfer",
              "ACT ID - ACT OOD > 0", drop, verdict(drop, 0.0))
 
-    gain = difference(rows, Term(CAUSAL), Term(ACT))
+    gain = difference(rows, Term(causal), Term(ACT))
     closes = "not testable" if f1["verdict"] != "holds" else verdict(gain, MOST * drop["ours"])
     add("causal_closes_drop", "Causal-ACT closes most of ACT's drop",
-        f"Causal-ACT OOD - ACT OOD > {MOST} x ACT's drop", gain, closes,
+        f"{causal} OOD - ACT OOD > {MOST} x ACT's drop", gain, closes,
         "" if f1["verdict"] == "holds" else "ACT's drop is not shown, so there is no drop to close")
 
     # The best DR is the paper's (k=0), fixed in advance: picking ours by its OOD rate would select on `clean`.
-    vs_dr = difference(rows, Term(CAUSAL), Term(BEST_DR))
+    vs_dr = difference(rows, Term(causal), Term(BEST_DR))
     add("causal_near_best_dr", "Causal-ACT is close to the best DR",
-        f"Causal-ACT OOD - {BEST_DR} OOD > -{CLOSE_MARGIN}", vs_dr, verdict(vs_dr, -CLOSE_MARGIN))
+        f"{causal} OOD - {BEST_DR} OOD > -{CLOSE_MARGIN}", vs_dr, verdict(vs_dr, -CLOSE_MARGIN))
 
     trend = difference(rows, Term(DR_ROWS[-1]), Term(DR_ROWS[0]))
     means = {m: _cell(rows, Term(m))["mean"] for m in DR_ROWS if _cell(rows, Term(m)) is not None}  # K falling
@@ -129,21 +130,23 @@ def judge_findings(table_rows: list[dict]) -> list[dict]:
         + ", ".join(f"{v:.3f}" for v in ordered) + (" (non-decreasing)" if monotone else " (not monotone)")
         if means else "no DR row")
 
-    searched = difference(rows, Term(CAUSAL), Term(RANDOM))
+    searched = difference(rows, Term(causal), Term(random))
     add("searched_above_random", "The searched graph beats random graphs",
-        "Causal-ACT OOD - random-graph OOD > 0", searched, verdict(searched, 0.0))
+        f"{causal} OOD - {random} OOD > 0", searched, verdict(searched, 0.0))
 
-    full = rate(rows, Term(FULL))
-    vs_full = difference(rows, Term(CAUSAL), Term(FULL))
+    full_rate = rate(rows, Term(full))
+    vs_full = difference(rows, Term(causal), Term(full))
     add("full_graph_near_zero", "The full graph is near zero",
-        f"full-graph OOD transfer < {NEAR_ZERO}", full, verdict(full, NEAR_ZERO, above=False),
+        f"full-graph OOD transfer < {NEAR_ZERO}", full_rate, verdict(full_rate, NEAR_ZERO, above=False),
         "" if vs_full["ours"] is None else f"searched minus full: {vs_full['ours']:+.3f} "
         f"(episode 95% [{vs_full['episode95'][0]:+.3f}, {vs_full['episode95'][1]:+.3f}])")
     return findings
 
 
-def findings_markdown(findings: list[dict], preset: str) -> str:
-    lines = [f"### The paper's findings, tested ({preset} preset, OOD = `clean`, transfer rate)", "",
+def findings_markdown(findings: list[dict], preset: str, rows: str = "") -> str:
+    """The findings' table; ``rows``: which rows played Causal-ACT's, when they are another configuration's."""
+    title = f"### The paper's findings, tested ({preset} preset, OOD = `clean`, transfer rate)"
+    lines = [title, ""] + ([f"Rows: {rows}.", ""] if rows else []) + [
              "| finding | test | paper | ours | seeds | seed 95% | episode 95% | verdict |",
              "|---|---|---|---|---|---|---|---|"]
 

@@ -101,6 +101,17 @@ EXTRA_METHOD_NAMES = tuple(m.name for m in EXTRA_METHODS)
 assert sorted(RUN_ORDER) == sorted(m.alias for m in ALL_METHODS), "RUN_ORDER must list every method's alias once"
 
 
+@dataclass(frozen=True)
+class Configuration:
+    """One configuration of Causal-ACT in the study: the rows of its searched g*, its random graphs and its full
+    graph, which the paper's findings, the search-vs-random table and issue 27's targets are read on."""
+
+    searched: MethodSpec
+    random: MethodSpec
+    full: MethodSpec
+    stem: str  # file stem of its search-vs-random table
+
+
 def method_by_name(text: str) -> MethodSpec:
     """A method by its paper name or short alias (case-insensitive); ValueError naming the valid ones."""
     for m in ALL_METHODS:
@@ -108,3 +119,11 @@ def method_by_name(text: str) -> MethodSpec:
             return m
     valid = ", ".join(f"{m.alias} ({m.name!r})" for m in ALL_METHODS)
     raise ValueError(f"unknown method {text!r}; one of {valid}")
+
+
+CONFIGURATIONS: tuple[Configuration, ...] = tuple(
+    Configuration(method_by_name(best), method_by_name(random), method_by_name(full), stem)
+    for best, random, full, stem in (("causal", "random", "full", "search_vs_random"),
+                                     ("img", "random_img", "full_img", "search_vs_random_img"),
+                                     ("ft", "random_ft", "full_ft", "search_vs_random_ft")))
+PAPER_CONFIGURATION = CONFIGURATIONS[0]

@@ -15,14 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from causal_act.study.methods import method_by_name
+from causal_act.study.methods import PAPER_CONFIGURATION
 from causal_act.utils.io import atomic_path
 
-SEARCHED, RANDOM = method_by_name("causal"), method_by_name("random")
-# (searched row, its random-graph row, file stem) for each configuration of Causal-ACT the study has.
-CONFIGURATIONS = ((SEARCHED, RANDOM, "search_vs_random"),
-                  (method_by_name("img"), method_by_name("random_img"), "search_vs_random_img"),
-                  (method_by_name("ft"), method_by_name("random_ft"), "search_vs_random_ft"))
+SEARCHED, RANDOM = PAPER_CONFIGURATION.searched, PAPER_CONFIGURATION.random
 
 
 def percentile(value: float, others: list[float]) -> float:

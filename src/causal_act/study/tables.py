@@ -19,9 +19,15 @@ import numpy as np
 from causal_act.evaluation.stats import t_interval, wilson_interval
 from causal_act.study.costs import format_duration
 from causal_act.study.findings import Term, difference, findings_markdown, judge_findings
-from causal_act.study.methods import EXTRA_METHOD_NAMES, EXTRA_METHODS, METHOD_NAMES, TABLE1_METHODS
+from causal_act.study.methods import (
+    CONFIGURATIONS,
+    EXTRA_METHOD_NAMES,
+    EXTRA_METHODS,
+    METHOD_NAMES,
+    PAPER_CONFIGURATION,
+    TABLE1_METHODS,
+)
 from causal_act.study.plan import STAGES_DIR
-from causal_act.study.search_vs_random import CONFIGURATIONS as SEARCH_CONFIGURATIONS
 from causal_act.study.search_vs_random import figure as search_vs_random_figure
 from causal_act.study.search_vs_random import markdown as search_vs_random_markdown
 from causal_act.study.search_vs_random import search_vs_random
@@ -321,27 +327,35 @@ def write_tables(out: Path, rows: list[dict], preset: str) -> dict:
                                                 "comparisons": comparisons})
         written += [str(out / "extras.md"), str(out / "extras.json")]
     by_name = {r["method"]: r for r in paper_rows + extras}
-    targets = []
-    for searched_row, random_row, stem in SEARCH_CONFIGURATIONS:
-        searched = search_vs_random(rows, out / STAGES_DIR, searched_row, random_row)
-        judged = judge_targets(by_name, searched_row.name, searched)
+    targets, other_findings = [], []
+    for c in CONFIGURATIONS:
+        searched = search_vs_random(rows, out / STAGES_DIR, c.searched, c.random)
+        judged = judge_targets(by_name, c.searched.name, searched)
         if judged:
-            targets.append((searched_row.name, judged))
+            targets.append((c.searched.name, judged))
+        if c != PAPER_CONFIGURATION and by_name.get(c.searched.name):  # the paper's findings, read on its rows
+            other_findings.append((c, judge_findings(paper_rows + extras, c.searched.name, c.random.name,
+                                                     c.full.name)))
         if searched:
-            with atomic_path(out / f"{stem}.md") as tmp:
-                tmp.write_text(search_vs_random_markdown(searched, preset, searched_row.name))
-            write_json_atomic(out / f"{stem}.json", {"preset": preset, "seeds": searched})
-            search_vs_random_figure(searched, out / f"{stem}.png", preset)
-            written += [str(out / f"{stem}{ext}") for ext in (".md", ".json", ".png")]
+            with atomic_path(out / f"{c.stem}.md") as tmp:
+                tmp.write_text(search_vs_random_markdown(searched, preset, c.searched.name))
+            write_json_atomic(out / f"{c.stem}.json", {"preset": preset, "seeds": searched})
+            search_vs_random_figure(searched, out / f"{c.stem}.png", preset)
+            written += [str(out / f"{c.stem}{ext}") for ext in (".md", ".json", ".png")]
     if targets:
         with atomic_path(out / "targets.md") as tmp:
             tmp.write_text(targets_markdown(targets, preset))
         write_json_atomic(out / "targets.json", {"preset": preset, "configurations": dict(targets)})
         written += [str(out / "targets.md"), str(out / "targets.json")]
     findings = judge_findings(paper_rows)
+    text = findings_markdown(findings, preset)
+    for c, judged in other_findings:
+        text += "\n" + findings_markdown(judged, preset, f"{c.searched.name} as Causal-ACT, {c.random.name} and "
+                                                        f"{c.full.name} as its random and full graphs")
     with atomic_path(out / "findings.md") as tmp:
-        tmp.write_text(findings_markdown(findings, preset))
-    write_json_atomic(out / "findings.json", {"preset": preset, "findings": findings})
+        tmp.write_text(text)
+    write_json_atomic(out / "findings.json", {"preset": preset, "findings": findings, "configurations": {
+        c.searched.name: judged for c, judged in other_findings}})
     written += [str(out / "findings.md"), str(out / "findings.json")]
     times = stage_times(out)
     with atomic_path(out / "stage_times.csv") as tmp:
