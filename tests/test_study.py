@@ -741,15 +741,17 @@ def test_targets_of_a_configuration_follow_their_fixed_rules():
     cell = _transfer_cell
     rows = {"g*": {"method": "g*", "seeds": [0, 1], "ood_intervals": cell({0: 0.85, 1: 0.79}),
                    "id_intervals": cell({0: 0.90, 1: 0.92})}}
-    per_seed = [{"train_seed": 0, "search_r2_loo": 0.35, "percentile": 1.0},
-                {"train_seed": 1, "search_r2_loo": 0.25, "percentile": 0.975}]
-    got = {t["key"]: t for t in judge_targets(rows, "g*", per_seed)}
+    per_seed = [{"train_seed": 0, "percentile": 1.0}, {"train_seed": 1, "percentile": 0.975}]
+    got = {t["key"]: t for t in judge_targets(rows, "g*", per_seed, {0: 0.35, 1: 0.25})}
     assert got["ood"]["ours"] == pytest.approx(0.82) and got["ood"]["met"] is True  # the mean over seeds
     assert got["ood"]["interval_verdict"] == "not shown"  # 0.80 lies inside its interval
     assert got["id"]["met"] is True and got["gap"]["ours"] == pytest.approx(-0.09) and got["gap"]["met"] is False
     assert got["r2"]["met"] is False and got["r2"]["ours"] == 0.25  # seed 1 misses: every seed must reach it
     assert got["percentile"]["met"] is True and got["percentile"]["ours"] == 0.975
-    assert judge_targets(rows, "not evaluated", per_seed) == []
+    assert judge_targets(rows, "not evaluated", per_seed, {}) == []
+    # Before the random graphs are evaluated, the searches' R^2 is judged and the percentile is not yet.
+    early = {t["key"]: t for t in judge_targets(rows, "g*", [], {0: 0.35, 1: None})}
+    assert early["r2"]["met"] is True and early["r2"]["per_seed"] == {0: 0.35} and early["percentile"]["met"] is None
     text = targets_markdown([("g*", list(got.values()))], "cpu")
     assert "| OOD transfer >= 0.8 | 0.820 | 0.850 / 0.790 |" in text and "**no**" in text
 

@@ -31,6 +31,11 @@ def _load(path: Path | None) -> dict | None:
     return json.loads(path.read_text()) if path is not None and path.is_file() else None
 
 
+def search_diagnostics(stages_dir: Path, model: str, seed: int) -> dict:
+    """What the search of ``model``'s training seed ``seed`` said of its own fit ({} before it ran)."""
+    return ((_load(stages_dir / f"search-{model}_s{seed}.json") or {}).get("result") or {}).get("diagnostics", {})
+
+
 def search_vs_random(rows: list[dict], stages_dir: Path, searched=SEARCHED, random=RANDOM) -> list[dict]:
     """One record per training seed that has g*'s and the random graphs' OOD evaluation (``rows``: the tables'
     planned evaluation files: method, train_seed, split, file; ``stages_dir``: the study's stage results;
@@ -42,8 +47,7 @@ def search_vs_random(rows: list[dict], stages_dir: Path, searched=SEARCHED, rand
         if best is None or rand is None or not rand.get("per_graph"):
             continue
         values = [g["transferred"] for g in rand["per_graph"]]
-        search = (_load(stages_dir / f"search-{searched.model}_s{seed}.json") or {}).get("result", {})
-        diagnostics = search.get("diagnostics", {})
+        diagnostics = search_diagnostics(stages_dir, searched.model, seed)
         g_star = best["transferred"]["rate"]
         out.append({
             "train_seed": seed, "episodes": best["episodes"], "episodes_per_random_graph": rand["episodes"],

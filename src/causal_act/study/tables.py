@@ -30,7 +30,7 @@ from causal_act.study.methods import (
 from causal_act.study.plan import STAGES_DIR
 from causal_act.study.search_vs_random import figure as search_vs_random_figure
 from causal_act.study.search_vs_random import markdown as search_vs_random_markdown
-from causal_act.study.search_vs_random import search_vs_random
+from causal_act.study.search_vs_random import search_diagnostics, search_vs_random
 from causal_act.study.stage import KINDS
 from causal_act.study.targets import judge_targets, targets_markdown
 from causal_act.utils.io import atomic_path, write_json_atomic
@@ -330,7 +330,9 @@ def write_tables(out: Path, rows: list[dict], preset: str) -> dict:
     targets, other_findings = [], []
     for c in CONFIGURATIONS:
         searched = search_vs_random(rows, out / STAGES_DIR, c.searched, c.random)
-        judged = judge_targets(by_name, c.searched.name, searched)
+        r2 = {seed: search_diagnostics(out / STAGES_DIR, c.searched.model, seed).get("r2_loo")
+              for seed in (by_name.get(c.searched.name) or {}).get("seeds", [])}
+        judged = judge_targets(by_name, c.searched.name, searched, r2)
         if judged:
             targets.append((c.searched.name, judged))
         if c != PAPER_CONFIGURATION and by_name.get(c.searched.name):  # the paper's findings, read on its rows

@@ -21,9 +21,10 @@ from causal_act.study.findings import Term, difference, rate, verdict
 OOD_TARGET, ID_TARGET, GAP_STRETCH, R2_TARGET, PERCENTILE_TARGET = 0.80, 0.88, 0.05, 0.3, 0.95
 
 
-def judge_targets(rows: dict[str, dict], searched: str, per_seed: list[dict]) -> list[dict]:
+def judge_targets(rows: dict[str, dict], searched: str, per_seed: list[dict], r2: dict[int, float]) -> list[dict]:
     """The targets of the configuration whose g* row is ``searched`` (``rows``: table rows by method, both
-    splits; ``per_seed``: its ``search_vs_random`` records). Empty when the row has not been evaluated."""
+    splits; ``per_seed``: its ``search_vs_random`` records; ``r2``: its searches' leave-one-out R^2 by training
+    seed). Empty when the row has not been evaluated."""
     if searched not in rows or not rows[searched]["seeds"]:
         return []
     out = []
@@ -38,11 +39,12 @@ def judge_targets(rows: dict[str, dict], searched: str, per_seed: list[dict]) ->
     gap = difference(rows, Term(searched, "ood"), Term(searched, "id"))
     add("gap", f"stretch: OOD within {GAP_STRETCH} of ID", gap,
         None if gap["ours"] is None else gap["ours"] >= -GAP_STRETCH, verdict(gap, -GAP_STRETCH))
-    for key, field, threshold, target in (
-            ("r2", "search_r2_loo", R2_TARGET, f"search leave-one-out R^2 >= {R2_TARGET} on every seed"),
-            ("percentile", "percentile", PERCENTILE_TARGET,
+    percentiles = {r["train_seed"]: r["percentile"] for r in per_seed}
+    for key, values, threshold, target in (
+            ("r2", r2, R2_TARGET, f"search leave-one-out R^2 >= {R2_TARGET} on every seed"),
+            ("percentile", percentiles, PERCENTILE_TARGET,
              f"g* above >= {PERCENTILE_TARGET:.0%} of random graphs (OOD) on every seed")):
-        values = {r["train_seed"]: r[field] for r in per_seed if r.get(field) is not None}
+        values = {seed: v for seed, v in sorted(values.items()) if v is not None}
         add(key, target, {"ours": min(values.values()) if values else None, "per_seed": values},
             all(v >= threshold for v in values.values()) if values else None)
     return out
