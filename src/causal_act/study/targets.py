@@ -11,7 +11,8 @@ rules were fixed in the issue and written here before training seeds 1 and 2 of 
 
 A rate target is ``met`` when the mean over training seeds reaches it; beside it the interval verdict of
 ``findings.verdict`` (the seed t-interval with two or more seeds, else the episode interval), which says whether
-the seeds *show* it. A per-seed target is met when every seed with a search and random graphs reaches it.
+the seeds *show* it. A per-seed target is met when every seed that has it (R^2: a search; the percentile: its
+random graphs too) reaches it.
 """
 
 from __future__ import annotations
@@ -52,6 +53,10 @@ def judge_targets(rows: dict[str, dict], searched: str, per_seed: list[dict], r2
 
 def targets_markdown(configurations: list[tuple[str, list[dict]]], preset: str) -> str:
     """One table per configuration that has results."""
+
+    def iv(v):
+        return "n/a" if v is None else f"[{v[0]:.2f}, {v[1]:.2f}]"
+
     lines = [f"### Issue 27's targets ({preset} preset, transfer rate; rules in `causal_act/study/targets.py`)", ""]
     for name, targets in configurations:
         seeds = sorted({int(s) for t in targets for s in t.get("paired_seeds", [])})
@@ -64,10 +69,6 @@ def targets_markdown(configurations: list[tuple[str, list[dict]]], preset: str) 
                                                       else per_seed or []))
             ours = "missing" if t["ours"] is None else f"{t['ours']:.3f}"
             met = "n/a" if t["met"] is None else ("**yes**" if t["met"] else "**no**")
-
-            def iv(v):
-                return "n/a" if v is None else f"[{v[0]:.2f}, {v[1]:.2f}]"
-
             lines.append(f"| {t['target']} | {ours} | {per_seed} | {iv(t.get('seed_t95'))} | "
                          f"{iv(t.get('episode95'))} | {met} | {t['interval_verdict'] or ''} |")
         lines.append("")
