@@ -589,6 +589,30 @@ def test_graph_p_max_draws_each_graphs_keep_probability_from_the_range():
             tiny_config(graph_p=0.2, graph_p_max=bad).validate()
 
 
+
+def test_an_anchored_graph_keeps_the_anchors_bits_in_every_training_graph_and_draws_the_rest():
+    anchor = np.zeros((3, 4), dtype=np.uint8)
+    anchor[1, 2] = anchor[0, 0] = 1
+    cfg = tiny_config(graph_granularity="token", graph_sampling="per_sample", graph_p=0.0, graph_p_max=1.0,
+                      graph_anchor=pack_graph(anchor))
+    cfg.validate()
+    np.testing.assert_array_equal(cfg.anchor_graph(), anchor)
+    policy = CausalACTPolicy(cfg, load_backbone_weights=False)
+    g = policy.sample_graph(4000, generator=torch.Generator().manual_seed(0))  # (4000, 3, 4)
+    assert (g[:, 1, 2] == 1).all() and (g[:, 0, 0] == 1).all()
+    rest = g[:, torch.from_numpy(anchor == 0)]  # (4000, 10)
+    assert abs(rest.mean().item() - 0.5) < 0.02  # the other bits: keep probability uniform in [0, 1]
+    assert (rest.sum(dim=1) == 0).float().mean().item() > 0.05  # g = the anchor itself is among the draws
+    # Without an anchor the same generator draws the same random bits (the anchor only adds kept bits).
+    plain = CausalACTPolicy(tiny_config(graph_granularity="token", graph_sampling="per_sample", graph_p=0.0,
+                                        graph_p_max=1.0), load_backbone_weights=False)
+    h = plain.sample_graph(4000, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(torch.maximum(h, torch.from_numpy(anchor).float()), g)
+    with pytest.raises(ValueError, match="graph_anchor"):
+        tiny_config(graph_granularity="token", graph_anchor=pack_graph(np.ones((2, 2), np.uint8))).validate()
+    with pytest.raises(ValueError, match="graph_p = 0"):
+        tiny_config(graph_granularity="token", graph_p=0.0).validate()
+
 # ----------------------------------------------------------------------------------------------------------
 # Paired designs, fixed proposals and the lcb rule.
 # ----------------------------------------------------------------------------------------------------------

@@ -53,6 +53,9 @@ def add_subcommands(sub) -> None:
     p.add_argument("--init-from", type=Path, default=None, metavar="CKPT",
                    help="start from this checkpoint's weights (fine-tuning; same network and data; weights only the "
                         "new policy has start at zero), e.g. Causal-ACT from the ACT of the same data")
+    p.add_argument("--graph-anchor", type=Path, default=None, metavar="G.npy",
+                   help="Causal-ACT: every training graph keeps this graph's kept bits (e.g. a searched g*; "
+                        "sets graph_anchor)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     p.add_argument("--dry-run", action="store_true", help="print the plan and its estimated time; train nothing")
     p.set_defaults(func=cmd_train)
@@ -65,6 +68,11 @@ def cmd_train(args) -> int:
     overrides = dict(args.overrides)
     if args.input_mode:
         overrides["input_mode"] = args.input_mode
+    if args.graph_anchor is not None:
+        from causal_act.policies.causal_act.graph import pack_graph
+        from causal_act.policies.causal_act.graph_io import load_graph
+
+        overrides["graph_anchor"] = pack_graph(load_graph(args.graph_anchor)[0])
     cfg = TrainConfig(
         data=args.data, out=args.out, policy=args.policy, preset=args.preset, seed=args.seed,
         overrides=overrides, steps=args.steps, precision=args.precision, channels_last=args.channels_last,

@@ -11,8 +11,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from causal_act.policies.act.configuration import ACTConfig, _is_number, act_preset
-from causal_act.policies.causal_act.graph import GRANULARITIES, graph_shape, parse_granularity
+from causal_act.policies.causal_act.graph import GRANULARITIES, graph_shape, parse_granularity, unpack_graph
 from causal_act.presets import PRESET_NAMES, PRESETS
 
 GRAPH_ENCODINGS = ("tokens", "add", "none")
@@ -41,10 +43,15 @@ class CausalACTConfig(ACTConfig):
             step costs about ACT's). "none": g only masks the features (an ablation).
         graph_sampling: how training draws graphs when none is given. "per_batch" (one graph shared by the
             minibatch, the authors' code) or "per_sample" (one per sample, de Haan et al. 2019).
-        graph_p: probability that a bit of a training graph is 1 (kept). 0.5 in the paper.
+        graph_p: probability that a bit of a training graph is 1 (kept). 0.5 in the paper. In [0, 1); 0 only
+            with a range (graph_p_max) or an anchor, or every training graph would drop everything.
         graph_p_max: None (every training graph keeps each bit with probability graph_p), or the upper end of
             a range: each training graph (each sample's with "per_sample") first draws its own keep
             probability uniformly from [graph_p, graph_p_max], so the model sees sparse and dense graphs.
+        graph_anchor: None, or a compact graph (`graph.pack_graph` text; `train --graph-anchor G.npy` sets it)
+            whose kept bits every training graph keeps: training graphs are anchor OR random. Set to a searched
+            g*, it adapts a trained model to g* and to the graphs around it (g* itself at graph_p = 0), so
+            that the graph it is run under at test time is one it has seen (issue 27's "anchored" stage).
         graph_site: where g acts. "features" (the paper): on the projected feature map after the backbone.
             "image": each cell's bit also blanks that cell's patch of the image before the backbone (the
             patch of pixels that maps onto the cell: 15 x 16 pixels for an 8 x 10 grid at 120 x 160; blanked
@@ -57,6 +64,7 @@ class CausalACTConfig(ACTConfig):
     graph_sampling: str = "per_batch"
     graph_p: float = 0.5
     graph_p_max: float | None = None
+    graph_anchor: str | None = None
     graph_site: str = "features"
 
     def validate(self) -> None:
@@ -76,8 +84,11 @@ class CausalACTConfig(ACTConfig):
                               ("graph_site", GRAPH_SITES)):
             if getattr(self, name) not in choices:
                 raise ValueError(f"CausalACTConfig.{name} must be one of {list(choices)}; got {getattr(self, name)!r}")
-        if not _is_number(self.graph_p) or not 0.0 < self.graph_p < 1.0:
-            raise ValueError(f"CausalACTConfig.graph_p must be a number in (0, 1); got {self.graph_p!r}")
+        if not _is_number(self.graph_p) or not 0.0 <= self.graph_p < 1.0:
+            raise ValueError(f"CausalACTConfig.graph_p must be a number in [0, 1); got {self.graph_p!r}")
+        if self.graph_p == 0.0 and self.graph_p_max is None and self.graph_anchor is None:
+            raise ValueError("CausalACTConfig.graph_p = 0 keeps no bit of any training graph: give graph_p_max "
+                             "(a range of keep probabilities) or graph_anchor (bits every graph keeps)")
         if self.graph_p_max is not None and (
             not _is_number(self.graph_p_max) or not self.graph_p < self.graph_p_max <= 1.0
         ):
@@ -85,6 +96,8 @@ class CausalACTConfig(ACTConfig):
                 f"CausalACTConfig.graph_p_max must be None or a number in (graph_p, 1] = ({self.graph_p}, 1]; "
                 f"got {self.graph_p_max!r}"
             )
+        if self.graph_anchor is not None:
+            self.anchor_graph()  # a ValueError naming the field if it is not a packed graph of graph_shape()
         if self.graph_site == "image" and parse_granularity(self.graph_granularity)[0] not in CELL_GRANULARITY_KINDS:
             raise ValueError(
                 "CausalACTConfig.graph_site='image' blanks whole image patches, so graph_granularity must be "
@@ -99,6 +112,18 @@ class CausalACTConfig(ACTConfig):
     def graph_shape(self) -> tuple[int, ...]:
         """Shape of one compact graph at `graph_granularity`."""
         return graph_shape(self.graph_granularity, self.feature_shape())
+
+    def anchor_graph(self) -> np.ndarray | None:
+        """The compact anchor graph (uint8, `graph_shape()`) every training graph keeps, or None."""
+        if self.graph_anchor is None:
+            return None
+        if not isinstance(self.graph_anchor, str):
+            raise ValueError("CausalACTConfig.graph_anchor must be None or a packed graph (graph.pack_graph text); "
+                             f"got {type(self.graph_anchor).__name__}")
+        try:
+            return unpack_graph(self.graph_anchor, self.graph_shape())
+        except ValueError as exc:
+            raise ValueError(f"CausalACTConfig.graph_anchor: {exc}") from None
 
     @classmethod
     def from_act_config(cls, act: ACTConfig, **graph_fields: Any) -> "CausalACTConfig":

@@ -146,13 +146,17 @@ class CausalACTPolicy(ACTPolicy):
         batch = batch_size if sampling == "per_sample" else None
         lo, hi = self.config.graph_p, self.config.graph_p_max
         if hi is None:
-            return sample_graph(self.graph_shape(), lo, generator, batch=batch)
-        # Each graph first draws its own keep probability from [lo, hi].
-        n = 1 if batch is None else batch
-        p = lo + (hi - lo) * torch.rand(n, generator=generator)  # (n,)
-        u = torch.rand((n, *self.graph_shape()), generator=generator)  # (n, *graph_shape)
-        g = (u < p.view(n, *([1] * len(self.graph_shape())))).float()
-        return g if batch is not None else g[0]
+            g = sample_graph(self.graph_shape(), lo, generator, batch=batch)
+        else:  # each graph first draws its own keep probability from [lo, hi]
+            n = 1 if batch is None else batch
+            p = lo + (hi - lo) * torch.rand(n, generator=generator)  # (n,)
+            u = torch.rand((n, *self.graph_shape()), generator=generator)  # (n, *graph_shape)
+            g = (u < p.view(n, *([1] * len(self.graph_shape())))).float()
+            g = g if batch is not None else g[0]
+        anchor = self.config.anchor_graph()
+        if anchor is not None:  # the anchor's bits are kept by every graph
+            g = torch.maximum(g, torch.from_numpy(anchor).float())
+        return g
 
     def expand_graph(self, graph: Any, batch_size: int | None = None) -> Tensor:
         """Element-level float mask (1 or B, D, H', W') on the model's device of a compact graph.
