@@ -2,8 +2,9 @@
 
 - ``best``: RUN/graph_best.npy, the g* of `causal-act search` (its sidecar must name the policy's granularity);
 - ``full``: all ones (nothing masked: the policy as trained minus the graph's regularisation);
-- ``random:N`` (N = 5 by default): N uniformly sampled graphs, Bernoulli(0.5) bits, graph i from seed i, so
-  every evaluation draws the same ones. They are the baseline g* has to beat: the training distribution;
+- ``random:N`` (N = 5 by default): N graphs drawn from the policy's training distribution (the paper's:
+  Bernoulli(0.5) bits), graph i from seed i, so every evaluation draws the same ones. They are the baseline
+  g* has to beat;
 - a .npy file: a compact graph of the policy's granularity or an expanded mask (see `PolicyRunner`).
 
 `evaluate_graphs` evaluates under each of them (one subfolder per graph when there are several) and, for
@@ -23,7 +24,6 @@ import torch
 
 from causal_act.evaluation.graph_spec import parse_graph_spec
 from causal_act.evaluation.rollout import LoadedPolicy, evaluate, load_policy, note
-from causal_act.policies.causal_act.graph import sample_graph
 from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, as_graph_array, load_graph
 from causal_act.utils.io import write_json_atomic
 
@@ -45,8 +45,10 @@ def resolve_graphs(spec: str, policy: "LoadedPolicy | str | Path") -> list[tuple
     if kind == "full":
         return [("full", np.ones(shape, np.float32))]
     if kind == "random":
-        # Graph i from its own seeded generator: random:3 is the first three graphs of random:5.
-        return [(f"random_{i}", sample_graph(shape, 0.5, generator=torch.Generator().manual_seed(i)).numpy())
+        # Graph i from its own seeded generator: random:3 is the first three graphs of random:5. One draw of the
+        # policy's training distribution (Bernoulli(graph_p) bits: the paper's 0.5; an anchor's bits kept).
+        return [(f"random_{i}", policy.model.sample_graph(1, generator=torch.Generator().manual_seed(i),
+                                                          sampling="per_batch").numpy())
                 for i in range(n)]
     if kind == "file":
         return [(Path(spec).name, as_graph_array(spec))]

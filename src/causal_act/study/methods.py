@@ -20,6 +20,11 @@ IMAGE_SITE_SEARCH: tuple[tuple[str, object], ...] = (
 # searched by the same paired design, g* = the paper's rule 1[w > 0].
 FINE_TUNED_SEARCH: tuple[tuple[str, object], ...] = tuple(
     (key, "positive" if key == "rule" else value) for key, value in IMAGE_SITE_SEARCH)
+# Round 3 (docs/causal_act.md): a quarter of the study's steps on those random graphs from the same seed's ACT,
+# the paired search with the lcb:2 rule (g* = the cells whose effect the returns show), then a quarter more with
+# every training graph anchored at g* (the other cells at a keep probability uniform in [0, 1]), run under g*.
+ANCHORED_OVERRIDES: tuple[tuple[str, object], ...] = (
+    *(kv for kv in IMAGE_SITE_OVERRIDES if kv[0] != "graph_p"), ("graph_p", 0.0), ("graph_p_max", 1.0))
 
 
 @dataclass(frozen=True)
@@ -33,6 +38,9 @@ class ModelSpec:
     search: tuple[tuple[str, object], ...] = ()  # options of its graph search on top of the authors' (run_search's)
     init_from: str | None = None  # fine-tuned from this model's best checkpoint of the same training seed ...
     steps_fraction: float = 1.0  # ... for this fraction of the study's training steps
+    # Every training graph keeps the searched g* of this model (same training seed; `train --graph-anchor`), and
+    # the model's searched row runs under that g*.
+    anchor_from: str | None = None
 
 
 @dataclass(frozen=True)
@@ -61,6 +69,10 @@ MODELS: dict[str, ModelSpec] = {
                             search=IMAGE_SITE_SEARCH),
     "causal_ft": ModelSpec("causal_ft", "causal-act", ID_SCENE, overrides=IMAGE_SITE_OVERRIDES,
                            search=FINE_TUNED_SEARCH, init_from="act", steps_fraction=0.5),
+    "causal_ft3k": ModelSpec("causal_ft3k", "causal-act", ID_SCENE, overrides=IMAGE_SITE_OVERRIDES,
+                             search=IMAGE_SITE_SEARCH, init_from="act", steps_fraction=0.25),
+    "causal_anc": ModelSpec("causal_anc", "causal-act", ID_SCENE, overrides=ANCHORED_OVERRIDES,
+                            init_from="causal_ft3k", steps_fraction=0.25, anchor_from="causal_ft3k"),
 }
 METHODS: tuple[MethodSpec, ...] = (  # the paper's rows, in its table order
     MethodSpec("ACT", "act", "act"),
@@ -89,12 +101,20 @@ EXTRA_METHODS: tuple[MethodSpec, ...] = (
                with_id=False, compare_to=("Causal-ACT (random graph)",)),
     MethodSpec("Causal-ACT, image site from ACT (full graph)", "full_ft", "causal_ft", graph="full", with_id=False,
                compare_to=("Causal-ACT (full graph)",)),
+    # Round 3: adapted to its searched graph (`reproduce --only anc random_anc full_anc`); its random graphs are
+    # those of its training distribution (g* plus random cells).
+    MethodSpec("Causal-ACT, adapted to g* (searched graph)", "anc", "causal_anc", graph="best",
+               compare_to=("Causal-ACT", "ACT", "ACT + DR (k=0)")),
+    MethodSpec("Causal-ACT, adapted to g* (random graph)", "random_anc", "causal_anc", graph="random",
+               with_id=False, compare_to=("Causal-ACT (random graph)",)),
+    MethodSpec("Causal-ACT, adapted to g* (full graph)", "full_anc", "causal_anc", graph="full", with_id=False,
+               compare_to=("Causal-ACT (full graph)",)),
 )
 ALL_METHODS = METHODS + EXTRA_METHODS
 # The order the study runs its rows in (the tables keep the paper's): the headline first, ACT and Causal-ACT
 # with the rows that only re-evaluate Causal-ACT's models, then the ends of the DR sweep, then its middle.
 RUN_ORDER = ("act", "causal", "random", "full", "dr0", "drinf", "dr6", "dr3", "mask", "img", "random_img", "full_img",
-             "ft", "random_ft", "full_ft")
+             "ft", "random_ft", "full_ft", "anc", "random_anc", "full_anc")
 TABLE1_METHODS = ("ACT", "Causal-ACT")
 METHOD_NAMES = tuple(m.name for m in METHODS)
 EXTRA_METHOD_NAMES = tuple(m.name for m in EXTRA_METHODS)
@@ -125,5 +145,6 @@ CONFIGURATIONS: tuple[Configuration, ...] = tuple(
     Configuration(method_by_name(best), method_by_name(random), method_by_name(full), stem)
     for best, random, full, stem in (("causal", "random", "full", "search_vs_random"),
                                      ("img", "random_img", "full_img", "search_vs_random_img"),
-                                     ("ft", "random_ft", "full_ft", "search_vs_random_ft")))
+                                     ("ft", "random_ft", "full_ft", "search_vs_random_ft"),
+                                     ("anc", "random_anc", "full_anc", "search_vs_random_anc")))
 PAPER_CONFIGURATION = CONFIGURATIONS[0]

@@ -97,6 +97,9 @@ def plan_stages(cfg: StudyConfig) -> list[Stage]:
             deps.append(train(source, seed))
             steps = max(1, round(steps * model.steps_fraction))
             params.update(steps=steps, init_from=str(work / "runs" / model_name(source.key, seed) / "best"))
+        if model.anchor_from is not None:  # its training graphs keep that model's searched g*
+            deps.append(search(MODELS[model.anchor_from], seed))
+            params["anchor_graph"] = str(out / GRAPHS_DIR / f"{model_name(model.anchor_from, seed)}.npy")
         return add(f"train-{name}", "train", params, deps=deps,
                    cost=TRAIN_SECONDS_PER_STEP[preset] * POLICY_STEP_FACTOR.get(model.policy, 1.0) * steps,
                    outputs=[run / "best" / "config.json", run / "summary.json"])
@@ -129,9 +132,10 @@ def plan_stages(cfg: StudyConfig) -> list[Stage]:
                           "file": str(eval_file(out, method, seed, split)), "ood_log": str(out / OOD_LOG_FILE),
                           "why": f"study {preset}: final {split.upper()} row {method.name!r}, train seed {seed}"}
                 graphs = 1
-                if method.graph == "best":
-                    deps.append(search(model, seed))
-                    params["graph_file"] = str(out / GRAPHS_DIR / f"{model_name(model.key, seed)}.npy")
+                if method.graph == "best":  # its own g*, or, adapted to another model's, that one
+                    searched = MODELS[model.anchor_from] if model.anchor_from else model
+                    deps.append(search(searched, seed))
+                    params["graph_file"] = str(out / GRAPHS_DIR / f"{model_name(searched.key, seed)}.npy")
                 elif method.graph == "random":
                     params["graph_spec"] = f"random:{cfg.random_graphs}"
                     graphs = cfg.random_graphs

@@ -64,7 +64,8 @@ class Stage:
 
 # Where a stage reads and writes, not what it computes: a study moved to other folders (another clone, another
 # --out or --work) is the same study, so these keys are left out when a stage's parameters are compared.
-LOCATION_KEYS = frozenset({"data", "run", "eval_dir", "file", "ood_log", "graph_file", "search_dir", "graph", "out"})
+LOCATION_KEYS = frozenset({"data", "run", "eval_dir", "file", "ood_log", "graph_file", "search_dir", "graph", "out",
+                           "anchor_graph"})
 
 
 def _what(params: dict) -> dict:

@@ -24,7 +24,8 @@ from causal_act.evaluation.rollout import (
     load_policy,
     resolve_checkpoint,
 )
-from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE
+from causal_act.policies.causal_act.graph import pack_graph
+from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, load_graph
 from causal_act.policies.checkpoint import MODEL_FILE
 from causal_act.search.run import CONFIG_FILE as SEARCH_CONFIG_FILE
 from causal_act.search.run import run_search
@@ -51,12 +52,16 @@ def run_record(p: dict, threads: int) -> dict:
 
 def run_train(p: dict, threads: int) -> dict:
     run = Path(p["run"])
-    if "policy_config" in p and _trained_other_config(run, p["policy_config"]):
-        _supersede(run)  # the preset changed: train anew, keep the old run beside
+    overrides, planned = dict(p["overrides"]), p.get("policy_config")
+    if p.get("anchor_graph"):  # known only now: the g* its search found
+        overrides["graph_anchor"] = pack_graph(load_graph(p["anchor_graph"])[0])
+        planned = planned and {**planned, "graph_anchor": overrides["graph_anchor"]}
+    if planned is not None and _trained_other_config(run, planned):
+        _supersede(run)  # the preset (or the anchor) changed: train anew, keep the old run beside
     recover_dir(run / "last")  # a kill while RUN/last was being replaced: the previous set comes back
     resume = (run / "last" / "config.json").exists()  # a killed (or finished) run continues from RUN/last
     cfg = trainer.TrainConfig(data=Path(p["data"]), out=run, policy=p["policy"], preset=p["preset"], seed=p["seed"],
-                              overrides=dict(p["overrides"]), steps=p["steps"], precision=p.get("precision", "auto"),
+                              overrides=overrides, steps=p["steps"], precision=p.get("precision", "auto"),
                               threads=max(1, threads), resume=resume, init_from=p.get("init_from"))
     try:
         summary = trainer.train(cfg, progress=False)
