@@ -610,8 +610,9 @@ def test_an_anchored_graph_keeps_the_anchors_bits_in_every_training_graph_and_dr
     assert torch.equal(torch.maximum(h, torch.from_numpy(anchor).float()), g)
     with pytest.raises(ValueError, match="graph_anchor"):
         tiny_config(graph_granularity="token", graph_anchor=pack_graph(np.ones((2, 2), np.uint8))).validate()
-    with pytest.raises(ValueError, match="graph_p = 0"):
-        tiny_config(graph_granularity="token", graph_p=0.0).validate()
+    only = CausalACTPolicy(tiny_config(graph_granularity="token", graph_sampling="per_sample", graph_p=0.0,
+                                       graph_anchor=pack_graph(anchor)), load_backbone_weights=False)
+    assert (only.sample_graph(5) == torch.from_numpy(anchor).float()).all()  # graph_p = 0: the anchor itself
 
 # ----------------------------------------------------------------------------------------------------------
 # Paired designs, fixed proposals and the lcb rule.

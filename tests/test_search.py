@@ -268,3 +268,19 @@ def test_eval_graph_errors(run_dir, tmp_path, capsys):
     argv = eval_argv(fresh, tmp_path / "n", "full")[:-2]  # no --graph at all
     assert main(argv) == 2
     assert "needs --graph" in capsys.readouterr().err
+
+
+def test_random_graphs_are_draws_of_the_policys_training_distribution(run_dir, tmp_path):
+    from causal_act.evaluation.graphs import resolve_graphs
+    from causal_act.policies.causal_act.graph import pack_graph, sample_graph
+
+    plain = resolve_graphs("random:3", run_dir)  # Bernoulli(0.5): the graphs every committed random row ran under
+    for i, (name, g) in enumerate(plain):
+        assert name == f"random_{i}"
+        np.testing.assert_array_equal(g, sample_graph((2, 2), 0.5, generator=torch.Generator().manual_seed(i)))
+    anchor = np.array([[1, 0], [0, 0]], np.uint8)
+    anchored = make_checkpoint(tmp_path / "anc", CausalACTPolicy, CausalACTConfig(
+        **TINY, graph_granularity="token", graph_p=0.0, graph_p_max=1.0, graph_anchor=pack_graph(anchor)))
+    graphs = [g for _, g in resolve_graphs("random:8", anchored)]
+    assert all(g[0, 0] == 1 for g in graphs)  # every one keeps the anchor's cell ...
+    assert len({g.tobytes() for g in graphs}) > 1  # ... and draws the others

@@ -107,6 +107,23 @@ def test_a_fine_tuned_model_trains_after_the_model_it_starts_from(tmp_path, monk
     assert "init_from" not in by["train-act_s1"].params and by["train-act_s1"].params["steps"] is None
 
 
+
+def test_a_model_adapted_to_a_searched_graph_trains_after_that_search_and_runs_under_its_graph(tmp_path):
+    cfg = _cfg(tmp_path, methods=("anc",), train_seeds=(2,))
+    by = {s.name: s for s in plan_stages(cfg)}
+    assert list(by) == ["record-distractors", "train-act_s2", "train-causal_ft3k_s2", "search-causal_ft3k_s2",
+                        "train-causal_anc_s2", "eval-anc_s2-id", "eval-anc_s2-ood", "tables"]
+    graph = str(tmp_path / "out" / "graphs" / "causal_ft3k_s2.npy")
+    train = by["train-causal_anc_s2"]
+    assert train.deps == ("record-distractors", "train-causal_ft3k_s2", "search-causal_ft3k_s2")
+    assert train.params["anchor_graph"] == graph
+    assert train.params["init_from"] == str(tmp_path / "work" / "runs" / "causal_ft3k_s2" / "best")
+    assert train.params["steps"] == by["train-causal_ft3k_s2"].params["steps"] == cfg.train_steps() // 4
+    assert train.params["policy_config"]["graph_anchor"] is None  # filled in when it runs: the search's g*
+    for split in ("id", "ood"):
+        assert by[f"eval-anc_s2-{split}"].params["graph_file"] == graph
+        assert "search-causal_ft3k_s2" in by[f"eval-anc_s2-{split}"].deps
+
 # Fake stages: instant, and writing exactly the outputs the real ones do.
 def _fake_record(p, threads):
     Path(p["data"]).mkdir(parents=True, exist_ok=True)
@@ -376,6 +393,24 @@ def test_training_stage_resumes_a_partial_run(tmp_path, monkeypatch):
     (tmp_path / "run" / "last" / "config.json").write_text("{}")  # what a killed run leaves behind
     assert S.run_train(params, 1)["resumed"] is True and seen == [False, True]
 
+
+
+def test_an_anchored_training_stage_trains_around_the_graph_its_search_wrote(tmp_path, monkeypatch):
+    import causal_act.training.trainer as trainer
+    from causal_act.policies.causal_act.graph import unpack_graph
+    from causal_act.policies.causal_act.graph_io import save_graph
+
+    seen = []
+    monkeypatch.setattr(trainer, "train", lambda cfg, progress=True: seen.append(cfg.overrides) or {"steps": 1})
+    g = np.zeros((8, 10), np.uint8)
+    g[4, 5] = g[5, 6] = 1
+    save_graph(tmp_path / "g.npy", g)
+    params = {"run": str(tmp_path / "run"), "data": str(tmp_path / "data"), "policy": "causal-act", "preset": "cpu",
+              "seed": 0, "overrides": {"graph_p": 0.0, "graph_p_max": 1.0}, "steps": 5,
+              "anchor_graph": str(tmp_path / "g.npy")}
+    S.run_train(params, 1)
+    np.testing.assert_array_equal(unpack_graph(seen[0]["graph_anchor"], (8, 10)), g)
+    assert seen[0]["graph_p_max"] == 1.0 and "graph_anchor" not in params["overrides"]
 
 # --------------------------------------------------------------------------------------------------------------
 # Tables from fixed evaluation records.

@@ -244,6 +244,16 @@ def test_init_from_starts_causal_act_as_the_act_it_came_from(dataset, tmp_path):
         got = causal.predict_chunk(batch, graph=causal.full_graph())
     assert torch.allclose(got, expected, atol=1e-5)
 
+    # Causal-ACT from Causal-ACT with other training graphs (anchored at a graph, keep probability in [0, 1]): the
+    # same network, so it starts from every one of its weights.
+    from causal_act.policies.causal_act.graph import pack_graph
+    anchor = pack_graph(np.eye(*causal.graph_shape(), dtype=np.uint8))
+    train(_cfg(dataset, tmp_path / "anchored", policy="causal-act", steps=2, init_from=tmp_path / "causal" / "last",
+               overrides={**TINY, **IMAGE_SITE, "graph_p": 0.0, "graph_p_max": 1.0, "graph_anchor": anchor}),
+          progress=False)
+    run = json.loads((tmp_path / "anchored" / "run.json").read_text())
+    assert run["init_from"]["zeroed"] == [] and run["policy_config"]["graph_anchor"] == anchor
+
 
 def test_init_from_another_network_or_dataset_is_a_clear_error(dataset, tmp_path):
     from causal_act.training.init_from import InitFromMismatch

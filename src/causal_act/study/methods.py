@@ -20,11 +20,11 @@ IMAGE_SITE_SEARCH: tuple[tuple[str, object], ...] = (
 # searched by the same paired design, g* = the paper's rule 1[w > 0].
 FINE_TUNED_SEARCH: tuple[tuple[str, object], ...] = tuple(
     (key, "positive" if key == "rule" else value) for key, value in IMAGE_SITE_SEARCH)
-# Round 3 (docs/causal_act.md): a quarter of the study's steps on those random graphs from the same seed's ACT,
-# the paired search with the lcb:2 rule (g* = the cells whose effect the returns show), then a quarter more with
-# every training graph anchored at g* (the other cells at a keep probability uniform in [0, 1]), run under g*.
+# Round 3, chosen on development seeds (docs/causal_act.md): a quarter of the study's steps on those random graphs
+# from the same seed's ACT, the paired search with the lcb:2 rule (g* = the cells whose effect the returns show),
+# then a quarter more on g* itself (every training graph anchored at g*, no other cell kept), run under g*.
 ANCHORED_OVERRIDES: tuple[tuple[str, object], ...] = (
-    *(kv for kv in IMAGE_SITE_OVERRIDES if kv[0] != "graph_p"), ("graph_p", 0.0), ("graph_p_max", 1.0))
+    *(kv for kv in IMAGE_SITE_OVERRIDES if kv[0] != "graph_p"), ("graph_p", 0.0))
 
 
 @dataclass(frozen=True)
@@ -101,11 +101,12 @@ EXTRA_METHODS: tuple[MethodSpec, ...] = (
                with_id=False, compare_to=("Causal-ACT (random graph)",)),
     MethodSpec("Causal-ACT, image site from ACT (full graph)", "full_ft", "causal_ft", graph="full", with_id=False,
                compare_to=("Causal-ACT (full graph)",)),
-    # Round 3: adapted to its searched graph (`reproduce --only anc random_anc full_anc`); its random graphs are
-    # those of its training distribution (g* plus random cells).
+    # Round 3: adapted to its searched graph (`reproduce --only anc random_anc full_anc`). Its random graphs are
+    # those the search chose among: the random-graph model it was searched on (round 3's first stage), under
+    # graphs of its training distribution; the adapted model itself was trained on g* alone.
     MethodSpec("Causal-ACT, adapted to g* (searched graph)", "anc", "causal_anc", graph="best",
                compare_to=("Causal-ACT", "ACT", "ACT + DR (k=0)")),
-    MethodSpec("Causal-ACT, adapted to g* (random graph)", "random_anc", "causal_anc", graph="random",
+    MethodSpec("Causal-ACT, adapted to g* (random graph)", "random_anc", "causal_ft3k", graph="random",
                with_id=False, compare_to=("Causal-ACT (random graph)",)),
     MethodSpec("Causal-ACT, adapted to g* (full graph)", "full_anc", "causal_anc", graph="full", with_id=False,
                compare_to=("Causal-ACT (full graph)",)),

@@ -43,8 +43,8 @@ class CausalACTConfig(ACTConfig):
             step costs about ACT's). "none": g only masks the features (an ablation).
         graph_sampling: how training draws graphs when none is given. "per_batch" (one graph shared by the
             minibatch, the authors' code) or "per_sample" (one per sample, de Haan et al. 2019).
-        graph_p: probability that a bit of a training graph is 1 (kept). 0.5 in the paper. In [0, 1); 0 only
-            with a range (graph_p_max) or an anchor, or every training graph would drop everything.
+        graph_p: probability that a bit of a training graph is 1 (kept), in [0, 1). 0.5 in the paper. 0 with
+            an anchor: every training graph is the anchor (without one: the whole image dropped).
         graph_p_max: None (every training graph keeps each bit with probability graph_p), or the upper end of
             a range: each training graph (each sample's with "per_sample") first draws its own keep
             probability uniformly from [graph_p, graph_p_max], so the model sees sparse and dense graphs.
@@ -86,9 +86,6 @@ class CausalACTConfig(ACTConfig):
                 raise ValueError(f"CausalACTConfig.{name} must be one of {list(choices)}; got {getattr(self, name)!r}")
         if not _is_number(self.graph_p) or not 0.0 <= self.graph_p < 1.0:
             raise ValueError(f"CausalACTConfig.graph_p must be a number in [0, 1); got {self.graph_p!r}")
-        if self.graph_p == 0.0 and self.graph_p_max is None and self.graph_anchor is None:
-            raise ValueError("CausalACTConfig.graph_p = 0 keeps no bit of any training graph: give graph_p_max "
-                             "(a range of keep probabilities) or graph_anchor (bits every graph keeps)")
         if self.graph_p_max is not None and (
             not _is_number(self.graph_p_max) or not self.graph_p < self.graph_p_max <= 1.0
         ):
