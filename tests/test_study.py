@@ -317,8 +317,11 @@ def test_a_superseded_training_is_moved_aside_not_deleted(tmp_path):
     (run / "last" / "config.json").write_text("{}")
     (run / "run.json").write_text(json.dumps({"policy_config": {"graph_granularity": "element"},
                                               "plan": {"schedule": {"steps": 3000}}}))
-    assert S._trained_other_config(run, {"graph_granularity": "token"})
-    assert not S._trained_other_config(run, {"graph_granularity": "element"})
+    assert S._trained_other_config(run, "causal-act", {"graph_granularity": "token"})
+    assert not S._trained_other_config(run, "causal-act", {"graph_granularity": "element"})
+    # A field added after the run trained counts at its default (what the run trained), at any other value not.
+    assert not S._trained_other_config(run, "causal-act", {"graph_granularity": "element", "graph_anchor": None})
+    assert S._trained_other_config(run, "causal-act", {"graph_granularity": "element", "graph_anchor": "AA=="})
     S._supersede(run)
     assert not run.exists()
     (old,) = (tmp_path / "runs").glob("causal_s0.superseded-*")

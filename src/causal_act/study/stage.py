@@ -47,7 +47,7 @@ class Stage:
         except (OSError, ValueError):
             return True
         if self.kind == "train":
-            old = _with_new_field_defaults(_with_trained_config(old), self.params)
+            old = with_new_field_defaults(_with_trained_config(old), self.params)
             if "precision" not in old and "precision" in record.get("result", {}):
                 old = {**old, "precision": record["result"]["precision"]}  # from before precision was a parameter
         return _what(old) != _what(json.loads(json.dumps(self.params)))
@@ -95,7 +95,7 @@ def _with_trained_config(params: dict) -> dict:
     return {**params, **(run_trained_config(params["run"]) or {})}
 
 
-def _with_new_field_defaults(old: dict, params: dict) -> dict:
+def with_new_field_defaults(old: dict, params: dict) -> dict:
     """A training result from before some policy config fields existed: those fields, where the plan has them at
     their defaults (which reproduce what the run trained, e.g. graph_site="features"), count as unchanged."""
     old_config, new_config = old.get("policy_config"), params.get("policy_config")

@@ -29,7 +29,7 @@ from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, load_graph
 from causal_act.policies.checkpoint import MODEL_FILE
 from causal_act.search.run import CONFIG_FILE as SEARCH_CONFIG_FILE
 from causal_act.search.run import run_search
-from causal_act.study.stage import run_trained_config
+from causal_act.study.stage import run_trained_config, with_new_field_defaults
 from causal_act.study.tables import write_tables
 from causal_act.training import trainer  # the module: a test replaces trainer.train
 from causal_act.training.resume import ResumeMismatch
@@ -56,7 +56,7 @@ def run_train(p: dict, threads: int) -> dict:
     if p.get("anchor_graph"):  # known only now: the g* its search found
         overrides["graph_anchor"] = pack_graph(load_graph(p["anchor_graph"])[0])
         planned = planned and {**planned, "graph_anchor": overrides["graph_anchor"]}
-    if planned is not None and _trained_other_config(run, planned):
+    if planned is not None and _trained_other_config(run, p["policy"], planned):
         _supersede(run)  # the preset (or the anchor) changed: train anew, keep the old run beside
     recover_dir(run / "last")  # a kill while RUN/last was being replaced: the previous set comes back
     resume = (run / "last" / "config.json").exists()  # a killed (or finished) run continues from RUN/last
@@ -133,9 +133,14 @@ EXECUTORS: dict[str, Callable[[dict, int], dict]] = {
 }
 
 
-def _trained_other_config(run: Path, policy_config: dict) -> bool:
+def _trained_other_config(run: Path, policy: str, policy_config: dict) -> bool:
+    """Whether RUN trained another config than `policy_config` (fields it predates count at their defaults)."""
     trained = run_trained_config(run)
-    return trained is not None and trained["policy_config"] != policy_config
+    if trained is None:
+        return False
+    old = with_new_field_defaults({"policy_config": trained["policy_config"]},
+                                  {"policy": policy, "policy_config": policy_config})
+    return old["policy_config"] != policy_config
 
 
 def _supersede_search_of_another_model(search_dir: Path, run: Path) -> None:
