@@ -136,6 +136,10 @@ def test_committed_study_numbers_are_read_from_the_results():
     mask = next(r for r in extras["rows"] if r["method"] == "Causal-ACT (masking only)")
     assert committed_study(ROOT / "results" / "cpu", "Causal-ACT (masking only)")["OOD"]["rate"] == \
         mask["ood"]["transfer"]  # a row outside the paper's tables: from extras.json
+    for shipped in SHIPPED_POLICIES:  # every shipped policy has its committed rows, in its own study if it names one
+        preset = json.loads((shipped.path(ROOT / "models") / "config.json").read_text())["extra"]["preset"]
+        rows = committed_study(ROOT / "results" / (shipped.study or preset), shipped.study_row)
+        assert rows is not None and rows["ID"]["rate"] > 0 and rows["OOD"]["rate"] > 0, shipped.folder
 
 
 def test_the_model_cards_rates_are_read_for_the_quickstart():

@@ -26,13 +26,14 @@ SHIPPED_OUTPUTS = Path("outputs") / "models"  # beside models/: ignored by git
 @dataclass(frozen=True)
 class ShippedPolicy:
     """One shipped model: its label in tables and pictures, its folder name in models/, the graph it is
-    evaluated under (None for ACT) and the row of the committed study (results/<preset>/table1.json) it
-    compares with."""
+    evaluated under (None for ACT) and the row of the committed study it compares with (in
+    results/<study>/table1.json or extras.json; study None: the model's preset's folder)."""
 
     label: str
     folder: str
     graph: str | None
     study_row: str
+    study: str | None = None
 
     def path(self, models_dir: str | Path = MODELS_DIR) -> Path:
         return Path(models_dir) / self.folder
@@ -40,8 +41,8 @@ class ShippedPolicy:
 
 SHIPPED_POLICIES = (
     ShippedPolicy("ACT", "act-cpu", None, "ACT"),
-    # Issue 27's configuration chosen on development seeds; its study rows are the extras of that name.
-    ShippedPolicy("Causal-ACT", "causal-act-cpu", "best", "Causal-ACT, image site from ACT (searched graph)"),
+    # Issue 27's configuration chosen on development seeds (round 3); its study rows are in results/cpu_ft.
+    ShippedPolicy("Causal-ACT", "causal-act-cpu", "best", "Causal-ACT, adapted to g* (searched graph)", "cpu_ft"),
 )
 
 

@@ -112,7 +112,8 @@ def _row(shipped: ShippedPolicy, path: Path, summaries: dict[str, dict], out: Pa
     return {"policy": shipped.label, "model": str(path), "graph": shipped.graph, "preset": preset,
             "differs_from_preset": preset_differences(meta),
             **{split: s["transferred"] for split, s in done.items()},
-            "committed": committed_study(results_root / str(preset), shipped.study_row), "card": card_rates(path)}
+            "committed": committed_study(results_root / (shipped.study or str(preset)), shipped.study_row),
+            "card": card_rates(path)}
 
 
 def film_seed(summaries: dict[str, dict], out: Path, seeds: list[int]) -> tuple[int, str]:

@@ -133,6 +133,11 @@ class Configuration:
     stem: str  # file stem of its search-vs-random table
 
 
+def search_model(model: str) -> str:
+    """The model whose search found ``model``'s g*: itself, or the one it was adapted to (``anchor_from``)."""
+    return MODELS[model].anchor_from or model
+
+
 def method_by_name(text: str) -> MethodSpec:
     """A method by its paper name or short alias (case-insensitive); ValueError naming the valid ones."""
     for m in ALL_METHODS:

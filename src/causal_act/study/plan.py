@@ -30,7 +30,15 @@ from causal_act.study.costs import (
     TRAIN_SECONDS_PER_STEP,
     format_duration,
 )
-from causal_act.study.methods import ALL_METHODS, MODELS, RUN_ORDER, MethodSpec, ModelSpec, method_by_name
+from causal_act.study.methods import (
+    ALL_METHODS,
+    MODELS,
+    RUN_ORDER,
+    MethodSpec,
+    ModelSpec,
+    method_by_name,
+    search_model,
+)
 from causal_act.study.stage import TO_RUN, Stage, plan_status, trained_config
 from causal_act.utils.provenance import machine_info
 
@@ -133,7 +141,7 @@ def plan_stages(cfg: StudyConfig) -> list[Stage]:
                           "why": f"study {preset}: final {split.upper()} row {method.name!r}, train seed {seed}"}
                 graphs = 1
                 if method.graph == "best":  # its own g*, or, adapted to another model's, that one
-                    searched = MODELS[model.anchor_from] if model.anchor_from else model
+                    searched = MODELS[search_model(model.key)]
                     deps.append(search(searched, seed))
                     params["graph_file"] = str(out / GRAPHS_DIR / f"{model_name(searched.key, seed)}.npy")
                 elif method.graph == "random":

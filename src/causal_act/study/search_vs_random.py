@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from causal_act.study.methods import PAPER_CONFIGURATION
+from causal_act.study.methods import PAPER_CONFIGURATION, search_model
 from causal_act.utils.io import atomic_path
 
 SEARCHED, RANDOM = PAPER_CONFIGURATION.searched, PAPER_CONFIGURATION.random
@@ -47,7 +47,7 @@ def search_vs_random(rows: list[dict], stages_dir: Path, searched=SEARCHED, rand
         if best is None or rand is None or not rand.get("per_graph"):
             continue
         values = [g["transferred"] for g in rand["per_graph"]]
-        diagnostics = search_diagnostics(stages_dir, searched.model, seed)
+        diagnostics = search_diagnostics(stages_dir, search_model(searched.model), seed)
         g_star = best["transferred"]["rate"]
         out.append({
             "train_seed": seed, "episodes": best["episodes"], "episodes_per_random_graph": rand["episodes"],

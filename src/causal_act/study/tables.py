@@ -26,6 +26,7 @@ from causal_act.study.methods import (
     METHOD_NAMES,
     PAPER_CONFIGURATION,
     TABLE1_METHODS,
+    search_model,
 )
 from causal_act.study.plan import STAGES_DIR
 from causal_act.study.search_vs_random import figure as search_vs_random_figure
@@ -330,7 +331,7 @@ def write_tables(out: Path, rows: list[dict], preset: str) -> dict:
     targets, other_findings = [], []
     for c in CONFIGURATIONS:
         searched = search_vs_random(rows, out / STAGES_DIR, c.searched, c.random)
-        r2 = {seed: search_diagnostics(out / STAGES_DIR, c.searched.model, seed).get("r2_loo")
+        r2 = {seed: search_diagnostics(out / STAGES_DIR, search_model(c.searched.model), seed).get("r2_loo")
               for seed in (by_name.get(c.searched.name) or {}).get("seeds", [])}
         judged = judge_targets(by_name, c.searched.name, searched, r2)
         if judged:
