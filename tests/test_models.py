@@ -123,6 +123,15 @@ def test_quickstart_part_one_at_one_episode(models, tmp_path, monkeypatch, capsy
     assert main(["quickstart", "--out", str(out), "--episodes", "1", "--workers", "1", "--models", str(models),
                  "--no-pipeline", "--no-videos"]) == 0
     assert "| Causal-ACT (" in capsys.readouterr().out
+    # A newer clone ships another Causal-ACT under the same name: its old evaluations are moved aside, not refused.
+    newer = write_tiny_models(tmp_path / "newer")
+    make_checkpoint(newer / "causal-act-cpu", CausalACTPolicy,
+                    CausalACTConfig(**{**TINY, "hidden_dim": 16}, graph_granularity="token"))
+    assert main(["quickstart", "--out", str(out), "--episodes", "1", "--workers", "1", "--models", str(newer),
+                 "--no-pipeline", "--no-videos"]) == 0
+    assert "held the evaluation of an older causal-act-cpu" in capsys.readouterr().out
+    assert len(list((out / "shipped" / "causal-act-cpu").glob("distractors.superseded-*"))) == 1
+    assert not list((out / "shipped" / "act-cpu").glob("*.superseded-*"))  # the same ACT resumed
 
 
 def test_committed_study_numbers_are_read_from_the_results():

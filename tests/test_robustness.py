@@ -29,7 +29,7 @@ from causal_act._gl import GL_LIBRARIES
 from causal_act.cli.main import main
 from causal_act.data.hdf5 import DatasetError, Episode, write_episode
 from causal_act.data.training_set import load_demonstrations, split_episodes
-from causal_act.evaluation.rollout import evaluate
+from causal_act.evaluation.rollout import evaluate, supersede_evaluation_of_another_checkpoint
 from causal_act.policies.act import ACTConfig, ACTPolicy
 from causal_act.policies.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from causal_act.policies.keys import ACTION, OBS_QPOS
@@ -796,7 +796,6 @@ def test_a_torn_line_in_recording_jsonl_does_not_swallow_the_next_record(tmp_pat
 
 
 def test_eval_out_of_another_checkpoint_is_refused_and_a_study_moves_it_aside(tmp_path, capsys):
-    from causal_act.study import stages as S
 
     first, second = make_checkpoint(tmp_path / "a", tiny_config()), make_checkpoint(tmp_path / "b",
                                                                                      tiny_config(hidden_dim=16))
@@ -810,9 +809,9 @@ def test_eval_out_of_another_checkpoint_is_refused_and_a_study_moves_it_aside(tm
     assert f"{out} holds the evaluation of another checkpoint ({first}" in err and len(err.strip().splitlines()) == 1
     assert (out / "summary.json").read_text() == summary and len(read_jsonl(out / "episodes.jsonl")) == 1
     # The same checkpoint resumes there; a study whose model was trained again moves the old folder aside.
-    S._supersede_evaluation_of_another_model(out, first)
+    supersede_evaluation_of_another_checkpoint(out, first)
     assert out.is_dir()
-    S._supersede_evaluation_of_another_model(out, second)
+    supersede_evaluation_of_another_checkpoint(out, second)
     assert not out.exists() and len(list(tmp_path.glob("eval.superseded-*"))) == 1
 
 

@@ -30,7 +30,7 @@ from causal_act.study.stage import (
     plan_status,
 )
 from causal_act.study.tables import t_interval, write_tables
-from causal_act.utils.io import read_jsonl
+from causal_act.utils.io import read_jsonl, supersede
 
 from conftest import SMALL
 from test_training import TINY
@@ -322,7 +322,7 @@ def test_a_superseded_training_is_moved_aside_not_deleted(tmp_path):
     # A field added after the run trained counts at its default (what the run trained), at any other value not.
     assert not S._trained_other_config(run, "causal-act", {"graph_granularity": "element", "graph_anchor": None})
     assert S._trained_other_config(run, "causal-act", {"graph_granularity": "element", "graph_anchor": "AA=="})
-    S._supersede(run)
+    supersede(run)
     assert not run.exists()
     (old,) = (tmp_path / "runs").glob("causal_s0.superseded-*")
     assert (old / "last" / "config.json").is_file()

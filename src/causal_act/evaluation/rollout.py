@@ -40,7 +40,7 @@ from causal_act.evaluation.stats import rate_with_interval
 from causal_act.policies.causal_act.graph_io import as_graph_array, describe_graph
 from causal_act.policies.checkpoint import CONFIG_FILE, MODEL_FILE, load_checkpoint, read_checkpoint_metadata
 from causal_act.seeds import OOD_SCENE, SEED_RANGES, purpose_of
-from causal_act.utils.io import append_jsonl, file_sha256, write_json_atomic
+from causal_act.utils.io import append_jsonl, file_sha256, supersede, write_json_atomic
 from causal_act.utils.provenance import provenance
 from causal_act.utils.workers import TaskRunner
 
@@ -214,6 +214,17 @@ def evaluation_of_another_checkpoint(folder: Path, ckpt_sha: str, config_sha: st
         return None
     if summary.get("ckpt_sha256") != ckpt_sha or summary.get("ckpt_config_sha256", config_sha) != config_sha:
         return summary
+    return None
+
+
+def supersede_evaluation_of_another_checkpoint(eval_dir: str | Path, ckpt: str | Path) -> Path | None:
+    """An evaluation folder (or one of its random:N subfolders) of another checkpoint than ``ckpt`` (one since
+    retrained, or a shipped model since replaced) is moved aside (`utils.io.supersede`); its new name, or None."""
+    eval_dir = Path(eval_dir)
+    identity = checkpoint_identity(resolve_checkpoint(ckpt))
+    folders = [eval_dir, *(d for d in eval_dir.iterdir() if d.is_dir())] if eval_dir.is_dir() else []
+    if any(evaluation_of_another_checkpoint(folder, *identity) for folder in folders):
+        return supersede(eval_dir)
     return None
 
 

@@ -23,7 +23,13 @@ from tqdm import tqdm
 
 from causal_act.evaluation.graphs import resolve_graphs
 from causal_act.evaluation.ledger import resumed_records
-from causal_act.evaluation.rollout import EPISODES_FILE, VIDEO_DIR, evaluate, load_policy
+from causal_act.evaluation.rollout import (
+    EPISODES_FILE,
+    VIDEO_DIR,
+    evaluate,
+    load_policy,
+    supersede_evaluation_of_another_checkpoint,
+)
 from causal_act.evaluation.shipped import MODELS_DIR, SHIPPED_POLICIES, ShippedPolicy
 from causal_act.policies.checkpoint import read_checkpoint_metadata
 from causal_act.seeds import ID_SCENE, OOD_SCENE, SEED_RANGES
@@ -78,7 +84,7 @@ def run_showcase(out: str | Path, episodes: int = DEFAULT_EPISODES, workers: int
         return [(str(paths[shipped.folder]), shipped.graph, scene, job_seeds, str(folder / shipped.folder / scene),
                  filmed, ood_log, reason) for shipped in SHIPPED_POLICIES for scene, _ in SCENES]
 
-    evaluations = jobs(out, seeds, 0, why)
+    evaluations = _set_aside_older_models(jobs(out, seeds, 0, why))
     workers = min(workers, len(evaluations))
     pin = (torch_threads, (1,)) if workers > 1 else (None, ())  # pool workers share the cores: one thread each
     with TaskRunner(workers, *pin) as tasks:
@@ -87,7 +93,8 @@ def run_showcase(out: str | Path, episodes: int = DEFAULT_EPISODES, workers: int
             summaries = {s["out_dir"]: s for s in tasks.run(evaluate_shipped, evaluations)}
         seed, chosen_by = film_seed(summaries, out, seeds)
         if videos:
-            list(tasks.run(evaluate_shipped, jobs(out / FILM_DIR, [seed], 1, f"{why}: the film of seed {seed}")))
+            film = jobs(out / FILM_DIR, [seed], 1, f"{why}: the film of seed {seed}")
+            list(tasks.run(evaluate_shipped, _set_aside_older_models(film)))
     rows = [_row(shipped, paths[shipped.folder], summaries, out, results_root) for shipped in SHIPPED_POLICIES]
     table = showcase_table(rows, seeds)
     result: dict[str, Any] = {"table": table, "rows": rows, "seeds": {"first": seeds[0], "count": len(seeds)},
@@ -102,6 +109,17 @@ def run_showcase(out: str | Path, episodes: int = DEFAULT_EPISODES, workers: int
     (out / TABLE_FILE).write_text(table + "\n")
     write_json_atomic(out / RESULT_FILE, result)
     return result
+
+
+def _set_aside_older_models(jobs: list[tuple]) -> list[tuple]:
+    """The jobs, after moving aside each evaluation folder left by an older model of the same name (a shipped
+    model since replaced, e.g. by a `git pull`): it would not resume, and nothing written is deleted."""
+    for job in jobs:
+        ckpt, folder = job[0], job[4]
+        moved = supersede_evaluation_of_another_checkpoint(folder, ckpt)
+        if moved is not None:
+            print(f"{folder} held the evaluation of an older {Path(ckpt).name}: moved to {moved}")
+    return jobs
 
 
 def _row(shipped: ShippedPolicy, path: Path, summaries: dict[str, dict], out: Path, results_root: Path) -> dict:

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import shutil
 from dataclasses import asdict, replace
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable
 
@@ -18,11 +17,10 @@ import torch
 
 from causal_act.evaluation.graphs import evaluate_graphs, resolve_graphs
 from causal_act.evaluation.rollout import (
-    checkpoint_identity,
-    evaluation_of_another_checkpoint,
     file_sha256,
     load_policy,
     resolve_checkpoint,
+    supersede_evaluation_of_another_checkpoint,
 )
 from causal_act.policies.causal_act.graph import pack_graph
 from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, load_graph
@@ -33,7 +31,7 @@ from causal_act.study.stage import run_trained_config, with_new_field_defaults
 from causal_act.study.tables import write_tables
 from causal_act.training import trainer  # the module: a test replaces trainer.train
 from causal_act.training.resume import ResumeMismatch
-from causal_act.utils.io import atomic_path, recover_dir, write_json_atomic
+from causal_act.utils.io import atomic_path, recover_dir, supersede, write_json_atomic
 
 RATES = ("touched", "lifted", "transferred")
 
@@ -57,7 +55,7 @@ def run_train(p: dict, threads: int) -> dict:
         overrides["graph_anchor"] = pack_graph(load_graph(p["anchor_graph"])[0])
         planned = planned and {**planned, "graph_anchor": overrides["graph_anchor"]}
     if planned is not None and _trained_other_config(run, p["policy"], planned):
-        _supersede(run)  # the preset (or the anchor) changed: train anew, keep the old run beside
+        supersede(run)  # the preset (or the anchor) changed: train anew, keep the old run beside
     recover_dir(run / "last")  # a kill while RUN/last was being replaced: the previous set comes back
     resume = (run / "last" / "config.json").exists()  # a killed (or finished) run continues from RUN/last
     cfg = trainer.TrainConfig(data=Path(p["data"]), out=run, policy=p["policy"], preset=p["preset"], seed=p["seed"],
@@ -66,7 +64,7 @@ def run_train(p: dict, threads: int) -> dict:
     try:
         summary = trainer.train(cfg, progress=False)
     except ResumeMismatch:  # RUN trained on other data (the study's --episodes changed): train anew, keep it beside
-        _supersede(run)
+        supersede(run)
         resume = False
         summary = trainer.train(replace(cfg, resume=False), progress=False)
     return {**summary, "resumed": resume, "run": str(run)}
@@ -101,7 +99,7 @@ def run_eval(p: dict, threads: int) -> dict:
     graphs = resolve_graphs(p["graph_spec"], policy) if p["graph_spec"] else [(None, None)]
     first, last = p["seeds"]
     out = Path(p["eval_dir"])
-    _supersede_evaluation_of_another_model(out, policy.ckpt_dir)
+    supersede_evaluation_of_another_checkpoint(out, policy.ckpt_dir)
     summaries, _ = evaluate_graphs(policy, p["scene"], range(first, last + 1), out, graphs, workers=max(1, threads),
                                    videos=0, ood_log=p["ood_log"], why=p["why"], progress=False)
     first_summary = summaries[0]
@@ -151,22 +149,7 @@ def _supersede_search_of_another_model(search_dir: Path, run: Path) -> None:
     except (OSError, ValueError, KeyError):
         return
     if searched != file_sha256(resolve_checkpoint(run) / MODEL_FILE)[:16]:
-        _supersede(search_dir)
-
-
-def _supersede_evaluation_of_another_model(eval_dir: Path, ckpt: Path) -> None:
-    """An evaluation folder (or one of its random:N subfolders) left by a model since retrained is moved aside."""
-    identity = checkpoint_identity(ckpt)
-    folders = [eval_dir, *(d for d in eval_dir.iterdir() if d.is_dir())] if eval_dir.is_dir() else []
-    if any(evaluation_of_another_checkpoint(folder, *identity) for folder in folders):
-        _supersede(eval_dir)
-
-
-def _supersede(path: Path) -> None:
-    """Move a stale output folder aside (never delete results): PATH -> PATH.superseded-<UTC time>."""
-    if path.exists():
-        stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-        path.rename(path.with_name(f"{path.name}.superseded-{stamp}"))
+        supersede(search_dir)
 
 
 def _pooled(rates: list[dict]) -> dict:

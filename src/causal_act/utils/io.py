@@ -11,6 +11,7 @@ import os
 import re
 import shutil
 import threading
+from datetime import datetime, timezone
 from pathlib import Path
 
 TMP_SUFFIX = ".partial"
@@ -107,6 +108,16 @@ def recover_dir(path: str | Path) -> None:
 
 def _sibling(path: Path, suffix: str) -> Path:
     return path.with_name(path.name + suffix)
+
+
+def supersede(path: str | Path) -> Path | None:
+    """Move a stale output folder aside (never delete results): PATH -> PATH.superseded-<UTC time>; its new
+    name, or None when PATH does not exist."""
+    path = Path(path)
+    if not path.exists():
+        return None
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    return path.rename(path.with_name(f"{path.name}.superseded-{stamp}"))
 
 
 def file_sha256(path: str | Path) -> str:
