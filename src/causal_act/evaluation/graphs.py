@@ -24,6 +24,7 @@ import torch
 
 from causal_act.evaluation.graph_spec import parse_graph_spec
 from causal_act.evaluation.rollout import LoadedPolicy, evaluate, load_policy, note
+from causal_act.policies.causal_act.graph import pack_graph
 from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, as_graph_array, load_graph
 from causal_act.utils.io import write_json_atomic
 
@@ -61,7 +62,8 @@ def resolve_graphs(spec: str, policy: "LoadedPolicy | str | Path") -> list[tuple
         raise ValueError(f"--graph best: {path} is a {side['granularity']!r} graph but the policy in {ckpt_dir} "
                          f"uses {config.graph_granularity!r} graphs of shape {shape}")
     searched = side.get("ckpt_sha256")
-    if searched is not None and searched != policy.weights_sha:
+    adapted = getattr(config, "graph_anchor", None) == pack_graph(g)  # trained on this very graph (round 3)
+    if searched is not None and searched != policy.weights_sha and not adapted:
         note(f"warning: {path} was searched with another checkpoint ({side.get('checkpoint')}) than {ckpt_dir}")
     return [("best", g.astype(np.float32))]
 

@@ -128,7 +128,8 @@ def _row(shipped: ShippedPolicy, path: Path, summaries: dict[str, dict], out: Pa
     meta = read_checkpoint_metadata(path)
     preset = (meta.get("extra") or {}).get("preset")
     return {"policy": shipped.label, "model": str(path), "graph": shipped.graph, "preset": preset,
-            "differs_from_preset": preset_differences(meta),
+            # A shipped model whose row is in a study of its own configuration differs from it in nothing.
+            "differs_from_preset": {} if shipped.study else preset_differences(meta),
             **{split: s["transferred"] for split, s in done.items()},
             "committed": committed_study(results_root / (shipped.study or str(preset)), shipped.study_row),
             "card": card_rates(path)}
