@@ -625,7 +625,8 @@ def test_the_headline_rows_run_first_and_the_tables_keep_the_papers_order(tmp_pa
         *METHOD_NAMES, "Causal-ACT (masking only)", "Causal-ACT, image site (searched graph)",
         "Causal-ACT, image site (random graph)", "Causal-ACT, image site (full graph)",
         "Causal-ACT, image site from ACT (searched graph)", "Causal-ACT, image site from ACT (random graph)",
-        "Causal-ACT, image site from ACT (full graph)"]  # the paper's, then the extras
+        "Causal-ACT, image site from ACT (full graph)", "Causal-ACT, adapted to g* (searched graph)",
+        "Causal-ACT, adapted to g* (random graph)", "Causal-ACT, adapted to g* (full graph)"]  # the paper's, extras
 
 
 def test_the_masking_only_row_is_an_extra_on_seed_0_outside_the_papers_tables(tmp_path, fake_stages):
@@ -732,7 +733,7 @@ def test_search_vs_random_places_the_searched_graph_among_the_random_ones(tmp_pa
     # The image-site configuration is placed among its own random graphs, with its own search's diagnostics.
     from causal_act.study.methods import CONFIGURATIONS
 
-    paper, image_site, fine_tuned = CONFIGURATIONS
+    paper, image_site, fine_tuned, adapted = CONFIGURATIONS
     assert (paper.searched.alias, paper.random.alias, paper.full.alias) == ("causal", "random", "full")
     img, random_img, stem = image_site.searched, image_site.random, image_site.stem
     assert (img.alias, random_img.alias, stem) == ("img", "random_img", "search_vs_random_img")
@@ -745,6 +746,16 @@ def test_search_vs_random_places_the_searched_graph_among_the_random_ones(tmp_pa
     assert search_vs_random(img_rows, tmp_path / "stages") == []  # not the paper's rows
     [rec_img] = search_vs_random(img_rows, tmp_path / "stages", img, random_img)
     assert rec_img["percentile"] == 0.75 and rec_img["search_r2_loo"] == 0.4 and rec_img["kept_fraction"] == 0.3
+    # The configuration adapted to its g*: its random graphs run on the model it was searched on, and its search's
+    # diagnostics are that model's search.
+    anc, random_anc = adapted.searched, adapted.random
+    assert (anc.model, random_anc.model, adapted.stem) == ("causal_anc", "causal_ft3k", "search_vs_random_anc")
+    (tmp_path / "stages" / "search-causal_ft3k_s0.json").write_text(json.dumps(
+        {"result": {"diagnostics": {"r2_loo": 0.25, "best_graph_kept_fraction": 0.0875}}}))
+    anc_rows = [{**r, "method": {"Causal-ACT": anc.name, "Causal-ACT (random graph)": random_anc.name}[r["method"]]}
+                for r in rows]
+    [rec_anc] = search_vs_random(anc_rows, tmp_path / "stages", anc, random_anc)
+    assert rec_anc["search_r2_loo"] == 0.25 and rec_anc["kept_fraction"] == 0.0875
 
 
 def _transfer_cell(per_seed: dict[int, float]) -> dict:
