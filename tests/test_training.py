@@ -158,9 +158,12 @@ def test_a_resumed_auto_run_keeps_the_precision_it_started_with(dataset, tmp_pat
     from causal_act.training import trainer
 
     run = tmp_path / "run"
+    # "auto" is decided by timing bf16 against fp32: fixed here, so that the test does not depend on the load.
+    monkeypatch.setattr(trainer, "resolve_precision", lambda *a, **k: ("fp32", "measured"))
     train(_cfg(dataset, run, steps=3), progress=False)
     started = json.loads((run / "run.json").read_text())["plan"]["precision"]
-    other = {"fp32": "bf16", "bf16": "fp32"}[started]
+    assert started == "fp32"
+    other = "bf16"
     monkeypatch.setattr(trainer, "resolve_precision", lambda *a, **k: (other, "measured again"))
     plan = trainer.Plan(_cfg(dataset, run, steps=6, resume=True))
     assert plan.precision == started and "run.json" in plan.precision_reason
