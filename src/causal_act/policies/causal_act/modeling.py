@@ -124,6 +124,8 @@ class CausalACTPolicy(ACTPolicy):
             raise TypeError(f"CausalACTPolicy needs a CausalACTConfig; got {type(config).__name__}")
         super().__init__(config, load_backbone_weights=load_backbone_weights)
         self.config: CausalACTConfig
+        anchor = config.anchor_graph()  # unpacked once, not on every training step
+        self._anchor = None if anchor is None else torch.from_numpy(anchor).float()  # (*graph_shape)
 
     # ------------------------------------------------------------------------------------------------------
     # Graphs.
@@ -153,9 +155,8 @@ class CausalACTPolicy(ACTPolicy):
             u = torch.rand((n, *self.graph_shape()), generator=generator)  # (n, *graph_shape)
             g = (u < p.view(n, *([1] * len(self.graph_shape())))).float()
             g = g if batch is not None else g[0]
-        anchor = self.config.anchor_graph()
-        if anchor is not None:  # the anchor's bits are kept by every graph
-            g = torch.maximum(g, torch.from_numpy(anchor).float())
+        if self._anchor is not None:  # the anchor's bits are kept by every graph
+            g = torch.maximum(g, self._anchor)
         return g
 
     def expand_graph(self, graph: Any, batch_size: int | None = None) -> Tensor:
