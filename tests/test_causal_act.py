@@ -615,6 +615,24 @@ def test_an_anchored_graph_keeps_the_anchors_bits_in_every_training_graph_and_dr
     assert (only.sample_graph(5) == torch.from_numpy(anchor).float()).all()  # graph_p = 0: the anchor itself
 
 # ----------------------------------------------------------------------------------------------------------
+
+
+def test_within_an_anchor_every_training_graph_is_a_random_part_of_it():
+    anchor = np.zeros((3, 4), dtype=np.uint8)
+    anchor[1, 2] = anchor[0, 0] = anchor[2, 3] = 1
+    cfg = tiny_config(graph_granularity="token", graph_sampling="per_sample", graph_p=0.5, graph_p_max=1.0,
+                      graph_anchor=pack_graph(anchor), graph_anchor_mode="within")
+    cfg.validate()
+    policy = CausalACTPolicy(cfg, load_backbone_weights=False)
+    g = policy.sample_graph(4000, generator=torch.Generator().manual_seed(0))  # (4000, 3, 4)
+    assert (g[:, torch.from_numpy(anchor == 0)] == 0).all()  # never a bit outside the anchor
+    inside = g[:, torch.from_numpy(anchor == 1)]  # (4000, 3)
+    assert abs(inside.mean().item() - 0.75) < 0.02  # each kept at a probability uniform in [0.5, 1]
+    assert 0.2 < (inside.sum(dim=1) == 3).float().mean().item() < 0.6  # the whole anchor among the draws
+    with pytest.raises(ValueError, match="graph_anchor_mode"):
+        tiny_config(graph_granularity="token", graph_anchor_mode="within").validate()  # no anchor
+    with pytest.raises(ValueError, match="graph_anchor_mode"):
+        tiny_config(graph_granularity="token", graph_anchor=pack_graph(anchor), graph_anchor_mode="and").validate()
 # Paired designs, fixed proposals and the lcb rule.
 # ----------------------------------------------------------------------------------------------------------
 def seed_dependent_reward(shape, needed, irrelevant_noise=0.0):

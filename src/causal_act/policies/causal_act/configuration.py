@@ -20,6 +20,7 @@ from causal_act.presets import PRESET_NAMES, PRESETS
 GRAPH_ENCODINGS = ("tokens", "add", "none")
 GRAPH_SAMPLINGS = ("per_batch", "per_sample")
 GRAPH_SITES = ("features", "image")
+GRAPH_ANCHOR_MODES = ("union", "within")
 # Granularities whose bits each switch off whole cells (what an image-site graph can mask).
 CELL_GRANULARITY_KINDS = ("token", "grid")
 
@@ -52,6 +53,10 @@ class CausalACTConfig(ACTConfig):
             whose kept bits every training graph keeps: training graphs are anchor OR random. Set to a searched
             g*, it adapts a trained model to g* and to the graphs around it (g* itself at graph_p = 0), so
             that the graph it is run under at test time is one it has seen (issue 27's "anchored" stage).
+        graph_anchor_mode: how the anchor shapes the training graphs. "union": anchor OR random (above).
+            "within": anchor AND random, so every training graph is a random part of the anchor (each of its
+            bits kept at the graph's keep probability, no other bit ever): the model learns to act on g*
+            with any of its cells missing, so that it does not lean on what one kept cell shows.
         graph_site: where g acts. "features" (the paper): on the projected feature map after the backbone.
             "image": each cell's bit also blanks that cell's patch of the image before the backbone (the
             patch of pixels that maps onto the cell: 15 x 16 pixels for an 8 x 10 grid at 120 x 160; blanked
@@ -65,6 +70,7 @@ class CausalACTConfig(ACTConfig):
     graph_p: float = 0.5
     graph_p_max: float | None = None
     graph_anchor: str | None = None
+    graph_anchor_mode: str = "union"
     graph_site: str = "features"
 
     def validate(self) -> None:
@@ -81,7 +87,7 @@ class CausalACTConfig(ACTConfig):
                 f"CausalACTConfig.graph_granularity: {exc} (valid forms: {list(GRANULARITIES)})"
             ) from None
         for name, choices in (("graph_encoding", GRAPH_ENCODINGS), ("graph_sampling", GRAPH_SAMPLINGS),
-                              ("graph_site", GRAPH_SITES)):
+                              ("graph_site", GRAPH_SITES), ("graph_anchor_mode", GRAPH_ANCHOR_MODES)):
             if getattr(self, name) not in choices:
                 raise ValueError(f"CausalACTConfig.{name} must be one of {list(choices)}; got {getattr(self, name)!r}")
         if not _is_number(self.graph_p) or not 0.0 <= self.graph_p < 1.0:
@@ -95,6 +101,8 @@ class CausalACTConfig(ACTConfig):
             )
         if self.graph_anchor is not None:
             self.anchor_graph()  # a ValueError naming the field if it is not a packed graph of graph_shape()
+        elif self.graph_anchor_mode != "union":
+            raise ValueError(f"CausalACTConfig.graph_anchor_mode={self.graph_anchor_mode!r} needs a graph_anchor")
         if self.graph_site == "image" and parse_granularity(self.graph_granularity)[0] not in CELL_GRANULARITY_KINDS:
             raise ValueError(
                 "CausalACTConfig.graph_site='image' blanks whole image patches, so graph_granularity must be "

@@ -155,7 +155,9 @@ class CausalACTPolicy(ACTPolicy):
             u = torch.rand((n, *self.graph_shape()), generator=generator)  # (n, *graph_shape)
             g = (u < p.view(n, *([1] * len(self.graph_shape())))).float()
             g = g if batch is not None else g[0]
-        if self._anchor is not None:  # the anchor's bits are kept by every graph
+        if self._anchor is not None and self.config.graph_anchor_mode == "within":  # a random part of the anchor
+            g = torch.minimum(g, self._anchor)
+        elif self._anchor is not None:  # "union": the anchor's bits are kept by every graph
             g = torch.maximum(g, self._anchor)
         return g
 
