@@ -517,3 +517,45 @@ def test_backbone_width_validation():
         tiny_config(backbone="resnet10", backbone_init="imagenet", norm="frozen_bn")
     with pytest.raises(ValueError, match="backbone"):
         tiny_config(backbone="resnet34")
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Random Erasing with the local background (an augmentation of training images).
+# --------------------------------------------------------------------------------------------------------------
+def test_an_erased_rectangle_is_filled_with_the_patch_beside_it():
+    from causal_act.policies.act.modeling import erase_rectangles
+
+    x = torch.arange(2 * 3 * 20 * 30, dtype=torch.float32).view(2, 3, 20, 30)  # every pixel distinct
+    y = erase_rectangles(x, 1, (3, 6), generator=torch.Generator().manual_seed(4))
+    assert y.shape == x.shape and not torch.equal(x, y)
+    for b in range(2):
+        changed = (y[b] != x[b]).any(dim=0).nonzero()  # (n, 2): the rectangle's pixels
+        (r0, c0), (r1, c1) = changed.min(dim=0).values.tolist(), changed.max(dim=0).values.tolist()
+        assert 3 <= r1 - r0 + 1 <= 6 and 3 <= c1 - c0 + 1 <= 6  # one rectangle of an allowed size ...
+        assert len(changed) == (r1 - r0 + 1) * (c1 - c0 + 1)
+        patch = y[b, :, r0:r1 + 1, c0:c1 + 1]  # ... filled with a same-size patch of the image next to it
+        h, w = r1 - r0 + 1, c1 - c0 + 1
+        beside = [x[b, :, r0 + dr:r1 + 1 + dr, c0 + dc:c1 + 1 + dc] for dr, dc in ((-h, 0), (h, 0), (0, -w), (0, w))
+                  if 0 <= r0 + dr and r1 + dr < 20 and 0 <= c0 + dc and c1 + dc < 30]
+        assert any(torch.equal(patch, p) for p in beside)
+    again = erase_rectangles(x, 1, (3, 6), generator=torch.Generator().manual_seed(4))
+    assert torch.equal(y, again)  # a seeded generator: the same rectangles
+    many = erase_rectangles(x, 40, (1, 4), generator=torch.Generator().manual_seed(0))
+    assert set(many.unique().tolist()) <= set(x.unique().tolist())  # only the image's own pixels
+
+
+def test_image_erasing_acts_on_training_images_only():
+    cfg = tiny_config(image_erasing=6, image_erasing_size=(4, 10))
+    model = make_model(cfg)
+    batch = make_batch(cfg)
+    model.train()
+    torch.manual_seed(0)
+    erased = model.preprocess(batch)[OBS_IMAGE]
+    model.eval()
+    assert torch.equal(model.preprocess(batch)[OBS_IMAGE], make_model(tiny_config()).preprocess(batch)[OBS_IMAGE])
+    assert not torch.equal(erased, model.preprocess(batch)[OBS_IMAGE])
+    assert ACTConfig.from_dict(cfg.to_dict()) == cfg  # the size survives a JSON round trip as a tuple
+    for bad in ({"image_erasing": -1}, {"image_erasing_size": (0, 3)}, {"image_erasing_size": (9, 5)},
+                {"image_erasing_size": (4, 65)}):
+        with pytest.raises(ValueError, match="image_erasing"):
+            tiny_config(**bad)

@@ -88,6 +88,12 @@ class ACTConfig:
         weight_decay: AdamW weight decay.
         betas: AdamW (beta1, beta2).
         batch_size: training minibatch size.
+        image_erasing: Random Erasing (Zhong et al. 2020) of each training image, in train mode only: this
+            many rectangles per image (0: none, ACT), placed uniformly, each filled with the patch beside it
+            (the local background; `modeling.erase_rectangles`), so the policy learns that a small thing
+            appearing or going is not a reason to act otherwise.
+        image_erasing_size: (smallest, largest) side of an erased rectangle in pixels of `image_size`, each
+            side drawn uniformly from it.
     """
 
     # Input pipeline.
@@ -129,6 +135,8 @@ class ACTConfig:
     weight_decay: float = 1e-4
     betas: tuple[float, float] = field(default=(0.9, 0.999))
     batch_size: int = 8
+    image_erasing: int = 0
+    image_erasing_size: tuple[int, int] = field(default=(4, 12))
 
     def __post_init__(self) -> None:
         # JSON gives lists; store tuples so that configs compare equal after a round trip.
@@ -136,6 +144,8 @@ class ACTConfig:
             self.image_size = tuple(self.image_size)
         if isinstance(self.betas, list):
             self.betas = tuple(self.betas)
+        if isinstance(self.image_erasing_size, list):
+            self.image_erasing_size = tuple(self.image_erasing_size)
         self.validate()
 
     # ------------------------------------------------------------------------------------------------------
@@ -191,6 +201,13 @@ class ACTConfig:
         for i, b in enumerate(self.betas):
             if not _is_number(b) or not 0.0 <= b < 1.0:
                 raise ValueError(f"ACTConfig.betas[{i}] must be in [0, 1); got {b!r}")
+
+        _check_int("image_erasing", self.image_erasing, minimum=0)
+        size = self.image_erasing_size
+        if (not isinstance(size, tuple) or len(size) != 2 or not all(_is_int(v) for v in size)
+                or not 1 <= size[0] <= size[1] <= min(self.image_size)):
+            raise ValueError("ACTConfig.image_erasing_size must be (smallest, largest) side in pixels, ints with "
+                             f"1 <= smallest <= largest <= {min(self.image_size)}; got {size!r}")
 
         _check_int("backbone_width", self.backbone_width, minimum=8)
         if self.backbone_width % 8 != 0:

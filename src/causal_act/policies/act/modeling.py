@@ -60,6 +60,35 @@ def as_float_tensor(mask: Any) -> Tensor:
     return m if m.is_floating_point() else m.float()
 
 
+def erase_rectangles(x: Tensor, n: int, size: tuple[int, int], generator: torch.Generator | None = None) -> Tensor:
+    """Random Erasing with the local background: ``n`` rectangles in each image of ``x`` (B, C, H, W), sides
+    drawn uniformly from ``size`` = (smallest, largest) pixels, placed uniformly, each filled with the patch of
+    its own size next to it (one of the four neighbours, at random; clipped at the image's border), so that a
+    small object under a rectangle goes and one beside it may appear. Where rectangles overlap the last one's
+    fill wins. Draws from ``generator`` (None: torch's global RNG)."""
+    b, c, h, w = x.shape
+    lo, hi = size
+    kw = {"generator": generator, "device": x.device}
+    sides = torch.randint(lo, hi + 1, (2, b, n), **kw)  # (2, B, n): heights, widths
+    top = (torch.rand(b, n, **kw) * (h - sides[0] + 1)).long()  # (B, n)
+    left = (torch.rand(b, n, **kw) * (w - sides[1] + 1)).long()  # (B, n)
+    direction = torch.randint(0, 4, (b, n), **kw)  # (B, n): the neighbour above, below, left or right
+    dy = torch.where(direction == 0, -sides[0], torch.where(direction == 1, sides[0], 0))  # (B, n)
+    dx = torch.where(direction == 2, -sides[1], torch.where(direction == 3, sides[1], 0))  # (B, n)
+    rows = torch.arange(h, device=x.device).view(1, 1, h, 1)
+    cols = torch.arange(w, device=x.device).view(1, 1, 1, w)
+    t, lft = top[..., None, None], left[..., None, None]  # (B, n, 1, 1)
+    inside = ((rows >= t) & (rows < t + sides[0][..., None, None])
+              & (cols >= lft) & (cols < lft + sides[1][..., None, None]))  # (B, n, H, W)
+    order = torch.arange(1, n + 1, device=x.device).view(1, n, 1, 1)
+    which = (inside * order).amax(dim=1)  # (B, H, W): 0 outside every rectangle, else the last one's k + 1
+    k = (which - 1).clamp_min(0).flatten(1)  # (B, H*W)
+    src_r = (rows.view(1, h, 1) + dy.gather(1, k).view(b, h, w)).clamp(0, h - 1)  # (B, H, W)
+    src_c = (cols.view(1, 1, w) + dx.gather(1, k).view(b, h, w)).clamp(0, w - 1)  # (B, H, W)
+    src = torch.where(which > 0, src_r * w + src_c, rows.view(1, h, 1) * w + cols.view(1, 1, w))  # (B, H, W)
+    return x.flatten(2).gather(2, src.flatten(1)[:, None].expand(b, c, h * w)).view(b, c, h, w)  # (B, C, H, W)
+
+
 def check_feature_mask(mask: Tensor, full_shape: Sequence[int], name: str = "feature_mask", hint: str = "") -> None:
     """ValueError naming both shapes unless `mask` broadcasts to the feature map `full_shape` (B, D, H', W')."""
     full = tuple(int(v) for v in full_shape)
@@ -773,6 +802,8 @@ class ACTPolicy(nn.Module):
             x = image.float()
         else:
             raise ValueError(f"batch[{OBS_IMAGE!r}] must be uint8 or float; got {image.dtype}")
+        if self.training and self.config.image_erasing:  # an augmentation: training images only
+            x = erase_rectangles(x, self.config.image_erasing, self.config.image_erasing_size)
         return (x - self.image_mean) / self.image_std  # (B, 3, H, W)
 
     def preprocess(self, batch: Mapping[str, Tensor]) -> dict[str, Tensor]:
