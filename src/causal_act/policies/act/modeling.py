@@ -75,17 +75,13 @@ def erase_rectangles(x: Tensor, n: int, size: tuple[int, int], generator: torch.
     direction = torch.randint(0, 4, (b, n), **kw)  # (B, n): the neighbour above, below, left or right
     dy = torch.where(direction == 0, -sides[0], torch.where(direction == 1, sides[0], 0))  # (B, n)
     dx = torch.where(direction == 2, -sides[1], torch.where(direction == 3, sides[1], 0))  # (B, n)
-    rows = torch.arange(h, device=x.device).view(1, 1, h, 1)
-    cols = torch.arange(w, device=x.device).view(1, 1, 1, w)
-    t, lft = top[..., None, None], left[..., None, None]  # (B, n, 1, 1)
-    inside = ((rows >= t) & (rows < t + sides[0][..., None, None])
-              & (cols >= lft) & (cols < lft + sides[1][..., None, None]))  # (B, n, H, W)
-    order = torch.arange(1, n + 1, device=x.device).view(1, n, 1, 1)
-    which = (inside * order).amax(dim=1)  # (B, H, W): 0 outside every rectangle, else the last one's k + 1
-    k = (which - 1).clamp_min(0).flatten(1)  # (B, H*W)
-    src_r = (rows.view(1, h, 1) + dy.gather(1, k).view(b, h, w)).clamp(0, h - 1)  # (B, H, W)
-    src_c = (cols.view(1, 1, w) + dx.gather(1, k).view(b, h, w)).clamp(0, w - 1)  # (B, H, W)
-    src = torch.where(which > 0, src_r * w + src_c, rows.view(1, h, 1) * w + cols.view(1, 1, w))  # (B, H, W)
+    src = torch.arange(h * w, device=x.device).view(1, h, w).repeat(b, 1, 1)  # (B, H, W): each pixel's source
+    rows, cols = torch.arange(h, device=x.device), torch.arange(w, device=x.device)
+    for i, (hs, ws, t, lft, oy, ox) in enumerate(zip(*(v.tolist() for v in (sides[0], sides[1], top, left, dy, dx)))):
+        for k in range(n):  # in order, so the last rectangle's fill wins where they overlap
+            rr = (rows[t[k]:t[k] + hs[k]] + oy[k]).clamp(0, h - 1)  # (hs,) source rows
+            cc = (cols[lft[k]:lft[k] + ws[k]] + ox[k]).clamp(0, w - 1)  # (ws,) source columns
+            src[i, t[k]:t[k] + hs[k], lft[k]:lft[k] + ws[k]] = rr[:, None] * w + cc[None, :]
     return x.flatten(2).gather(2, src.flatten(1)[:, None].expand(b, c, h * w)).view(b, c, h, w)  # (B, C, H, W)
 
 
