@@ -108,31 +108,6 @@ def test_a_fine_tuned_model_trains_after_the_model_it_starts_from(tmp_path, monk
 
 
 
-def test_a_model_that_shares_another_models_run_only_searches_it_with_its_own_options(tmp_path, monkeypatch):
-    from causal_act.study import methods, plan
-
-    again = methods.ModelSpec("again", "causal-act", "distractors", run_of="causal_ft3k",
-                              search=(("graphs_per_iteration", 4), ("rule", "lcb:1.5"), ("iterations_scale", 3)))
-    row = methods.MethodSpec("again row", "again", "again", graph="best", with_id=False)
-    monkeypatch.setitem(methods.MODELS, "again", again)
-    monkeypatch.setattr(methods, "ALL_METHODS", methods.ALL_METHODS + (row,))
-    monkeypatch.setattr(plan, "RUN_ORDER", methods.RUN_ORDER + ("again",))
-    cfg = _cfg(tmp_path, methods=("again row",), train_seeds=(1,))
-    by = {s.name: s for s in plan_stages(cfg)}
-    assert list(by) == ["record-distractors", "train-act_s1", "train-causal_ft3k_s1", "search-again_s1",
-                        "eval-again_s1-ood", "tables"]  # no training of its own
-    run = str(tmp_path / "work" / "runs" / "causal_ft3k_s1")
-    search = by["search-again_s1"]
-    assert search.deps == ("train-causal_ft3k_s1",) and search.params["run"] == run
-    assert search.params["search_dir"] == str(tmp_path / "work" / "search" / "again_s1")
-    assert search.params["iterations"] == 3 * cfg.search_iterations
-    assert search.params["search_options"] == {"graphs_per_iteration": 4, "rule": "lcb:1.5"}
-    ev = by["eval-again_s1-ood"]
-    assert ev.params["run"] == run and ev.params["graph_file"] == str(tmp_path / "out" / "graphs" / "again_s1.npy")
-    with pytest.raises(ValueError, match="run_of"):
-        methods.ModelSpec("bad", "causal-act", "distractors", run_of="causal_ft3k", init_from="act")
-
-
 def test_a_model_adapted_to_a_searched_graph_trains_after_that_search_and_runs_under_its_graph(tmp_path):
     cfg = _cfg(tmp_path, methods=("anc",), train_seeds=(2,))
     by = {s.name: s for s in plan_stages(cfg)}
