@@ -41,13 +41,6 @@ class ModelSpec:
     # Every training graph keeps the searched g* of this model (same training seed; `train --graph-anchor`), and
     # the model's searched row runs under that g*.
     anchor_from: str | None = None
-    # No training of its own: the trained run of this model, searched with this spec's own search options.
-    run_of: str | None = None
-
-    def __post_init__(self):
-        if self.run_of is not None and (self.overrides or self.init_from or self.anchor_from):
-            raise ValueError(f"model {self.key!r}: run_of shares another model's training, so it takes no "
-                             "overrides, init_from or anchor_from of its own")
 
 
 @dataclass(frozen=True)
@@ -138,11 +131,6 @@ class Configuration:
     random: MethodSpec
     full: MethodSpec
     stem: str  # file stem of its search-vs-random table
-
-
-def run_model(model: str) -> str:
-    """The model whose training run ``model`` uses: itself, or the one whose run it shares (``run_of``)."""
-    return MODELS[model].run_of or model
 
 
 def search_model(model: str) -> str:

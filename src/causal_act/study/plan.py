@@ -37,7 +37,6 @@ from causal_act.study.methods import (
     MethodSpec,
     ModelSpec,
     method_by_name,
-    run_model,
     search_model,
 )
 from causal_act.study.stage import TO_RUN, Stage, plan_status, trained_config
@@ -78,9 +77,6 @@ def plan_stages(cfg: StudyConfig) -> list[Stage]:
     episode_s = EPISODE_SECONDS[preset]
     stages: dict[str, Stage] = {}
 
-    def run_dir(model: str, seed: int) -> Path:  # a model's training run (shared with another's: `run_of`)
-        return work / "runs" / model_name(run_model(model), seed)
-
     def add(name: str, kind: str, params: dict, deps=(), cost=0.0, outputs=()) -> str:
         if name not in stages:
             stages[name] = Stage(name, kind, params, tuple(deps), round(float(cost), 1), tuple(str(p) for p in outputs),
@@ -95,10 +91,8 @@ def plan_stages(cfg: StudyConfig) -> list[Stage]:
                    cost=RECORD_SECONDS_PER_EPISODE * cfg.episodes, outputs=[data])
 
     def train(model: ModelSpec, seed: int) -> str:
-        if model.run_of is not None:  # no training of its own: the other model's
-            return train(MODELS[model.run_of], seed)
         name = model_name(model.key, seed)
-        run = run_dir(model.key, seed)
+        run = work / "runs" / name
         steps = cfg.train_steps()
         overrides = {**cfg.overrides, **dict(model.overrides)}
         params = {"model": name, "policy": model.policy, "preset": preset, "seed": seed, "steps": cfg.steps,
@@ -110,7 +104,7 @@ def plan_stages(cfg: StudyConfig) -> list[Stage]:
             source = MODELS[model.init_from]
             deps.append(train(source, seed))
             steps = max(1, round(steps * model.steps_fraction))
-            params.update(steps=steps, init_from=str(run_dir(source.key, seed) / "best"))
+            params.update(steps=steps, init_from=str(work / "runs" / model_name(source.key, seed) / "best"))
         if model.anchor_from is not None:  # its training graphs keep that model's searched g*
             deps.append(search(MODELS[model.anchor_from], seed))
             params["anchor_graph"] = str(out / GRAPHS_DIR / f"{model_name(model.anchor_from, seed)}.npy")
@@ -123,7 +117,7 @@ def plan_stages(cfg: StudyConfig) -> list[Stage]:
         graph = out / GRAPHS_DIR / f"{name}.npy"
         options = dict(model.search)
         iterations = cfg.search_iterations * options.pop("iterations_scale", 1)
-        params = {"model": name, "run": str(run_dir(model.key, seed)), "iterations": iterations,
+        params = {"model": name, "run": str(work / "runs" / name), "iterations": iterations,
                   "seed_start": cfg.search_seeds()[0], "search_dir": str(work / "search" / name),
                   "graph": str(graph), "ood_log": str(out / OOD_LOG_FILE)}
         if options:  # only then: the paper's searches keep their parameters (and so their results)
@@ -140,7 +134,7 @@ def plan_stages(cfg: StudyConfig) -> list[Stage]:
             for split, scene in splits:
                 deps = [train(model, seed)]
                 params = {"method": method.name, "train_seed": seed, "split": split, "scene": scene,
-                          "run": str(run_dir(model.key, seed)), "graph_spec": method.graph,
+                          "run": str(work / "runs" / model_name(model.key, seed)), "graph_spec": method.graph,
                           "seeds": [cfg.eval_seeds()[0], cfg.eval_seeds()[-1]],
                           "eval_dir": str(work / "evals" / f"{method.alias}_s{seed}_{split}"),
                           "file": str(eval_file(out, method, seed, split)), "ood_log": str(out / OOD_LOG_FILE),
