@@ -17,6 +17,8 @@ from causal_act.policies.causal_act.graph import (
     graph_to_cells,
     grid_block_slices,
     pack_graph,
+    patch_grid,
+    refine_graph,
     sample_graph,
     unpack_graph,
 )
@@ -30,7 +32,7 @@ from causal_act.search.intervention import _loo_r2
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-GRANULARITIES = ["element", "token", "channel", "grid:2x3"]
+GRANULARITIES = ["element", "token", "channel", "grid:2x3", "patch:10x14"]
 
 
 def tiny_config(**changes) -> CausalACTConfig:
@@ -100,6 +102,24 @@ def test_graph_shapes():
         graph_shape("cells", FS)
     with pytest.raises(ValueError, match="granularity must be one of"):
         graph_shape("grid:2by3", FS)
+    assert graph_shape("patch:10x14", FS) == (10, 14)  # 2 x 2 patches a cell
+    assert graph_shape("patch:5x14", FS) == (5, 14)  # 1 x 2
+    with pytest.raises(ValueError, match="whole patches"):
+        graph_shape("patch:8x14", FS)
+    with pytest.raises(ValueError, match="must divide the 8 feature channels"):
+        graph_shape("patch:15x7", FS)  # 3 patches a cell
+
+
+def test_refined_token_graph_keeps_the_same_cells():
+    cells = (np.random.default_rng(0).random(FS[1:]) < 0.5).astype(np.uint8)
+    fine = refine_graph(cells, "patch:10x14", FS)
+    assert fine.shape == (10, 14)
+    np.testing.assert_array_equal(expand_graph(fine, "patch:10x14", FS), expand_graph(cells, "token", FS))
+    np.testing.assert_array_equal(refine_graph(cells, "token", FS), cells)
+    with pytest.raises(ValueError, match="token graph of shape"):
+        refine_graph(cells[:2], "patch:10x14", FS)
+    with pytest.raises(ValueError, match="refines to"):
+        refine_graph(cells, "grid:2x3", FS)
 
 
 @pytest.mark.parametrize("granularity", GRANULARITIES)
@@ -122,6 +142,12 @@ def test_expand_graph_shapes_and_meaning(granularity):
         torch.testing.assert_close(e[0], g[None].expand(FS))
     elif granularity == "channel":
         torch.testing.assert_close(e[0], g[:, None, None].expand(FS))
+    elif granularity.startswith("patch"):  # 2 x 2 patches a cell, in the cell's 4 groups of 2 channels
+        for p, q in np.ndindex(2, 2):
+            group = e[0, 2 * (2 * p + q): 2 * (2 * p + q) + 2]  # (2, H', W')
+            torch.testing.assert_close(group, g[p::2, q::2][None].expand(2, 5, 7))
+        torch.testing.assert_close(patch_grid(eb, granularity)[:, 0], gb)  # read back exactly
+        np.testing.assert_array_equal(patch_grid(en, granularity)[:, 0], gb.numpy())
     # Fraction kept per cell.
     cells = graph_to_cells(eb)
     assert cells.shape == FS[1:]
@@ -566,10 +592,33 @@ def test_image_site_graph_hides_dropped_patches_from_the_whole_model(granularity
     assert not torch.allclose(policy.predict_chunk(batch, graph=kept), policy.predict_chunk(changed, graph=kept))
 
 
+def test_a_patch_graph_keeps_the_rest_of_its_cell_and_sees_only_the_kept_patches():
+    # One patch of a cell dropped: its pixels cannot reach the actions, its neighbour patch in the same cell can;
+    # a patch graph that keeps whole cells computes exactly what the token graph of those cells computes.
+    config = tiny_config(graph_granularity="patch:6x8", graph_site="image", graph_encoding="add")
+    policy = make_model(config).eval()
+    token_policy = make_model(config.replace(graph_granularity="token")).eval()  # the same weights
+    batch = obs_only(make_batch(config, batch_size=1))
+    g = policy.full_graph()
+    g[3, 5] = 0  # the lower right patch of cell (1, 2)
+    for (rows, cols), changes in (((slice(48, 64), slice(80, 96)), False), ((slice(32, 48), slice(64, 80)), True)):
+        changed = {**batch, OBS_IMAGE: batch[OBS_IMAGE].clone()}
+        changed[OBS_IMAGE][:, :, rows, cols] = 255 - changed[OBS_IMAGE][:, :, rows, cols]
+        same = torch.equal(policy.predict_chunk(batch, graph=g), policy.predict_chunk(changed, graph=g))
+        assert same is not changes
+    cells = (np.random.default_rng(1).random((3, 4)) < 0.5).astype(np.float32)
+    cells[0, 0] = 1
+    fine = torch.from_numpy(refine_graph(cells, "patch:6x8", config.feature_shape()))
+    torch.testing.assert_close(policy.predict_chunk(batch, graph=fine),
+                               token_policy.predict_chunk(batch, graph=torch.from_numpy(cells)))
+
+
 def test_image_site_needs_a_cell_granularity():
     for granularity in ("element", "channel"):
         with pytest.raises(ValueError, match="graph_site='image'"):
             tiny_config(graph_granularity=granularity, graph_site="image").validate()
+    with pytest.raises(ValueError, match="needs graph_site='image'"):
+        tiny_config(graph_granularity="patch:6x8", graph_site="features").validate()
     with pytest.raises(ValueError, match="graph_site"):
         tiny_config(graph_granularity="token", graph_site="pixels").validate()
 
@@ -676,6 +725,30 @@ def test_unpaired_authors_search_cannot_see_through_seed_difficulty():
     reward = seed_dependent_reward(shape, NEEDED, irrelevant_noise=5.0)
     diag = search.run(lambda g, e: reward([(g, e)])[0], iterations=240)
     assert diag["r2_loo"] < 0.1
+
+
+def test_a_search_within_a_support_proposes_and_keeps_only_its_bits():
+    # The coarse-to-fine search's second step: the support holds the needed bits and a few others; nothing
+    # outside it is ever proposed or kept, and inside it the fit finds the needed bits as a search over all does.
+    shape = (4, 5)
+    support = np.zeros(shape, dtype=np.uint8)
+    for c in NEEDED + [(0, 0), (3, 4)]:
+        support[c] = 1
+    search = TargetedInterventionSearch(shape, graphs_per_iteration=4, keep_probability=0.5, rule="lcb:2",
+                                        support=support)
+    search.run(seed_dependent_reward(shape, NEEDED, irrelevant_noise=5.0), iterations=60, batch=True)
+    assert not (search.graphs() * (1 - support)).any()  # never outside the support
+    assert 0.4 < search.graphs()[:, support.astype(bool)].mean() < 0.6  # inside it, the design's 0.5
+    best = search.best_graph()
+    assert all(best[c] == 1 for c in NEEDED) and best.sum() <= len(NEEDED) + 1 and not (best * (1 - support)).any()
+    effects = search.effects()
+    assert not np.asarray(effects["w"])[support == 0].any() and not np.asarray(effects["se"])[support == 0].any()
+    assert search.settings()["support"] == pack_graph(support)
+    np.testing.assert_array_equal(search.probabilities(), 0.5 * support)
+    with pytest.raises(ValueError, match="support has shape"):
+        TargetedInterventionSearch(shape, support=support[:3])
+    with pytest.raises(ValueError, match="keeps no bit"):
+        TargetedInterventionSearch(shape, support=np.zeros(shape))
 
 
 def test_paired_search_resumes_from_its_trace_to_the_same_answer(tmp_path):

@@ -14,6 +14,7 @@ from causal_act.cli.main import main
 from causal_act.evaluation.policy_runner import PolicyRunner
 from causal_act.policies.act import ACTConfig, ACTPolicy
 from causal_act.policies.causal_act import CausalACTConfig, CausalACTPolicy, expand_graph
+from causal_act.policies.causal_act.graph import unpack_graph
 from causal_act.policies.causal_act.graph_io import load_graph
 from causal_act.policies.checkpoint import save_checkpoint
 from causal_act.policies.keys import ACTION, OBS_QPOS
@@ -207,6 +208,34 @@ def test_paired_search_runs_every_graph_of_an_iteration_on_its_seeds(tmp_path):
     assert header["graphs_per_iteration"] == 3 and header["keep_probability"] == 0.5
     g, meta = load_graph(tmp_path / "s" / "graph_best_grid1x2.npy", expected_shape=(2, 2))  # the policy's cells
     np.testing.assert_array_equal(g, np.repeat(np.array(meta["search_graph"], dtype=np.uint8), 2, axis=0))
+
+
+def test_a_patch_search_within_a_token_graph_runs_only_inside_its_cells(tmp_path, capsys):
+    # The coarse-to-fine search's second step from the CLI: a patch:4x4 policy (2 x 2 patches in each of its
+    # 2 x 2 cells) searched within a token graph that keeps two cells; the support is written at patch level.
+    run = make_checkpoint(tmp_path / "patch", CausalACTPolicy,
+                          CausalACTConfig(**TINY, graph_granularity="patch:4x4", graph_site="image",
+                                          graph_encoding="add"))
+    np.save(tmp_path / "cells.npy", np.array([[1, 0], [0, 1]], dtype=np.uint8))
+    out = tmp_path / "s"
+    assert main(["search", "--ckpt", str(run), "--iterations", "2", "--graphs-per-iteration", "2",
+                 "--keep-probability", "0.5", "--rule", "lcb:1", "--workers", "1", "--out", str(out),
+                 "--within", str(tmp_path / "cells.npy"), "--ood-log", str(tmp_path / "ood.jsonl")]) == 0
+    support, _ = load_graph(out / "support.npy", expected_shape=(4, 4))
+    np.testing.assert_array_equal(support, np.kron([[1, 0], [0, 1]], np.ones((2, 2), dtype=np.uint8)))
+    trace = read_jsonl(out / "trace.jsonl")
+    assert trace[0]["support"]  # a resumed search must search within the same support
+    graphs = [unpack_graph(t, (4, 4)) for line in trace[1:] for t in line["graphs"]]
+    assert len(graphs) == 4 and not any((g * (1 - support)).any() for g in graphs)
+    best, _ = load_graph(out / "graph_best.npy", expected_shape=(4, 4))
+    assert not (best * (1 - support)).any()
+    for name in ("graph_view.png", "graph_heatmap.png"):
+        assert (out / name).stat().st_size > 0
+    np.save(tmp_path / "bad.npy", np.ones((3, 3), dtype=np.uint8))
+    assert main(["search", "--ckpt", str(run), "--iterations", "1", "--out", str(tmp_path / "b"),
+                 "--within", str(tmp_path / "bad.npy"), "--ood-log", str(tmp_path / "ood.jsonl")]) != 0
+    assert "bad.npy: a graph of shape (3, 3) is neither this search's (4, 4) nor a token graph (2, 2)" \
+        in capsys.readouterr().err
 
 
 # --------------------------------------------------------------------------------------------------------------

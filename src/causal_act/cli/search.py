@@ -46,6 +46,9 @@ def add_subcommands(sub) -> None:
                    help="propose every graph iid Bernoulli(P) instead of sigmoid(w / T) (a designed experiment)")
     p.add_argument("--rule", default="positive",
                    help="fit -> g*: 'positive' (1[w > 0], the paper) or 'lcb:Z' (keep a bit only if w > Z s.e.)")
+    p.add_argument("--within", type=Path, default=None, metavar="G.npy",
+                   help="propose only graphs inside this one (a coarse-to-fine search's second step: e.g. a token "
+                        "search's g* for a patch:RxC policy, refined to its patches; written to OUT/support.npy)")
     p.add_argument("--why", default="unspecified", help="why the clean (OOD test) scene is used (logged)")
     p.set_defaults(func=cmd_search)
 
@@ -59,7 +62,7 @@ def cmd_search(args) -> int:
         workers=args.workers, out_dir=args.out, query_every=args.query_every,
         temporal_ensemble=args.temporal_ensemble, allow_test_scene=args.allow_test_scene, ood_log=args.ood_log,
         why=args.why, granularity=args.granularity, graphs_per_iteration=args.graphs_per_iteration,
-        keep_probability=args.keep_probability, rule=args.rule,
+        keep_probability=args.keep_probability, rule=args.rule, within=args.within,
     )
     d = s["diagnostics"]
     r2 = "n/a" if d["r2_loo"] is None else f"{d['r2_loo']:.3f}"

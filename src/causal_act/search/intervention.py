@@ -17,6 +17,12 @@ a time: how much of the within-seed variation of held-out seeds the graph's bits
 experiment that keeps every bit's variance, so every bit stays identifiable (the adaptive proposals fix the
 bits they learn about, and then their effects can no longer be told apart).
 
+A support (``support``, a graph of the same shape) restricts the search to its kept bits: every proposal is
+drawn as above and then ANDed with the support, so the bits outside it are always 0, their columns of the fit
+are 0 and their w and standard errors are 0, and no rule keeps them. It is the second step of a coarse-to-fine
+search: a coarse search's g*, refined to a finer graph space (`graph.refine_graph`), is the support of a search
+that asks which parts of the kept cells the task needs.
+
 Rules from the fit to g* (``rule``): "positive" (the paper, 1[w > 0]) or "lcb:Z" (keep bit i only if
 w_i - Z * se_i > 0: the returns show, at about Z standard errors, that the task needs it; a bit whose effect
 cannot be told from 0, a distractor the task never looks at, is dropped).
@@ -61,7 +67,7 @@ logger = logging.getLogger(__name__)
 TRACE_FORMAT = 1
 _HEADER_KEYS = ("graph_shape", "temperature", "alpha", "episodes_per_iteration", "seed")
 # Settings a trace records only when they differ from the defaults (so that older traces still resume).
-_OPTIONAL_KEYS = {"graphs_per_iteration": 1, "keep_probability": None, "rule": "positive"}
+_OPTIONAL_KEYS = {"graphs_per_iteration": 1, "keep_probability": None, "rule": "positive", "support": None}
 # Largest graph a primal (d x d) fit is run for: paired designs and standard errors need it.
 MAX_PRIMAL_DIM = 4096
 
@@ -96,6 +102,7 @@ class TargetedInterventionSearch:
             fitted within seeds; see the module docstring). 1 = the authors' search.
         keep_probability: None (adaptive proposals, sigmoid(w / T)) or p: every proposal iid Bernoulli(p).
         rule: "positive" (g* = 1[w > 0], the paper) or "lcb:Z" (keep a bit only if w > Z standard errors).
+        support: None, or a binary graph of `graph_shape`: proposals keep only its bits (module docstring).
     """
 
     def __init__(
@@ -108,6 +115,7 @@ class TargetedInterventionSearch:
         graphs_per_iteration: int = 1,
         keep_probability: float | None = None,
         rule: str = "positive",
+        support: Any = None,
     ) -> None:
         shape = tuple(int(v) for v in graph_shape)
         if not shape or any(v < 1 for v in shape):
@@ -127,6 +135,14 @@ class TargetedInterventionSearch:
         if keep_probability is not None and (not _finite(keep_probability) or not 0 < keep_probability < 1):
             raise ValueError(f"keep_probability must be None or a number in (0, 1); got {keep_probability!r}")
         self.rule_z = parse_rule(rule)
+        if support is not None:
+            support = np.asarray(support)
+            if support.shape != shape:
+                raise ValueError(f"support has shape {support.shape}; this search's graphs have shape {shape}")
+            check_binary(support, "support")
+            if not support.any():
+                raise ValueError("support keeps no bit: a search within it has nothing to ask")
+        self.support = None if support is None else support.astype(np.uint8)
         self.graph_shape = shape
         self.dim = int(np.prod(shape))
         if (graphs_per_iteration > 1 or self.rule_z is not None) and self.dim > MAX_PRIMAL_DIM:
@@ -167,14 +183,17 @@ class TargetedInterventionSearch:
         out = {"graph_shape": list(self.graph_shape), "temperature": self.temperature, "alpha": self.alpha,
                "episodes_per_iteration": self.episodes_per_iteration, "seed": self.seed}
         mine = {"graphs_per_iteration": self.graphs_per_iteration, "keep_probability": self.keep_probability,
-                "rule": self.rule}
+                "rule": self.rule, "support": None if self.support is None else pack_graph(self.support)}
         return out | {k: v for k, v in mine.items() if v != _OPTIONAL_KEYS[k]}
 
     def probabilities(self) -> np.ndarray:
-        """P(g_i = 1) of the next proposal, shaped like a graph: sigmoid(w_i / T), or keep_probability."""
+        """P(g_i = 1) of the next proposal, shaped like a graph: sigmoid(w_i / T), or keep_probability (0 outside
+        the support)."""
         if self.keep_probability is not None:
-            return np.full(self.graph_shape, self.keep_probability)
-        return _sigmoid(self.w / self.temperature).reshape(self.graph_shape)
+            p = np.full(self.graph_shape, self.keep_probability)
+        else:
+            p = _sigmoid(self.w / self.temperature).reshape(self.graph_shape)
+        return p if self.support is None else p * self.support
 
     def propose(self, j: int = 0) -> np.ndarray:
         """Graph j of the next iteration (uint8, `graph_shape`); the same graph until `record` is called."""
@@ -260,8 +279,12 @@ class TargetedInterventionSearch:
         self.w = x.T @ a - x_mean * a.sum()  # (d,)
         self.intercept = float(y_mean - x_mean @ self.w)
         self.r2_loo = _loo_r2(k, y, self.alpha)
-        if self.rule_z is not None:
-            self.w_se = _ridge_se(x - x_mean, y - y_mean, self.alpha, self.w, n_absorbed=1)
+        if self.rule_z is not None:  # w is exactly 0 outside the support (its columns are 0); so is its s.e.
+            cols = self._fitted_columns()
+            se = _ridge_se((x - x_mean)[:, cols], y - y_mean, self.alpha, self.w[cols], n_absorbed=1)
+            self.w_se = None if se is None else np.zeros(self.dim)
+            if se is not None:
+                self.w_se[cols] = se
 
     def _fit_within_groups(self) -> None:
         """Ridge of return on graph with a fixed effect per (iteration, episode) group, in the primal form."""
@@ -275,12 +298,22 @@ class TargetedInterventionSearch:
             sums = np.zeros((counts.size, *v.shape[1:]))
             np.add.at(sums, inverse, v)
             return v - (sums / counts.reshape(-1, *([1] * (v.ndim - 1))))[inverse]
-        xc, yc = centred(x), centred(y)  # (n, d), (n,)
-        a = xc.T @ xc + self.alpha * np.eye(self.dim)  # (d, d)
-        self.w = np.linalg.solve(a, xc.T @ yc)  # (d,)
+        cols = self._fitted_columns()
+        xc, yc = centred(x[:, cols]), centred(y)  # (n, d_s), (n,): d_s = the support's bits (all d without one)
+        a = xc.T @ xc + self.alpha * np.eye(xc.shape[1])  # (d_s, d_s)
+        w = np.linalg.solve(a, xc.T @ yc)  # (d_s,)
+        se = _ridge_se(xc, yc, self.alpha, w, n_absorbed=counts.size)
+        self.w = np.zeros(self.dim)
+        self.w[cols] = w  # (d,): 0 outside the support
+        self.w_se = None if se is None else np.zeros(self.dim)
+        if se is not None:
+            self.w_se[cols] = se
         self.intercept = float(y.mean() - x.mean(axis=0) @ self.w)
-        self.w_se = _ridge_se(xc, yc, self.alpha, self.w, n_absorbed=counts.size)
         self.r2_loo = _leave_one_group_out_r2(xc, yc, inverse, counts.size, self.alpha)
+
+    def _fitted_columns(self) -> np.ndarray:
+        """Indices of the bits the fit estimates: the support's (bits outside it are always 0), or every bit."""
+        return np.arange(self.dim) if self.support is None else np.flatnonzero(self.support.ravel())
 
     # ------------------------------------------------------------------------------------------------------
     # Results.
@@ -442,7 +475,7 @@ class TargetedInterventionSearch:
             if header.get(key, _OPTIONAL_KEYS.get(key)) != mine.get(key, _OPTIONAL_KEYS.get(key)):
                 raise ValueError(
                     f"search trace {trace} was written with {key}={header.get(key)!r}, but this search has "
-                    f"{key}={mine[key]!r}"
+                    f"{key}={mine.get(key, _OPTIONAL_KEYS.get(key))!r}"
                 )
         for line in lines[1:]:
             k = self.iteration

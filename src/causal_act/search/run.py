@@ -42,8 +42,14 @@ from causal_act.evaluation.rollout import (
     worker_episode,
 )
 from causal_act.evaluation.shipped import is_shipped_model, outputs_folder
-from causal_act.policies.causal_act.graph import expand_graph, graph_shape, graph_to_cells
-from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, save_graph
+from causal_act.policies.causal_act.graph import (
+    expand_graph,
+    graph_shape,
+    graph_to_cells,
+    parse_granularity,
+    refine_graph,
+)
+from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, load_graph, save_graph
 from causal_act.search.intervention import TargetedInterventionSearch
 from causal_act.seeds import OOD_SCENE, SEED_RANGES, purpose_of
 from causal_act.utils.io import append_jsonl, read_jsonl, write_json_atomic
@@ -57,6 +63,7 @@ HEATMAP_FILE = "graph_heatmap.png"
 CURVE_FILE = "search_curve.png"
 FIT_FILE = "search_fit.png"
 VIEW_FILE = "graph_view.png"  # image-site policies: the camera frame as the policy sees it under g*
+SUPPORT_FILE = "support.npy"  # a search within a support: the support, at the policy's granularity
 
 
 def training_scene(extra: dict):
@@ -120,6 +127,7 @@ def run_search(
     graphs_per_iteration: int = 1,
     keep_probability: float | None = None,
     rule: str = "positive",
+    within: "str | Path | None" = None,
     progress: bool = True,
 ) -> dict:
     """Run (or resume) the search; returns the summary (also written to out_dir/search_summary.json).
@@ -140,6 +148,10 @@ def run_search(
             input any coarser graph expands to (token, channel, grid:RxC): a few bits are identifiable from 50
             episodes where D*H'*W' bits are not. The best graph is then saved expanded to element level, as
             `graph_best_<granularity>.npy`, beside the default search's `graph_best.npy`.
+        within: a graph file (.npy) whose kept bits every proposal is restricted to (the second step of a
+            coarse-to-fine search, see `TargetedInterventionSearch`): a graph of the search's shape, or a token
+            graph (H', W') (e.g. a token search's g*) for a "patch:RxC" policy, refined to its patches. Written
+            to out_dir/support.npy at the policy's granularity (a training can anchor at it).
         out_dir: where everything goes, the best graph included; default RUN/search_<scene>, with the best graph
             in RUN (where `eval --graph best` looks); for a shipped model (models/NAME, read-only) everything in
             outputs/models/NAME/search_<scene>.
@@ -164,10 +176,11 @@ def run_search(
                          "or pass allow_test_scene / --allow-test-scene (logged to the OOD log)")
     search_granularity, to_policy_graph = _search_space(config, granularity)
     search_shape = graph_shape(search_granularity, model.feature_shape())
+    support = None if within is None else _support(within, search_granularity, search_shape, model.feature_shape())
     search = TargetedInterventionSearch(search_shape, temperature=temperature, alpha=alpha,
                                         episodes_per_iteration=episodes_per_iteration, seed=search_seed,
                                         graphs_per_iteration=graphs_per_iteration,
-                                        keep_probability=keep_probability, rule=rule)
+                                        keep_probability=keep_probability, rule=rule, support=support)
     per_iteration = graphs_per_iteration * episodes_per_iteration  # episodes run per iteration
     n_episodes = iterations * episodes_per_iteration
     seeds = [seed_start + e for e in range(n_episodes)]
@@ -191,6 +204,9 @@ def run_search(
                 "feature_shape": list(model.feature_shape()), "query": runner_kwargs,
                 "image_pipeline": pipeline.to_dict(), "search": search.settings()}
     _check_or_write_settings(out_dir / CONFIG_FILE, settings)
+    if support is not None:
+        save_graph(out_dir / SUPPORT_FILE, to_policy_graph(support), meta={
+            "granularity": config.graph_granularity, "source": str(within), "kept_fraction": float(support.mean())})
     if scene.name == OOD_SCENE and why == "unspecified":
         note("note: searching in the clean (out-of-distribution test) scene without a reason; say why (--why)")
     # Logged up front: a killed search has looked at the test scene too.
@@ -249,7 +265,8 @@ def run_search(
     n_done = search.iteration * episodes_per_iteration  # seeds used (a paired design reuses each per graph)
     search_settings = {"iterations": search.iteration, "episodes_per_iteration": episodes_per_iteration,
                        "graphs_per_iteration": graphs_per_iteration, "keep_probability": keep_probability,
-                       "rule": rule, "temperature": temperature, "alpha": alpha, "search_seed": search_seed,
+                       "rule": rule, "within": None if within is None else str(within),
+                       "temperature": temperature, "alpha": alpha, "search_seed": search_seed,
                        "seed_start": seed_start, "seed_last": seed_start + n_done - 1,
                        "scene": scene.name, "query": runner_kwargs}
     diag = {"r2_loo": diagnostics["r2_loo"], "kept_fraction": diagnostics["best_graph_kept_fraction"],
@@ -320,7 +337,10 @@ def _draw_search(out_dir: Path, frame: np.ndarray, search: TargetedInterventionS
     out_dir/graph_view.png (the frame as the policy sees it under g*)."""
     from causal_act.visualize.graphs import graph_heatmap, graph_view, search_curve, search_fit  # matplotlib
 
-    def cells(g):  # (H', W') fraction of the feature entries kept (or kept with probability p) per cell
+    def cells(g):  # (H', W') fraction of the feature entries kept (or kept with probability p) per cell;
+        # a patch graph is drawn patch by patch (its (R, C) grid splits the image evenly, as its cells do)
+        if parse_granularity(granularity)[0] == "patch":
+            return np.asarray(g, dtype=np.float64)
         return graph_to_cells(expand_graph(g, granularity, feature_shape)[0])
 
     temperature = search.temperature
@@ -345,6 +365,18 @@ def _draw_search(out_dir: Path, frame: np.ndarray, search: TargetedInterventionS
     search_curve(out_dir / CURVE_FILE, search.iteration_returns(),
                  title=f"search in {scene_name}: {search.iteration} iterations x {episodes_per_iteration} episode(s)"
                        f"; LOO R^2 {'n/a' if r2 is None else f'{r2:.2f}'}")
+
+
+def _support(within: "str | Path", granularity: str, shape: tuple[int, ...], feature_shape) -> np.ndarray:
+    """The support graph of a search (`shape`) from the file `within`: of that shape, or a token graph refined."""
+    g, _ = load_graph(within)
+    if tuple(g.shape) == tuple(shape):
+        return g
+    try:
+        return refine_graph(g, granularity, feature_shape)
+    except ValueError as exc:
+        raise ValueError(f"--within {within}: a graph of shape {tuple(g.shape)} is neither this search's {tuple(shape)} "
+                         f"nor a token graph {tuple(feature_shape[1:])} to refine ({exc})") from None
 
 
 def _search_space(config, granularity: str | None):

@@ -22,7 +22,7 @@ GRAPH_SAMPLINGS = ("per_batch", "per_sample")
 GRAPH_SITES = ("features", "image")
 GRAPH_ANCHOR_MODES = ("union", "within")
 # Granularities whose bits each switch off whole cells (what an image-site graph can mask).
-CELL_GRANULARITY_KINDS = ("token", "grid")
+CELL_GRANULARITY_KINDS = ("token", "grid", "patch")
 
 
 @dataclass
@@ -35,6 +35,10 @@ class CausalACTConfig(ACTConfig):
             "channel" (one bit per feature channel, D), or "grid:RxC" (one bit per block of an R x C partition
             of the H' x W' grid; needs R <= H', C <= W'; see `graph.py` for the split rule). Coarser graphs
             have far fewer bits, so the targeted-intervention search can identify them from 50 episodes.
+            "patch:RxC" (image site only): one bit per patch of an R x C grid of image patches finer than the
+            cells (R = a H', C = b W', e.g. "patch:16x20" = 2 x 2 patches a cell of the cpu preset's 8 x 10),
+            so that a graph can keep part of a cell's pixels (the arms' path) and drop the rest (a small object
+            beside it); a cell's features count as kept when any of its patches is.
         graph_encoding: how the model is told g (the paper's pi(a | x*g, g, ...)).
             "tokens": g, expanded to element level, gives H'*W' extra encoder tokens: the D-bit column of g
             at each cell goes through a Linear(D -> D); the token's position embedding is that cell's 2D sine
@@ -61,7 +65,8 @@ class CausalACTConfig(ACTConfig):
             "image": each cell's bit also blanks that cell's patch of the image before the backbone (the
             patch of pixels that maps onto the cell: 15 x 16 pixels for an 8 x 10 grid at 120 x 160; blanked
             = the ImageNet mean colour, 0 after normalisation), so a dropped cell cannot leak into its
-            neighbours through the backbone's receptive field. Needs a "token" or "grid:RxC" granularity.
+            neighbours through the backbone's receptive field. Needs a "token", "grid:RxC" or "patch:RxC"
+            granularity.
     """
 
     graph_granularity: str = "element"
@@ -106,8 +111,11 @@ class CausalACTConfig(ACTConfig):
         if self.graph_site == "image" and parse_granularity(self.graph_granularity)[0] not in CELL_GRANULARITY_KINDS:
             raise ValueError(
                 "CausalACTConfig.graph_site='image' blanks whole image patches, so graph_granularity must be "
-                f"'token' or 'grid:RxC'; got {self.graph_granularity!r}"
+                f"'token', 'grid:RxC' or 'patch:RxC'; got {self.graph_granularity!r}"
             )
+        if self.graph_site != "image" and parse_granularity(self.graph_granularity)[0] == "patch":
+            raise ValueError(f"CausalACTConfig.graph_granularity={self.graph_granularity!r} blanks image patches "
+                             "finer than the feature cells, so it needs graph_site='image'")
 
     def feature_shape(self) -> tuple[int, int, int]:
         """(D, H', W') of the projected feature map that g masks."""

@@ -12,12 +12,21 @@ granularity        compact shape          meaning of one bit
 ``"token"``        (H', W')               one spatial cell, all D channels (one image token)
 ``"channel"``      (D,)                   one feature channel at every cell
 ``"grid:RxC"``     (R, C)                 a block of cells of an R x C partition of the H' x W' grid
+``"patch:RxC"``    (R, C)                 one patch of an R x C grid of image patches, finer than the cells
+                                          (R = a H', C = b W'; each cell holds a x b patches). Only for an
+                                          image-site policy, whose graph blanks image patches (issue 27)
 =================  =====================  ===================================================================
 
 Grid blocks. The H' rows are split into R consecutive bands as evenly as possible, as `numpy.array_split`
 does: the first H' mod R bands get ceil(H'/R) rows, the others floor(H'/R) (H'=15, R=4 gives 4, 4, 4, 3 rows;
 W'=20, C=6 gives 4, 4, 3, 3, 3, 3 columns). Columns are split into C bands the same way. Every cell lies in
 exactly one block.
+
+Patches. A "patch:RxC" graph (R = a H', C = b W') has a bit per patch; cell (i, j) holds patches
+(i a + p, j b + q), p < a, q < b. Its element-level expansion stores patch k = p b + q of each cell in the k-th
+of a b equal groups of the cell's D channels (a b must divide D), so that the expanded mask, like every other,
+says all there is to know about g (the model reads the patches back with `patch_grid`, and a cell counts as
+kept when any of its patches is).
 
 All functions here are pure (no policy, no simulator). They accept torch tensors or numpy arrays and return the
 same kind, except `sample_graph` / `full_graph` which return torch tensors.
@@ -34,8 +43,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-GRANULARITIES = ("element", "token", "channel", "grid:RxC")
-_GRID_RE = re.compile(r"^grid:(\d+)x(\d+)$")
+GRANULARITIES = ("element", "token", "channel", "grid:RxC", "patch:RxC")
+_GRID_RE = re.compile(r"^(grid|patch):(\d+)x(\d+)$")
 
 FeatureShape = tuple[int, int, int]
 
@@ -44,7 +53,7 @@ FeatureShape = tuple[int, int, int]
 # Granularity and shapes.
 # ----------------------------------------------------------------------------------------------------------
 def parse_granularity(granularity: str) -> tuple[str, tuple[int, int] | None]:
-    """("element" | "token" | "channel", None) or ("grid", (R, C)). ValueError for anything else."""
+    """("element" | "token" | "channel", None) or ("grid" | "patch", (R, C)). ValueError for anything else."""
     if granularity in ("element", "token", "channel"):
         return granularity, None
     m = _GRID_RE.match(granularity) if isinstance(granularity, str) else None
@@ -52,10 +61,10 @@ def parse_granularity(granularity: str) -> tuple[str, tuple[int, int] | None]:
         raise ValueError(
             f"graph granularity must be one of {list(GRANULARITIES)} (e.g. 'grid:3x4'); got {granularity!r}"
         )
-    rows, cols = int(m.group(1)), int(m.group(2))
+    rows, cols = int(m.group(2)), int(m.group(3))
     if rows < 1 or cols < 1:
         raise ValueError(f"graph granularity {granularity!r}: grid rows and columns must be >= 1")
-    return "grid", (rows, cols)
+    return m.group(1), (rows, cols)
 
 
 def _check_feature_shape(feature_shape: Sequence[int]) -> FeatureShape:
@@ -76,11 +85,31 @@ def graph_shape(granularity: str, feature_shape: Sequence[int]) -> tuple[int, ..
     if kind == "channel":
         return (d,)
     rows, cols = grid  # type: ignore[misc]
+    if kind == "patch":
+        patch_split(granularity, feature_shape)  # validates R = a H', C = b W', a b | D
+        return (rows, cols)
     if rows > h or cols > w:
         raise ValueError(
             f"graph granularity {granularity!r} needs R <= H' and C <= W', but the feature grid is {h}x{w}"
         )
     return (rows, cols)
+
+
+def patch_split(granularity: str, feature_shape: Sequence[int]) -> tuple[int, int]:
+    """(a, b): the patches per cell along rows and columns of a "patch:RxC" granularity (R = a H', C = b W')."""
+    d, h, w = _check_feature_shape(feature_shape)
+    kind, grid = parse_granularity(granularity)
+    if kind != "patch":
+        raise ValueError(f"patch_split needs a 'patch:RxC' granularity; got {granularity!r}")
+    rows, cols = grid  # type: ignore[misc]
+    if rows % h or cols % w:
+        raise ValueError(f"graph granularity {granularity!r} must split each cell of the {h}x{w} feature grid "
+                         f"into whole patches (R a multiple of {h}, C of {w})")
+    a, b = rows // h, cols // w
+    if d % (a * b):
+        raise ValueError(f"graph granularity {granularity!r} has {a * b} patches a cell, which must divide the "
+                         f"{d} feature channels")
+    return a, b
 
 
 def grid_band_index(n_cells: int, n_bands: int) -> np.ndarray:
@@ -148,6 +177,16 @@ def expand_graph(g: Any, granularity: str, feature_shape: Sequence[int]) -> Any:
         out = g[:, None]  # (B', 1, H', W')
     elif kind == "channel":
         out = g[:, :, None, None]  # (B', D, 1, 1)
+    elif kind == "patch":
+        a, b = patch_split(granularity, feature_shape)
+        n = g.shape[0]
+        # (B', R, C) -> (B', a b, H', W'): group k = p b + q holds patch (i a + p, j b + q) of cell (i, j).
+        if is_torch:
+            groups = g.reshape(n, h, a, w, b).permute(0, 2, 4, 1, 3).reshape(n, a * b, h, w)
+            out = groups.repeat_interleave(d // (a * b), dim=1)  # (B', D, H', W')
+        else:
+            groups = g.reshape(n, h, a, w, b).transpose(0, 2, 4, 1, 3).reshape(n, a * b, h, w)
+            out = np.repeat(groups, d // (a * b), axis=1)  # (B', D, H', W')
     else:
         rows, cols = grid  # type: ignore[misc]
         ri, ci = grid_band_index(h, rows), grid_band_index(w, cols)
@@ -161,6 +200,33 @@ def expand_graph(g: Any, granularity: str, feature_shape: Sequence[int]) -> Any:
     if is_torch:
         return out.expand(target).contiguous()  # (B', D, H', W')
     return np.ascontiguousarray(np.broadcast_to(out, target))  # (B', D, H', W')
+
+
+def patch_grid(g_expanded: Any, granularity: str) -> Any:
+    """(B', 1, R, C) patch bits of an expanded "patch:RxC" graph (B', D, H', W'): the inverse of its expansion."""
+    n, d, h, w = g_expanded.shape
+    a, b = patch_split(granularity, (d, h, w))
+    groups = g_expanded[:, :: d // (a * b)]  # (B', a b, H', W'): the first channel of each group
+    if isinstance(groups, Tensor):
+        return groups.reshape(n, a, b, h, w).permute(0, 3, 1, 4, 2).reshape(n, 1, h * a, w * b)
+    return np.ascontiguousarray(groups.reshape(n, a, b, h, w).transpose(0, 3, 1, 4, 2).reshape(n, 1, h * a, w * b))
+
+
+def refine_graph(cells: Any, granularity: str, feature_shape: Sequence[int]) -> np.ndarray:
+    """A token graph (H', W') as a compact graph of `granularity` that keeps exactly the same cells: itself for
+    "token", each cell's patches set to the cell's bit for "patch:RxC" (to start a finer search or anchor from a
+    coarser one's g*). ValueError for other granularities or shapes."""
+    _, h, w = _check_feature_shape(feature_shape)
+    g = np.asarray(cells)
+    if g.shape != (h, w):
+        raise ValueError(f"refine_graph: expected a token graph of shape {(h, w)}; got {g.shape}")
+    kind, _ = parse_granularity(granularity)
+    if kind == "token":
+        return g.copy()
+    if kind != "patch":
+        raise ValueError(f"refine_graph: a token graph refines to 'token' or 'patch:RxC', not {granularity!r}")
+    a, b = patch_split(granularity, feature_shape)
+    return np.kron(g, np.ones((a, b), dtype=g.dtype))  # (R, C)
 
 
 def graph_to_cells(g_expanded: Any) -> Any:

@@ -22,7 +22,9 @@ How g enters the model (B = batch, D = hidden_dim, H' x W' = feature grid):
 3. With ``graph_site="image"`` (token or grid granularity) each cell's bit also blanks the cell's patch of the
    image before the backbone (`image_features`): the features of the kept cells are then computed from kept
    pixels only, so what a dropped cell shows (a distractor, say) cannot reach them through the backbone's
-   receptive field, which at cpu scale covers most of the image.
+   receptive field, which at cpu scale covers most of the image. With a "patch:RxC" granularity the bits blank
+   patches finer than the cells (read back from the expanded mask's channel groups, `graph.patch_grid`), a
+   cell's features are kept when any of its patches is, and the encoding sees each cell's patch bits.
 
 Graph sources, in every entry point (`forward`, `compute_loss`, `predict_chunk`), at most one of:
     graph=         the compact graph (keyword-only): `config.graph_shape()` (shared by the batch) or
@@ -53,7 +55,14 @@ from torch import Tensor, nn
 
 from causal_act.policies.act.modeling import ACT, ACTPolicy, as_float_tensor, check_feature_mask
 from causal_act.policies.causal_act.configuration import CausalACTConfig
-from causal_act.policies.causal_act.graph import expand_graph, full_graph, sample_graph, split_batch
+from causal_act.policies.causal_act.graph import (
+    expand_graph,
+    full_graph,
+    parse_granularity,
+    patch_grid,
+    sample_graph,
+    split_batch,
+)
 from causal_act.policies.keys import GRAPH, OBS_QPOS
 
 # Seed of the graphs drawn for eval-mode `compute_loss` calls without a graph (validation).
@@ -79,12 +88,17 @@ class CausalACT(ACT):
         if self.config.graph_site != "image" or feature_mask is None:
             return super().image_features(image, feature_mask)
         x = image  # (B, 3, H, W), normalised: 0 is the ImageNet mean colour
-        cells = feature_mask[:, :1].to(device=x.device, dtype=x.dtype)  # (B' or 1, 1, H', W'): one bit per cell
-        pixels = nn.functional.interpolate(cells, size=x.shape[-2:], mode="nearest")  # (B' or 1, 1, H, W)
+        mask = feature_mask.to(device=x.device, dtype=x.dtype)
+        if parse_granularity(self.config.graph_granularity)[0] == "patch":
+            patches = patch_grid(mask, self.config.graph_granularity)  # (B' or 1, 1, R, C): one bit per patch
+            mask = mask.amax(dim=1, keepdim=True)  # (B' or 1, 1, H', W'): a cell is kept if any patch is
+        else:
+            patches = mask[:, :1]  # (B' or 1, 1, H', W'): one bit per cell
+        pixels = nn.functional.interpolate(patches, size=x.shape[-2:], mode="nearest")  # (B' or 1, 1, H, W)
         x = x * pixels  # (B, 3, H, W)
         feats = self.input_proj(self.backbone(self._backbone_input(x)))  # (B, D, H', W')
         check_feature_mask(feature_mask, feats.shape)
-        return feats * feature_mask.to(device=feats.device, dtype=feats.dtype)
+        return feats * mask.to(dtype=feats.dtype)
 
     def build_encoder_input(
         self, obs: Mapping[str, Tensor], qpos: Tensor, latent_token: Tensor, feature_mask: Tensor | None
