@@ -375,8 +375,8 @@ def _support(within: "str | Path", granularity: str, shape: tuple[int, ...], fea
     try:
         return refine_graph(g, granularity, feature_shape)
     except ValueError as exc:
-        raise ValueError(f"--within {within}: a graph of shape {tuple(g.shape)} is neither this search's {tuple(shape)} "
-                         f"nor a token graph {tuple(feature_shape[1:])} to refine ({exc})") from None
+        raise ValueError(f"--within {within}: a graph of shape {tuple(g.shape)} is neither this search's "
+                         f"{tuple(shape)} nor a token graph {tuple(feature_shape[1:])} to refine ({exc})") from None
 
 
 def _search_space(config, granularity: str | None):
