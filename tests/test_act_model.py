@@ -559,3 +559,67 @@ def test_image_erasing_acts_on_training_images_only():
                 {"image_erasing_size": (4, 65)}):
         with pytest.raises(ValueError, match="image_erasing"):
             tiny_config(**bad)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Static-object erasing (issue 27): the demonstrations' small objects that never move, erased in training images.
+# --------------------------------------------------------------------------------------------------------------
+def _table_frames(n=30, seed=0):
+    """n frames (64 x 64) of a grey table with a yellow 4 x 4 square that never moves and a red one placed anew
+    in each frame (as the target cube is in each episode)."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    frames = np.full((n, 64, 64, 3), 100, np.uint8)
+    frames[:, 10:14, 20:24] = (230, 230, 40)
+    for f in frames:
+        r, c = rng.integers(30, 58, size=2)
+        f[r:r + 4, c:c + 4] = (220, 30, 30)
+    return frames
+
+
+def test_static_objects_are_what_lies_in_the_same_pixels_of_every_frame():
+    import numpy as np
+
+    from causal_act.data.static_objects import static_objects_of
+
+    objects = static_objects_of(_table_frames())
+    assert objects.count == 1 and objects.sizes() == [16]  # the yellow square, not the red one
+    assert (objects.labels[10:14, 20:24] == 1).all()
+    np.testing.assert_array_equal(objects.fill[10:14, 20:24], np.full((4, 4, 3), 100))  # the table around it
+    with pytest.raises(ValueError, match="uint8"):
+        static_objects_of(_table_frames().astype(np.float32))
+
+
+def test_static_erasing_replaces_the_objects_where_they_show_in_training_images_only():
+    import numpy as np
+
+    from causal_act.data.static_objects import static_objects_of
+
+    cfg = tiny_config(static_erasing=1.0)
+    model = make_model(cfg)
+    batch = make_batch(cfg)
+    frames = _table_frames(n=31)
+    image = torch.from_numpy(frames[:2]).permute(0, 3, 1, 2).contiguous()  # (2, 3, 64, 64)
+    image[1, :, 10:12, 20:24] = 0  # an arm over half of the square in the second image
+    batch[OBS_IMAGE] = image
+    model.train()
+    with pytest.raises(ValueError, match="set_static_objects"):
+        model.preprocess(batch)
+    model.set_static_objects(static_objects_of(frames))
+    erased = model.preprocess(batch)[OBS_IMAGE]
+    plain = make_model(tiny_config()).preprocess(batch)[OBS_IMAGE]
+    changed = (erased != plain).any(dim=1)  # (2, 64, 64)
+    assert changed[0].sum() == 16 and changed[0, 10:14, 20:24].all()  # the whole square, nothing else
+    assert changed[1].sum() == 8 and changed[1, 12:14, 20:24].all()  # only where the square still shows
+    model.eval()
+    assert torch.equal(model.preprocess(batch)[OBS_IMAGE], plain)
+    assert not any(k.startswith("static") for k in model.state_dict())  # training state, not weights
+    none = make_model(tiny_config(static_erasing=0.0))
+    none.set_static_objects(static_objects_of(frames))
+    none.train()
+    assert torch.equal(none.preprocess(batch)[OBS_IMAGE], plain)
+    for bad in (-0.1, 1.5, "half"):
+        with pytest.raises(ValueError, match="static_erasing"):
+            tiny_config(static_erasing=bad)
+    assert np.isclose(ACTConfig.from_dict(cfg.to_dict()).static_erasing, 1.0)

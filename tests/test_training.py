@@ -252,10 +252,13 @@ def test_init_from_starts_causal_act_as_the_act_it_came_from(dataset, tmp_path):
     from causal_act.policies.causal_act.graph import pack_graph
     anchor = pack_graph(np.eye(*causal.graph_shape(), dtype=np.uint8))
     train(_cfg(dataset, tmp_path / "anchored", policy="causal-act", steps=2, init_from=tmp_path / "causal" / "last",
-               overrides={**TINY, **IMAGE_SITE, "graph_p": 0.0, "graph_p_max": 1.0, "graph_anchor": anchor}),
+               overrides={**TINY, **IMAGE_SITE, "graph_p": 0.0, "graph_p_max": 1.0, "graph_anchor": anchor,
+                          "static_erasing": 0.5}),
           progress=False)
     run = json.loads((tmp_path / "anchored" / "run.json").read_text())
     assert run["init_from"]["zeroed"] == [] and run["policy_config"]["graph_anchor"] == anchor
+    # ... with static-object erasing too (a training option): the objects found in its training episodes' frames
+    assert run["policy_config"]["static_erasing"] == 0.5 and run["plan"]["static_objects"]["count"] >= 0
 
 
 def test_init_from_another_network_or_dataset_is_a_clear_error(dataset, tmp_path):

@@ -24,6 +24,7 @@ from accelerate import Accelerator
 from torch import nn
 from tqdm import tqdm
 
+from causal_act.data.static_objects import find_static_objects
 from causal_act.data.training_set import (
     ChunkSampler,
     load_demonstrations,
@@ -169,6 +170,9 @@ class Plan:
         self.schedule = Schedule(**{**sched.to_dict(), **changes})
         self.total_steps = self.schedule.total_steps(len(self.train_eps), pc.batch_size)
         self.stats = normalization_stats(self.demos, self.train_eps)
+        # static_erasing's objects, found in the training episodes' frames (again, the same, when a run resumes)
+        self.static_objects = find_static_objects(self.demos, self.train_eps) \
+            if getattr(pc, "static_erasing", 0) else None
         # channels_last made a cpu step 1.8x faster in fp32 (bench/train_speed.py) and helps bf16 too.
         self.channels_last = cfg.channels_last if cfg.channels_last is not None else not torch.cuda.is_available()
         started = _started_precision(cfg)
@@ -201,6 +205,8 @@ class Plan:
             "precision": self.precision, "precision_reason": self.precision_reason,
             "channels_last": self.channels_last,
             "schedule": self.schedule.to_dict(),
+            **({"static_objects": {"count": self.static_objects.count, "pixels": self.static_objects.sizes()}}
+               if self.static_objects is not None else {}),
             **({"init_from": str(self.cfg.init_from)} if self.cfg.init_from is not None else {}),
         }
 
@@ -209,6 +215,8 @@ def _build(plan: Plan, seed: int):
     torch.manual_seed(seed)
     model = make_policy(plan.cfg.policy, plan.policy_config)
     model.set_normalization(plan.stats)
+    if plan.static_objects is not None:
+        model.set_static_objects(plan.static_objects)
     if plan.channels_last:
         model = model.to(memory_format=torch.channels_last)
     return model

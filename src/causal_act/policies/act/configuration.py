@@ -94,6 +94,10 @@ class ACTConfig:
             appearing or going is not a reason to act otherwise.
         image_erasing_size: (smallest, largest) side of an erased rectangle in pixels of `image_size`, each
             side drawn uniformly from it.
+        static_erasing: probability that each static object of the demonstrations (a small detail that lies in
+            the same pixels of every frame: `data.static_objects`) is replaced by what lies around it in a
+            training image (0: never, ACT). The trainer finds the objects in the training episodes' frames;
+            train mode only.
     """
 
     # Input pipeline.
@@ -137,6 +141,7 @@ class ACTConfig:
     batch_size: int = 8
     image_erasing: int = 0
     image_erasing_size: tuple[int, int] = field(default=(4, 12))
+    static_erasing: float = 0.0
 
     def __post_init__(self) -> None:
         # JSON gives lists; store tuples so that configs compare equal after a round trip.
@@ -208,6 +213,9 @@ class ACTConfig:
                 or not 1 <= size[0] <= size[1] <= min(self.image_size)):
             raise ValueError("ACTConfig.image_erasing_size must be (smallest, largest) side in pixels, ints with "
                              f"1 <= smallest <= largest <= {min(self.image_size)}; got {size!r}")
+
+        if not _is_number(self.static_erasing) or not 0.0 <= self.static_erasing <= 1.0:
+            raise ValueError(f"ACTConfig.static_erasing must be a probability in [0, 1]; got {self.static_erasing!r}")
 
         _check_int("backbone_width", self.backbone_width, minimum=8)
         if self.backbone_width % 8 != 0:

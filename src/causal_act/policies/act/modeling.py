@@ -85,6 +85,20 @@ def erase_rectangles(x: Tensor, n: int, size: tuple[int, int], generator: torch.
     return x.flatten(2).gather(2, src.flatten(1)[:, None].expand(b, c, h * w)).view(b, c, h, w)  # (B, C, H, W)
 
 
+def erase_static_objects(x: Tensor, background: Tensor, fill: Tensor, labels: Tensor, count: int, p: float,
+                         tolerance: float = 30 / 255, generator: torch.Generator | None = None) -> Tensor:
+    """Static-object erasing: each of the ``count`` objects of ``labels`` (H, W; 0 = none, 1..count) is replaced in
+    each image of ``x`` (B, 3, H, W, in [0, 1]) by ``fill`` (3, H, W) with probability ``p``, at the pixels where
+    the image still shows ``background`` (3, H, W; within ``tolerance`` in every channel), so an arm over an object
+    is left as it is (`data.static_objects`). Draws from ``generator`` (None: torch's global RNG)."""
+    b = x.shape[0]
+    erased = torch.rand(b, count + 1, generator=generator, device=x.device) < p  # (B, count + 1)
+    erased[:, 0] = False  # label 0: no object
+    where = erased[:, labels.long()]  # (B, H, W)
+    shown = ((x - background[None]).abs() <= tolerance).all(dim=1)  # (B, H, W): the background is visible
+    return torch.where((where & shown)[:, None], fill[None].to(x.dtype), x)  # (B, 3, H, W)
+
+
 def check_feature_mask(mask: Tensor, full_shape: Sequence[int], name: str = "feature_mask", hint: str = "") -> None:
     """ValueError naming both shapes unless `mask` broadcasts to the feature map `full_shape` (B, D, H', W')."""
     full = tuple(int(v) for v in full_shape)
@@ -633,6 +647,10 @@ class ACTPolicy(nn.Module):
         self.config = config
 
         # --- Normalisation buffers (persistent: saved in checkpoints). inf = "not set yet".
+        # static_erasing's objects (set_static_objects): training state, moved with the model, never saved.
+        for name in ("static_background", "static_fill", "static_labels"):
+            self.register_buffer(name, None, persistent=False)
+        self.static_count = 0
         self.register_buffer("qpos_mean", torch.full((config.state_dim,), math.inf))
         self.register_buffer("qpos_std", torch.full((config.state_dim,), math.inf))
         self.register_buffer("action_mean", torch.full((config.action_dim,), math.inf))
@@ -758,6 +776,23 @@ class ACTPolicy(nn.Module):
                 buf = getattr(self, mean_name if stat == "mean" else std_name)
                 buf.copy_(value.to(buf.device))
 
+    def set_static_objects(self, objects) -> None:
+        """The demonstrations' static objects (`data.static_objects.StaticObjects`) that ``static_erasing`` erases
+        in training images. Training state, not weights: not saved with a checkpoint (the trainer finds them again
+        from the same episodes when a run resumes)."""
+        h, w = self.config.image_size
+        if objects.labels.shape != (h, w):
+            raise ValueError(f"set_static_objects: objects found at {objects.labels.shape} but the policy's images "
+                             f"are {(h, w)}")
+        dev = self.qpos_mean.device
+
+        def chw(img):  # (H, W, 3) uint8 -> (3, H, W) in [0, 1]
+            return torch.as_tensor(img, device=dev).permute(2, 0, 1).float() / 255.0
+
+        self.static_background, self.static_fill = chw(objects.background), chw(objects.fill)  # (3, H, W)
+        self.static_labels = torch.as_tensor(objects.labels, device=dev).long()  # (H, W)
+        self.static_count = int(objects.count)
+
     def get_normalization(self) -> dict[str, dict[str, list[float]]]:
         """The statistics in `set_normalization`'s format (std already clipped), as lists for JSON."""
         return {
@@ -800,6 +835,12 @@ class ACTPolicy(nn.Module):
             raise ValueError(f"batch[{OBS_IMAGE!r}] must be uint8 or float; got {image.dtype}")
         if self.training and self.config.image_erasing:  # an augmentation: training images only
             x = erase_rectangles(x, self.config.image_erasing, self.config.image_erasing_size)
+        if self.training and self.config.static_erasing:  # the same, of the objects that never move
+            if self.static_labels is None:
+                raise ValueError("ACTConfig.static_erasing needs the demonstrations' static objects: "
+                                 "set_static_objects(find_static_objects(...)) before training (the trainer does)")
+            x = erase_static_objects(x, self.static_background, self.static_fill, self.static_labels,
+                                     self.static_count, self.config.static_erasing)
         return (x - self.image_mean) / self.image_std  # (B, 3, H, W)
 
     def preprocess(self, batch: Mapping[str, Tensor]) -> dict[str, Tensor]:

@@ -1,0 +1,65 @@
+"""The small objects that never move in a camera's view of the demonstrations (issue 27's static-object erasing).
+
+    objects = find_static_objects(demos, train_episodes)   # what `ACTConfig.static_erasing` erases
+
+A fixed camera sees the table, the robot's base and whatever lies still in every demonstration in the same pixels.
+The per-pixel median of the demonstrations' frames is that static *background* (the arms move and the target cube
+is placed anew each episode, so neither survives the median; the arms' most frequent pose may). Its small details
+are the pixels that differ from a median filter of the background over a window larger than them (`window`) by
+more than `contrast` levels in some colour channel; each connected group of them is one static object, and the
+filtered background is what lies around it (its *fill*). The training images of a policy with
+`static_erasing = p` have each object replaced by its fill with probability p (`policies.act.modeling.
+erase_static_objects`), where the image still shows the background there (an arm over it is left alone), so the
+policy learns to act with or without the things that were always there. It uses the camera images of the
+demonstrations only (what a real robot has), not the simulator's object list.
+
+numpy and scipy only: no torch, no simulator.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+FRAME_EVERY = 10  # every 10th frame of each episode: 40 of 400, plenty for a median
+WINDOW = 15  # pixels: the median filter's window, larger than the objects it finds
+CONTRAST = 40  # levels (of 255) in some channel between an object's pixel and the filtered background
+
+
+@dataclass(frozen=True)
+class StaticObjects:
+    """background (H, W, 3) uint8: the demonstrations' per-pixel median frame; fill (H, W, 3) uint8: the background
+    median-filtered (what lies around each object); labels (H, W) int32: 0 or the object's number 1..count."""
+
+    background: np.ndarray
+    fill: np.ndarray
+    labels: np.ndarray
+    count: int
+
+    def sizes(self) -> list[int]:
+        """Pixels of each object, in label order."""
+        return np.bincount(self.labels.ravel(), minlength=self.count + 1)[1:].tolist()
+
+
+def find_static_objects(demos, episodes: list[int], every: int = FRAME_EVERY, window: int = WINDOW,
+                        contrast: float = CONTRAST) -> StaticObjects:
+    """The static objects in the frames of `episodes` of `demos` (a `Demonstrations`; every `every`-th frame)."""
+    if not episodes:
+        raise ValueError("find_static_objects needs at least one episode")
+    frames = np.stack([demos.frame(e, t) for e in episodes for t in range(0, len(demos.qpos[e]), every)])
+    return static_objects_of(frames, window=window, contrast=contrast)
+
+
+def static_objects_of(frames: np.ndarray, window: int = WINDOW, contrast: float = CONTRAST) -> StaticObjects:
+    """The static objects of a stack of frames (N, H, W, 3) uint8 (see the module docstring)."""
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+        raise ValueError(f"frames must be (N, H, W, 3) uint8; got {frames.shape} {frames.dtype}")
+    background = np.median(frames, axis=0)  # (H, W, 3)
+    fill = np.stack([ndimage.median_filter(background[..., c], size=window, mode="nearest") for c in range(3)], -1)
+    detail = np.abs(background - fill).max(axis=-1) > contrast  # (H, W)
+    labels, count = ndimage.label(detail)
+    return StaticObjects(background.round().astype(np.uint8), fill.round().astype(np.uint8),
+                         labels.astype(np.int32), int(count))
