@@ -124,6 +124,23 @@ def test_a_model_adapted_to_a_searched_graph_trains_after_that_search_and_runs_u
         assert by[f"eval-anc_s2-{split}"].params["graph_file"] == graph
         assert "search-causal_ft3k_s2" in by[f"eval-anc_s2-{split}"].deps
 
+def test_a_model_searched_on_another_models_run_is_not_trained_again(tmp_path):
+    # Round 10's configuration: round 3's stage-1 run searched 15x the study's iterations with lcb:1.5, then
+    # adapted to that g* with the static objects erased.
+    cfg = _cfg(tmp_path, methods=("se",), train_seeds=(1,))
+    by = {s.name: s for s in plan_stages(cfg)}
+    assert list(by) == ["record-distractors", "train-act_s1", "train-causal_ft3k_s1", "search-causal_wide_s1",
+                        "train-causal_se_s1", "eval-se_s1-id", "eval-se_s1-ood", "tables"]
+    search, train = by["search-causal_wide_s1"], by["train-causal_se_s1"]
+    assert search.params["run"] == str(tmp_path / "work" / "runs" / "causal_ft3k_s1")
+    assert search.deps == ("train-causal_ft3k_s1",) and search.params["iterations"] == 15 * cfg.search_iterations
+    assert search.params["search_options"]["rule"] == "lcb:1.5"
+    graph = str(tmp_path / "out" / "graphs" / "causal_wide_s1.npy")
+    assert train.params["anchor_graph"] == graph and by["eval-se_s1-id"].params["graph_file"] == graph
+    assert train.params["init_from"] == str(tmp_path / "work" / "runs" / "causal_ft3k_s1" / "best")
+    assert train.params["policy_config"]["static_erasing"] == 0.8 and train.params["policy_config"]["graph_p"] == 0
+
+
 # Fake stages: instant, and writing exactly the outputs the real ones do.
 def _fake_record(p, threads):
     Path(p["data"]).mkdir(parents=True, exist_ok=True)

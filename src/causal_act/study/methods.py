@@ -25,6 +25,12 @@ FINE_TUNED_SEARCH: tuple[tuple[str, object], ...] = tuple(
 # then a quarter more on g* itself (every training graph anchored at g*, no other cell kept), run under g*.
 ANCHORED_OVERRIDES: tuple[tuple[str, object], ...] = (
     *(kv for kv in IMAGE_SITE_OVERRIDES if kv[0] != "graph_p"), ("graph_p", 0.0))
+# Round 10, chosen on development seeds (docs/causal_act.md): round 3's stage-1 model searched 3x longer (750 x 4 =
+# 3,000 episodes) with lcb:1.5, then round 3's stage 3 on that g* with each of the demonstrations' static objects
+# erased in 80% of the training images (`static_erasing`).
+WIDE_SEARCH: tuple[tuple[str, object], ...] = (
+    ("graphs_per_iteration", 4), ("keep_probability", 0.5), ("rule", "lcb:1.5"), ("iterations_scale", 15))
+STATIC_ERASING_OVERRIDES: tuple[tuple[str, object], ...] = (*ANCHORED_OVERRIDES, ("static_erasing", 0.8))
 
 
 @dataclass(frozen=True)
@@ -41,6 +47,8 @@ class ModelSpec:
     # Every training graph keeps the searched g* of this model (same training seed; `train --graph-anchor`), and
     # the model's searched row runs under that g*.
     anchor_from: str | None = None
+    # Not trained: the run of this model, searched with this spec's own search options.
+    run_of: str | None = None
 
 
 @dataclass(frozen=True)
@@ -73,6 +81,9 @@ MODELS: dict[str, ModelSpec] = {
                              search=IMAGE_SITE_SEARCH, init_from="act", steps_fraction=0.25),
     "causal_anc": ModelSpec("causal_anc", "causal-act", ID_SCENE, overrides=ANCHORED_OVERRIDES,
                             init_from="causal_ft3k", steps_fraction=0.25, anchor_from="causal_ft3k"),
+    "causal_wide": ModelSpec("causal_wide", "causal-act", ID_SCENE, search=WIDE_SEARCH, run_of="causal_ft3k"),
+    "causal_se": ModelSpec("causal_se", "causal-act", ID_SCENE, overrides=STATIC_ERASING_OVERRIDES,
+                           init_from="causal_ft3k", steps_fraction=0.25, anchor_from="causal_wide"),
 }
 METHODS: tuple[MethodSpec, ...] = (  # the paper's rows, in its table order
     MethodSpec("ACT", "act", "act"),
@@ -110,12 +121,18 @@ EXTRA_METHODS: tuple[MethodSpec, ...] = (
                with_id=False, compare_to=("Causal-ACT (random graph)",)),
     MethodSpec("Causal-ACT, adapted to g* (full graph)", "full_anc", "causal_anc", graph="full", with_id=False,
                compare_to=("Causal-ACT (full graph)",)),
+    # Round 10: static objects erased (`reproduce --only se full_se`). Its random-graph row is round 3's
+    # (`random_anc`): the same stage-1 models, whose random graphs its search chose among.
+    MethodSpec("Causal-ACT, static objects erased (searched graph)", "se", "causal_se", graph="best",
+               compare_to=("Causal-ACT", "ACT", "ACT + DR (k=0)")),
+    MethodSpec("Causal-ACT, static objects erased (full graph)", "full_se", "causal_se", graph="full",
+               with_id=False, compare_to=("Causal-ACT (full graph)",)),
 )
 ALL_METHODS = METHODS + EXTRA_METHODS
 # The order the study runs its rows in (the tables keep the paper's): the headline first, ACT and Causal-ACT
 # with the rows that only re-evaluate Causal-ACT's models, then the ends of the DR sweep, then its middle.
 RUN_ORDER = ("act", "causal", "random", "full", "dr0", "drinf", "dr6", "dr3", "mask", "img", "random_img", "full_img",
-             "ft", "random_ft", "full_ft", "anc", "random_anc", "full_anc")
+             "ft", "random_ft", "full_ft", "anc", "random_anc", "full_anc", "se", "full_se")
 TABLE1_METHODS = ("ACT", "Causal-ACT")
 METHOD_NAMES = tuple(m.name for m in METHODS)
 EXTRA_METHOD_NAMES = tuple(m.name for m in EXTRA_METHODS)
@@ -152,5 +169,6 @@ CONFIGURATIONS: tuple[Configuration, ...] = tuple(
     for best, random, full, stem in (("causal", "random", "full", "search_vs_random"),
                                      ("img", "random_img", "full_img", "search_vs_random_img"),
                                      ("ft", "random_ft", "full_ft", "search_vs_random_ft"),
-                                     ("anc", "random_anc", "full_anc", "search_vs_random_anc")))
+                                     ("anc", "random_anc", "full_anc", "search_vs_random_anc"),
+                                     ("se", "random_anc", "full_se", "search_vs_random_se")))
 PAPER_CONFIGURATION = CONFIGURATIONS[0]

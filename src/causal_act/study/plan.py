@@ -91,6 +91,8 @@ def plan_stages(cfg: StudyConfig) -> list[Stage]:
                    cost=RECORD_SECONDS_PER_EPISODE * cfg.episodes, outputs=[data])
 
     def train(model: ModelSpec, seed: int) -> str:
+        if model.run_of is not None:  # another model's run, searched with this spec's options
+            return train(MODELS[model.run_of], seed)
         name = model_name(model.key, seed)
         run = work / "runs" / name
         steps = cfg.train_steps()
@@ -117,7 +119,8 @@ def plan_stages(cfg: StudyConfig) -> list[Stage]:
         graph = out / GRAPHS_DIR / f"{name}.npy"
         options = dict(model.search)
         iterations = cfg.search_iterations * options.pop("iterations_scale", 1)
-        params = {"model": name, "run": str(work / "runs" / name), "iterations": iterations,
+        params = {"model": name, "run": str(work / "runs" / model_name(model.run_of or model.key, seed)),
+                  "iterations": iterations,
                   "seed_start": cfg.search_seeds()[0], "search_dir": str(work / "search" / name),
                   "graph": str(graph), "ood_log": str(out / OOD_LOG_FILE)}
         if options:  # only then: the paper's searches keep their parameters (and so their results)
