@@ -41,8 +41,9 @@ class ShippedPolicy:
 
 SHIPPED_POLICIES = (
     ShippedPolicy("ACT", "act-cpu", None, "ACT"),
-    # Issue 27's configuration chosen on development seeds (round 3); its study rows are in results/cpu_ft.
-    ShippedPolicy("Causal-ACT", "causal-act-cpu", "best", "Causal-ACT, adapted to g* (searched graph)", "cpu_ft"),
+    # Issue 27's configuration chosen on development seeds (round 10); its study rows are in results/cpu_ft.
+    ShippedPolicy("Causal-ACT", "causal-act-cpu", "best", "Causal-ACT, static objects erased (searched graph)",
+                  "cpu_ft"),
 )
 
 
