@@ -643,7 +643,9 @@ def test_the_headline_rows_run_first_and_the_tables_keep_the_papers_order(tmp_pa
         "Causal-ACT, image site (random graph)", "Causal-ACT, image site (full graph)",
         "Causal-ACT, image site from ACT (searched graph)", "Causal-ACT, image site from ACT (random graph)",
         "Causal-ACT, image site from ACT (full graph)", "Causal-ACT, adapted to g* (searched graph)",
-        "Causal-ACT, adapted to g* (random graph)", "Causal-ACT, adapted to g* (full graph)"]  # the paper's, extras
+        "Causal-ACT, adapted to g* (random graph)", "Causal-ACT, adapted to g* (full graph)",
+        "Causal-ACT, static objects erased (searched graph)",
+        "Causal-ACT, static objects erased (full graph)"]  # the paper's, extras
 
 
 def test_the_masking_only_row_is_an_extra_on_seed_0_outside_the_papers_tables(tmp_path, fake_stages):
@@ -750,7 +752,7 @@ def test_search_vs_random_places_the_searched_graph_among_the_random_ones(tmp_pa
     # The image-site configuration is placed among its own random graphs, with its own search's diagnostics.
     from causal_act.study.methods import CONFIGURATIONS
 
-    paper, image_site, fine_tuned, adapted = CONFIGURATIONS
+    paper, image_site, fine_tuned, adapted, erased = CONFIGURATIONS
     assert (paper.searched.alias, paper.random.alias, paper.full.alias) == ("causal", "random", "full")
     img, random_img, stem = image_site.searched, image_site.random, image_site.stem
     assert (img.alias, random_img.alias, stem) == ("img", "random_img", "search_vs_random_img")
@@ -773,6 +775,15 @@ def test_search_vs_random_places_the_searched_graph_among_the_random_ones(tmp_pa
                 for r in rows]
     [rec_anc] = search_vs_random(anc_rows, tmp_path / "stages", anc, random_anc)
     assert rec_anc["search_r2_loo"] == 0.25 and rec_anc["kept_fraction"] == 0.0875
+    # Round 10's: round 3's random-graph row, its own search's (the stage-1 run searched longer) diagnostics.
+    se = erased.searched
+    assert (se.model, erased.random.alias, erased.full.alias) == ("causal_se", "random_anc", "full_se")
+    (tmp_path / "stages" / "search-causal_wide_s0.json").write_text(json.dumps(
+        {"result": {"diagnostics": {"r2_loo": 0.18, "best_graph_kept_fraction": 0.1625}}}))
+    se_rows = [{**r, "method": {"Causal-ACT": se.name, "Causal-ACT (random graph)": random_anc.name}[r["method"]]}
+               for r in rows]
+    [rec_se] = search_vs_random(se_rows, tmp_path / "stages", se, random_anc)
+    assert rec_se["search_r2_loo"] == 0.18 and rec_se["kept_fraction"] == 0.1625
 
 
 def _transfer_cell(per_seed: dict[int, float]) -> dict:
