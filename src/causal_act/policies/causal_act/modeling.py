@@ -77,6 +77,7 @@ class CausalACT(ACT):
         super().__init__(config)
         self.config: CausalACTConfig
         d = config.hidden_dim
+        self._patch_graph = parse_granularity(config.graph_granularity)[0] == "patch"  # parsed once, not per step
         if config.graph_encoding in ("tokens", "add"):
             self.graph_proj = nn.Linear(d, d)
         if config.graph_encoding == "tokens":
@@ -89,7 +90,7 @@ class CausalACT(ACT):
             return super().image_features(image, feature_mask)
         x = image  # (B, 3, H, W), normalised: 0 is the ImageNet mean colour
         mask = feature_mask.to(device=x.device, dtype=x.dtype)
-        if parse_granularity(self.config.graph_granularity)[0] == "patch":
+        if self._patch_graph:
             patches = patch_grid(mask, self.config.graph_granularity)  # (B' or 1, 1, R, C): one bit per patch
             mask = mask.amax(dim=1, keepdim=True)  # (B' or 1, 1, H', W'): a cell is kept if any patch is
         else:
