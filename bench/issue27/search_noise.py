@@ -3,15 +3,17 @@
     python bench/issue27/search_noise.py SEARCH_DIR [SEARCH_DIR ...] --out results/issue27_dev/search_noise.json
         [--graphs 2] [--episodes 100] [--seed-start 201000] [--workers 2]
 
-A rollout is deterministic given its seed and graph, but a grasp is a knife edge: a tiny change of the policy's
-input can flip it. This measures that directly. For each search (its stage-1 checkpoint, `search_summary.json`'s
-"ckpt", and its fit's effects), a few random graphs of the search's proposal distribution (Bernoulli(0.5), seeded)
-are each rolled out twice on the same seeds: as drawn, and with the kept cell of the smallest |w| (the fit's
-least-effect cell) switched off. The fit predicts almost no difference (|w| of that cell); the observed mean of
-(r - r')^2 / 2 estimates the variance of a return that comes from no graph bit's effect at all (a null change
-makes it). Against the search's within-seed variance of returns (the four graphs of an iteration on one seed),
-1 - noise / within is roughly the most R^2 any function of the graph can reach. Seeds are from the search range
-(200,000+) above what the searches used (200,000-200,749); the training scene; never `clean`.
+A rollout is deterministic given its seed and graph, so what the search's fit leaves unexplained is either the
+graph's effect in a form the additive fit cannot take (cells that matter only together with others) or a knife
+edge (a grasp that flips with any tiny change of the policy's input). This tells them apart. For each search (its
+stage-1 checkpoint, `search_summary.json`'s "ckpt", and its fit's effects), a few random graphs of the search's
+proposal distribution (Bernoulli(0.5), seeded) are each rolled out twice on the same seeds: as drawn, and with the
+kept cell of the smallest |w| (the fit's least-effect cell) switched off. The fit predicts almost no difference;
+the observed mean of (r - r')^2 / 2 bounds from above the variance of a return that comes from no cell's effect
+(a near-null change makes it, interactions included). Against the search's within-seed variance of returns (the
+four graphs of an iteration on one seed), 1 - that / within is roughly the most R^2 a model of the graph could
+reach. Seeds are from the search range (200,000+) above what the searches used (200,000-200,749); the training
+scene; never `clean`.
 """
 
 from __future__ import annotations
