@@ -32,7 +32,7 @@ if [ "$V" = m2 ]; then
 fi
 for SEED in 0 1 2; do
   G=$WORK/s$SEED-g-lcb${Z[$V]}.npy; R=$WORK/s$SEED-$V
-  [ -f "$G" ] || python "$REPO/bench/issue27/graph_rule.py" "$STUDY/search/causal_wide_s$SEED" --rule "lcb:${Z[$V]}" --out "$G"
+  [ -f "$G" ] || "$(dirname "$CA")/python" "$REPO/bench/issue27/graph_rule.py" "$STUDY/search/causal_wide_s$SEED" --rule "lcb:${Z[$V]}" --out "$G"
   if [ ! -f "$R/summary.json" ]; then
     resume=""; [ -d "$R/last" ] && resume="--resume"
     "$CA" train --data "$DATA" --policy causal-act --preset cpu --seed "$SEED" --threads 1 --precision fp32 \
