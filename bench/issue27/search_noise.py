@@ -23,6 +23,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+from search_ceiling import centred, load  # this folder's: the paired search's episodes and its fixed effects
 
 from causal_act.evaluation.rollout import evaluate
 from causal_act.utils.io import read_jsonl, write_json_atomic
@@ -30,12 +31,8 @@ from causal_act.utils.io import read_jsonl, write_json_atomic
 
 def within_seed_variance(search_dir: Path) -> float:
     """Unbiased within-(iteration) variance of the search's episode returns."""
-    episodes = read_jsonl(search_dir / "episodes.jsonl")
-    groups: dict[int, list[float]] = {}
-    for e in episodes:
-        groups.setdefault(e["iteration"], []).append(float(e["return"]))
-    ss = sum(float(((np.asarray(v) - np.mean(v)) ** 2).sum()) for v in groups.values())
-    return ss / (len(episodes) - len(groups))
+    _, outcomes, group = load(search_dir)
+    return float((centred(outcomes["return"], group) ** 2).sum()) / (group.size - np.unique(group).size)
 
 
 def returns(folder: Path) -> dict[int, float]:
