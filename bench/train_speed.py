@@ -1,13 +1,14 @@
 """Training throughput of an ACT configuration: plain fp32 eager against the fast paths, in one run.
 
-    python bench/train_speed.py [--preset cpu] [--steps 12] [--compile] [--set KEY=VALUE]
+    python bench/train_speed.py [--policy act] [--preset cpu] [--steps 12] [--threads N] [--compile] [--set KEY=VALUE]
 
 `--set` changes config fields, e.g. the configuration LeRobot's ACT was measured at (REFERENCE.md):
 `--set backbone_layer=layer4 --set n_vae_encoder_layers=4 --tag lerobot_config`.
 
 Each variant builds the same model from the same seed and times optimizer steps (forward, backward, AdamW) on
-synthetic batches of the preset's shapes, after two warm-up steps. Also measured here: the FLOPs of one step
-(torch's FlopCounterMode) and this machine's fp32 / bf16 matmul peak, so the share of peak is reported.
+synthetic batches of the preset's shapes, the variants interleaved step by step (medians, after two warm-up
+steps). Also measured here: the FLOPs of one step (torch's FlopCounterMode) and this machine's fp32 / bf16 matmul
+peak, so the share of peak is reported.
 Run it alone: OMP_WAIT_POLICY=PASSIVE (right for several jobs sharing the cores) made one training 1.36x slower
 here (bench/results/train_speed_cpu_omp_passive.json).
 """
@@ -52,22 +53,24 @@ def build(policy: str, cfg, channels_last: bool):
     return model
 
 
-def time_steps(model, batch, steps: int, bf16: bool, compiled=None) -> float:
-    opt = model.make_optimizer()
-    loss_fn = compiled or model.compute_loss
-    ctx = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else contextlib.nullcontext
-    times = []
+def time_interleaved(variants: dict, batch, steps: int) -> dict[str, float]:
+    """Median seconds of an optimizer step for each variant ``name: (model, bf16, loss_fn)``, the variants taking
+    their steps in turn (step i of every variant before step i + 1 of any), so that all see the same load on the
+    machine; two untimed warm-up steps each."""
+    opts = {name: model.make_optimizer() for name, (model, _, _) in variants.items()}
+    times = {name: [] for name in variants}
     for i in range(steps + 2):
-        start = time.perf_counter()
-        with ctx():
-            loss, _ = loss_fn(batch)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        if i >= 2:
-            times.append(time.perf_counter() - start)
-    times.sort()
-    return times[len(times) // 2]
+        for name, (model, bf16, loss_fn) in variants.items():
+            torch.manual_seed(i)
+            start = time.perf_counter()
+            with torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext():
+                loss, _ = (loss_fn or model.compute_loss)(batch)
+            opts[name].zero_grad(set_to_none=True)
+            loss.backward()
+            opts[name].step()
+            if i >= 2:
+                times[name].append(time.perf_counter() - start)
+    return {name: sorted(t)[len(t) // 2] for name, t in times.items()}
 
 
 def step_flops(model, batch) -> int:
@@ -98,31 +101,27 @@ def main() -> None:
     ap.add_argument("--compile", action="store_true", help="also time torch.compile (minutes of compilation)")
     ap.add_argument("--set", dest="overrides", type=parse_override, action="append", default=[],
                     metavar="KEY=VALUE", help="override a policy config field")
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     ap.add_argument("--tag", default=None, help="suffix of the result file name")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     cfg = policy_config(args.policy, args.preset, dict(args.overrides))
     batch = synthetic_batch(cfg, cfg.batch_size)
     peak32, peak16 = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
     reference = build(args.policy, cfg, False)
     flops = step_flops(reference, batch)
-    variants = [("fp32 eager (baseline)", False, False), ("fp32 + channels_last", True, False),
-                ("bf16 autocast + channels_last", True, True)]
-    rows = []
-    for name, cl, bf16 in variants:
-        model = build(args.policy, cfg, cl)
-        sec = time_steps(model, batch, args.steps, bf16)
-        rows.append({"variant": name, "s_per_step": round(sec, 3), "samples_per_s": round(cfg.batch_size / sec, 2),
-                     "share_of_peak": round(flops / sec / 1e9 / (peak16 if bf16 else peak32), 3)})
-        print(rows[-1], flush=True)
+    variants = {"fp32 eager (baseline)": (build(args.policy, cfg, False), False, None),
+                "fp32 + channels_last": (build(args.policy, cfg, True), False, None),
+                "bf16 autocast + channels_last": (build(args.policy, cfg, True), True, None)}
     if args.compile:
         model = build(args.policy, cfg, False)
-        compiled = torch.compile(model.compute_loss)
-        sec = time_steps(model, batch, args.steps, False, compiled)
-        rows.append({"variant": "fp32 torch.compile", "s_per_step": round(sec, 3),
-                     "samples_per_s": round(cfg.batch_size / sec, 2),
-                     "share_of_peak": round(flops / sec / 1e9 / peak32, 3)})
-        print(rows[-1], flush=True)
+        variants["fp32 torch.compile"] = (model, False, torch.compile(model.compute_loss))
+    seconds = time_interleaved(variants, batch, args.steps)
+    rows = [{"variant": name, "s_per_step": round(sec, 3), "samples_per_s": round(cfg.batch_size / sec, 2),
+             "share_of_peak": round(flops / sec / 1e9 / (peak16 if variants[name][1] else peak32), 3)}
+            for name, sec in seconds.items()]
     base = rows[0]["samples_per_s"]
     for r in rows:
         r["speedup_vs_fp32_eager"] = round(r["samples_per_s"] / base, 2)

@@ -552,7 +552,7 @@ def test_trainer_runs_causal_act_deterministically(tmp_path):
 
     def run(name):
         cfg = TrainConfig(data=tmp_path / "ds", out=tmp_path / name, policy="causal-act", overrides=overrides,
-                          steps=4, val_every=2, ckpt_every=2, threads=1)
+                          steps=4, val_every=2, ckpt_every=2, threads=1, channels_last=False)  # not timed
         summary = train(cfg, progress=False)
         return summary, load_file(tmp_path / name / "last" / "model.safetensors")
 

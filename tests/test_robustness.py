@@ -70,7 +70,7 @@ def dataset(tmp_path_factory):
 
 def _cfg(data, out, **kw):
     base = dict(data=data, out=out, overrides=dict(BLIND), steps=6, val_every=3, ckpt_every=3, threads=1,
-                snapshot_steps=(3,), precision="fp32")
+                snapshot_steps=(3,), precision="fp32", channels_last=False)  # no timed choices: runs compared
     base.update(kw)
     return TrainConfig(**base)
 

@@ -29,7 +29,10 @@ def dataset(tmp_path_factory):
 
 
 def _cfg(dataset, out, **kw):
-    base = dict(data=dataset, out=out, overrides=dict(TINY), steps=6, val_every=3, ckpt_every=3, threads=1)
+    # The memory format is pinned: left to auto it is timed per run, and two runs compared here must not differ in
+    # it (auto's own tests are below).
+    base = dict(data=dataset, out=out, overrides=dict(TINY), steps=6, val_every=3, ckpt_every=3, threads=1,
+                channels_last=False)
     base.update(kw)
     return TrainConfig(**base)
 
@@ -143,15 +146,41 @@ def test_auto_precision_where_bf16_matmuls_are_fast_follows_the_runs_own_step(mo
     assert precision == expected and f"step {'only ' if step < 1 else ''}{step:.2f}x" in why
 
 
-def test_the_step_probe_times_the_runs_step_without_touching_its_random_streams(dataset, tmp_path):
-    from causal_act.training.trainer import Plan, bf16_step_speedup
+@pytest.mark.parametrize("probe", ["bf16_step_speedup", "channels_last_step_speedup"])
+def test_the_step_probes_time_the_runs_step_without_touching_its_random_streams(dataset, tmp_path, probe):
+    from causal_act.training import trainer
 
-    plan = Plan(_cfg(dataset, tmp_path / "probe", precision="fp32"))
+    plan = trainer.Plan(_cfg(dataset, tmp_path / "probe", precision="fp32"))
     torch.manual_seed(7)
     expected = torch.rand(3)
     torch.manual_seed(7)
-    ratio = bf16_step_speedup(plan, repeats=1)
+    ratio = getattr(trainer, probe)(plan, repeats=1)
     assert 0.0 < ratio < 100.0 and torch.equal(torch.rand(3), expected)
+
+
+@pytest.mark.parametrize("speedup, expected", [(1.10, True), (0.98, True), (0.95, False)])
+def test_auto_memory_format_follows_the_runs_own_step(monkeypatch, speedup, expected):
+    """channels_last (1.08-1.13x on Xeons, 0.90-0.96x on an AVX2 EPYC) stays on unless contiguous is >= 1.03x."""
+    from causal_act.training import trainer
+
+    monkeypatch.setattr(trainer.torch.cuda, "is_available", lambda: False)
+    channels_last, why = trainer.resolve_channels_last(None, step_speedup=lambda: speedup)
+    assert channels_last is expected and "measured" in why
+    assert trainer.resolve_channels_last(False, step_speedup=lambda: 2.0) == (False, "asked for")
+
+
+def test_a_resumed_auto_run_keeps_the_memory_format_it_started_with(dataset, tmp_path, monkeypatch):
+    from causal_act.training import trainer
+
+    run = tmp_path / "run"
+    monkeypatch.setattr(trainer, "channels_last_step_speedup", lambda plan: 1.5)  # measured: channels_last
+    train(_cfg(dataset, run, steps=3, channels_last=None), progress=False)
+    assert json.loads((run / "run.json").read_text())["plan"]["channels_last"] is True
+    monkeypatch.setattr(trainer, "channels_last_step_speedup", lambda plan: 0.5)  # measured again: contiguous
+    plan = trainer.Plan(_cfg(dataset, run, steps=6, resume=True, channels_last=None))
+    assert plan.channels_last is True and "run.json" in plan.channels_last_reason
+    assert trainer.Plan(_cfg(dataset, tmp_path / "new", channels_last=None)).channels_last is False
+    assert trainer.Plan(_cfg(dataset, run, steps=6, resume=True, channels_last=False)).channels_last is False
 
 
 def test_a_resumed_auto_run_keeps_the_precision_it_started_with(dataset, tmp_path, monkeypatch):

@@ -48,7 +48,8 @@ def add_subcommands(sub) -> None:
                    help="steps at which to keep a copy of the weights (default: the preset's)")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
                    help="auto: bf16 autocast on CUDA, and on CPUs where a matmul probe finds bf16 faster; else fp32")
-    p.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None)
+    p.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None,
+                   help="channels_last memory format (default: on a CPU, whichever this run's step measures faster)")
     p.add_argument("--threads", type=POSITIVE, default=None, help="torch CPU threads")
     p.add_argument("--init-from", type=Path, default=None, metavar="CKPT",
                    help="start from this checkpoint's weights (fine-tuning; same network and data; weights only the "

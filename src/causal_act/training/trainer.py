@@ -55,7 +55,7 @@ class TrainConfig:
     overrides: dict = field(default_factory=dict)  # policy config fields, e.g. {"input_mode": "blind"}
     steps: int | None = None  # override the preset's training length
     precision: str = "auto"  # auto: bf16 where it is known (CUDA) or measured (CPU probe) to be faster, else fp32
-    channels_last: bool | None = None  # None: on for CPU training (faster in fp32 and bf16), off on CUDA
+    channels_last: bool | None = None  # None: measured on a CPU (this run's step both ways), off on CUDA
     threads: int | None = None  # torch CPU threads (None: torch's default)
     val_every: int | None = None
     ckpt_every: int | None = None
@@ -173,11 +173,18 @@ class Plan:
         # static_erasing's objects, found in the training episodes' frames (again, the same, when a run resumes)
         self.static_objects = find_static_objects(self.demos, self.train_eps) \
             if getattr(pc, "static_erasing", 0) else None
-        # channels_last made a cpu step 1.8x faster in fp32 (bench/train_speed.py) and helps bf16 too.
-        self.channels_last = cfg.channels_last if cfg.channels_last is not None else not torch.cuda.is_available()
-        started = _started_precision(cfg)
-        if started is not None:  # a run keeps one precision: auto is not measured again when it resumes
-            self.precision, self.precision_reason = started, f"the precision the run started with ({cfg.out}/run.json)"
+        # A run keeps the memory format and precision it started with: "auto" is not measured again on resume
+        # (another choice would change the arithmetic, and the bit-exact resume with it).
+        started = _started_plan(cfg)
+        if cfg.channels_last is None and "channels_last" in started:
+            self.channels_last = started["channels_last"]
+            self.channels_last_reason = f"the memory format the run started with ({cfg.out}/run.json)"
+        else:
+            self.channels_last, self.channels_last_reason = resolve_channels_last(
+                cfg.channels_last, step_speedup=lambda: channels_last_step_speedup(self))
+        if cfg.precision == "auto" and "precision" in started:
+            self.precision, self.precision_reason = started["precision"], \
+                f"the precision the run started with ({cfg.out}/run.json)"
         else:
             self.precision, self.precision_reason = resolve_precision(
                 cfg.precision, step_speedup=lambda: bf16_step_speedup(self))
@@ -203,7 +210,7 @@ class Plan:
             "epochs_equivalent": round(self.total_steps / math.ceil(len(self.train_eps) / pc.batch_size), 1),
             "image_size": list(pc.image_size), "image_size_source": self.image_size_source,
             "precision": self.precision, "precision_reason": self.precision_reason,
-            "channels_last": self.channels_last,
+            "channels_last": self.channels_last, "channels_last_reason": self.channels_last_reason,
             "schedule": self.schedule.to_dict(),
             **({"static_objects": {"count": self.static_objects.count, "pixels": self.static_objects.sizes()}}
                if self.static_objects is not None else {}),
@@ -211,47 +218,78 @@ class Plan:
         }
 
 
-def _build(plan: Plan, seed: int):
+def _build(plan: Plan, seed: int, channels_last: bool | None = None):
+    """The run's model from ``seed``, in the plan's memory format (or ``channels_last`` where given)."""
     torch.manual_seed(seed)
     model = make_policy(plan.cfg.policy, plan.policy_config)
     model.set_normalization(plan.stats)
     if plan.static_objects is not None:
         model.set_static_objects(plan.static_objects)
-    if plan.channels_last:
+    if plan.channels_last if channels_last is None else channels_last:
         model = model.to(memory_format=torch.channels_last)
     return model
 
 
-def _started_precision(cfg: TrainConfig) -> str | None:
-    """The precision a run to be resumed with --precision auto started with (None: not such a run)."""
-    if not (cfg.resume and cfg.precision == "auto"):
-        return None
+def _started_plan(cfg: TrainConfig) -> dict:
+    """The plan a run to be resumed started with (its run.json), or {} for a new run."""
+    if not cfg.resume:
+        return {}
     try:
-        return json.loads((cfg.out / "run.json").read_text())["plan"]["precision"]
+        return json.loads((cfg.out / "run.json").read_text())["plan"]
     except (OSError, ValueError, KeyError):
-        return None
+        return {}
 
 
-def bf16_step_speedup(plan: Plan, repeats: int = 3) -> float:
-    """fp32 over bf16-autocast time of this run's own training step (forward and backward on one real batch, a
-    throwaway model), fp32 and bf16 interleaved, fastest of ``repeats`` each after a warm-up; the training's
-    random streams are left as they were."""
+CONTIGUOUS_MIN_SPEEDUP = 1.03  # channels_last stays on unless the contiguous step is clearly faster
+
+
+def resolve_channels_last(asked: bool | None, step_speedup: Callable[[], float]) -> tuple[bool, str]:
+    """(channels_last, why): None is measured on a CPU. channels_last made the cpu step 1.08-1.13x faster on Xeons
+    (bench/results/train_speed_cpu_amx.json) and 0.90-0.96x as fast on an AMD EPYC with AVX2 (docs/benchmarks.md):
+    which one wins depends on the CPU's convolution kernels, so the run's own step decides. Off on CUDA."""
+    if asked is not None:
+        return asked, "asked for"
+    if torch.cuda.is_available():
+        return False, "CUDA device"
+    speedup = step_speedup()
+    if speedup >= 1.0 / CONTIGUOUS_MIN_SPEEDUP:
+        return True, f"this run's training step measured {speedup:.2f}x as fast in channels_last as contiguous here"
+    return False, (f"this run's training step measured {1.0 / speedup:.2f}x as fast contiguous as in channels_last "
+                   f"here (contiguous needs >= {CONTIGUOUS_MIN_SPEEDUP}x)")
+
+
+def _step_times(plan: Plan, variants: dict[str, tuple[bool, bool]], repeats: int) -> dict[str, float]:
+    """Fastest time of this run's own training step (forward and backward on one real batch, throwaway models
+    from one seed) under each variant ``name: (channels_last, bf16 autocast)``, variants interleaved, fastest of
+    ``repeats`` after a warm-up round; the training's random streams are left as they were."""
     with torch.random.fork_rng(devices=[]):
-        model = _build(plan, seed=0)
-        model.train()
+        models = {name: _build(plan, seed=0, channels_last=cl).train() for name, (cl, _) in variants.items()}
         sampler = plan.sampler(plan.train_eps)
         batch = sampler.batch(sampler.sample_indices(plan.policy_config.batch_size, np.random.default_rng(0)))
-        best = {False: math.inf, True: math.inf}
+        best = dict.fromkeys(variants, math.inf)
         for i in range(repeats + 1):
-            for bf16 in (False, True):
+            for name, (_, bf16) in variants.items():
+                model = models[name]
                 start = time.perf_counter()
                 with torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext():
                     loss, _ = model.compute_loss(batch)
                 loss.backward()
                 model.zero_grad(set_to_none=True)
                 if i > 0:  # the first round pays kernel selection
-                    best[bf16] = min(best[bf16], time.perf_counter() - start)
-    return best[False] / best[True]
+                    best[name] = min(best[name], time.perf_counter() - start)
+    return best
+
+
+def bf16_step_speedup(plan: Plan, repeats: int = 3) -> float:
+    """fp32 over bf16-autocast time of this run's own step, in the plan's memory format (`_step_times`)."""
+    t = _step_times(plan, {"fp32": (plan.channels_last, False), "bf16": (plan.channels_last, True)}, repeats)
+    return t["fp32"] / t["bf16"]
+
+
+def channels_last_step_speedup(plan: Plan, repeats: int = 3) -> float:
+    """Contiguous over channels_last time of this run's own fp32 step (`_step_times`)."""
+    t = _step_times(plan, {"contiguous": (False, False), "channels_last": (True, False)}, repeats)
+    return t["contiguous"] / t["channels_last"]
 
 
 def train(cfg: TrainConfig, dry_run: bool = False, progress: bool = True) -> dict:
