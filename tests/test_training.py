@@ -52,6 +52,15 @@ def test_samples_pad_past_the_episode_end(dataset):
     assert (batch[K.ACTION][0, 5:] == 0).all()
 
 
+def test_sampled_images_come_in_the_models_memory_format(dataset):
+    """A convolution follows its input's format: a contiguous model must get contiguous images, not HWC views."""
+    demos = load_demonstrations(dataset)
+    view = ChunkSampler(demos, [0], chunk_size=20).batch([(0, 3), (0, 7)])[K.OBS_IMAGE]
+    copy = ChunkSampler(demos, [0], chunk_size=20, channels_last=False).batch([(0, 3), (0, 7)])[K.OBS_IMAGE]
+    assert view.is_contiguous(memory_format=torch.channels_last) and not view.is_contiguous()
+    assert copy.is_contiguous() and torch.equal(view, copy)
+
+
 def test_split_and_stats():
     train_eps, val_eps = split_episodes(50)
     assert len(train_eps) == 40 and len(val_eps) == 10 and not set(train_eps) & set(val_eps)

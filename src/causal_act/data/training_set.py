@@ -157,14 +157,19 @@ def require_cube_pose(demos: Demonstrations, episodes: list[int] | None = None) 
 
 
 class ChunkSampler:
-    """Batches of training samples from a subset of episodes."""
+    """Batches of training samples from a subset of episodes.
+
+    Images come as (B, 3, H, W) uint8 in the memory format of the model they feed: ``channels_last`` (the default)
+    is a view of the stacked (B, H, W, 3) frames, no copy; otherwise a contiguous copy. A convolution runs in
+    channels_last when its input is, so a contiguous model fed the view would still run channels_last kernels.
+    """
 
     def __init__(self, demos: Demonstrations, episodes: list[int], chunk_size: int, use_images: bool = True,
-                 use_cube_pose: bool = False):
+                 use_cube_pose: bool = False, channels_last: bool = True):
         if not episodes:
             raise ValueError("no episodes to sample from")
         self.demos, self.episodes, self.chunk = demos, list(episodes), chunk_size
-        self.use_images, self.use_cube_pose = use_images, use_cube_pose
+        self.use_images, self.use_cube_pose, self.channels_last = use_images, use_cube_pose, channels_last
         if use_cube_pose:
             require_cube_pose(demos, self.episodes)
 
@@ -190,7 +195,8 @@ class ChunkSampler:
                K.ACTION_IS_PAD: torch.from_numpy(is_pad)}
         if self.use_images:
             frames = np.stack([d.frame(e, t) for e, t in indices])  # (B, H, W, 3) uint8
-            out[K.OBS_IMAGE] = torch.from_numpy(frames).permute(0, 3, 1, 2)  # (B, 3, H, W) uint8
+            image = torch.from_numpy(frames).permute(0, 3, 1, 2)  # (B, 3, H, W) uint8, channels_last in memory
+            out[K.OBS_IMAGE] = image if self.channels_last else image.contiguous()
         if self.use_cube_pose:
             out[K.OBS_CUBE_POSE] = torch.from_numpy(np.stack([d.cube_pose[e][t] for e, t in indices]))
         return out

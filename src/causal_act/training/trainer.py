@@ -189,11 +189,13 @@ class Plan:
             self.precision, self.precision_reason = resolve_precision(
                 cfg.precision, step_speedup=lambda: bf16_step_speedup(self))
 
-    def sampler(self, episodes: list[int]) -> ChunkSampler:
-        """Chunks of ``episodes`` (training or validation) with what this policy reads."""
+    def sampler(self, episodes: list[int], channels_last: bool | None = None) -> ChunkSampler:
+        """Chunks of ``episodes`` (training or validation) with what this policy reads, images in the run's memory
+        format (or ``channels_last`` where given)."""
         pc = self.policy_config
         return ChunkSampler(self.demos, episodes, pc.chunk_size, use_images=pc.input_mode == "image",
-                            use_cube_pose=pc.input_mode == "oracle")
+                            use_cube_pose=pc.input_mode == "oracle",
+                            channels_last=self.channels_last if channels_last is None else channels_last)
 
     def dataset_info(self) -> dict:
         return {"path": str(self.cfg.data), "scene": self.demos.scene, "seeds": self.demos.seeds,
@@ -264,15 +266,16 @@ def _step_times(plan: Plan, variants: dict[str, tuple[bool, bool]], repeats: int
     ``repeats`` after a warm-up round; the training's random streams are left as they were."""
     with torch.random.fork_rng(devices=[]):
         models = {name: _build(plan, seed=0, channels_last=cl).train() for name, (cl, _) in variants.items()}
-        sampler = plan.sampler(plan.train_eps)
-        batch = sampler.batch(sampler.sample_indices(plan.policy_config.batch_size, np.random.default_rng(0)))
+        indices = plan.sampler(plan.train_eps, True).sample_indices(plan.policy_config.batch_size,
+                                                                    np.random.default_rng(0))
+        batches = {cl: plan.sampler(plan.train_eps, cl).batch(indices) for cl in {cl for cl, _ in variants.values()}}
         best = dict.fromkeys(variants, math.inf)
         for i in range(repeats + 1):
-            for name, (_, bf16) in variants.items():
+            for name, (cl, bf16) in variants.items():
                 model = models[name]
                 start = time.perf_counter()
                 with torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext():
-                    loss, _ = model.compute_loss(batch)
+                    loss, _ = model.compute_loss(batches[cl])
                 loss.backward()
                 model.zero_grad(set_to_none=True)
                 if i > 0:  # the first round pays kernel selection
