@@ -732,13 +732,15 @@ class ACTPolicy(nn.Module):
         return groups
 
     def make_optimizer(self) -> torch.optim.AdamW:
-        # torch's default per-tensor loop: fused and foreach were no faster on a quiet cpu-3k step (1.36 / 1.46
-        # vs 1.38 s, 1 thread), and fused broke the bit-exact resume test (docs/cpu_preset.md).
+        # foreach: the same arithmetic as torch's per-tensor loop (bit-identical weights after 14 cpu-preset steps)
+        # in a few multi-tensor kernels, 1.3-1.45x faster on the optimizer step (bench/optimizer_step.py). Not
+        # fused: 4x faster on the step, but other arithmetic (it broke the bit-exact resume test, docs/benchmarks.md).
         return torch.optim.AdamW(
             self.optim_param_groups(),
             lr=self.config.lr,
             betas=self.config.betas,
             weight_decay=self.config.weight_decay,
+            foreach=True,
         )
 
     # ------------------------------------------------------------------------------------------------------
