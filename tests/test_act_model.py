@@ -623,3 +623,25 @@ def test_static_erasing_replaces_the_objects_where_they_show_in_training_images_
         with pytest.raises(ValueError, match="static_erasing"):
             tiny_config(static_erasing=bad)
     assert np.isclose(ACTConfig.from_dict(cfg.to_dict()).static_erasing, 1.0)
+
+
+def test_the_optimizer_is_adamws_foreach_path_and_computes_what_the_loop_does():
+    """make_optimizer asks for foreach (faster on CPUs, bench/optimizer_step.py) because it is the same arithmetic
+    as torch's per-tensor loop: the same steps leave the same weights, bit for bit."""
+    config = tiny_config()
+    models = [make_model(config), make_model(config)]
+    optimizers = [models[0].make_optimizer(), torch.optim.AdamW(
+        models[1].optim_param_groups(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay,
+        foreach=False)]
+    assert optimizers[0].defaults["foreach"] is True
+    for step in range(3):
+        for model, optimizer in zip(models, optimizers):
+            torch.manual_seed(step)
+            loss, _ = model.compute_loss(make_batch(config, seed=step))
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+    a, b = (dict(m.named_parameters()) for m in models)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    head = "network.action_head.weight"  # and the steps did change it
+    assert not torch.equal(a[head], dict(make_model(config).named_parameters())[head])
