@@ -315,3 +315,12 @@ def test_init_from_another_network_or_dataset_is_a_clear_error(dataset, tmp_path
     with pytest.raises(InitFromMismatch, match="normalization .* other episodes"):
         train(_cfg(other, tmp_path / "o", policy="causal-act", overrides={**TINY, **IMAGE_SITE},
                    init_from=tmp_path / "act" / "last"), progress=False)
+
+
+def test_the_trainers_images_follow_the_chosen_format_on_a_cpu_and_stay_views_on_cuda(dataset, tmp_path, monkeypatch):
+    from causal_act.training import trainer
+
+    plan = trainer.Plan(_cfg(dataset, tmp_path / "fmt"))  # channels_last=False, on this CPU
+    assert plan.sampler(plan.train_eps).channels_last is False and plan.sampler(plan.train_eps, True).channels_last
+    monkeypatch.setattr(trainer.torch.cuda, "is_available", lambda: True)  # as before on CUDA: the frames' view
+    assert plan.sampler(plan.train_eps).channels_last is True

@@ -191,11 +191,13 @@ class Plan:
 
     def sampler(self, episodes: list[int], channels_last: bool | None = None) -> ChunkSampler:
         """Chunks of ``episodes`` (training or validation) with what this policy reads, images in the run's memory
-        format (or ``channels_last`` where given)."""
+        format (or ``channels_last`` where given). On CUDA the images stay the frames' channels_last view, as
+        they always were there (so cuDNN keeps running channels_last convolutions; not measured otherwise)."""
         pc = self.policy_config
+        if channels_last is None:
+            channels_last = self.channels_last or torch.cuda.is_available()
         return ChunkSampler(self.demos, episodes, pc.chunk_size, use_images=pc.input_mode == "image",
-                            use_cube_pose=pc.input_mode == "oracle",
-                            channels_last=self.channels_last if channels_last is None else channels_last)
+                            use_cube_pose=pc.input_mode == "oracle", channels_last=channels_last)
 
     def dataset_info(self) -> dict:
         return {"path": str(self.cfg.data), "scene": self.demos.scene, "seeds": self.demos.seeds,
