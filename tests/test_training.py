@@ -324,3 +324,12 @@ def test_the_trainers_images_follow_the_chosen_format_on_a_cpu_and_stay_views_on
     assert plan.sampler(plan.train_eps).channels_last is False and plan.sampler(plan.train_eps, True).channels_last
     monkeypatch.setattr(trainer.torch.cuda, "is_available", lambda: True)  # as before on CUDA: the frames' view
     assert plan.sampler(plan.train_eps).channels_last is True
+
+
+def test_a_policy_without_images_does_not_time_memory_formats(dataset, tmp_path, monkeypatch):
+    from causal_act.training import trainer
+
+    monkeypatch.setattr(trainer, "channels_last_step_speedup", lambda plan: pytest.fail("timed without images"))
+    plan = trainer.Plan(_cfg(dataset, tmp_path / "blind", overrides={**TINY, "input_mode": "blind"},
+                             channels_last=None))
+    assert plan.channels_last is False and "no images" in plan.channels_last_reason

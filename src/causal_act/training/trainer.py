@@ -179,6 +179,8 @@ class Plan:
         if cfg.channels_last is None and "channels_last" in started:
             self.channels_last = started["channels_last"]
             self.channels_last_reason = f"the memory format the run started with ({cfg.out}/run.json)"
+        elif cfg.channels_last is None and pc.input_mode != "image":  # no image convolutions: nothing to time
+            self.channels_last, self.channels_last_reason = False, f"input_mode {pc.input_mode!r} reads no images"
         else:
             self.channels_last, self.channels_last_reason = resolve_channels_last(
                 cfg.channels_last, step_speedup=lambda: channels_last_step_speedup(self))

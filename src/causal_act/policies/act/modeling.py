@@ -733,7 +733,7 @@ class ACTPolicy(nn.Module):
 
     def make_optimizer(self) -> torch.optim.AdamW:
         # foreach: the same arithmetic as torch's per-tensor loop (bit-identical weights after 14 cpu-preset steps)
-        # in a few multi-tensor kernels, 1.3-1.45x faster on the optimizer step (bench/optimizer_step.py). Not
+        # in a few multi-tensor kernels, 1.35x faster on the optimizer step (bench/optimizer_step.py). Not
         # fused: 4x faster on the step, but other arithmetic (it broke the bit-exact resume test, docs/benchmarks.md).
         return torch.optim.AdamW(
             self.optim_param_groups(),
