@@ -1,6 +1,7 @@
 """Training throughput against the previous code and against LeRobot's ACT, in one run (issue 11, item 4).
 
-    git worktree add /work/wt_c34a1f3 c34a1f3      # once: the previous code
+    git worktree add /work/wt_c34a1f3 c34a1f3      # once: the previous code (cpu-3k)
+    git worktree add /work/wt_3fb273c 3fb273c      # once: the code before issue 28's changes (cpu)
     python3 -m venv /work/lerobot-venv && /work/lerobot-venv/bin/pip install lerobot==0.4.4   # once, ~15 min
     .venv/bin/python bench/peer_speed.py --threads 2 --steps 10 --repeats 5
 
@@ -14,8 +15,10 @@ Samples/s of one training step (forward + loss, backward, AdamW step; fp32; batc
 | variant | code | configuration |
 | --- | --- | --- |
 | old-cpu-3k | c34a1f3 (its `cpu` = today's `cpu-3k`), as its fp32 trainer: contiguous, per-tensor AdamW | cpu-3k |
-| main-cpu-3k | main, as its trainer runs on a CPU: channels_last, torch's default AdamW | cpu-3k |
-| main-cpu | main, the new `cpu` preset | cpu |
+| main-cpu-3k | main, channels_last, AdamW as its trainer makes it (foreach) | cpu-3k |
+| prev-cpu | 3fb273c (before issue 28's changes), as its trainer ran: channels_last, per-tensor AdamW | cpu |
+| main-cpu | main, the `cpu` preset, channels_last (its trainer's choice on the Xeons measured) | cpu |
+| main-cpu-contiguous | main, the `cpu` preset, contiguous (its trainer's choice on the AMD EPYC measured) | cpu |
 | lerobot-cpu | LeRobot 0.4.4's ACTPolicy in its own venv (its torch), backbone of our shape | cpu |
 | lerobot-cpu-3k | the same at cpu-3k | cpu-3k |
 | main-cpu-lrtorch | control: main's code run by LeRobot's venv (its torch build), PYTHONPATH=src | cpu |
@@ -35,8 +38,8 @@ layer3 with GroupNorm (and `cpu` is a ResNet-10 at width 32, not a torchvision n
 LeRobot's backbone by the same torchvision-built ResNet ours is, ending at our layer, and rebuilds the 1x1 input
 projection for its channels; the backbone's parameter count is checked equal to ours. What still differs is
 each code's own: LeRobot gets normalised float images (its pre-processor's work is not timed), ours normalises
-its uint8 images inside the step; both use torch's default AdamW (no `fused`) on
-main; neither clips gradients (LeRobot's training script clips at norm 10, our trainer does not); LeRobot's torch
+its uint8 images inside the step; LeRobot uses torch's default AdamW (no `fused`; per-tensor on a CPU), main its
+trainer's (`foreach=True`, the same arithmetic, bench/optimizer_step.py); neither clips gradients (LeRobot's training script clips at norm 10, our trainer does not); LeRobot's torch
 is its own (< 2.11), which the control variant main-cpu-lrtorch measures. Parameters come out equal (1,412,462 at
 cpu, 8,707,470 at cpu-3k) and so do the convolution FLOPs; LeRobot's step counts ~6% more GFLOP because its CVAE
 encoder's last layer computes every token, while ours computes only the CLS token that is read (`n_out=1`).
@@ -62,7 +65,9 @@ from causal_act.utils.provenance import git_commit, machine_info, package_versio
 ROOT = Path(__file__).resolve().parents[1]
 WORKER = ROOT / "bench" / "peer_speed_worker.py"
 OLD_COMMIT = "c34a1f3"
-VARIANTS = ("old-cpu-3k", "main-cpu-3k", "main-cpu", "lerobot-cpu", "lerobot-cpu-3k", "main-cpu-lrtorch")
+PREV_COMMIT = "3fb273c"  # before issue 28's memory-format and optimizer changes (session 22)
+VARIANTS = ("old-cpu-3k", "main-cpu-3k", "prev-cpu", "main-cpu", "main-cpu-contiguous", "lerobot-cpu",
+            "lerobot-cpu-3k", "main-cpu-lrtorch")
 # Ratios are taken against LeRobot at the same configuration.
 PEER = {"cpu": "lerobot-cpu", "cpu-3k": "lerobot-cpu-3k"}
 
@@ -75,8 +80,13 @@ def variant_spec(name: str, args) -> dict:
                            argv=["--impl", "causal_act", "--preset", "cpu", "--channels-last", "0"]),
         "main-cpu-3k": dict(python=args.python, pythonpath=main_src, config="cpu-3k", code="main",
                             argv=["--impl", "causal_act", "--preset", "cpu-3k", "--channels-last", "1"]),
-        "main-cpu": dict(python=args.python, pythonpath=main_src, config="cpu", code="main",
+        "prev-cpu": dict(python=args.python, pythonpath=str(Path(args.prev_worktree) / "src"), config="cpu",
+                         code=f"commit {PREV_COMMIT}, as its trainer ran: channels_last, per-tensor AdamW",
                          argv=["--impl", "causal_act", "--preset", "cpu", "--channels-last", "1"]),
+        "main-cpu": dict(python=args.python, pythonpath=main_src, config="cpu", code="main, channels_last",
+                         argv=["--impl", "causal_act", "--preset", "cpu", "--channels-last", "1"]),
+        "main-cpu-contiguous": dict(python=args.python, pythonpath=main_src, config="cpu", code="main, contiguous",
+                                    argv=["--impl", "causal_act", "--preset", "cpu", "--channels-last", "0"]),
         "lerobot-cpu": dict(python=args.lerobot_python, pythonpath=main_src, config="cpu", code="lerobot 0.4.4",
                             argv=["--impl", "lerobot", "--config", json.dumps(act_preset("cpu").to_dict())]),
         "lerobot-cpu-3k": dict(python=args.lerobot_python, pythonpath=main_src, config="cpu-3k", code="lerobot 0.4.4",
@@ -119,6 +129,9 @@ def check(args) -> None:
     if "old-cpu-3k" in args.variants and not (Path(args.worktree) / "src" / "causal_act").is_dir():
         raise SystemExit(f"no checkout of {OLD_COMMIT} at {args.worktree}: git worktree add {args.worktree} "
                          f"{OLD_COMMIT}")
+    if "prev-cpu" in args.variants and not (Path(args.prev_worktree) / "src" / "causal_act").is_dir():
+        raise SystemExit(f"no checkout of {PREV_COMMIT} at {args.prev_worktree}: git worktree add "
+                         f"{args.prev_worktree} {PREV_COMMIT}")
     if any(v.startswith("lerobot") or v.endswith("lrtorch") for v in args.variants) and not Path(
             args.lerobot_python).exists():
         raise SystemExit(f"no {args.lerobot_python}: python3 -m venv /work/lerobot-venv && "
@@ -149,6 +162,7 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=8)
     ap.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
     ap.add_argument("--worktree", default="/work/wt_c34a1f3", help=f"a checkout of {OLD_COMMIT}")
+    ap.add_argument("--prev-worktree", default=f"/work/wt_{PREV_COMMIT}", help=f"a checkout of {PREV_COMMIT}")
     ap.add_argument("--python", default=sys.executable, help="interpreter of the causal_act variants")
     ap.add_argument("--lerobot-python", default="/work/lerobot-venv/bin/python")
     ap.add_argument("--timeout", type=float, default=3600, help="seconds per worker process")

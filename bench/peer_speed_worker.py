@@ -73,7 +73,7 @@ def build_causal_act(args):
         K.ACTION: torch.randn(b, cfg.chunk_size, cfg.action_dim, generator=g),
         K.ACTION_IS_PAD: torch.zeros(b, cfg.chunk_size, dtype=torch.bool),
     }
-    opt = model.make_optimizer()  # the trainer's optimizer (torch's default AdamW)
+    opt = model.make_optimizer()  # the trainer's optimizer (its commit's AdamW settings)
     info = {"code": os.path.dirname(os.path.dirname(os.path.abspath(causal_act.__file__))),
             "config": cfg.to_dict(), "parameters": model.num_parameters(),
             "backbone_parameters": n_params(getattr(model, "network", model).backbone),  # older code: no network

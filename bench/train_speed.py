@@ -16,7 +16,6 @@ here (bench/results/train_speed_cpu_omp_passive.json).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import resource
 import time
@@ -25,52 +24,11 @@ from pathlib import Path
 import torch
 
 from causal_act.cli.train import parse_override
-from causal_act.policies import keys as K
-from causal_act.policies.factory import make_policy, policy_config
+from causal_act.policies.factory import policy_config
+from causal_act.training.speed import build_for_timing as build
+from causal_act.training.speed import synthetic_batch, time_interleaved
 from causal_act.utils.io import write_json_atomic
 from causal_act.utils.provenance import machine_info, package_versions
-
-
-def synthetic_batch(cfg, batch_size: int) -> dict:
-    g = torch.Generator().manual_seed(0)
-    h, w = cfg.image_size
-    return {
-        K.OBS_QPOS: torch.randn(batch_size, 14, generator=g),
-        K.OBS_IMAGE: torch.randint(0, 256, (batch_size, 3, h, w), generator=g, dtype=torch.uint8),
-        K.ACTION: torch.randn(batch_size, cfg.chunk_size, 14, generator=g),
-        K.ACTION_IS_PAD: torch.zeros(batch_size, cfg.chunk_size, dtype=torch.bool),
-    }
-
-
-def build(policy: str, cfg, channels_last: bool):
-    torch.manual_seed(0)
-    model = make_policy(policy, cfg)
-    stats = {k: {"mean": [0.0] * 14, "std": [1.0] * 14} for k in (K.OBS_QPOS, K.ACTION)}
-    model.set_normalization(stats)
-    if channels_last:
-        model = model.to(memory_format=torch.channels_last)
-    model.train()
-    return model
-
-
-def time_interleaved(variants: dict, batch, steps: int) -> dict[str, float]:
-    """Median seconds of an optimizer step for each variant ``name: (model, bf16, loss_fn)``, the variants taking
-    their steps in turn (step i of every variant before step i + 1 of any), so that all see the same load on the
-    machine; two untimed warm-up steps each."""
-    opts = {name: model.make_optimizer() for name, (model, _, _) in variants.items()}
-    times = {name: [] for name in variants}
-    for i in range(steps + 2):
-        for name, (model, bf16, loss_fn) in variants.items():
-            torch.manual_seed(i)
-            start = time.perf_counter()
-            with torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext():
-                loss, _ = (loss_fn or model.compute_loss)(batch)
-            opts[name].zero_grad(set_to_none=True)
-            loss.backward()
-            opts[name].step()
-            if i >= 2:
-                times[name].append(time.perf_counter() - start)
-    return {name: sorted(t)[len(t) // 2] for name, t in times.items()}
 
 
 def step_flops(model, batch) -> int:

@@ -280,6 +280,39 @@ def test_estimates_are_scaled_by_the_stages_measured_on_this_cpu(tmp_path, fake_
     assert "2 jobs side by side" in format_plan(list(planned.values()), jobs=2)
 
 
+def test_the_dry_run_costs_trainings_by_their_timed_steps_and_simulates_the_jobs(tmp_path, monkeypatch):
+    from causal_act.study import plan as plan_module
+    from causal_act.study.plan import TRAIN_WALL_OVER_STEPS, format_plan, measure_training_costs
+    from causal_act.training import speed
+
+    cfg = _cfg(tmp_path, methods=("ACT", "Causal-ACT"), train_seeds=(0, 1))
+    stages = plan_stages(cfg)
+    asked = []
+
+    def fake_timing(configs, jobs, threads, steps=4, env=None):
+        asked.append((sorted(p for p, _, _ in configs), jobs, threads, env))
+        return [{"seconds": {"act": 0.25, "causal-act": 0.5}[p], "channels_last": False, "device": "cpu"}
+                for p, _, _ in configs]
+    monkeypatch.setattr(speed, "step_seconds_side_by_side", fake_timing)
+    costed = {s.name: s for s in measure_training_costs(stages, jobs=2, threads=1, log=lambda _: None)}
+    # One timing per distinct trained configuration, as the runner would share the cores (its OpenMP policy).
+    assert asked == [(["act", "causal-act"], 2, 1, {"OMP_WAIT_POLICY": "PASSIVE"})]
+    steps = cfg.train_steps()
+    assert costed["train-act_s1"].cost_s == pytest.approx(0.25 * steps * TRAIN_WALL_OVER_STEPS, abs=0.1)
+    assert costed["train-causal_s0"].cost_s == pytest.approx(0.5 * steps * TRAIN_WALL_OVER_STEPS, abs=0.1)
+    assert all(costed[s.name].cost_s == s.cost_s for s in stages if s.kind != "train")
+
+    # Elapsed time at 2 jobs, by the runner's rule: the trainings of both seeds run two at a time, then what
+    # needs them; never less than the longest chain, never more than everything one after another.
+    total = sum(s.cost_s for s in costed.values())
+    wall = plan_module.simulated_wall_seconds(list(costed.values()), jobs=2)
+    assert plan_module.simulated_wall_seconds(list(costed.values()), jobs=1) == pytest.approx(total)
+    longest_chain = costed["train-causal_s0"].cost_s + costed["search-causal_s0"].cost_s + costed["tables"].cost_s
+    assert longest_chain <= wall < total
+    text = format_plan(list(costed.values()), jobs=2, threads=1, timed=True)
+    assert "trainings timed on this machine now" in text and "2 jobs side by side: about" in text
+
+
 def test_a_changed_preset_reruns_its_models_and_everything_downstream(tmp_path, fake_stages, monkeypatch):
     import dataclasses
 
@@ -537,7 +570,13 @@ def test_reproduce_dry_run_and_errors(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "train-causal_s0" in out and "search-causal_s0" in out and "dr0" not in out
     assert "9 of 9 stages to run" in out
+    # The two trainings' steps were timed here (one process, this machine's threads), and cost the plan.
+    assert "timing 2 training configuration(s) on this machine: 1 process(es)" in out
+    timed = [float(line.split(": ")[1].split()[0]) for line in out.splitlines() if " s a step on " in line]
+    assert len(timed) == 2 and all(t > 0 for t in timed) and "trainings timed on this machine now" in out
     assert not (tmp_path / "out").exists()  # a dry run writes nothing
+    assert main(argv + ["--no-timing"]) == 0
+    assert "timing" not in capsys.readouterr().out
 
     assert main(argv[:-1][:10] + ["nope", "--dry-run"]) == 2
     assert "unknown method 'nope'" in capsys.readouterr().err

@@ -16,7 +16,7 @@ from causal_act.study.config import (
 )
 from causal_act.study.costs import format_duration
 from causal_act.study.methods import EXTRA_METHODS, METHOD_NAMES, METHODS, method_by_name
-from causal_act.study.plan import format_plan, plan_stages
+from causal_act.study.plan import format_plan, measure_training_costs, plan_stages, threads_per_stage
 from causal_act.study.runner import run_study
 from causal_act.study.stage import CHANGED, RETRAINED, plan_status
 from causal_act.study.tables import write_tables
@@ -50,7 +50,11 @@ def add_subcommands(sub) -> None:
     p.add_argument("--only", nargs="+", default=None, metavar="METHOD",
                    help=f"rows to run (default: all of the paper's), by name or alias: {aliases}; "
                         f"outside the paper's tables, only when named: {extras}")
-    p.add_argument("--dry-run", action="store_true", help="print the plan (done / needed, estimated cost) only")
+    p.add_argument("--dry-run", action="store_true",
+                   help="print the plan (done / needed, estimated cost, elapsed time at --jobs) only; the trainings "
+                        "still to run are costed by timing their steps on this machine (seconds)")
+    p.add_argument("--no-timing", action="store_true",
+                   help="with --dry-run: cost the trainings from the preset's record instead of timing them here")
     p.add_argument("--tables-only", action="store_true",
                    help="write the tables and findings from the evaluations finished so far (a study in "
                         "progress: missing cells are shown as missing) and run nothing else")
@@ -77,7 +81,10 @@ def study_config(args):
 def cmd_reproduce(args) -> int:
     cfg = study_config(args)
     if args.dry_run:
-        print(format_plan(plan_stages(cfg), jobs=args.jobs, threads=args.threads))
+        stages, threads = plan_stages(cfg), args.threads or threads_per_stage(args.jobs)
+        if not args.no_timing:
+            stages = measure_training_costs(stages, jobs=args.jobs, threads=threads)
+        print(format_plan(stages, jobs=args.jobs, threads=threads, timed=not args.no_timing))
         return 0
     if args.tables_only:
         return tables_only(cfg)

@@ -19,6 +19,7 @@ import statistics
 from dataclasses import replace
 from pathlib import Path
 
+from causal_act.policies.factory import canonical_policy
 from causal_act.seeds import OOD_SCENE
 from causal_act.sim.scene import scene_tag
 from causal_act.study.config import DEFAULT_EPISODES, DEFAULT_EVAL_EPISODES, StudyConfig, study_precision
@@ -39,7 +40,7 @@ from causal_act.study.methods import (
     method_by_name,
     search_model,
 )
-from causal_act.study.stage import TO_RUN, Stage, plan_status, trained_config
+from causal_act.study.stage import TO_RUN, Stage, plan_status, stage_ready, trained_config
 from causal_act.utils.provenance import machine_info
 
 STAGES_DIR = "stages"
@@ -110,8 +111,7 @@ def plan_stages(cfg: StudyConfig) -> list[Stage]:
         if model.anchor_from is not None:  # its training graphs keep that model's searched g*
             deps.append(search(MODELS[model.anchor_from], seed))
             params["anchor_graph"] = str(out / GRAPHS_DIR / f"{model_name(model.anchor_from, seed)}.npy")
-        return add(f"train-{name}", "train", params, deps=deps,
-                   cost=TRAIN_SECONDS_PER_STEP[preset] * POLICY_STEP_FACTOR.get(model.policy, 1.0) * steps,
+        return add(f"train-{name}", "train", params, deps=deps, cost=builtin_step_seconds(params) * steps,
                    outputs=[run / "best" / "config.json", run / "summary.json"])
 
     def search(model: ModelSpec, seed: int) -> str:
@@ -184,15 +184,17 @@ def _cost_key(stage: Stage) -> tuple:
     return (stage.kind, stage.params.get("policy"))  # a training's cost depends on its policy
 
 
-def calibrate(stages: list[Stage], threads: int, cpu: str | None = None) -> tuple[list[Stage], int]:
+def calibrate(stages: list[Stage], threads: int, cpu: str | None = None,
+              skip_kinds: tuple[str, ...] = ()) -> tuple[list[Stage], int]:
     """The stages with their estimated costs scaled by what the study's finished stages of the same kind (and
     policy) took on this CPU at this many threads a job: the median of measured over estimated cost. Returns
     the stages and how many measurements were used (0: the built-in costs stand). A resumed training's record
-    times only its last piece, so it is left out."""
+    times only its last piece, so it is left out. Stages of ``skip_kinds`` keep their costs (already timed
+    here: `measure_training_costs`)."""
     cpu = cpu or machine_info()["cpu"]
     ratios: dict[tuple, list[float]] = {}
     for s in stages:
-        if not s.is_done() or s.cost_s <= 0:
+        if not s.is_done() or s.cost_s <= 0 or s.kind in skip_kinds:
             continue
         try:
             record = json.loads(Path(s.result).read_text())
@@ -206,16 +208,99 @@ def calibrate(stages: list[Stage], threads: int, cpu: str | None = None) -> tupl
     return scaled, sum(map(len, ratios.values()))
 
 
+def builtin_step_seconds(params: dict) -> float:
+    """A training stage's step cost from the preset's record (`costs`), before anything is measured."""
+    return TRAIN_SECONDS_PER_STEP[params["preset"]] * POLICY_STEP_FACTOR.get(canonical_policy(params["policy"]), 1.0)
+
+
+# A training's wall time over its steps' as the step probe times them: the trainer's validation every 500 steps,
+# checkpoints every 250, data and logging (runs of the cpu preset, 2-core AMD EPYC: 3,399 s for 12,000 steps of
+# 0.251 s, bench/results/train_speed_cpu_act_epyc.json; docs/benchmarks.md).
+TRAIN_WALL_OVER_STEPS = 1.13
+
+
+def measure_training_costs(stages: list[Stage], jobs: int, threads: int, steps: int = 4,
+                           log=print) -> list[Stage]:
+    """The stages with every training still to run costed by this machine's own step time: each distinct
+    trained configuration's step is timed (`training.speed.step_seconds_side_by_side`: ``jobs`` processes of
+    ``threads`` threads at once, as the runner would share the cores, with its OpenMP setting), times the
+    stage's steps and `TRAIN_WALL_OVER_STEPS`. Finished stages and other kinds keep their costs."""
+    from causal_act.policies.factory import policy_config
+    from causal_act.study.runner import OMP_SHARED_ENV
+    from causal_act.training.speed import step_seconds_side_by_side
+    from causal_act.training.trainer import resolve_precision
+
+    status = plan_status(stages)
+    todo = [s for s in stages if s.kind == "train" and status[s.name] in TO_RUN]
+    configs: dict[str, tuple] = {}  # key: the resolved policy config (and precision), as JSON
+    for s in todo:
+        p = s.params
+        bf16 = resolve_precision(p.get("precision", "fp32"))[0] == "bf16"
+        configs.setdefault(_config_key(p, bf16),
+                           (p["policy"], policy_config(p["policy"], p["preset"], p.get("overrides") or {}), bf16))
+    if not configs:
+        return stages
+    log(f"timing {len(configs)} training configuration(s) on this machine: {jobs} process(es) of {threads} "
+        f"thread(s) at once, {steps} steps each ...")
+    seconds = dict(zip(configs, step_seconds_side_by_side(list(configs.values()), jobs, threads, steps,
+                                                          env=OMP_SHARED_ENV if jobs > 1 else None)))
+    for key, (policy, cfg, bf16) in configs.items():
+        m = seconds[key]
+        log(f"  {policy} ({_describe(cfg)}{', bf16' if bf16 else ''}): {m['seconds']:.3f} s a step on {m['device']}"
+            f"{', channels_last' if m['channels_last'] else ''}")
+    costed = {}
+    for s in todo:
+        step_s = seconds[_config_key(s.params, resolve_precision(s.params.get("precision", "fp32"))[0] == "bf16")]
+        n_steps = s.cost_s / builtin_step_seconds(s.params)  # plan_stages's cost is that times the steps
+        costed[s.name] = round(step_s["seconds"] * n_steps * TRAIN_WALL_OVER_STEPS, 1)
+    return [replace(s, cost_s=costed.get(s.name, s.cost_s)) for s in stages]
+
+
+def _config_key(params: dict, bf16: bool) -> str:
+    return json.dumps([params["policy"], params.get("policy_config"), bf16], sort_keys=True)
+
+
+def _describe(cfg) -> str:
+    graph = getattr(cfg, "graph_site", None)
+    extra = f", graph {graph} {cfg.graph_granularity} {cfg.graph_encoding}" if graph is not None else ""
+    return f"{cfg.image_size[0]}x{cfg.image_size[1]}{extra}"
+
+
+def simulated_wall_seconds(stages: list[Stage], jobs: int) -> float:
+    """How long the stages still to run take at ``jobs`` side by side, by the runner's own rule (`run_stages`:
+    in plan order, a stage starts when a job is free and its inputs are done) on their estimated costs."""
+    status = plan_status(stages)
+    waiting = [s for s in stages if status[s.name] in TO_RUN]
+    names = {s.name for s in waiting}
+    settled: set[str] = set()
+    running: list[tuple[float, str]] = []  # (end time, name)
+    now = 0.0
+    while waiting or running:
+        for s in [s for s in waiting if stage_ready(s, names, settled)]:
+            if len(running) >= jobs:
+                break
+            waiting.remove(s)
+            running.append((now + s.cost_s, s.name))
+        if not running:  # nothing can start: the runner raises; a plan from plan_stages never gets here
+            break
+        running.sort()
+        now, name = running.pop(0)
+        settled.add(name)
+    return now
+
+
 def threads_per_stage(jobs: int) -> int:
     """A local stage's CPU threads when ``jobs`` stages share this machine's cores."""
     return max(1, (os.cpu_count() or 1) // jobs)
 
 
-def format_plan(stages: list[Stage], jobs: int = 1, threads: int | None = None) -> str:
-    """The --dry-run table: every stage, its status and estimated cost, and the total still to run. The costs
-    are calibrated on the finished stages measured on this CPU at the same threads a job (`calibrate`)."""
+def format_plan(stages: list[Stage], jobs: int = 1, threads: int | None = None, timed: bool = False) -> str:
+    """The --dry-run table: every stage, its status and estimated cost, the total still to run and, at several
+    jobs, the elapsed time by the runner's rule (`simulated_wall_seconds`). The costs are calibrated on the
+    finished stages measured on this CPU at the same threads a job (`calibrate`); with ``timed``, the trainings
+    were costed by `measure_training_costs` and keep their costs."""
     threads = threads or threads_per_stage(jobs)
-    stages, measured = calibrate(stages, threads)
+    stages, measured = calibrate(stages, threads, skip_kinds=("train",) if timed else ())
     status = plan_status(stages)
     width = max(len(s.name) for s in stages)
     lines = [f"{'stage':<{width}}  {'est. cost':>10}  status"]
@@ -228,7 +313,10 @@ def format_plan(stages: list[Stage], jobs: int = 1, threads: int | None = None) 
     n = sum(1 for s in stages if status[s.name] in TO_RUN)
     basis = (f"scaled by {measured} stages measured on this CPU at {threads} thread(s) a job" if measured
              else "estimated from the benchmarks of the 2-core CPU machine")
-    side_by_side = f"; {jobs} jobs side by side: about {format_duration(todo / jobs)} at best" if jobs > 1 else ""
+    if timed:
+        basis = f"trainings timed on this machine now; other stages {basis}"
+    side_by_side = (f"; {jobs} jobs side by side: about {format_duration(simulated_wall_seconds(stages, jobs))} "
+                    f"elapsed" if jobs > 1 else "")
     lines.append(f"{n} of {len(stages)} stages to run, about {format_duration(todo)} of stage time at {threads} "
                  f"thread(s) a stage ({basis}){side_by_side}")
     return "\n".join(lines)

@@ -27,7 +27,7 @@ from causal_act.seeds import SEED_RANGES
 from causal_act.study.config import StudyConfig
 from causal_act.study.costs import format_duration
 from causal_act.study.plan import STUDY_FILE, calibrate, format_plan, plan_stages, threads_per_stage
-from causal_act.study.stage import Stage, dependents_of, needed_stages
+from causal_act.study.stage import Stage, dependents_of, needed_stages, stage_ready
 from causal_act.utils.io import write_json_atomic
 from causal_act.utils.provenance import git_commit, machine_info, package_versions
 from causal_act.utils.workers import worker_pool
@@ -118,10 +118,7 @@ def run_stages(todo: list[Stage], jobs: int = 1, pool: str = "process", gpus: tu
     wall_start = time.perf_counter()
 
     def ready(s: Stage) -> bool:
-        deps = [d for d in s.deps if d in names]
-        if s.kind == "tables":  # built from whatever rows exist, once everything else is settled
-            return len(settled) == len(names) - 1
-        return all(d in settled for d in deps)
+        return stage_ready(s, names, settled)
 
     def settle(stage: Stage, record: dict | None, error: str | None) -> None:
         settled.add(stage.name)

@@ -174,6 +174,15 @@ def dependents_of(name: str, stages) -> list[Stage]:
 TO_RUN = (NEEDED, RERUN, CHANGED, RETRAINED)
 
 
+def stage_ready(stage: Stage, names: set[str], settled: set[str]) -> bool:
+    """Whether ``stage`` may start when ``names`` are the stages of this run and ``settled`` have finished: its
+    dependencies among them are settled; the tables, built from whatever rows exist, once everything else is.
+    The runner's rule, and the --dry-run's simulation of it."""
+    if stage.kind == "tables":
+        return len(settled) == len(names) - 1
+    return all(d in settled for d in stage.deps if d in names)
+
+
 def needed_stages(stages: list[Stage]) -> list[Stage]:
     status = plan_status(stages)
     return [s for s in stages if status[s.name] in TO_RUN]

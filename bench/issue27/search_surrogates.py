@@ -1,0 +1,113 @@
+"""Which surrogate of the graph explains a paired search's returns (issue 27: leave-one-seed-out R^2 >= 0.3)?
+
+    python bench/issue27/search_surrogates.py RUN/search_distractors [--ckpt RUN] --out results/issue27_dev/search_surrogates.json
+
+The search's additive fit (one effect per cell, the same on every seed) levels off at R^2 0.19-0.31 (session 21,
+search_ceiling.json), though 79-93% of the within-seed variance repeats (search_noise.json). One reason it
+cannot: a cell matters on the seeds where something the task needs lies in it (the cube moves from seed to seed)
+and not on the others. Each surrogate below is a ridge fit within seeds (the search's design: the seed's mean
+subtracted), cross-validated by leaving out one seed at a time (`search.intervention._leave_one_group_out_r2`),
+on features that only a real robot's data give: the graph and the camera image at the episode's reset (the
+search seed's first frame, rendered here through the checkpoint's pipeline; no segmentation, no object list):
+
+- additive: g (80 cells), the search's own fit;
+- moving: g and g * m_s, where m_s (80,) is how much each cell of seed s's first frame differs from the per-pixel
+  median of all the search's first frames (what moves between episodes, the cube among it), scaled to [0, 1];
+- kept: g and the number of kept cells, and its square (an effect of how much of the image is blanked);
+- moving+kept: both.
+
+No rollouts; rendering the first frames takes about a minute.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from contextlib import closing
+from pathlib import Path
+
+import numpy as np
+
+from causal_act.search.intervention import _leave_one_group_out_r2
+from causal_act.utils.io import write_json_atomic
+
+HERE = Path(__file__).resolve().parent
+ALPHA = 1.0
+
+
+def first_frames(ckpt: Path, seeds: list[int]) -> np.ndarray:
+    """(N, H, W, 3) uint8: each search seed's top-camera frame at reset, as the policy's pipeline makes it."""
+    from causal_act.evaluation.rollout import checkpoint_pipeline, load_policy, make_env
+    from causal_act.search.run import training_scene
+    from causal_act.sim import constants as C
+
+    policy = load_policy(ckpt)
+    scene, pipeline = training_scene(policy.extra), checkpoint_pipeline(policy.extra, policy.config)
+    frames = []
+    with closing(make_env(scene, pipeline)) as env:
+        for s in seeds:
+            env.reset(seed=s)
+            frames.append(env.render_camera(C.TOP_CAMERA))
+    return np.stack(frames)
+
+
+def cell_motion(frames: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
+    """(N, R * C) in [0, 1]: mean absolute difference of each frame from the per-pixel median frame, per cell."""
+    median = np.median(frames, axis=0)  # (H, W, 3)
+    diff = np.abs(frames.astype(np.float32) - median).mean(axis=-1)  # (N, H, W)
+    n, h, w = diff.shape
+    r, c = grid
+    cells = diff[:, : h // r * r, : w // c * c].reshape(n, r, h // r, c, w // c).mean(axis=(2, 4))  # (N, R, C)
+    cells = cells.reshape(n, r * c)
+    return cells / max(float(cells.max()), 1e-9)
+
+
+def centred(v: np.ndarray, group: np.ndarray) -> np.ndarray:
+    _, inverse, counts = np.unique(group, return_inverse=True, return_counts=True)
+    sums = np.zeros((counts.size, *v.shape[1:]))
+    np.add.at(sums, inverse, v)
+    return v - (sums / counts.reshape(-1, *([1] * (v.ndim - 1))))[inverse]
+
+
+def logo_r2(x: np.ndarray, y: np.ndarray, group: np.ndarray) -> float:
+    _, inverse, counts = np.unique(group, return_inverse=True, return_counts=True)
+    return float(_leave_one_group_out_r2(centred(x, group), centred(y, group), inverse, counts.size, ALPHA))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("search_dir", type=Path)
+    ap.add_argument("--ckpt", type=Path, default=None, help="the searched run (default: the search folder's parent)")
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args()
+    import sys
+
+    sys.path.insert(0, str(HERE))
+    from search_ceiling import load  # the same reading of a paired search
+
+    x, outcomes, iteration = load(args.search_dir)  # (N, d), {name: (N,)}, (N,)
+    config = json.loads((args.search_dir / "search_config.json").read_text())
+    shape = tuple(json.loads((args.search_dir / "trace.jsonl").read_text().splitlines()[0])["graph_shape"])
+    seed_start = config["seed_start"]
+    seeds = sorted(set(iteration.tolist()))  # one search seed an iteration (episodes_per_iteration = 1)
+    frames = first_frames(args.ckpt or args.search_dir.parent, [seed_start + k for k in seeds])
+    motion = cell_motion(frames, shape)[np.searchsorted(seeds, iteration)]  # (N, d): each episode's seed's
+    kept = x.sum(axis=1, keepdims=True)  # (N, 1)
+    kept_features = np.hstack([(kept - kept.mean()) / 10, ((kept - kept.mean()) / 10) ** 2])
+    surrogates = {
+        "additive": x,
+        "moving": np.hstack([x, x * motion]),
+        "kept": np.hstack([x, kept_features]),
+        "moving+kept": np.hstack([x, x * motion, kept_features]),
+    }
+    result = {"search_dir": str(args.search_dir), "episodes": int(x.shape[0]), "seeds": len(seeds),
+              "alpha": ALPHA, "r2_loo": {}}
+    for signal, y in outcomes.items():
+        result["r2_loo"][signal] = {name: round(logo_r2(f, y, iteration), 4) for name, f in surrogates.items()}
+    print(json.dumps(result["r2_loo"], indent=1))
+    if args.out:
+        write_json_atomic(args.out, result)
+
+
+if __name__ == "__main__":
+    main()
