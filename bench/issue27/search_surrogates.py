@@ -1,6 +1,6 @@
 """Which surrogate of the graph explains a paired search's returns (issue 27: leave-one-seed-out R^2 >= 0.3)?
 
-    python bench/issue27/search_surrogates.py RUN/search_distractors [--ckpt RUN] --out results/issue27_dev/search_surrogates.json
+    python bench/issue27/search_surrogates.py RUN/search_distractors [--ckpt RUN] --out OUT.json
 
 The search's additive fit (one effect per cell, the same on every seed) levels off at R^2 0.19-0.31 (session 21,
 search_ceiling.json), though 79-93% of the within-seed variance repeats (search_noise.json). One reason it
