@@ -39,8 +39,8 @@ LeRobot's backbone by the same torchvision-built ResNet ours is, ending at our l
 projection for its channels; the backbone's parameter count is checked equal to ours. What still differs is
 each code's own: LeRobot gets normalised float images (its pre-processor's work is not timed), ours normalises
 its uint8 images inside the step; LeRobot uses torch's default AdamW (no `fused`; per-tensor on a CPU), main its
-trainer's (`foreach=True`, the same arithmetic, bench/optimizer_step.py); neither clips gradients (LeRobot's training script clips at norm 10, our trainer does not); LeRobot's torch
-is its own (< 2.11), which the control variant main-cpu-lrtorch measures. Parameters come out equal (1,412,462 at
+trainer's (`foreach=True`, the same arithmetic, bench/optimizer_step.py); neither clips gradients (LeRobot's
+training script clips at norm 10, our trainer does not); LeRobot's torch is its own (< 2.11), which the control variant main-cpu-lrtorch measures. Parameters come out equal (1,412,462 at
 cpu, 8,707,470 at cpu-3k) and so do the convolution FLOPs; LeRobot's step counts ~6% more GFLOP because its CVAE
 encoder's last layer computes every token, while ours computes only the CLS token that is read (`n_out=1`).
 """
