@@ -31,18 +31,19 @@ over repeats (and the range). Each round also measures the fp32 matmul peak (102
 same threads); FLOPs of one step are counted once per variant (FlopCounterMode: matmuls and convolutions).
 
 LeRobot at our configuration: dim_model = hidden_dim, n_heads, dim_feedforward, feedforward_activation,
-n_encoder_layers, n_decoder_layers, n_vae_encoder_layers, latent_dim, kl_weight, dropout, pre_norm, chunk_size,
-lr / lr_backbone / weight_decay map one to one; pretrained_backbone_weights=None (we train from scratch).
-LeRobot's ACT always builds torchvision's `vision_backbone` to layer4 with FrozenBatchNorm2d, while ours ends at
-layer3 with GroupNorm (and `cpu` is a ResNet-10 at width 32, not a torchvision name), so the worker replaces
-LeRobot's backbone by the same torchvision-built ResNet ours is, ending at our layer, and rebuilds the 1x1 input
-projection for its channels; the backbone's parameter count is checked equal to ours. What still differs is
-each code's own: LeRobot gets normalised float images (its pre-processor's work is not timed), ours normalises
-its uint8 images inside the step; LeRobot uses torch's default AdamW (no `fused`; per-tensor on a CPU), main its
-trainer's (`foreach=True`, the same arithmetic, bench/optimizer_step.py); neither clips gradients (LeRobot's
-training script clips at norm 10, our trainer does not); LeRobot's torch is its own (< 2.11), which the control variant main-cpu-lrtorch measures. Parameters come out equal (1,412,462 at
-cpu, 8,707,470 at cpu-3k) and so do the convolution FLOPs; LeRobot's step counts ~6% more GFLOP because its CVAE
-encoder's last layer computes every token, while ours computes only the CLS token that is read (`n_out=1`).
+n_encoder_layers, n_decoder_layers, n_vae_encoder_layers, latent_dim, kl_weight, dropout, pre_norm, chunk_size, lr /
+lr_backbone / weight_decay map one to one; pretrained_backbone_weights=None (we train from scratch). LeRobot's ACT
+always builds torchvision's `vision_backbone` to layer4 with FrozenBatchNorm2d, while ours ends at layer3 with
+GroupNorm (and `cpu` is a ResNet-10 at width 32, not a torchvision name), so the worker replaces LeRobot's backbone
+by the same torchvision-built ResNet ours is, ending at our layer, and rebuilds the 1x1 input projection for its
+channels; the backbone's parameter count is checked equal to ours. What still differs is each code's own: LeRobot
+gets normalised float images (its pre-processor's work is not timed), ours normalises its uint8 images inside the
+step; LeRobot uses torch's default AdamW (no `fused`; per-tensor on a CPU), main its trainer's (`foreach=True`, the
+same arithmetic, bench/optimizer_step.py); neither clips gradients (LeRobot's training script clips at norm 10, our
+trainer does not); LeRobot's torch is its own (< 2.11), which the control variant main-cpu-lrtorch measures.
+Parameters come out equal (1,412,462 at cpu, 8,707,470 at cpu-3k) and so do the convolution FLOPs; LeRobot's step
+counts ~6% more GFLOP because its CVAE encoder's last layer computes every token, while ours computes only the CLS
+token that is read (`n_out=1`).
 """
 
 from __future__ import annotations
