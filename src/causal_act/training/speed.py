@@ -25,6 +25,7 @@ import torch
 from causal_act.policies import keys as K
 from causal_act.policies.factory import make_policy
 
+
 def synthetic_batch(cfg, batch_size: int, device: str = "cpu") -> dict:
     """A training batch of ``cfg``'s shapes with random content (seeded): what the trainer's sampler gives."""
     g = torch.Generator().manual_seed(0)
