@@ -22,6 +22,7 @@ Samples/s of one training step (forward + loss, backward, AdamW step; fp32; batc
 | lerobot-cpu | LeRobot 0.4.4's ACTPolicy in its own venv (its torch), backbone of our shape | cpu |
 | lerobot-cpu-3k | the same at cpu-3k | cpu-3k |
 | main-cpu-lrtorch | control: main's code run by LeRobot's venv (its torch build), PYTHONPATH=src | cpu |
+| main-cpu-contiguous-lrtorch | the same, contiguous (LeRobot's variant is contiguous) | cpu |
 
 Each variant runs in its own subprocess (`bench/peer_speed_worker.py`) with the right interpreter and PYTHONPATH,
 `--threads` torch threads, `--warmup` untimed steps, then `--steps` timed ones; a repeat is one such process per
@@ -68,7 +69,7 @@ WORKER = ROOT / "bench" / "peer_speed_worker.py"
 OLD_COMMIT = "c34a1f3"
 PREV_COMMIT = "3fb273c"  # before issue 28's memory-format and optimizer changes (session 22)
 VARIANTS = ("old-cpu-3k", "main-cpu-3k", "prev-cpu", "main-cpu", "main-cpu-contiguous", "lerobot-cpu",
-            "lerobot-cpu-3k", "main-cpu-lrtorch")
+            "lerobot-cpu-3k", "main-cpu-lrtorch", "main-cpu-contiguous-lrtorch")
 # Ratios are taken against LeRobot at the same configuration.
 PEER = {"cpu": "lerobot-cpu", "cpu-3k": "lerobot-cpu-3k"}
 
@@ -95,6 +96,9 @@ def variant_spec(name: str, args) -> dict:
         "main-cpu-lrtorch": dict(python=args.lerobot_python, pythonpath=main_src, config="cpu",
                                  code="main on LeRobot's venv",
                                  argv=["--impl", "causal_act", "--preset", "cpu", "--channels-last", "1"]),
+        "main-cpu-contiguous-lrtorch": dict(python=args.lerobot_python, pythonpath=main_src, config="cpu",
+                                            code="main on LeRobot's venv, contiguous",
+                                            argv=["--impl", "causal_act", "--preset", "cpu", "--channels-last", "0"]),
     }
     return specs[name]
 
