@@ -22,8 +22,8 @@ from causal_act.utils.io import write_json_atomic
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-from search_ceiling import centred, load, ridge  # noqa: E402
-from search_surrogates import cell_motion, first_frames  # noqa: E402
+from search_ceiling import centred, ridge  # noqa: E402
+from search_surrogates import search_data  # noqa: E402
 
 FOLDS = 10
 
@@ -78,14 +78,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    import json
-
-    x, outcomes, iteration = load(args.search_dir)
-    config = json.loads((args.search_dir / "search_config.json").read_text())
-    shape = tuple(json.loads((args.search_dir / "trace.jsonl").read_text().splitlines()[0])["graph_shape"])
-    seeds = sorted(set(iteration.tolist()))
-    motion = cell_motion(first_frames(args.ckpt, [config["seed_start"] + k for k in seeds]), shape)
-    motion = motion[np.searchsorted(seeds, iteration)]
+    x, outcomes, iteration, motion = search_data(args.search_dir, args.ckpt)
     y = outcomes["return"]
     features = {"g": x, "g, g*m": np.hstack([x, x * motion])}
     result = {"search_dir": str(args.search_dir), "folds": FOLDS, "cv10_r2": {}}

@@ -23,16 +23,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from contextlib import closing
 from pathlib import Path
 
 import numpy as np
 
-from causal_act.search.intervention import _leave_one_group_out_r2
 from causal_act.utils.io import write_json_atomic
 
-HERE = Path(__file__).resolve().parent
-ALPHA = 1.0
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from search_ceiling import ALPHA, load, logo_r2  # noqa: E402  (the same reading of a paired search, the same fit)
 
 
 def first_frames(ckpt: Path, seeds: list[int]) -> np.ndarray:
@@ -62,16 +62,15 @@ def cell_motion(frames: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
     return cells / max(float(cells.max()), 1e-9)
 
 
-def centred(v: np.ndarray, group: np.ndarray) -> np.ndarray:
-    _, inverse, counts = np.unique(group, return_inverse=True, return_counts=True)
-    sums = np.zeros((counts.size, *v.shape[1:]))
-    np.add.at(sums, inverse, v)
-    return v - (sums / counts.reshape(-1, *([1] * (v.ndim - 1))))[inverse]
-
-
-def logo_r2(x: np.ndarray, y: np.ndarray, group: np.ndarray) -> float:
-    _, inverse, counts = np.unique(group, return_inverse=True, return_counts=True)
-    return float(_leave_one_group_out_r2(centred(x, group), centred(y, group), inverse, counts.size, ALPHA))
+def search_data(search_dir: Path, ckpt: Path | None = None):
+    """(graphs (N, d), outcomes {name: (N,)}, seed group (N,), motion (N, d)): a paired search's episodes (as
+    search_ceiling.py reads them) and each episode's seed's first-frame motion map (`cell_motion`)."""
+    x, outcomes, iteration = load(search_dir)
+    config = json.loads((search_dir / "search_config.json").read_text())
+    shape = tuple(json.loads((search_dir / "trace.jsonl").read_text().splitlines()[0])["graph_shape"])
+    seeds = sorted(set(iteration.tolist()))  # one search seed an iteration (episodes_per_iteration = 1)
+    frames = first_frames(ckpt or search_dir.parent, [config["seed_start"] + k for k in seeds])
+    return x, outcomes, iteration, cell_motion(frames, shape)[np.searchsorted(seeds, iteration)]
 
 
 def main() -> None:
@@ -80,18 +79,8 @@ def main() -> None:
     ap.add_argument("--ckpt", type=Path, default=None, help="the searched run (default: the search folder's parent)")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
-    import sys
-
-    sys.path.insert(0, str(HERE))
-    from search_ceiling import load  # the same reading of a paired search
-
-    x, outcomes, iteration = load(args.search_dir)  # (N, d), {name: (N,)}, (N,)
-    config = json.loads((args.search_dir / "search_config.json").read_text())
-    shape = tuple(json.loads((args.search_dir / "trace.jsonl").read_text().splitlines()[0])["graph_shape"])
-    seed_start = config["seed_start"]
-    seeds = sorted(set(iteration.tolist()))  # one search seed an iteration (episodes_per_iteration = 1)
-    frames = first_frames(args.ckpt or args.search_dir.parent, [seed_start + k for k in seeds])
-    motion = cell_motion(frames, shape)[np.searchsorted(seeds, iteration)]  # (N, d): each episode's seed's
+    x, outcomes, iteration, motion = search_data(args.search_dir, args.ckpt)  # (N, d), {name: (N,)}, (N,), (N, d)
+    seeds = set(iteration.tolist())
     kept = x.sum(axis=1, keepdims=True)  # (N, 1)
     kept_features = np.hstack([(kept - kept.mean()) / 10, ((kept - kept.mean()) / 10) ** 2])
     surrogates = {
