@@ -1,7 +1,7 @@
 """How long a training step of a policy configuration takes on this machine, without a dataset.
 
-    seconds = step_seconds("act", policy_config("act", "cpu"))                     # this process, as it is
-    seconds = step_seconds_side_by_side([("act", cfg), ...], jobs=2, threads=1)     # as `jobs` stages would
+    step_seconds("act", policy_config("act", "cpu"))["seconds"]                     # this process, as it is
+    step_seconds_side_by_side([("act", cfg, False), ...], jobs=2, threads=1)       # as `jobs` stages would
 
 A step is what the trainer times: forward and loss, backward, AdamW, on a synthetic batch of the config's
 shapes (uint8 images, as the dataset gives them), after two untimed warm-up steps; the figure is the median of
