@@ -65,21 +65,28 @@ def with_interactions(x: np.ndarray, top: list[int]) -> np.ndarray:
     return np.hstack([x] + [(x[:, i] * x[:, j])[:, None] for i, j in itertools.combinations(top, 2)])
 
 
-def grouped_cv_r2(x: np.ndarray, y: np.ndarray, group: np.ndarray, top_k: int, folds: int = 10) -> float:
-    """10-fold cross-validated within-seed R^2, whole seeds out, of the additive fit plus the top-K products."""
+def grouped_cv(y: np.ndarray, group: np.ndarray, fit_predict, folds: int = 10) -> float:
+    """Cross-validated within-seed R^2, whole seeds out (folds from a seeded permutation of the seeds):
+    ``fit_predict(train, test)`` (boolean row masks) returns the test rows' within-seed predictions."""
     seeds = np.random.default_rng(0).permutation(np.unique(group))
     press = sst = 0.0
     for held in np.array_split(seeds, folds):
         test = np.isin(group, held)
-        train = ~test
+        yc_test = centred(y[test], group[test])
+        press += float(((yc_test - fit_predict(~test, test)) ** 2).sum())
+        sst += float((yc_test ** 2).sum())
+    return 1.0 - press / sst
+
+
+def grouped_cv_r2(x: np.ndarray, y: np.ndarray, group: np.ndarray, top_k: int, folds: int = 10) -> float:
+    """10-fold cross-validated within-seed R^2, whole seeds out, of the additive fit plus the top-K products."""
+    def fit_predict(train: np.ndarray, test: np.ndarray) -> np.ndarray:
         yc_train = centred(y[train], group[train])
         w = ridge(centred(x[train], group[train]), yc_train)  # (d,)
         top = [int(i) for i in np.argsort(-w)[:top_k]]
         w2 = ridge(centred(with_interactions(x[train], top), group[train]), yc_train)
-        yc_test = centred(y[test], group[test])
-        press += float(((yc_test - centred(with_interactions(x[test], top), group[test]) @ w2) ** 2).sum())
-        sst += float((yc_test ** 2).sum())
-    return 1.0 - press / sst
+        return centred(with_interactions(x[test], top), group[test]) @ w2
+    return grouped_cv(y, group, fit_predict, folds)
 
 
 def ceiling(search_dir: Path) -> dict:

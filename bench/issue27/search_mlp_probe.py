@@ -22,7 +22,7 @@ from causal_act.utils.io import write_json_atomic
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-from search_ceiling import centred, ridge  # noqa: E402
+from search_ceiling import centred, grouped_cv, ridge  # noqa: E402
 from search_surrogates import search_data  # noqa: E402
 
 FOLDS = 10
@@ -55,20 +55,12 @@ def mlp_fit_predict(x_train, y_train, g_train, x_test, g_test, seed: int = 0) ->
 
 
 def cv_r2(x: np.ndarray, y: np.ndarray, group: np.ndarray, model: str) -> float:
-    seeds = np.random.default_rng(0).permutation(np.unique(group))
-    press = sst = 0.0
-    for held in np.array_split(seeds, FOLDS):
-        test = np.isin(group, held)
-        train = ~test
-        yc_test = centred(y[test], group[test])
+    def fit_predict(train: np.ndarray, test: np.ndarray) -> np.ndarray:
         if model == "ridge":
             w = ridge(centred(x[train], group[train]), centred(y[train], group[train]))
-            pred = centred(x[test], group[test]) @ w
-        else:
-            pred = mlp_fit_predict(x[train], y[train], group[train], x[test], group[test])
-        press += float(((yc_test - pred) ** 2).sum())
-        sst += float((yc_test ** 2).sum())
-    return 1.0 - press / sst
+            return centred(x[test], group[test]) @ w
+        return mlp_fit_predict(x[train], y[train], group[train], x[test], group[test])
+    return grouped_cv(y, group, fit_predict, FOLDS)
 
 
 def main() -> None:
