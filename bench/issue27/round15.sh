@@ -1,0 +1,36 @@
+#!/bin/bash
+# Issue 27 round 15 (protocol: docs/journal/causal_act_image_site.md, "Round 15"): a longer stage 3.
+#   bash bench/issue27/round15.sh SEED m2|l1 [dev]
+# Stage 3 as M2's (round 10: from this machine's stage-1 model on the keep-0.5 search's g* itself,
+# static_erasing=0.8, one thread), 3,000 steps (m2) or 3,600 (l1). With "dev": 200 development episodes (seeds
+# 100,000+) of `distractors` and `distractors-front` under g*. Never `clean`, never the final seeds. Rerun to resume.
+set -e
+SEED=$1; VARIANT=$2; DEV=$3
+REPO=$(cd "$(dirname "$0")/../.." && pwd)
+PY=/work/main/.venv/bin/python; CA=/work/main/.venv/bin/causal-act
+export PYTHONPATH=$REPO/src OMP_WAIT_POLICY=PASSIVE
+DATA=${DATA:-/work/data/distractors_120x160}; WORK=${WORK:-/work/s24}
+STAGE1=${STAGE1:-/work/s23/stage1_s$SEED}; [ "$SEED" = 2 ] && STAGE1=${STAGE1_2:-/work/s24/stage1_s2}
+declare -A STEPS=([m2]=3000 [l1]=3600)
+steps=${STEPS[$VARIANT]:?variant is m2 or l1}
+G=$("$PY" -c "import json, sys; print(json.load(open(sys.argv[1]))['best_graph'])" \
+  "$STAGE1/search_distractors/search_summary.json")
+R=$WORK/r15_${VARIANT}_s$SEED
+OUT=/work/main/results/issue27_dev/r15/s$SEED/$VARIANT; LOG=/work/main/results/issue27_dev/ood_log.jsonl
+mkdir -p "$OUT"
+if [ ! -f "$R/summary.json" ]; then
+  resume=""; [ -d "$R/last" ] && resume="--resume"
+  /usr/bin/time -v "$CA" train --data "$DATA" --policy causal-act --preset cpu --seed "$SEED" --threads 1 \
+    --precision fp32 --init-from "$STAGE1/best" --steps "$steps" --set graph_site=image \
+    --set graph_granularity=token --set graph_encoding=add --set graph_sampling=per_sample --set graph_p=0 \
+    --graph-anchor "$G" --set static_erasing=0.8 --out "$R" $resume >> "$R.log" 2>&1
+fi
+cp "$R/summary.json" "$OUT/train.json"
+[ "$DEV" = dev ] || exit 0
+for scene in distractors distractors-front; do
+  "$CA" eval --ckpt "$R" --scene $scene --episodes 200 --seed-start 100000 --workers "${WORKERS:-1}" \
+    --graph "$G" --out "$R/dev/$scene" --ood-log "$LOG" \
+    --why "issue 27 round 15 development: seed $SEED $VARIANT under its g*"
+  cp "$R/dev/$scene/summary.json" "$OUT/$scene.json"
+done
+echo "done: $OUT"
