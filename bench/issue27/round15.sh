@@ -4,6 +4,7 @@
 # Stage 3 as M2's (round 10: from this machine's stage-1 model on the keep-0.5 search's g* itself,
 # static_erasing=0.8, one thread), 3,000 steps (m2) or 3,600 (l1). With "dev": 200 development episodes (seeds
 # 100,000+) of `distractors` and `distractors-front` under g*. Never `clean`, never the final seeds. Rerun to resume.
+# Environment: DATA, WORK (models), STAGE1 (the stage-1 run), RESULTS (records; default results/issue27_dev/r15/sSEED).
 set -e
 SEED=$1; VARIANT=$2; DEV=$3
 REPO=$(cd "$(dirname "$0")/../.." && pwd)
@@ -16,7 +17,7 @@ steps=${STEPS[$VARIANT]:?variant is m2 or l1}
 G=$("$PY" -c "import json, sys; print(json.load(open(sys.argv[1]))['best_graph'])" \
   "$STAGE1/search_distractors/search_summary.json")
 R=$WORK/r15_${VARIANT}_s$SEED
-OUT=/work/main/results/issue27_dev/r15/s$SEED/$VARIANT; LOG=/work/main/results/issue27_dev/ood_log.jsonl
+OUT=${RESULTS:-/work/main/results/issue27_dev/r15/s$SEED}/$VARIANT; LOG=/work/main/results/issue27_dev/ood_log.jsonl
 mkdir -p "$OUT"
 if [ ! -f "$R/summary.json" ]; then
   resume=""; [ -d "$R/last" ] && resume="--resume"
