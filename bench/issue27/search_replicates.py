@@ -1,6 +1,6 @@
 """How much of a search's return is the graph's alone, and how much the graph x seed interaction?
 
-    python bench/issue27/search_replicates.py RUN/search_replicates --fit RUN/search_distractors --out OUT.json
+    python bench/issue27/search_replicates.py RUN/search_replicates [--fit RUN/search_distractors] --out OUT.json
 
 REPLICATES is a paired search of G graphs x E episodes an iteration (`causal-act search --graphs-per-iteration 8
 --episodes-per-iteration 4`): within an iteration (a block) every graph ran on the same E seeds, so each block is a
@@ -46,7 +46,7 @@ def load_blocks(search_dir: Path) -> tuple[np.ndarray, np.ndarray]:
     return graphs, returns
 
 
-def statistics(graphs: np.ndarray, returns: np.ndarray, w: np.ndarray) -> dict[str, float]:
+def statistics(graphs: np.ndarray, returns: np.ndarray, w: np.ndarray | None) -> dict[str, float]:
     k, g, e = returns.shape
     d = returns - returns.mean(axis=1, keepdims=True)  # (K, G, E): each seed's mean over the block's graphs out
     f = d.mean(axis=2)  # (K, G): graph effects within the block (they sum to 0 over G)
@@ -54,16 +54,20 @@ def statistics(graphs: np.ndarray, returns: np.ndarray, w: np.ndarray) -> dict[s
     ms_graph = e * (f ** 2).sum() / (k * (g - 1))
     ms_int = (c ** 2).sum() / (k * (g - 1) * (e - 1))
     var_f, var_c = (ms_graph - ms_int) / e, ms_int
+    out = {
+        "sigma2_graph": float(var_f), "sigma2_interaction": float(var_c),
+        "within_seed_variance": float(var_f + var_c),
+        "ceiling_single_episode": float(var_f / (var_f + var_c)),
+        "ceiling_mean_of_E": float(var_f / (var_f + var_c / e)),
+    }
+    if w is None:
+        return out
     p = graphs @ w  # (K, G): the fitted model's prediction of each graph's return
     p = p - p.mean(axis=1, keepdims=True)  # within the block, as the seeds' means are out of d
     press_1 = ((d - p[:, :, None]) ** 2).sum()
     press_e = ((f - p) ** 2).sum()
     noise_e = k * (g - 1) * var_c / e  # E[sum of the means' squared interaction noise]
-    return {
-        "sigma2_graph": float(var_f), "sigma2_interaction": float(var_c),
-        "within_seed_variance": float(var_f + var_c),
-        "ceiling_single_episode": float(var_f / (var_f + var_c)),
-        "ceiling_mean_of_E": float(var_f / (var_f + var_c / e)),
+    return out | {
         "fit_r2_single_episode": float(1 - press_1 / (d ** 2).sum()),
         "fit_r2_mean_of_E": float(1 - press_e / (f ** 2).sum()),
         "fit_share_of_graph_variance": float(1 - (press_e - noise_e) / ((f ** 2).sum() - noise_e)),
@@ -73,20 +77,24 @@ def statistics(graphs: np.ndarray, returns: np.ndarray, w: np.ndarray) -> dict[s
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("replicates", type=Path, help="the replicate search's folder (trace.jsonl)")
-    p.add_argument("--fit", type=Path, required=True, help="another search of the same checkpoint (its summary's w)")
+    p.add_argument("--fit", type=Path, default=None,
+                   help="another search of the same checkpoint (its summary's w); without it, the decomposition only")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args()
     graphs, returns = load_blocks(args.replicates)
-    fit = json.loads((args.fit / "search_summary.json").read_text())
-    w = np.asarray(fit["effects"]["w"], float).ravel()  # (d,)
-    if w.shape[0] != graphs.shape[2]:
+    fit, w = None, None
+    if args.fit is not None:
+        fit = json.loads((args.fit / "search_summary.json").read_text())
+        w = np.asarray(fit["effects"]["w"], float).ravel()  # (d,)
+    if w is not None and w.shape[0] != graphs.shape[2]:
         raise SystemExit(f"{args.fit}: its graph has {w.shape[0]} bits, the replicates' {graphs.shape[2]}")
     point = statistics(graphs, returns, w)
     rng = np.random.default_rng(0)
     draws = [statistics(graphs[i], returns[i], w)
              for i in (rng.integers(0, len(returns), len(returns)) for _ in range(BOOTSTRAP))]
     out = {
-        "replicates": str(args.replicates), "fit": str(args.fit), "fit_r2_loo_own": fit["diagnostics"]["r2_loo"],
+        "replicates": str(args.replicates), "fit": fit and str(args.fit),
+        "fit_r2_loo_own": fit and fit["diagnostics"]["r2_loo"],
         "blocks": returns.shape[0], "graphs_per_block": returns.shape[1], "seeds_per_block": returns.shape[2],
         "episodes": int(returns.size), "mean_return": float(returns.mean()),
         "estimates": {name: {"value": round(v, 4),
