@@ -802,3 +802,26 @@ def test_paired_r2_is_cross_validated_by_seed_and_near_zero_without_signal():
         diag = search.run(lambda pairs: [float(rng.normal(0.0, 100.0)) for _ in pairs], iterations=iterations,
                           batch=True)
         assert diag["r2_loo"] < 0.05
+
+
+def test_several_seeds_a_graph_are_judged_on_the_graphs_means():
+    # Each seed needs one of four bits (a graph x seed interaction): a bit's effect on every seed is a quarter of
+    # its effect on the seeds that need it. Worked out before the run: graph variance 4 x 25^2 x 0.25 = 625 of a
+    # within-seed 2,525 (100^2 x 0.25 + 5^2), so one episode can be explained to ~0.25 at most; a mean over 4
+    # seeds keeps 625 against (2,525 - 625) / 4 of interaction: ~0.57.
+    shape = (4, 5)
+    search = TargetedInterventionSearch(shape, graphs_per_iteration=8, episodes_per_iteration=4,
+                                        keep_probability=0.5, rule="lcb:2")
+    diag = search.run(seed_dependent_reward(shape, NEEDED, irrelevant_noise=5.0), iterations=40, batch=True)
+    assert diag["episodes"] == 40 * 8 * 4
+    assert 0.1 < diag["r2_loo"] < 0.3
+    assert 0.4 < diag["r2_loo_means"] < 0.7
+    assert all(search.best_graph()[c] == 1 for c in NEEDED)
+    # Without graph signal the held-out blocks' means are not predictable; with one episode a graph it is not defined.
+    rng = np.random.default_rng(1)
+    noise = TargetedInterventionSearch(shape, graphs_per_iteration=8, episodes_per_iteration=4, keep_probability=0.5)
+    assert noise.run(lambda pairs: [float(rng.normal(0.0, 100.0)) for _ in pairs], iterations=20,
+                     batch=True)["r2_loo_means"] < 0.05
+    single = TargetedInterventionSearch(shape, graphs_per_iteration=4, keep_probability=0.5)
+    assert single.run(seed_dependent_reward(shape, NEEDED, irrelevant_noise=5.0), iterations=5,
+                      batch=True)["r2_loo_means"] is None

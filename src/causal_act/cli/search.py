@@ -66,6 +66,8 @@ def cmd_search(args) -> int:
     )
     d = s["diagnostics"]
     r2 = "n/a" if d["r2_loo"] is None else f"{d['r2_loo']:.3f}"
+    if d.get("r2_loo_means") is not None:
+        r2 += f" (on {s['settings']['episodes_per_iteration']}-seed graph means {d['r2_loo_means']:.3f})"
     print(f"{s['settings']['iterations']} iterations in {s['scene']['name']}: mean return {d['mean_return']:.2f}, "
           f"best sampled {d['best_sampled_return']:.2f} (iteration {d['best_sampled_iteration']}); "
           f"g* keeps {d['best_graph_kept_fraction']:.1%} of {s['search_granularity']} graph {tuple(s['graph_shape'])}; "

@@ -12,7 +12,11 @@ its graph *within* its (iteration, episode) group (the group means are subtracte
 fixed effect per seed), so how hard an episode is cancels out and only what the graph changes is left. That
 fit is ridge in the primal form (d small: token or grid graphs), with standard errors of w (the ridge
 sandwich, sigma^2 from the residuals), and its cross-validated R^2 ("r2_loo") leaves out one seed (group) at
-a time: how much of the within-seed variation of held-out seeds the graph's bits predict. With
+a time: how much of the within-seed variation of held-out seeds the graph's bits predict. With several
+episodes a graph (``episodes_per_iteration = E > 1``: every graph of an iteration on the same E seeds) it also
+reports "r2_loo_means", the same fit cross-validated by leaving out one iteration at a time and judged on each
+held-out graph's mean return over its E seeds: what a graph does on every seed, with the graph x seed
+interaction (which no function of the graph can predict for one episode) shrunk by E. With
 ``keep_probability`` set, proposals are iid Bernoulli(keep_probability) instead of sigmoid(w / T): a designed
 experiment that keeps every bit's variance, so every bit stays identifiable (the adaptive proposals fix the
 bits they learn about, and then their effects can no longer be told apart).
@@ -162,6 +166,7 @@ class TargetedInterventionSearch:
         self.w = np.zeros(self.dim)  # (d,) energy weights
         self.intercept = 0.0
         self.r2_loo: float | None = None
+        self.r2_loo_means: float | None = None  # paired designs with E > 1: on E-seed graph means
         self._graphs: list[np.ndarray] = []  # per iteration, (d,) uint8 (M = 1) or (M, d) uint8
         self._returns: list[list[float]] = []  # per iteration, one return per episode (M = 1) or per (graph, ep.)
         # The fit's design matrix, one row per episode, grown by doubling, and its Gram matrix X X^T kept
@@ -310,6 +315,10 @@ class TargetedInterventionSearch:
             self.w_se[cols] = se
         self.intercept = float(y.mean() - x.mean(axis=0) @ self.w)
         self.r2_loo = _leave_one_group_out_r2(xc, yc, inverse, counts.size, self.alpha)
+        if self.episodes_per_iteration > 1:  # rows are (iteration, graph, episode) in order: record_paired
+            shape = (self.iteration, self.graphs_per_iteration, self.episodes_per_iteration)
+            self.r2_loo_means = _leave_one_block_out_r2_of_means(xc.reshape(*shape, -1), yc.reshape(shape),
+                                                                 self.alpha)
 
     def _fitted_columns(self) -> np.ndarray:
         """Indices of the bits the fit estimates: the support's (bits outside it are always 0), or every bit."""
@@ -378,6 +387,7 @@ class TargetedInterventionSearch:
             "episodes": int(sum(len(r) for r in self._returns)),
             "mean_return": float(np.mean(rets)) if rets else None,
             "r2_loo": self.r2_loo,
+            "r2_loo_means": self.r2_loo_means,
             "best_graph_kept_fraction": float(self.best_graph().mean()),
             "best_sampled_return": best[0] if best else None,
             "best_sampled_iteration": best[2] if best else None,
@@ -542,6 +552,29 @@ def _leave_one_group_out_r2(xc: np.ndarray, yc: np.ndarray, group: np.ndarray, n
         xg, yg = xc[rows], yc[rows]  # (n_g, d), (n_g,)
         w = np.linalg.solve(xtx - xg.T @ xg + alpha * np.eye(d), xty - xg.T @ yg)  # fitted without group g
         press += float(((yg - xg @ w) ** 2).sum())
+    return 1.0 - press / sst
+
+
+def _leave_one_block_out_r2_of_means(xc: np.ndarray, yc: np.ndarray, alpha: float) -> float | None:
+    """R^2 of the within-seed ridge fit on graph means, cross-validated by leaving out one iteration (block).
+
+    xc (K, M, E, d) and yc (K, M, E): a paired design's rows, centred within their (iteration, episode) group, so
+    graph j's E rows of block k have the same xc (its graph minus the block's mean graph) and yc's mean over them
+    is graph j's mean return over the block's seeds, minus the block's mean. Each block's M graph means are
+    predicted by the w fitted on the other blocks' episodes. None with fewer than 3 blocks or no variance."""
+    k, m, e, d = xc.shape
+    means = yc.mean(axis=2)  # (K, M): each graph's mean over its E seeds, within its block
+    sst = float((means ** 2).sum())
+    if k < 3 or sst <= 0.0:
+        return None
+    rows_x, rows_y = xc.reshape(k, m * e, d), yc.reshape(k, m * e)  # (K, M E, d), (K, M E)
+    xtx = np.einsum("kni,knj->ij", rows_x, rows_x)  # (d, d)
+    xty = np.einsum("kni,kn->i", rows_x, rows_y)  # (d,)
+    press = 0.0
+    for b in range(k):
+        xb, yb = rows_x[b], rows_y[b]  # (M E, d), (M E,)
+        w = np.linalg.solve(xtx - xb.T @ xb + alpha * np.eye(d), xty - xb.T @ yb)  # fitted without block b
+        press += float(((means[b] - xc[b, :, 0] @ w) ** 2).sum())
     return 1.0 - press / sst
 
 

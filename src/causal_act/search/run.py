@@ -269,7 +269,8 @@ def run_search(
                        "temperature": temperature, "alpha": alpha, "search_seed": search_seed,
                        "seed_start": seed_start, "seed_last": seed_start + n_done - 1,
                        "scene": scene.name, "query": runner_kwargs}
-    diag = {"r2_loo": diagnostics["r2_loo"], "kept_fraction": diagnostics["best_graph_kept_fraction"],
+    diag = {"r2_loo": diagnostics["r2_loo"], "r2_loo_means": diagnostics["r2_loo_means"],
+            "kept_fraction": diagnostics["best_graph_kept_fraction"],
             "best_sampled_return": diagnostics["best_sampled_return"],
             "best_sampled_iteration": diagnostics["best_sampled_iteration"],
             "mean_return": diagnostics["mean_return"], "wall_seconds": round(wall, 2),
@@ -352,6 +353,8 @@ def _draw_search(out_dir: Path, frame: np.ndarray, search: TargetedInterventionS
                   suptitle=f"{scene_name}, {granularity} graph {tuple(best.shape)}, {search.iteration} iterations")
     r2 = search.r2_loo
     r2_text = "n/a" if r2 is None else f"{r2:.2f}"
+    if search.r2_loo_means is not None:
+        r2_text += f"; on {episodes_per_iteration}-seed graph means {search.r2_loo_means:.2f}"
     paired = search.graphs_per_iteration > 1
     predicted, observed = search.fitted()
     search_fit(out_dir / FIT_FILE, predicted, observed,
