@@ -210,6 +210,20 @@ def test_paired_search_runs_every_graph_of_an_iteration_on_its_seeds(tmp_path):
     np.testing.assert_array_equal(g, np.repeat(np.array(meta["search_graph"], dtype=np.uint8), 2, axis=0))
 
 
+def test_a_paired_search_with_several_seeds_a_graph_runs_each_graph_on_each_seed(tmp_path):
+    # Round 16's design in small: 3 iterations x 2 graphs x 2 seeds; both graphs of an iteration run on its seeds.
+    run = make_checkpoint(tmp_path / "img", CausalACTPolicy,
+                          CausalACTConfig(**TINY, graph_granularity="token", graph_site="image", graph_encoding="add"))
+    summary = run_search(run, iterations=3, graphs_per_iteration=2, episodes_per_iteration=2, keep_probability=0.5,
+                         rule="lcb:1", granularity="grid:1x2", workers=2, out_dir=tmp_path / "s", ood_log=None,
+                         progress=False)
+    episodes = read_jsonl(tmp_path / "s" / "episodes.jsonl")
+    assert sorted((r["iteration"], r["graph_index"], r["seed"]) for r in episodes) == \
+        sorted((k, j, SEARCH + 2 * k + e) for k in range(3) for j in range(2) for e in range(2))
+    assert summary["search_episodes"]["n"] == 12 and "r2_loo_means" in summary["diagnostics"]
+    assert (tmp_path / "s" / "search_fit.png").stat().st_size > 0
+
+
 def test_a_patch_search_within_a_token_graph_runs_only_inside_its_cells(tmp_path, capsys):
     # The coarse-to-fine search's second step from the CLI: a patch:4x4 policy (2 x 2 patches in each of its
     # 2 x 2 cells) searched within a token graph that keeps two cells; the support is written at patch level.

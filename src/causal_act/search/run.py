@@ -357,11 +357,16 @@ def _draw_search(out_dir: Path, frame: np.ndarray, search: TargetedInterventionS
         r2_text += f"; on {episodes_per_iteration}-seed graph means {search.r2_loo_means:.2f}"
     paired = search.graphs_per_iteration > 1
     predicted, observed = search.fitted()
+    means = None
+    if paired and episodes_per_iteration > 1:  # rows are (iteration, graph, episode) in order
+        shape = (search.iteration, search.graphs_per_iteration, episodes_per_iteration)
+        means = (predicted.reshape(shape).mean(axis=2).ravel(), observed.reshape(shape).mean(axis=2).ravel(),
+                 episodes_per_iteration)
     search_fit(out_dir / FIT_FILE, predicted, observed,
                title=f"{scene_name}: {len(observed)} episodes; LOO R^2 {r2_text}"
                      + (" (within seeds)" if paired else ""),
                xlabel="predicted return" + (" - the seed's mean" if paired else ""),
-               ylabel="observed return" + (" - the seed's mean" if paired else ""))
+               ylabel="observed return" + (" - the seed's mean" if paired else ""), means=means)
     if image_site:
         graph_view(out_dir / VIEW_FILE, [frame], cells(best), [scene_name],
                    suptitle=f"g* ({search.rule}): {best.mean():.0%} of the {granularity} graph kept")

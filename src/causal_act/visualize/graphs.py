@@ -110,11 +110,16 @@ def graph_view(out: str | Path, frames: Sequence[np.ndarray], cells: np.ndarray,
 
 
 def search_fit(out: str | Path, predicted: Sequence[float], observed: Sequence[float], title: str = "",
-               xlabel: str = "predicted return", ylabel: str = "observed return") -> Path:
-    """The search's fit: each episode's observed return against the linear model's prediction."""
+               xlabel: str = "predicted return", ylabel: str = "observed return",
+               means: tuple[Sequence[float], Sequence[float], int] | None = None) -> Path:
+    """The search's fit: each episode's observed return against the linear model's prediction; with `means`
+    ((predicted, observed, E) of each graph's mean over its E seeds), those too, over the episodes."""
     p, o = np.asarray(predicted, dtype=np.float64), np.asarray(observed, dtype=np.float64)
     fig, ax = plt.subplots(figsize=(4.8, 4.4), dpi=110)
-    ax.plot(p, o, "o", ms=3.0, alpha=0.5)
+    ax.plot(p, o, "o", ms=3.0, alpha=0.5, label="episodes" if means is not None else None)
+    if means is not None:
+        ax.plot(np.asarray(means[0], np.float64), np.asarray(means[1], np.float64), "o", ms=3.0, alpha=0.8,
+                color="tab:orange", label=f"graph means over {means[2]} seeds")
     if len(p):
         lo, hi = float(min(p.min(), o.min())), float(max(p.max(), o.max()))
         ax.plot([lo, hi], [lo, hi], "k--", lw=0.8, label="observed = predicted")
