@@ -4,7 +4,8 @@
 # Stage 3 as M2's (round 10: from this machine's stage-1 model on the keep-0.5 search's g* itself,
 # static_erasing=0.8, one thread), 3,000 steps (m2) or 3,600 (l1). With "dev": 200 development episodes (seeds
 # 100,000+) of `distractors` and `distractors-front` under g*. Never `clean`, never the final seeds. Rerun to resume.
-# Environment: DATA, WORK (models), STAGE1 (the stage-1 run), RESULTS (records; default results/issue27_dev/r15/sSEED).
+# Environment: DATA, WORK (models), STAGE1 (the stage-1 run), RESULTS (records; default results/issue27_dev/r15/sSEED),
+# SEARCH (whose g*: default search_distractors, the S05 search; round 16: search_m4, its runs named r15_VARIANT_m4_sSEED).
 set -e
 SEED=$1; VARIANT=$2; DEV=$3
 REPO=$(cd "$(dirname "$0")/../.." && pwd)
@@ -15,8 +16,8 @@ STAGE1=${STAGE1:-/work/s23/stage1_s$SEED}; [ "$SEED" = 2 ] && STAGE1=${STAGE1_2:
 declare -A STEPS=([m2]=3000 [l1]=3600)
 steps=${STEPS[$VARIANT]:?variant is m2 or l1}
 G=$("$PY" -c "import json, sys; print(json.load(open(sys.argv[1]))['best_graph'])" \
-  "$STAGE1/search_distractors/search_summary.json")
-R=$WORK/r15_${VARIANT}_s$SEED
+  "$STAGE1/${SEARCH:=search_distractors}/search_summary.json")
+R=$WORK/r15_${VARIANT}_s$SEED; [ "$SEARCH" = search_distractors ] || R=$WORK/r15_${VARIANT}_${SEARCH#search_}_s$SEED
 OUT=${RESULTS:-/work/main/results/issue27_dev/r15/s$SEED}/$VARIANT; LOG=/work/main/results/issue27_dev/ood_log.jsonl
 mkdir -p "$OUT"
 if [ ! -f "$R/summary.json" ]; then
@@ -31,7 +32,7 @@ cp "$R/summary.json" "$OUT/train.json"
 for scene in distractors distractors-front; do
   "$CA" eval --ckpt "$R" --scene $scene --episodes 200 --seed-start 100000 --workers "${WORKERS:-1}" \
     --graph "$G" --out "$R/dev/$scene" --ood-log "$LOG" \
-    --why "issue 27 round 15 development: seed $SEED $VARIANT under its g*"
+    --why "issue 27 round 15/16 development: seed $SEED $VARIANT under the g* of $SEARCH"
   cp "$R/dev/$scene/summary.json" "$OUT/$scene.json"
 done
 echo "done: $OUT"
