@@ -353,8 +353,6 @@ def _draw_search(out_dir: Path, frame: np.ndarray, search: TargetedInterventionS
                   suptitle=f"{scene_name}, {granularity} graph {tuple(best.shape)}, {search.iteration} iterations")
     r2 = search.r2_loo
     r2_text = "n/a" if r2 is None else f"{r2:.2f}"
-    if search.r2_loo_means is not None:
-        r2_text += f"; on {episodes_per_iteration}-seed graph means {search.r2_loo_means:.2f}"
     paired = search.graphs_per_iteration > 1
     predicted, observed = search.fitted()
     means = None
@@ -364,7 +362,9 @@ def _draw_search(out_dir: Path, frame: np.ndarray, search: TargetedInterventionS
                  episodes_per_iteration)
     search_fit(out_dir / FIT_FILE, predicted, observed,
                title=f"{scene_name}: {len(observed)} episodes; LOO R^2 {r2_text}"
-                     + (" (within seeds)" if paired else ""),
+                     + (" (within seeds)" if paired else "")
+                     + ("" if search.r2_loo_means is None else
+                        f"\nits {episodes_per_iteration}-seed graph means: LOO R^2 {search.r2_loo_means:.2f}"),
                xlabel="predicted return" + (" - the seed's mean" if paired else ""),
                ylabel="observed return" + (" - the seed's mean" if paired else ""), means=means)
     if image_site:
