@@ -66,7 +66,7 @@ def cmd_search(args) -> int:
     )
     d = s["diagnostics"]
     r2 = "n/a" if d["r2_loo"] is None else f"{d['r2_loo']:.3f}"
-    if d.get("r2_loo_means") is not None:
+    if d["r2_loo_means"] is not None:
         r2 += f" (on {s['settings']['episodes_per_iteration']}-seed graph means {d['r2_loo_means']:.3f})"
     print(f"{s['settings']['iterations']} iterations in {s['scene']['name']}: mean return {d['mean_return']:.2f}, "
           f"best sampled {d['best_sampled_return']:.2f} (iteration {d['best_sampled_iteration']}); "

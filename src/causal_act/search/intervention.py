@@ -315,10 +315,13 @@ class TargetedInterventionSearch:
             self.w_se[cols] = se
         self.intercept = float(y.mean() - x.mean(axis=0) @ self.w)
         self.r2_loo = _leave_one_group_out_r2(xc, yc, inverse, counts.size, self.alpha)
-        if self.episodes_per_iteration > 1:  # rows are (iteration, graph, episode) in order: record_paired
-            shape = (self.iteration, self.graphs_per_iteration, self.episodes_per_iteration)
-            self.r2_loo_means = _leave_one_block_out_r2_of_means(xc.reshape(*shape, -1), yc.reshape(shape),
-                                                                 self.alpha)
+        if self.episodes_per_iteration > 1:
+            self.r2_loo_means = _leave_one_block_out_r2_of_means(xc.reshape(*self._blocks(), -1),
+                                                                 yc.reshape(self._blocks()), self.alpha)
+
+    def _blocks(self) -> tuple[int, int, int]:
+        """(iterations, M, E): the layout of a paired design's rows, which record_paired adds in that order."""
+        return self.iteration, self.graphs_per_iteration, self.episodes_per_iteration
 
     def _fitted_columns(self) -> np.ndarray:
         """Indices of the bits the fit estimates: the support's (bits outside it are always 0), or every bit."""
@@ -347,6 +350,13 @@ class TargetedInterventionSearch:
         def centred(v: np.ndarray) -> np.ndarray:
             return v - (np.bincount(inverse, v) / np.bincount(inverse))[inverse]
         return centred(pred), centred(y)
+
+    def fitted_means(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(predicted, observed) mean of each graph over its E seeds, within its iteration, as `fitted`; None
+        unless the design is paired with E > 1."""
+        if self.graphs_per_iteration == 1 or self.episodes_per_iteration == 1:
+            return None
+        return tuple(v.reshape(self._blocks()).mean(axis=2).ravel() for v in self.fitted())  # 2 x (K M,)
 
     def effects(self) -> dict[str, Any]:
         """w, its standard errors (None unless a primal fit ran) and t = w / se, each as a graph-shaped list."""
@@ -568,8 +578,8 @@ def _leave_one_block_out_r2_of_means(xc: np.ndarray, yc: np.ndarray, alpha: floa
     if k < 3 or sst <= 0.0:
         return None
     rows_x, rows_y = xc.reshape(k, m * e, d), yc.reshape(k, m * e)  # (K, M E, d), (K, M E)
-    xtx = np.einsum("kni,knj->ij", rows_x, rows_x)  # (d, d)
-    xty = np.einsum("kni,kn->i", rows_x, rows_y)  # (d,)
+    flat_x, flat_y = rows_x.reshape(-1, d), rows_y.ravel()  # (K M E, d), (K M E,)
+    xtx, xty = flat_x.T @ flat_x, flat_x.T @ flat_y  # (d, d), (d,)
     press = 0.0
     for b in range(k):
         xb, yb = rows_x[b], rows_y[b]  # (M E, d), (M E,)

@@ -355,11 +355,8 @@ def _draw_search(out_dir: Path, frame: np.ndarray, search: TargetedInterventionS
     r2_text = "n/a" if r2 is None else f"{r2:.2f}"
     paired = search.graphs_per_iteration > 1
     predicted, observed = search.fitted()
-    means = None
-    if paired and episodes_per_iteration > 1:  # rows are (iteration, graph, episode) in order
-        shape = (search.iteration, search.graphs_per_iteration, episodes_per_iteration)
-        means = (predicted.reshape(shape).mean(axis=2).ravel(), observed.reshape(shape).mean(axis=2).ravel(),
-                 episodes_per_iteration)
+    graph_means = search.fitted_means()
+    means = None if graph_means is None else (*graph_means, episodes_per_iteration)
     search_fit(out_dir / FIT_FILE, predicted, observed,
                title=f"{scene_name}: {len(observed)} episodes; LOO R^2 {r2_text}"
                      + (" (within seeds)" if paired else "")
