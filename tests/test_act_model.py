@@ -591,6 +591,30 @@ def test_static_objects_are_what_lies_in_the_same_pixels_of_every_frame():
         static_objects_of(_table_frames().astype(np.float32))
 
 
+def test_varying_cells_are_where_the_frames_place_something_anew():
+    import numpy as np
+
+    from causal_act.data.static_objects import varying_cells
+
+    frames = _table_frames()  # 64 x 64: 8 x 8 cells of 8 x 8 pixels
+    expected = np.zeros((8, 8), bool)  # worked out from the red squares' rows and columns, frame by frame
+    rng = np.random.default_rng(0)
+    for _ in frames:
+        r, c = rng.integers(30, 58, size=2)
+        for cr in range(r // 8, (r + 3) // 8 + 1):
+            for cc in range(c // 8, (c + 3) // 8 + 1):
+                rows = min(r + 4, 8 * cr + 8) - max(r, 8 * cr)
+                cols = min(c + 4, 8 * cc + 8) - max(c, 8 * cc)
+                expected[cr, cc] |= rows * cols >= 4
+    got = varying_cells(frames, (8, 8))
+    np.testing.assert_array_equal(got, expected)
+    assert not got[1, 2] and not got[:3].any()  # the yellow square never moves; nothing else differs there
+    frames[0, 3, 3] = 0  # one stray pixel is not a cell that varies
+    np.testing.assert_array_equal(varying_cells(frames, (8, 8)), expected)
+    with pytest.raises(ValueError, match="grid"):
+        varying_cells(frames, (5, 8))
+
+
 def test_static_erasing_replaces_the_objects_where_they_show_in_training_images_only():
     import numpy as np
 

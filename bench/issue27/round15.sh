@@ -5,7 +5,8 @@
 # static_erasing=0.8, one thread), 3,000 steps (m2) or 3,600 (l1). With "dev": 200 development episodes (seeds
 # 100,000+) of `distractors` and `distractors-front` under g*. Never `clean`, never the final seeds. Rerun to resume.
 # Environment: DATA, WORK (models), STAGE1 (the stage-1 run), RESULTS (records; default results/issue27_dev/r15/sSEED),
-# SEARCH (whose g*: default search_distractors, the S05 search; round 16: search_m4, its runs named r15_VARIANT_m4_sSEED).
+# SEARCH (whose g*: default search_distractors, the S05 search; round 16: search_m4, its runs named r15_VARIANT_m4_sSEED),
+# GRAPH and NAME (round 17: a g* file of its own, bench/issue27/varying_graph.py's, its runs named NAME_VARIANT_sSEED).
 set -e
 SEED=$1; VARIANT=$2; DEV=$3
 REPO=$(cd "$(dirname "$0")/../.." && pwd)
@@ -18,6 +19,7 @@ steps=${STEPS[$VARIANT]:?variant is m2 or l1}
 G=$("$PY" -c "import json, sys; print(json.load(open(sys.argv[1]))['best_graph'])" \
   "$STAGE1/${SEARCH:=search_distractors}/search_summary.json")
 R=$WORK/r15_${VARIANT}_s$SEED; [ "$SEARCH" = search_distractors ] || R=$WORK/r15_${VARIANT}_${SEARCH#search_}_s$SEED
+if [ -n "$GRAPH" ]; then G=$(realpath "$GRAPH"); R=$WORK/${NAME:?GRAPH needs NAME}_${VARIANT}_s$SEED; fi
 OUT=${RESULTS:-/work/main/results/issue27_dev/r15/s$SEED}/$VARIANT; LOG=/work/main/results/issue27_dev/ood_log.jsonl
 mkdir -p "$OUT"
 if [ ! -f "$R/summary.json" ]; then
@@ -32,7 +34,7 @@ cp "$R/summary.json" "$OUT/train.json"
 for scene in distractors distractors-front; do
   "$CA" eval --ckpt "$R" --scene $scene --episodes 200 --seed-start 100000 --workers "${WORKERS:-1}" \
     --graph "$G" --out "$R/dev/$scene" --ood-log "$LOG" \
-    --why "issue 27 round 15/16 development: seed $SEED $VARIANT under the g* of $SEARCH"
+    --why "issue 27 round 15/16/17 development: seed $SEED $VARIANT under the g* $G"
   cp "$R/dev/$scene/summary.json" "$OUT/$scene.json"
 done
 echo "done: $OUT"

@@ -13,6 +13,11 @@ erase_static_objects`), where the image still shows the background there (an arm
 policy learns to act with or without the things that were always there. It uses the camera images of the
 demonstrations only (what a real robot has), not the simulator's object list.
 
+The converse, `varying_cells`: the cells of a grid over the camera image in which the episodes' first frames
+differ from their per-pixel median (where each episode's reset puts something anew, the target cube here). A
+search's rule can keep them whatever their average effect on the return (issue 27, round 17): a cell that holds
+the cube in a few episodes matters on those only, so its average effect is small.
+
 numpy and scipy only: no torch, no simulator.
 """
 
@@ -26,6 +31,7 @@ from scipy import ndimage
 FRAME_EVERY = 10  # every 10th frame of each episode: 40 of 400, plenty for a median
 WINDOW = 15  # pixels: the median filter's window, larger than the objects it finds
 CONTRAST = 40  # levels (of 255) in some channel between an object's pixel and the filtered background
+MIN_PIXELS = 4  # varying_cells: pixels of a cell that must differ in one frame (a 2 x 2 patch, not a stray pixel)
 
 
 @dataclass(frozen=True)
@@ -63,3 +69,21 @@ def static_objects_of(frames: np.ndarray, window: int = WINDOW, contrast: float 
     labels, count = ndimage.label(detail)
     return StaticObjects(background.round().astype(np.uint8), fill.round().astype(np.uint8),
                          labels.astype(np.int32), int(count))
+
+
+def varying_cells(frames: np.ndarray, grid: tuple[int, int], contrast: float = CONTRAST,
+                  min_pixels: int = MIN_PIXELS) -> np.ndarray:
+    """(R, C) bool: the cells of an R x C grid over frames (N, H, W, 3) uint8 in which at least `min_pixels`
+    pixels of some frame differ from the frames' per-pixel median by more than `contrast` levels in some channel.
+    Meant for the first frames of many episodes: what the episodes' resets place differently."""
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+        raise ValueError(f"frames must be (N, H, W, 3) uint8; got {frames.shape} {frames.dtype}")
+    rows, cols = grid
+    n, h, w, _ = frames.shape
+    if h % rows or w % cols:
+        raise ValueError(f"a {rows} x {cols} grid does not divide {h} x {w} frames into equal cells")
+    median = np.median(frames, axis=0)  # (H, W, 3)
+    differs = (np.abs(frames.astype(np.float32) - median) > contrast).any(axis=-1)  # (N, H, W)
+    per_cell = differs.reshape(n, rows, h // rows, cols, w // cols).sum(axis=(2, 4))  # (N, R, C)
+    return (per_cell >= min_pixels).any(axis=0)
