@@ -14,8 +14,8 @@ PY=/work/main/.venv/bin/python; CA=/work/main/.venv/bin/causal-act
 export PYTHONPATH=$REPO/src OMP_WAIT_POLICY=PASSIVE
 DATA=${DATA:-/work/data/distractors_120x160}; WORK=${WORK:-/work/s24}
 STAGE1=${STAGE1:-/work/s23/stage1_s$SEED}; [ "$SEED" = 2 ] && STAGE1=${STAGE1_2:-/work/s24/stage1_s2}
-declare -A STEPS=([m2]=3000 [l1]=3600)
-steps=${STEPS[$VARIANT]:?variant is m2 or l1}
+declare -A STEPS=([m2]=3000 [l1]=3600 [v1]=3000)  # v1: round 17, M2's recipe on GRAPH
+steps=${STEPS[$VARIANT]:?variant is m2, l1 or v1}
 G=$("$PY" -c "import json, sys; print(json.load(open(sys.argv[1]))['best_graph'])" \
   "$STAGE1/${SEARCH:=search_distractors}/search_summary.json")
 R=$WORK/r15_${VARIANT}_s$SEED; [ "$SEARCH" = search_distractors ] || R=$WORK/r15_${VARIANT}_${SEARCH#search_}_s$SEED
