@@ -224,6 +224,34 @@ def test_a_paired_search_with_several_seeds_a_graph_runs_each_graph_on_each_seed
     assert (tmp_path / "s" / "search_fit.png").stat().st_size > 0
 
 
+def test_keep_varying_adds_the_cells_where_the_cube_lies_at_some_reset(tmp_path, run_dir):
+    # Round 17's rule in small: g* = the rule's graph OR the cells whose reset frames differ. In `distractors`
+    # only the cube is placed anew, so those are the cells holding >= 4 of its red pixels at some search seed's
+    # reset (worked out here from the red pixels, not from the frames' median).
+    from causal_act.sim.env import TransferCubeEnv
+
+    run = make_checkpoint(tmp_path / "img", CausalACTPolicy,
+                          CausalACTConfig(**TINY, graph_granularity="token", graph_site="image", graph_encoding="add"))
+    summary = run_search(run, iterations=3, graphs_per_iteration=2, keep_probability=0.5, rule="lcb:1",
+                         keep_varying=True, workers=2, out_dir=tmp_path / "s", ood_log=None, progress=False)
+    env = TransferCubeEnv("distractors", image_size=SMALL)
+    cube_cells = np.zeros((2, 2), bool)
+    for k in range(3):
+        env.reset(seed=SEARCH + k)
+        img = env.render_camera("top").astype(int)
+        red = (img[..., 0] > 120) & (img[..., 1] < 80) & (img[..., 2] < 80)  # (48, 64)
+        cube_cells |= red.reshape(2, 24, 2, 32).sum(axis=(1, 3)) >= 4
+    env.close()
+    d = summary["diagnostics"]
+    assert cube_cells.any() and sorted(map(tuple, d["varying_cells"])) == sorted(map(tuple, np.argwhere(cube_cells)))
+    g, meta = load_graph(tmp_path / "s" / "graph_best.npy", expected_shape=(2, 2))
+    np.testing.assert_array_equal(g, (np.array(d["rule_graph"], bool) | cube_cells).astype(np.uint8))
+    assert summary["settings"]["keep_varying"] and meta["search"]["keep_varying"]
+    with pytest.raises(ValueError, match="keep_varying.*image-site"):  # a feature-site policy: refused up front
+        run_search(run_dir, iterations=1, keep_varying=True, out_dir=tmp_path / "f", ood_log=None, progress=False)
+    assert not (tmp_path / "f" / "trace.jsonl").exists()
+
+
 def test_a_patch_search_within_a_token_graph_runs_only_inside_its_cells(tmp_path, capsys):
     # The coarse-to-fine search's second step from the CLI: a patch:4x4 policy (2 x 2 patches in each of its
     # 2 x 2 cells) searched within a token graph that keeps two cells; the support is written at patch level.

@@ -49,6 +49,9 @@ def add_subcommands(sub) -> None:
     p.add_argument("--within", type=Path, default=None, metavar="G.npy",
                    help="propose only graphs inside this one (a coarse-to-fine search's second step: e.g. a token "
                         "search's g* for a patch:RxC policy, refined to its patches; written to OUT/support.npy)")
+    p.add_argument("--keep-varying", action="store_true",
+                   help="g* also keeps the cells whose camera frame differs between the search seeds' resets "
+                        "(where each episode places something anew; image-site token or grid graphs)")
     p.add_argument("--why", default="unspecified", help="why the clean (OOD test) scene is used (logged)")
     p.set_defaults(func=cmd_search)
 
@@ -63,6 +66,7 @@ def cmd_search(args) -> int:
         temporal_ensemble=args.temporal_ensemble, allow_test_scene=args.allow_test_scene, ood_log=args.ood_log,
         why=args.why, granularity=args.granularity, graphs_per_iteration=args.graphs_per_iteration,
         keep_probability=args.keep_probability, rule=args.rule, within=args.within,
+        keep_varying=args.keep_varying,
     )
     d = s["diagnostics"]
     r2 = "n/a" if d["r2_loo"] is None else f"{d['r2_loo']:.3f}"

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from causal_act.data.static_objects import varying_cells
 from causal_act.evaluation.ledger import DEFAULT_OOD_LOG, log_ood, resumed_records, settings_key
 from causal_act.evaluation.policy_runner import PolicyRunner
 from causal_act.evaluation.rollout import (
@@ -128,6 +129,7 @@ def run_search(
     keep_probability: float | None = None,
     rule: str = "positive",
     within: "str | Path | None" = None,
+    keep_varying: bool = False,
     progress: bool = True,
 ) -> dict:
     """Run (or resume) the search; returns the summary (also written to out_dir/search_summary.json).
@@ -152,6 +154,11 @@ def run_search(
             coarse-to-fine search, see `TargetedInterventionSearch`): a graph of the search's shape, or a token
             graph (H', W') (e.g. a token search's g*) for a "patch:RxC" policy, refined to its patches. Written
             to out_dir/support.npy at the policy's granularity (a training can anchor at it).
+        keep_varying: g* also keeps every cell in which the camera's frames at the search seeds' resets differ
+            from their per-pixel median (`data.static_objects.varying_cells`: where each episode's reset places
+            something anew, the target among it), whatever the rule says of it: a cell that holds the target on a
+            few seeds matters on those only, so its average effect is small (issue 27, round 17). Only for an
+            image-site policy's token or grid graph, whose cells split the image evenly.
         out_dir: where everything goes, the best graph included; default RUN/search_<scene>, with the best graph
             in RUN (where `eval --graph best` looks); for a shipped model (models/NAME, read-only) everything in
             outputs/models/NAME/search_<scene>.
@@ -176,6 +183,11 @@ def run_search(
                          "or pass allow_test_scene / --allow-test-scene (logged to the OOD log)")
     search_granularity, to_policy_graph = _search_space(config, granularity)
     search_shape = graph_shape(search_granularity, model.feature_shape())
+    if keep_varying and (getattr(config, "graph_site", "features") != "image" or len(search_shape) != 2
+                         or parse_granularity(search_granularity)[0] not in ("token", "grid")):
+        raise ValueError(f"keep_varying (--keep-varying) needs an image-site policy searched at token or grid "
+                         f"granularity, whose cells split the camera image evenly; {ckpt_dir} has graph_site="
+                         f"{getattr(config, 'graph_site', 'features')!r}, search granularity {search_granularity!r}")
     support = None if within is None else _support(within, search_granularity, search_shape, model.feature_shape())
     search = TargetedInterventionSearch(search_shape, temperature=temperature, alpha=alpha,
                                         episodes_per_iteration=episodes_per_iteration, seed=search_seed,
@@ -186,6 +198,9 @@ def run_search(
     seeds = [seed_start + e for e in range(n_episodes)]
     check_search_seeds(seeds, extra)
     pipeline = checkpoint_pipeline(extra, config)
+    if keep_varying and any(n % k for n, k in zip(pipeline.image_size, search_shape)):
+        raise ValueError(f"keep_varying (--keep-varying): a {search_shape[0]} x {search_shape[1]} graph does not split "
+                         f"the {pipeline.image_size[0]} x {pipeline.image_size[1]} camera image into equal cells")
     probe = PolicyRunner(model, query_every=query_every, temporal_ensemble=temporal_ensemble)  # validates the mode
     runner_kwargs = {"query_every": probe.query_every, "temporal_ensemble": probe.temporal_ensemble}
 
@@ -249,14 +264,22 @@ def run_search(
         diagnostics = search.run(reward_fn, iterations=iterations, trace_path=trace, batch=True)
         bar.update(search.iteration - bar.n)
 
-        # The picture's frame: the first search episode's scene at reset, through the checkpoint's pipeline.
+        # The picture's frame: the first search episode's scene at reset, through the checkpoint's pipeline;
+        # with keep_varying, every search seed's (what the camera sees before the robot moves).
         frame_env = stack.enter_context(closing(make_env(scene, pipeline)))
-        frame_env.reset(seed=seed_start)
-        frame = frame_env.render_camera(C.TOP_CAMERA)
+        reset_frames = []
+        for seed in (seeds[: search.iteration * episodes_per_iteration] if keep_varying else seeds[:1]):
+            frame_env.reset(seed=seed)
+            reset_frames.append(frame_env.render_camera(C.TOP_CAMERA))
+        frame = reset_frames[0]
 
     wall = time.perf_counter() - wall_start
     resumed = search.iteration if state["first_iteration"] is None else state["first_iteration"]
     best = search.best_graph()
+    varying = None
+    if keep_varying:  # (R, C) bool: the cells that differ between the resets
+        varying = varying_cells(np.stack(reset_frames), tuple(best.shape))
+        best = (best.astype(bool) | varying).astype(np.uint8)
     returns = search.iteration_returns()
     if not np.any(search.w):
         note("warning: every search return was the same, so w = 0 and g* = 1[w > 0] keeps nothing; "
@@ -266,9 +289,14 @@ def run_search(
     search_settings = {"iterations": search.iteration, "episodes_per_iteration": episodes_per_iteration,
                        "graphs_per_iteration": graphs_per_iteration, "keep_probability": keep_probability,
                        "rule": rule, "within": None if within is None else str(within),
+                       "keep_varying": keep_varying,
                        "temperature": temperature, "alpha": alpha, "search_seed": search_seed,
                        "seed_start": seed_start, "seed_last": seed_start + n_done - 1,
                        "scene": scene.name, "query": runner_kwargs}
+    if varying is not None:  # what the rule alone kept, and what the resets added
+        diagnostics["best_graph_kept_fraction"] = float(best.mean())
+        diagnostics["varying_cells"] = np.argwhere(varying).tolist()
+        diagnostics["rule_graph"] = search.best_graph().astype(np.uint8).tolist()
     diag = {"r2_loo": diagnostics["r2_loo"], "r2_loo_means": diagnostics["r2_loo_means"],
             "kept_fraction": diagnostics["best_graph_kept_fraction"],
             "best_sampled_return": diagnostics["best_sampled_return"],
@@ -288,7 +316,8 @@ def run_search(
 
     image_site = getattr(config, "graph_site", "features") == "image"
     _draw_search(out_dir, frame, search, best, search_granularity, model.feature_shape(),
-                 None if image_site else config.backbone_stride, scene.name, episodes_per_iteration, image_site)
+                 None if image_site else config.backbone_stride, scene.name, episodes_per_iteration, image_site,
+                 keep_varying)
 
     summary = {
         "ckpt": str(ckpt_dir),
@@ -331,7 +360,7 @@ def _numbered_episode(i: int, seed: int, graph: np.ndarray) -> tuple[int, dict]:
 
 def _draw_search(out_dir: Path, frame: np.ndarray, search: TargetedInterventionSearch, best: np.ndarray,
                  granularity: str, feature_shape, stride: int | None, scene_name: str, episodes_per_iteration: int,
-                 image_site: bool = False) -> None:
+                 image_site: bool = False, keep_varying: bool = False) -> None:
     """out_dir/graph_heatmap.png (g* and the next proposal's P(keep), per cell, over `frame`; stride None for an
     image-site policy, whose cells split the image evenly), out_dir/search_curve.png (the return of every
     iteration), out_dir/search_fit.png (observed against predicted returns) and, for an image-site policy,
@@ -345,8 +374,9 @@ def _draw_search(out_dir: Path, frame: np.ndarray, search: TargetedInterventionS
         return graph_to_cells(expand_graph(g, granularity, feature_shape)[0])
 
     temperature = search.temperature
+    rule = RULE_TEXT.get(search.rule, search.rule) + (" + what varies at reset" if keep_varying else "")
     graph_heatmap(out_dir / HEATMAP_FILE, frame, [cells(best), cells(search.probabilities())],
-                  [f"g* = {RULE_TEXT.get(search.rule, search.rule)}: {best.mean():.0%} kept",
+                  [f"g* = {rule}: {best.mean():.0%} kept",
                    "P(keep) of the next proposal" + (f" (T = {temperature:g})" if search.keep_probability is None
                                                      else " (fixed)")],
                   stride=stride, labels=["fraction kept per cell", "mean P(keep) per cell"],
@@ -366,7 +396,7 @@ def _draw_search(out_dir: Path, frame: np.ndarray, search: TargetedInterventionS
                ylabel="observed return" + (" - the seed's mean" if paired else ""), means=means)
     if image_site:
         graph_view(out_dir / VIEW_FILE, [frame], cells(best), [scene_name],
-                   suptitle=f"g* ({search.rule}): {best.mean():.0%} of the {granularity} graph kept")
+                   suptitle=f"g* ({rule}): {best.mean():.0%} of the {granularity} graph kept")
     search_curve(out_dir / CURVE_FILE, search.iteration_returns(),
                  title=f"search in {scene_name}: {search.iteration} iterations x {episodes_per_iteration} episode(s)"
                        f"; LOO R^2 {'n/a' if r2 is None else f'{r2:.2f}'}")
