@@ -224,7 +224,7 @@ def test_a_paired_search_with_several_seeds_a_graph_runs_each_graph_on_each_seed
     assert (tmp_path / "s" / "search_fit.png").stat().st_size > 0
 
 
-def test_keep_varying_adds_the_cells_where_the_cube_lies_at_some_reset(tmp_path, run_dir):
+def test_keep_varying_adds_the_cells_where_the_cube_lies_at_some_reset(tmp_path, run_dir, capsys):
     # Round 17's rule in small: g* = the rule's graph OR the cells whose reset frames differ. In `distractors`
     # only the cube is placed anew, so those are the cells holding >= 4 of its red pixels at some search seed's
     # reset (worked out here from the red pixels, not from the frames' median).
@@ -247,6 +247,14 @@ def test_keep_varying_adds_the_cells_where_the_cube_lies_at_some_reset(tmp_path,
     g, meta = load_graph(tmp_path / "s" / "graph_best.npy", expected_shape=(2, 2))
     np.testing.assert_array_equal(g, (np.array(d["rule_graph"], bool) | cube_cells).astype(np.uint8))
     assert summary["settings"]["keep_varying"] and meta["search"]["keep_varying"]
+    # The CLI on the same folder resumes the finished search (no new episode) and says what the resets added.
+    assert main(["search", "--ckpt", str(run), "--iterations", "3", "--graphs-per-iteration", "2",
+                 "--keep-probability", "0.5", "--rule", "lcb:1", "--keep-varying", "--workers", "1",
+                 "--out", str(tmp_path / "s"), "--ood-log", str(tmp_path / "ood.jsonl")]) == 0
+    added = [tuple(int(v) for v in c) for c in np.argwhere(cube_cells & ~np.array(d["rule_graph"], bool))]
+    assert f"lcb:1 keeps {int(np.sum(d['rule_graph']))} cells; what varies at reset adds {len(added)}: {added}" \
+        in capsys.readouterr().out
+    assert len(read_jsonl(tmp_path / "s" / "episodes.jsonl")) == 6
     with pytest.raises(ValueError, match="keep_varying.*image-site"):  # a feature-site policy: refused up front
         run_search(run_dir, iterations=1, keep_varying=True, out_dir=tmp_path / "f", ood_log=None, progress=False)
     assert not (tmp_path / "f" / "trace.jsonl").exists()

@@ -76,5 +76,9 @@ def cmd_search(args) -> int:
           f"best sampled {d['best_sampled_return']:.2f} (iteration {d['best_sampled_iteration']}); "
           f"g* keeps {d['best_graph_kept_fraction']:.1%} of {s['search_granularity']} graph {tuple(s['graph_shape'])}; "
           f"LOO R^2 {r2}; {d['wall_seconds']:.0f} s")
+    if "varying_cells" in d:  # --keep-varying: what the resets added to the rule's graph
+        rule_kept = {(r, c) for r, row in enumerate(d["rule_graph"]) for c, bit in enumerate(row) if bit}
+        added = [tuple(cell) for cell in d["varying_cells"] if tuple(cell) not in rule_kept]
+        print(f"{s['settings']['rule']} keeps {len(rule_kept)} cells; what varies at reset adds {len(added)}: {added}")
     print(f"wrote {s['best_graph']} and {Path(s['files']['trace']).parent}/ (trace, summary, pictures)")
     return 0

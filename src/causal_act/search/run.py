@@ -282,8 +282,9 @@ def run_search(
         best = (best.astype(bool) | varying).astype(np.uint8)
     returns = search.iteration_returns()
     if not np.any(search.w):
-        note("warning: every search return was the same, so w = 0 and g* = 1[w > 0] keeps nothing; "
-             "the search had no signal (does the policy ever touch the cube?)")
+        note("warning: every search return was the same, so w = 0 and the rule keeps nothing"
+             + (" (g* is only what varies at reset)" if keep_varying else "")
+             + "; the search had no signal (does the policy ever touch the cube?)")
     episodes = _search_episodes(episodes_path, key, search.iteration * episodes_per_iteration, graphs_per_iteration)
     n_done = search.iteration * episodes_per_iteration  # seeds used (a paired design reuses each per graph)
     search_settings = {"iterations": search.iteration, "episodes_per_iteration": episodes_per_iteration,
