@@ -6,7 +6,7 @@
 # 100,000+) of `distractors` and `distractors-front` under g*. Never `clean`, never the final seeds. Rerun to resume.
 # Environment: DATA, WORK (models), STAGE1 (the stage-1 run), RESULTS (records; default results/issue27_dev/r15/sSEED),
 # SEARCH (whose g*: default search_distractors, the S05 search; round 16: search_m4, its runs named r15_VARIANT_m4_sSEED),
-# GRAPH and NAME (round 17: a g* file of its own, bench/issue27/varying_graph.py's, its runs named NAME_VARIANT_sSEED).
+# GRAPH and NAME (round 17: a g* file of its own, `causal-act search --keep-varying`'s, its runs named NAME_VARIANT_sSEED).
 set -e
 SEED=$1; VARIANT=$2; DEV=$3
 REPO=$(cd "$(dirname "$0")/../.." && pwd)
