@@ -10,8 +10,8 @@ to 120 x 160, a query every 50 steps: the work of the quickstart's part 1). This
 
 1. times the same evaluation here (models/act-cpu in `distractors`, development seeds from 100000, 2 workers);
 2. for each reference speed of that kind (by default its fastest and its median recorded evaluation), caps this
-   machine's CPU time with a cgroup CPU quota at 2 x (here / there) cores' worth, and checks that the capped
-   evaluation's wall time an episode is at least the reference's;
+   machine's CPU time with a cgroup CPU quota at 2 x (here / there) cores' worth, and records whether the
+   capped evaluation's wall time an episode is at least the reference's;
 3. runs the whole `causal-act quickstart` (both parts, default options) under that cap in a fresh folder, in an
    environment without MUJOCO_GL / PYOPENGL_PLATFORM as a newcomer's shell has, and times it and its parts.
 
@@ -69,7 +69,7 @@ def reference_speeds(kind: str) -> list[dict]:
                 summary.get("query") or {}).get("query_every") != 50:
             continue
         found.append({"file": str(Path(path).relative_to(ROOT)), "created": summary.get("created"),
-                      "commit": summary.get("commit"), "policy_type": summary.get("policy_type"),
+                      "commit": summary.get("commit"),
                       "wall_seconds_per_new_episode": summary["wall_seconds_per_new_episode"]})
     if not found:
         raise SystemExit(f"no evaluation of a machine whose CPU name holds {kind!r} (2 workers, 50 episodes) "
@@ -79,10 +79,11 @@ def reference_speeds(kind: str) -> list[dict]:
 
 @contextlib.contextmanager
 def cpu_quota(cpus: float | None):
-    """A cgroup whose members share `cpus` cores' worth of CPU time (None: no cap); yields a function that puts
-    a process (by pid) in it. cgroup v1's cpu controller or cgroup v2's cpu.max; root only."""
+    """A cgroup whose members share `cpus` cores' worth of CPU time (None: no cap); yields the function a child
+    runs before its exec (Popen's preexec_fn) to join it, so that all it spawns is capped too. cgroup v1's cpu
+    controller or cgroup v2's cpu.max; root only."""
     if cpus is None:
-        yield lambda pid: None
+        yield None
         return
     quota = int(round(cpus * PERIOD_US))
     if (CGROUP_V1 / "cpu.cfs_quota_us").exists():
@@ -101,7 +102,7 @@ def cpu_quota(cpus: float | None):
     except OSError as err:
         raise SystemExit(f"cannot set a CPU quota in {group}: {err}") from err
     try:
-        yield lambda pid: (group / "cgroup.procs").write_text(str(pid))
+        yield lambda: (group / "cgroup.procs").write_text(str(os.getpid()))
     finally:
         for _ in range(50):  # empty once its processes have ended
             try:
@@ -117,8 +118,8 @@ def run_timed(cmd: list[str], cpus: float | None, log: Path, env: dict | None = 
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     with cpu_quota(cpus) as join, open(log, "wb") as sink:
         start = time.perf_counter()
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
-        join(proc.pid)  # its children, started later, inherit the group
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, cwd=ROOT,
+                                preexec_fn=join)
         part2, tail = None, b""
         for chunk in iter(lambda: proc.stdout.read1(4096), b""):
             sink.write(chunk)
