@@ -19,9 +19,9 @@ from gymnasium import spaces
 
 from causal_act import ENV_ID, register_env  # noqa: F401  (registered on `import causal_act`; re-exported here)
 from causal_act.sim import constants as C
-from causal_act.sim.model import build_model, place_distractors
+from causal_act.sim.model import apply_look, build_model, place_distractors
 from causal_act.sim.rendering import make_renderer
-from causal_act.sim.scene import Scene, load_scene
+from causal_act.sim.scene import Look, Scene, load_scene
 
 DOWNSAMPLE_METHODS = ("area", "none")
 # What MuJoCo flags, and then silently undoes (it resets the state, or zeroes the controls), when a simulation
@@ -150,6 +150,8 @@ class TransferCubeEnv(gym.Env):
         self._max_reward = 0
         self._seed: int | None = None
         self._distractors = ()
+        self._look = Look()
+        self._look_applied = False
 
     # ------------------------------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -162,6 +164,10 @@ class TransferCubeEnv(gym.Env):
 
         self._distractors = self.scene.sample_distractors(scene_rng)
         place_distractors(self._compiled, self._distractors, self.scene.physical)
+        self._look = self.scene.sample_look(scene_rng)
+        if self._look != Look() or self._look_applied:  # gym-aloha's look stays untouched until a factor is set
+            apply_look(self._compiled, self._look)
+            self._look_applied = True
 
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[:16] = C.START_ARM_POSE
@@ -258,6 +264,11 @@ class TransferCubeEnv(gym.Env):
     @property
     def distractors(self):
         return self._distractors
+
+    @property
+    def look(self) -> Look:
+        """This episode's table, lights and camera (fields None: gym-aloha's)."""
+        return self._look
 
     def robot_distractor_contacts(self) -> int:
         """Contacts between any robot geom and any distractor (physical mode diagnostics)."""

@@ -1,9 +1,14 @@
 """Scenes: what is on the table besides the red cube.
 
-A scene is either a fixed list of distractor cubes (``clean``, ``distractors`` or a user's JSON file) or a
-domain-randomization recipe (``randomized:K``) that draws the distractors anew from each reset seed.
-Distractors are visual-only by default (no contacts); ``physical`` makes them collidable obstacles fixed
-to the table.
+A scene is either a fixed list of distractors (``clean``, ``distractors`` or a user's JSON file) or a
+domain-randomization recipe (``randomized:K``, or a scene file's ``randomize`` block) that draws the distractors
+anew from each reset seed. Distractors are visual-only by default (no contacts); ``physical`` makes them
+collidable obstacles fixed to the table.
+
+Besides the distractors (their shape, size, colour and placement), a scene sets the factors robot benchmarks
+perturb (The Colosseum's families): the table's colour or texture (``table``), the lights' intensity and
+direction (``lighting``) and a small offset of the top camera (``camera``). A factor left out is gym-aloha's
+look, untouched, so the frozen scenes render bit-for-bit as before (docs/task.md, "Scene factors").
 """
 
 from __future__ import annotations
@@ -12,7 +17,7 @@ import colorsys
 import json
 import math
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 
@@ -29,9 +34,24 @@ ALLOWED_REGIONS: tuple[tuple[tuple[float, float], tuple[float, float]], ...] = (
     ((-0.35, 0.40), (0.25, 0.30)),  # strip nearer the camera's bottom edge
     ((-0.35, 0.40), (0.70, 0.85)),  # strip behind the target square
 )
+# Beside the target's sampling square: the table within 12 cm of the square's footprint, where the right arm works
+# (objects there are inside the cells a graph over the workspace keeps). Scene files may place objects there (a
+# deliberate shift, said by a SceneWarning); `randomize.region = "near"` draws them there.
+NEAR_REGION: tuple[tuple[float, float], tuple[float, float]] = ((-0.14, 0.34), (0.26, 0.74))
+# Where the robot stands: the two arms' bases and shoulders at the table's ends (|x| >= 0.38 around y = 0.5);
+# `randomize.region = "table"` keeps objects out of these and of the target's square.
+ARM_BASES: tuple[tuple[tuple[float, float], tuple[float, float]], ...] = (
+    ((-0.61, -0.38), (0.36, 0.64)), ((0.38, 0.61), (0.36, 0.64)))
 MIN_GAP = 0.01  # metres of free table between any two cubes
 MIN_HUE_DISTANCE_FROM_RED = 60.0  # degrees
 MAX_DISTRACTOR_SIZE = 0.2  # metres (edge length)
+
+
+SHAPES = ("box", "cylinder", "sphere")  # a distractor's shape; its `size` is the edge, diameter and height
+TABLE_TEXTURES = ("none", "checker", "noise")  # `none`: a plain colour over gym-aloha's table mesh
+TABLE_RGBA = (0.2, 0.2, 0.2, 1.0)  # gym-aloha's table colour
+MAX_CAMERA_OFFSET = 0.1  # metres per axis: a small pose offset, the camera still aimed at the table
+LIGHT_INTENSITY_RANGE = (0.1, 3.0)  # a factor on every light's brightness (gym-aloha's = 1)
 
 
 class SceneWarning(UserWarning):
@@ -41,52 +61,164 @@ class SceneWarning(UserWarning):
 @dataclass(frozen=True)
 class Distractor:
     pos: tuple[float, float]  # centre on the table (x, y), metres
-    size: float = 2 * CUBE_HALF_SIZE  # edge length, metres
+    size: float = 2 * CUBE_HALF_SIZE  # edge length (box), diameter and height (cylinder, sphere), metres
     rgba: tuple[float, float, float, float] = (0.0, 0.0, 1.0, 1.0)
+    shape: str = "box"  # one of SHAPES
 
     @property
     def half_size(self) -> float:
         return self.size / 2
+
+    def to_dict(self) -> dict:
+        d = {"pos": list(self.pos), "size": self.size, "rgba": list(self.rgba)}
+        if self.shape != "box":  # the frozen scenes' records stay as they were
+            d["shape"] = self.shape
+        return d
+
+
+@dataclass(frozen=True)
+class TableLook:
+    """The table top: a plain colour (`texture` none), or a checker or noise texture in that colour and its
+    darker shade."""
+
+    rgba: tuple[float, float, float, float] = TABLE_RGBA
+    texture: str = "none"  # one of TABLE_TEXTURES
+
+    def to_dict(self) -> dict:
+        return {"rgba": list(self.rgba), "texture": self.texture}
+
+
+@dataclass(frozen=True)
+class Lighting:
+    """gym-aloha's three directional lights and the headlight, scaled in brightness and turned about the
+    vertical axis."""
+
+    intensity: float = 1.0  # a factor on every light's diffuse, specular and ambient colour
+    azimuth_deg: float = 0.0  # the directional lights' directions turned about z, degrees
+
+    def to_dict(self) -> dict:
+        return {"intensity": self.intensity, "azimuth_deg": self.azimuth_deg}
+
+
+@dataclass(frozen=True)
+class CameraOffset:
+    """The top camera moved by a few centimetres; it keeps aiming at the table (gym-aloha's `targetbody`)."""
+
+    pos: tuple[float, float, float] = (0.0, 0.0, 0.0)  # metres added to the camera's position
+
+    def to_dict(self) -> dict:
+        return {"pos": list(self.pos)}
+
+
+@dataclass(frozen=True)
+class Look:
+    """One episode's table, lights and camera (None: gym-aloha's, untouched)."""
+
+    table: TableLook | None = None
+    lighting: Lighting | None = None
+    camera: CameraOffset | None = None
+
+
+@dataclass(frozen=True)
+class Randomization:
+    """How a randomized scene draws an episode from its reset seed. The defaults are `randomized:K`'s draw
+    (1..6 cubes of 4 cm, P(i) ~ i^K, saturated colours at least 60 degrees of hue from red, in the two strips),
+    and a draw with the defaults takes the same random numbers as before these factors existed."""
+
+    k: float = math.inf  # count exponent: P(i) ~ i^k for i = 1..max_count
+    max_count: int = MAX_RANDOM_DISTRACTORS
+    shapes: tuple[str, ...] = ("box",)
+    size: tuple[float, float] | None = None  # (lo, hi) edge / diameter in metres; None: 4 cm
+    colors: str = "saturated"  # "saturated" (>= 60 degrees of hue from red), "achromatic" (white to black), "any"
+    region: str = "strips"  # "strips" (the built-in scenes'), "near" (beside the square), "table" (anywhere free)
+    table: bool = False  # a random table colour and texture each episode
+    lighting: bool = False  # a random light intensity (0.5-1.5) and azimuth each episode
+    camera: float = 0.0  # a random camera offset, uniform in +-camera metres per axis
+
+    def to_dict(self) -> dict:
+        return {"k": _k_to_json(self.k), "max_count": self.max_count, "shapes": list(self.shapes),
+                "size": None if self.size is None else list(self.size), "colors": self.colors,
+                "region": self.region, "table": self.table, "lighting": self.lighting, "camera": self.camera}
+
+    @property
+    def is_default_k(self) -> bool:
+        """Only the count exponent differs from `randomized:K`'s recipe."""
+        return replace(self, k=math.inf) == Randomization()
 
 
 @dataclass(frozen=True)
 class Scene:
     name: str
     distractors: tuple[Distractor, ...] = ()
-    randomize_k: float | None = None  # set for randomized:K; math.inf means always 6 distractors
+    randomize_k: float | None = None  # set for randomized scenes; math.inf means always max_count distractors
     physical: bool = False
     description: str = ""
     extra: dict = field(default_factory=dict, compare=False)
+    table: TableLook | None = None  # None: gym-aloha's table
+    lighting: Lighting | None = None  # None: gym-aloha's lights
+    camera: CameraOffset | None = None  # None: gym-aloha's top camera
+    randomization: Randomization | None = None  # a randomized scene's recipe (randomize_k is its k)
+
+    def __post_init__(self):
+        if self.randomize_k is not None and self.randomization is None:
+            object.__setattr__(self, "randomization", Randomization(k=self.randomize_k))
+        if self.randomization is not None and self.randomize_k != self.randomization.k:
+            object.__setattr__(self, "randomize_k", self.randomization.k)
 
     @property
     def is_randomized(self) -> bool:
-        return self.randomize_k is not None
+        return self.randomization is not None
 
     @property
     def num_slots(self) -> int:
         """Distractor bodies the compiled model needs."""
-        return MAX_RANDOM_DISTRACTORS if self.is_randomized else len(self.distractors)
+        return self.randomization.max_count if self.is_randomized else len(self.distractors)
+
+    @property
+    def needs_table_texture(self) -> bool:
+        """Does the compiled model need the textured table cloths (a textured table, fixed or drawn)?"""
+        return ((self.table is not None and self.table.texture != "none")
+                or (self.randomization is not None and self.randomization.table))
 
     def sample_distractors(self, rng: np.random.Generator) -> tuple[Distractor, ...]:
         """The distractors of one episode (fixed scenes ignore rng)."""
         if not self.is_randomized:
             return self.distractors
-        return sample_random_distractors(rng, self.randomize_k)
+        return sample_random_distractors(rng, self.randomization)
+
+    def sample_look(self, rng: np.random.Generator) -> Look:
+        """The table, lights and camera of one episode: the scene's own, or drawn (after the distractors, from
+        the same stream, so that the distractors of a seed do not depend on whether the look is drawn)."""
+        r = self.randomization
+        table, lighting, camera = self.table, self.lighting, self.camera
+        if r is not None and r.table:
+            texture = TABLE_TEXTURES[int(rng.integers(len(TABLE_TEXTURES)))]
+            table = TableLook(rgba=_random_rgba(rng, "any"), texture=texture)
+        if r is not None and r.lighting:
+            lighting = Lighting(intensity=float(rng.uniform(0.5, 1.5)), azimuth_deg=float(rng.uniform(-180, 180)))
+        if r is not None and r.camera > 0:
+            camera = CameraOffset(pos=tuple(float(v) for v in rng.uniform(-r.camera, r.camera, size=3)))
+        return Look(table, lighting, camera)
 
     def with_physical(self, physical: bool) -> "Scene":
-        return Scene(self.name, self.distractors, self.randomize_k, physical, self.description)
+        return replace(self, physical=physical)
 
     def to_dict(self) -> dict:
-        """JSON-able description, stored with every dataset and result."""
-        return {
+        """JSON-able description, stored with every dataset and result. A factor left at gym-aloha's look adds
+        no key, so the frozen scenes' records (and what was compared against them) stay as they were."""
+        d = {
             "name": self.name,
             "description": self.description,
             "physical": self.physical,
             "randomize_k": None if self.randomize_k is None else _k_to_json(self.randomize_k),
-            "distractors": [
-                {"pos": list(d.pos), "size": d.size, "rgba": list(d.rgba)} for d in self.distractors
-            ],
+            "distractors": [distractor.to_dict() for distractor in self.distractors],
         }
+        for key in ("table", "lighting", "camera"):
+            if getattr(self, key) is not None:
+                d[key] = getattr(self, key).to_dict()
+        if self.randomization is not None and not self.randomization.is_default_k:
+            d["randomize"] = self.randomization.to_dict()
+        return d
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -111,19 +243,59 @@ def random_distractor_color(rng: np.random.Generator) -> tuple[float, float, flo
     return (float(r), float(g), float(b), 1.0)
 
 
-def sample_random_distractors(rng: np.random.Generator, k: float) -> tuple[Distractor, ...]:
-    n = int(rng.choice(np.arange(1, MAX_RANDOM_DISTRACTORS + 1), p=count_probabilities(k)))
+def _random_rgba(rng: np.random.Generator, colors: str) -> tuple[float, float, float, float]:
+    """A colour of a `Randomization.colors` family."""
+    if colors == "saturated":
+        return random_distractor_color(rng)
+    if colors == "achromatic":
+        v = float(rng.uniform(0.05, 1.0))
+        return (v, v, v, 1.0)
+    r, g, b = (float(v) for v in rng.uniform(0.0, 1.0, size=3))
+    return (r, g, b, 1.0)
+
+
+def count_probabilities_up_to(k: float, max_count: int) -> np.ndarray:
+    """P(i) ~ i^k for i = 1..max_count (k = inf: always max_count)."""
+    if max_count == MAX_RANDOM_DISTRACTORS:
+        return count_probabilities(k)
+    counts = np.arange(1, max_count + 1, dtype=np.float64)
+    if math.isinf(k):
+        return (counts == max_count).astype(np.float64)
+    return counts**k / (counts**k).sum()
+
+
+def _region_boxes(region: str) -> tuple[tuple[tuple[float, float], tuple[float, float]], ...]:
+    if region == "strips":
+        return ALLOWED_REGIONS
+    if region == "near":
+        return (NEAR_REGION,)
+    return ((TABLE_X_RANGE, TABLE_Y_RANGE),)
+
+
+def sample_random_distractors(rng: np.random.Generator, recipe: "Randomization | float") -> tuple[Distractor, ...]:
+    """One episode's distractors. A float is `randomized:K`'s K. Candidates are drawn until they fit (no overlap,
+    and for `near` / `table` clear of the target's square and, for `table`, of the arms' bases)."""
+    r = recipe if isinstance(recipe, Randomization) else Randomization(k=recipe)
+    n = int(rng.choice(np.arange(1, r.max_count + 1), p=count_probabilities_up_to(r.k, r.max_count)))
     placed: list[Distractor] = []
-    areas = np.array([(x[1] - x[0]) * (y[1] - y[0]) for x, y in ALLOWED_REGIONS])
-    while len(placed) < n:  # rejection sampling; the strips hold far more than six cubes
-        (x_lo, x_hi), (y_lo, y_hi) = ALLOWED_REGIONS[rng.choice(len(areas), p=areas / areas.sum())]
-        candidate = Distractor(
-            pos=(float(rng.uniform(x_lo, x_hi)), float(rng.uniform(y_lo, y_hi))),
-            rgba=random_distractor_color(rng),
-        )
+    boxes = _region_boxes(r.region)
+    areas = np.array([(x[1] - x[0]) * (y[1] - y[0]) for x, y in boxes])
+    for _ in range(100_000):  # rejection sampling; every region holds far more than max_count objects
+        if len(placed) == n:
+            return tuple(placed)
+        (x_lo, x_hi), (y_lo, y_hi) = boxes[rng.choice(len(areas), p=areas / areas.sum())]
+        pos = (float(rng.uniform(x_lo, x_hi)), float(rng.uniform(y_lo, y_hi)))
+        rgba = _random_rgba(rng, r.colors)
+        shape = r.shapes[int(rng.integers(len(r.shapes)))] if len(r.shapes) > 1 else r.shapes[0]
+        size = 2 * CUBE_HALF_SIZE if r.size is None else float(rng.uniform(*r.size))
+        candidate = Distractor(pos=pos, size=size, rgba=rgba, shape=shape)
+        if r.region != "strips" and (overlaps_target_area(candidate) or not on_table(candidate)
+                                     or (r.region == "table" and on_arm_base(candidate))):
+            continue
         if not any(boxes_overlap(candidate, other) for other in placed):
             placed.append(candidate)
-    return tuple(placed)
+    raise RuntimeError(f"could not place {n} distractors in region {r.region!r} (sizes {r.size}): "
+                       "make them smaller or fewer")
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -142,6 +314,12 @@ def overlaps_target_area(d: Distractor) -> bool:
         CUBE_X_RANGE[0] - reach < d.pos[0] < CUBE_X_RANGE[1] + reach
         and CUBE_Y_RANGE[0] - reach < d.pos[1] < CUBE_Y_RANGE[1] + reach
     )
+
+
+def on_arm_base(d: Distractor) -> bool:
+    """Does the distractor's footprint touch where an arm stands (ARM_BASES)?"""
+    return any(x0 - d.half_size < d.pos[0] < x1 + d.half_size and y0 - d.half_size < d.pos[1] < y1 + d.half_size
+               for (x0, x1), (y0, y1) in ARM_BASES)
 
 
 def in_allowed_region(d: Distractor) -> bool:
@@ -165,8 +343,14 @@ def hue_distance_from_red(rgba) -> float:
 
 
 BUILTIN_SCENES = ("clean", "distractors", "distractors-front")
-_SCENE_KEYS = {"name", "description", "physical", "distractors"}
-_DISTRACTOR_KEYS = {"pos", "size", "color", "rgba"}
+_SCENE_KEYS = {"name", "description", "physical", "distractors", "table", "lighting", "camera", "randomize"}
+_DISTRACTOR_KEYS = {"pos", "size", "color", "rgba", "shape"}
+_TABLE_KEYS = {"color", "texture"}
+_LIGHTING_KEYS = {"intensity", "azimuth_deg"}
+_CAMERA_KEYS = {"offset"}
+_RANDOMIZE_KEYS = {"k", "max_count", "shapes", "size", "colors", "region", "table", "lighting", "camera"}
+RANDOM_COLORS = ("saturated", "achromatic", "any")
+RANDOM_REGIONS = ("strips", "near", "table")
 
 
 def scene_tag(spec: "str | Path", scene: Scene | None = None) -> str:
@@ -255,11 +439,103 @@ def scene_from_dict(data: dict, source: str, strict: bool = False) -> Scene:
         d = _parse_distractor(item, f"{source}: distractors[{i}]")
         _check_placement(d, i, distractors, f"{source}: distractors[{i}]", strict)
         distractors.append(d)
+    randomization = _parse_randomize(data["randomize"], f"{source}: 'randomize'") if "randomize" in data else None
+    if randomization is not None and distractors:
+        raise ValueError(f"{source}: give 'distractors' (a fixed layout) or 'randomize' (drawn each episode), "
+                         "not both")
     return Scene(
         name=data["name"],
         distractors=tuple(distractors),
         physical=data.get("physical", False),
         description=data.get("description", ""),
+        table=_parse_table(data["table"], f"{source}: 'table'") if "table" in data else None,
+        lighting=_parse_lighting(data["lighting"], f"{source}: 'lighting'") if "lighting" in data else None,
+        camera=_parse_camera(data["camera"], f"{source}: 'camera'") if "camera" in data else None,
+        randomization=randomization,
+    )
+
+
+def _object(value, keys: set[str], where: str, example: str) -> dict:
+    if not isinstance(value, dict):
+        raise ValueError(f"{where} must be an object such as {example}, got {value!r}")
+    unknown = set(value) - keys
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {sorted(unknown)}; allowed: {sorted(keys)}")
+    return value
+
+
+def _rgba(value, where: str) -> tuple[float, float, float, float]:
+    color = _numbers(value, (3, 4), f"{where} must be [r, g, b] or [r, g, b, a] in [0, 1]")
+    if not all(0.0 <= c <= 1.0 for c in color):
+        raise ValueError(f"{where} must be [r, g, b] or [r, g, b, a] in [0, 1], got {value}")
+    return color + ((1.0,) if len(color) == 3 else ())
+
+
+def _number(value, where: str, lo: float, hi: float, unit: str = "") -> float:
+    (x,) = _numbers([value], (1,), f"{where} must be a number in [{lo:g}, {hi:g}]{unit}")
+    if not lo <= x <= hi:
+        raise ValueError(f"{where} must be a number in [{lo:g}, {hi:g}]{unit}, got {value!r}")
+    return x
+
+
+def _choice(value, choices: tuple[str, ...], where: str) -> str:
+    if value not in choices:
+        raise ValueError(f"{where} must be one of {list(choices)}, got {value!r}")
+    return value
+
+
+def _bool(value, where: str) -> bool:
+    if not isinstance(value, bool):
+        raise ValueError(f"{where} must be true or false, got {value!r}")
+    return value
+
+
+def _parse_table(value, where: str) -> TableLook:
+    t = _object(value, _TABLE_KEYS, where, '{"color": [0.5, 0.4, 0.3], "texture": "checker"}')
+    texture = _choice(t.get("texture", "none"), TABLE_TEXTURES, f"{where}.texture")
+    return TableLook(rgba=_rgba(t.get("color", list(TABLE_RGBA)), f"{where}.color"), texture=texture)
+
+
+def _parse_lighting(value, where: str) -> Lighting:
+    t = _object(value, _LIGHTING_KEYS, where, '{"intensity": 0.5, "azimuth_deg": 90}')
+    return Lighting(intensity=_number(t.get("intensity", 1.0), f"{where}.intensity", *LIGHT_INTENSITY_RANGE),
+                    azimuth_deg=_number(t.get("azimuth_deg", 0.0), f"{where}.azimuth_deg", -180.0, 180.0, " degrees"))
+
+
+def _parse_camera(value, where: str) -> CameraOffset:
+    t = _object(value, _CAMERA_KEYS, where, '{"offset": [0.02, 0.0, -0.01]}')
+    text = f"{where}.offset must be [dx, dy, dz] in metres, each within +-{MAX_CAMERA_OFFSET:g}"
+    offset = _numbers(t.get("offset", [0.0, 0.0, 0.0]), (3,), text)
+    if not all(abs(v) <= MAX_CAMERA_OFFSET for v in offset):
+        raise ValueError(f"{text}, got {t['offset']}")
+    return CameraOffset(pos=offset)
+
+
+def _parse_randomize(value, where: str) -> Randomization:
+    t = _object(value, _RANDOMIZE_KEYS, where, '{"k": 0, "shapes": ["box", "sphere"], "region": "table"}')
+    raw_k = t.get("k", "inf")
+    k = math.inf if raw_k == "inf" else _number(raw_k, f"{where}.k", 0.0, 1e6, " (or \"inf\")")
+    max_count = t.get("max_count", MAX_RANDOM_DISTRACTORS)
+    if not isinstance(max_count, int) or isinstance(max_count, bool) or not 1 <= max_count <= 16:
+        raise ValueError(f"{where}.max_count must be an integer in [1, 16], got {max_count!r}")
+    shapes = t.get("shapes", ["box"])
+    if not isinstance(shapes, list) or not shapes:
+        raise ValueError(f"{where}.shapes must be a non-empty list of {list(SHAPES)}, got {shapes!r}")
+    shapes = tuple(_choice(x, SHAPES, f"{where}.shapes[{i}]") for i, x in enumerate(shapes))
+    size = None
+    if t.get("size") is not None:
+        size = _numbers(t["size"], (2,), f"{where}.size must be [lo, hi] in metres, 0 < lo <= hi <= "
+                                          f"{MAX_DISTRACTOR_SIZE}")
+        if not 0 < size[0] <= size[1] <= MAX_DISTRACTOR_SIZE:
+            raise ValueError(f"{where}.size must be [lo, hi] in metres, 0 < lo <= hi <= {MAX_DISTRACTOR_SIZE}, "
+                             f"got {t['size']}")
+    return Randomization(
+        k=k, max_count=max_count, shapes=shapes, size=size,
+        colors=_choice(t.get("colors", "saturated"), RANDOM_COLORS, f"{where}.colors"),
+        region=_choice(t.get("region", "strips"), RANDOM_REGIONS, f"{where}.region"),
+        table=_bool(t.get("table", False), f"{where}.table"),
+        lighting=_bool(t.get("lighting", False), f"{where}.lighting"),
+        camera=_number(t.get("camera", 0.0), f"{where}.camera", 0.0, MAX_CAMERA_OFFSET, " metres"),
     )
 
 
@@ -275,15 +551,13 @@ def _parse_distractor(item, where: str) -> Distractor:
         raise ValueError(f"{where}: missing key 'pos' ([x, y] in metres)")
     pos = _numbers(item["pos"], (2,), f"{where}: 'pos' must be [x, y] in metres")
     color_key = "rgba" if "rgba" in item else "color"
-    color = _numbers(item.get(color_key, [0.0, 0.0, 1.0]), (3, 4),
-                     f"{where}: '{color_key}' must be [r, g, b] or [r, g, b, a] in [0, 1]")
-    if not all(0.0 <= c <= 1.0 for c in color):
-        raise ValueError(f"{where}: '{color_key}' must be [r, g, b] or [r, g, b, a] in [0, 1], got {item[color_key]}")
+    rgba = _rgba(item.get(color_key, [0.0, 0.0, 1.0]), f"{where}: '{color_key}'")
     size_text = f"{where}: 'size' (edge length in metres) must be a number in (0, {MAX_DISTRACTOR_SIZE}]"
     (size,) = _numbers([item.get("size", 2 * CUBE_HALF_SIZE)], (1,), size_text)
     if not 0.0 < size <= MAX_DISTRACTOR_SIZE:
         raise ValueError(f"{size_text}, got {size}")
-    return Distractor(pos=(pos[0], pos[1]), size=size, rgba=color + ((1.0,) if len(color) == 3 else ()))
+    shape = _choice(item.get("shape", "box"), SHAPES, f"{where}: 'shape'")
+    return Distractor(pos=(pos[0], pos[1]), size=size, rgba=rgba, shape=shape)
 
 
 def _numbers(value, lengths: tuple[int, ...], message: str) -> tuple[float, ...]:
@@ -327,7 +601,12 @@ def _check_placement(d: Distractor, index: int, placed: list[Distractor], where:
 
 __all__ = [
     "ALLOWED_REGIONS",
+    "CameraOffset",
     "Distractor",
+    "Lighting",
+    "Look",
+    "Randomization",
+    "TableLook",
     "Scene",
     "SceneWarning",
     "boxes_overlap",
