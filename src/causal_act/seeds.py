@@ -12,8 +12,20 @@ OOD_SCENE = "clean"  # the paper's out-of-distribution test scene
 # The project's development shift (the training layout without its back strip of distractors): configurations
 # are chosen on it besides the training scene's dev seeds, so that clean stays a test scene.
 DEV_SHIFT_SCENE = "distractors-front"
-# Scenes whose every use is logged with a reason (the OOD log): the test scene and the development shift.
+# Scenes whose every use is logged with a reason (the OOD log): the test scene and the development shift, and
+# every scene of the shift suite's final split (causal_act/sim/suite.py), a test split too.
 LOGGED_SCENES = (OOD_SCENE, DEV_SHIFT_SCENE)
+FINAL_SUITE_PREFIX = "suite-final-"
+
+
+def is_test_scene(name: str) -> bool:
+    """A scene nothing may be chosen on: `clean` and the shift suite's final split."""
+    return name == OOD_SCENE or name.startswith(FINAL_SUITE_PREFIX)
+
+
+def is_logged_scene(name: str) -> bool:
+    """A scene whose every use goes to the OOD log with a reason."""
+    return name in LOGGED_SCENES or is_test_scene(name)
 
 SEED_RANGES = {
     "data": (0, 100_000),  # demonstrations

@@ -64,7 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_record, image_size=None)  # None: --image-size not given (the camera's unless --preset)
 
     p = sub.add_parser("show", help="write a PNG of a scene (and an MP4 of a scripted episode)")
-    p.add_argument("--scene", default="all", help="a scene name or file, or 'all' for an overview")
+    p.add_argument("--scene", default="all", help="a scene name or file; 'all' for an overview of the built-in "
+                   "scenes; 'suite-dev' or 'suite-final' for every shift of that split of the shift suite")
     p.add_argument("--seed", type=NON_NEGATIVE, default=0)
     p.add_argument("--out", type=out_file_or_folder, default=None,
                    help="output PNG, or a folder to write it in (default outputs/scene_<name>.png)")
@@ -124,13 +125,23 @@ def cmd_record(args) -> int:
 
 def cmd_show(args) -> int:
     from causal_act.sim.scene import scene_tag
-    from causal_act.visualize.scenes import scene_overview, scene_video, single_scene_picture  # MuJoCo
+    from causal_act.visualize.scenes import (  # MuJoCo
+        scene_overview,
+        scene_video,
+        single_scene_picture,
+        suite_overview,
+    )
 
     outputs = Path("outputs")
     if args.scene == "all":
         out = args.out or outputs / "scenes.png"
         out = out / "scenes.png" if out.is_dir() else out  # an existing folder: the picture goes inside
         scene_overview(out, seed=args.seed, image_size=args.image_size, quality=args.quality)
+    elif args.scene in ("suite-dev", "suite-final"):
+        out = args.out or outputs / f"{args.scene}.png"
+        out = out / f"{args.scene}.png" if out.is_dir() else out
+        suite_overview(out, split=args.scene.split("-")[1], seed=args.seed, image_size=args.image_size,
+                       quality=args.quality)
     else:
         name = scene_tag(args.scene)
         out = args.out or outputs / f"scene_{name}.png"

@@ -4,8 +4,9 @@ JSONL ledger of episodes, and the OOD log.
 - The settings key is a short hash of everything that makes two jobs the same (checkpoint, scene, graph, query
   mode, image pipeline, ...). Each ledger line carries it; a rerun reuses only the lines of its own key, so a
   killed job resumes and a job with other settings in the same folder starts afresh.
-- The OOD log records every look at the out-of-distribution test scene (`OOD_SCENE`) and at the development
-  shift (`DEV_SHIFT_SCENE`) with a reason, so that how often each was looked at is on record.
+- The OOD log records every look at the out-of-distribution test scene (`OOD_SCENE`), at the shift suite's
+  final split and at the development shift (`DEV_SHIFT_SCENE`) with a reason, so that how often each was looked
+  at is on record.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from causal_act.seeds import LOGGED_SCENES
+from causal_act.seeds import is_logged_scene
 from causal_act.utils.io import append_jsonl, read_jsonl
 
 DEFAULT_OOD_LOG = Path("results/ood_log.jsonl")
@@ -36,7 +37,7 @@ def resumed_records(path: str | Path, key: str, by: str) -> tuple[dict[Any, dict
 
 
 def log_ood(ood_log: str | Path | None, scene_name: str, record: dict[str, Any]) -> None:
-    """Append `record` to the OOD log when the scene is the OOD test scene or the development shift
-    (`LOGGED_SCENES`) and a log is given."""
-    if scene_name in LOGGED_SCENES and ood_log is not None:
+    """Append `record` to the OOD log when the scene is a test scene (`clean`, the suite's final split) or the
+    development shift (`seeds.is_logged_scene`) and a log is given."""
+    if is_logged_scene(scene_name) and ood_log is not None:
         append_jsonl(ood_log, record)

@@ -39,7 +39,7 @@ from causal_act.evaluation.policy_runner import PolicyRunner
 from causal_act.evaluation.stats import rate_with_interval
 from causal_act.policies.causal_act.graph_io import as_graph_array, describe_graph
 from causal_act.policies.checkpoint import CONFIG_FILE, MODEL_FILE, load_checkpoint, read_checkpoint_metadata
-from causal_act.seeds import OOD_SCENE, SEED_RANGES, purpose_of
+from causal_act.seeds import SEED_RANGES, is_test_scene, purpose_of
 from causal_act.utils.io import append_jsonl, file_sha256, supersede, write_json_atomic
 from causal_act.utils.provenance import provenance
 from causal_act.utils.workers import TaskRunner
@@ -380,8 +380,8 @@ def evaluate(
     if workers < 1:
         raise ValueError(f"workers must be >= 1; got {workers}")
     check_seeds(seeds, extra, allow_seed_overlap)
-    if scene.name == OOD_SCENE and why == "unspecified":
-        note("note: evaluating in the clean (out-of-distribution test) scene without a reason; "
+    if is_test_scene(scene.name) and why == "unspecified":
+        note(f"note: evaluating in {scene.name!r}, a test scene, without a reason; "
              "say why (--why) so that the OOD log stays meaningful")
     pipeline = checkpoint_pipeline(extra, config, image_pipeline)
     graph = as_graph_array(graph)

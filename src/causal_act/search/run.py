@@ -52,7 +52,7 @@ from causal_act.policies.causal_act.graph import (
 )
 from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, load_graph, save_graph
 from causal_act.search.intervention import TargetedInterventionSearch
-from causal_act.seeds import OOD_SCENE, SEED_RANGES, purpose_of
+from causal_act.seeds import SEED_RANGES, is_test_scene, purpose_of
 from causal_act.utils.io import append_jsonl, read_jsonl, write_json_atomic
 from causal_act.utils.provenance import provenance
 
@@ -177,8 +177,8 @@ def run_search(
     if workers < 1:
         raise ValueError(f"workers must be >= 1; got {workers}")
     scene = training_scene(extra) if scene is None else load_scene(scene)
-    if scene.name == OOD_SCENE and not allow_test_scene:
-        raise ValueError(f"refusing to search in {OOD_SCENE!r}, the out-of-distribution test scene: a graph "
+    if is_test_scene(scene.name) and not allow_test_scene:
+        raise ValueError(f"refusing to search in {scene.name!r}, a test scene: a graph "
                          "chosen there is selected on the test set. Search in the training scene (the default), "
                          "or pass allow_test_scene / --allow-test-scene (logged to the OOD log)")
     search_granularity, to_policy_graph = _search_space(config, granularity)
@@ -222,8 +222,8 @@ def run_search(
     if support is not None:
         save_graph(out_dir / SUPPORT_FILE, to_policy_graph(support), meta={
             "granularity": config.graph_granularity, "source": str(within), "kept_fraction": float(support.mean())})
-    if scene.name == OOD_SCENE and why == "unspecified":
-        note("note: searching in the clean (out-of-distribution test) scene without a reason; say why (--why)")
+    if is_test_scene(scene.name) and why == "unspecified":
+        note(f"note: searching in {scene.name!r}, a test scene, without a reason; say why (--why)")
     # Logged up front: a killed search has looked at the test scene too.
     log_ood(ood_log, scene.name, {
         "time": datetime.now(timezone.utc).isoformat(timespec="seconds"), "kind": "graph search",

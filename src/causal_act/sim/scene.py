@@ -343,6 +343,9 @@ def hue_distance_from_red(rgba) -> float:
 
 
 BUILTIN_SCENES = ("clean", "distractors", "distractors-front")
+# The shift suite's frozen scene files (causal_act/sim/suite.py writes them): loaded by name, suite-<split>-<shift>.
+SUITE_PACKAGE = "causal_act.scenes.suite"
+SUITE_PREFIX = "suite-"
 _SCENE_KEYS = {"name", "description", "physical", "distractors", "table", "lighting", "camera", "randomize"}
 _DISTRACTOR_KEYS = {"pos", "size", "color", "rgba", "shape"}
 _TABLE_KEYS = {"color", "texture"}
@@ -373,12 +376,18 @@ def load_scene(spec: "str | Path | Scene", physical: bool | None = None) -> Scen
         elif text in BUILTIN_SCENES:
             with resources.files("causal_act.scenes").joinpath(f"{text}.json").open() as f:
                 scene = scene_from_dict(json.load(f), source=f"built-in scene '{text}'", strict=True)
+        elif text.startswith(SUITE_PREFIX) and resources.files(SUITE_PACKAGE).joinpath(f"{text}.json").is_file():
+            with warnings.catch_warnings():  # the suite's shifts break the built-in rules on purpose
+                warnings.simplefilter("ignore", SceneWarning)
+                data = json.loads(resources.files(SUITE_PACKAGE).joinpath(f"{text}.json").read_text())
+                scene = scene_from_dict(data, source=f"suite scene '{text}'")
         elif text.endswith((".json", ".JSON")) or Path(text).is_file():
             scene = load_scene_file(Path(text))
         else:
             raise ValueError(
                 f"Unknown scene '{text}'. Use one of {', '.join(BUILTIN_SCENES)}, randomized:K "
-                "(K >= 0 or inf, e.g. randomized:3) or a path to a JSON scene file."
+                "(K >= 0 or inf, e.g. randomized:3), a shift of the suite (suite-dev-<shift> or "
+                "suite-final-<shift>; docs/suite.md) or a path to a JSON scene file."
             )
     return scene if physical is None else scene.with_physical(physical)
 

@@ -61,6 +61,28 @@ def scene_overview(out: Path, seed: int = 0, scenes=OVERVIEW_SCENES, **env_kwarg
     return out
 
 
+def suite_overview(out: Path, split: str = "final", seed: int = 0, **env_kwargs) -> Path:
+    """Every shift of one split of the shift suite beside the training scene, one seed (docs/suite.md)."""
+    from causal_act.sim.suite import SHIFTS, scene_name
+
+    scenes = [("distractors", "distractors (training scene)"), ("clean", "clean [removal]")]
+    scenes += [(scene_name(split, s.name), f"{s.name} [{s.family}]") for s in SHIFTS]
+    cols = 5
+    rows = -(-len(scenes) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.55 * rows), dpi=100)
+    for ax in axes.ravel()[len(scenes):]:
+        ax.axis("off")
+    for ax, (scene, title) in zip(axes.ravel(), scenes):
+        env = TransferCubeEnv(scene, **_env_kwargs(env_kwargs))
+        obs, _ = env.reset(seed=seed)
+        _draw(ax, env, obs["images"][C.TOP_CAMERA], title)
+        env.close()
+    fig.suptitle(f"The shift suite, {split} split (suite-{split}-<shift>), seed {seed}: clutter shifts first, then "
+                 "lighting, table and camera; dashed red: where the target cube is sampled", fontsize=10)
+    save_figure(fig, out)
+    return out
+
+
 def scene_video(scene: str, out: Path, seed: int = 0, **env_kwargs) -> dict:
     """MP4 of the scripted expert in a scene (50 fps, the control rate)."""
     env = TransferCubeEnv(scene, **_env_kwargs(env_kwargs))
