@@ -15,7 +15,7 @@ import pytest
 from causal_act.cli.main import main
 from causal_act.study import stages as S
 from causal_act.study.config import StudyConfig
-from causal_act.study.methods import METHOD_NAMES
+from causal_act.study.methods import METHOD_NAMES, SUITE_ROWS
 from causal_act.study.plan import build_plan, plan_stages
 from causal_act.study.runner import run_stages, run_study
 from causal_act.study.stage import (
@@ -684,7 +684,11 @@ def test_the_headline_rows_run_first_and_the_tables_keep_the_papers_order(tmp_pa
         "Causal-ACT, image site from ACT (full graph)", "Causal-ACT, adapted to g* (searched graph)",
         "Causal-ACT, adapted to g* (random graph)", "Causal-ACT, adapted to g* (full graph)",
         "Causal-ACT, static objects erased (searched graph)",
-        "Causal-ACT, static objects erased (full graph)"]  # the paper's, extras
+        "Causal-ACT, static objects erased (full graph)", "ACT + static erasing (no graph)",
+        "Causal-ACT, adapted to g*, no erasing",
+        *(f"Causal-ACT, adapted to random graph {i} ({d}) + erasing" for d in ("at g*'s density", "at 0.5")
+          for i in range(3)),
+        "Causal-ACT, demonstration graph + erasing"]  # the paper's, extras (issue 44's attribution rows last)
 
 
 def test_the_masking_only_row_is_an_extra_on_seed_0_outside_the_papers_tables(tmp_path, fake_stages):
@@ -908,3 +912,109 @@ def test_stage_times_name_the_machine_and_layout_and_the_elapsed_time(tmp_path):
     assert "| all | 3 | 2.2 h | |" in md and "Elapsed while the stages' last runs ran: 100 min" in md
     assert "| Xeon | 2 | 2.0 h |" in md and "| EPYC | 1 | 10 min |" in md
     assert "| train-act_s1 | 60 min | 2 x 1 | Xeon | 2026-12-17 11:30 |" in md
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Issue 44: the shift suite's rows (`reproduce --suite`).
+# --------------------------------------------------------------------------------------------------------------
+def test_suite_rows_plan_their_fixed_graphs_and_every_final_shift(tmp_path):
+    from causal_act.sim.suite import SHIFT_NAMES, scene_name
+
+    cfg = _cfg(tmp_path, methods=SUITE_ROWS, train_seeds=(1,), suite=True, suite_episodes=2)
+    by = {s.name: s for s in plan_stages(cfg)}
+    # ACT + erasing: ACT's fine-tune with the erasing and no graph
+    act_se = by["train-act_se_s1"].params
+    assert act_se["policy"] == "act" and act_se["policy_config"]["static_erasing"] == 0.8
+    assert act_se["init_from"].endswith("act_s1/best") and "anchor_graph" not in act_se
+    # g* without the erasing, and the shipped recipe (g* + erasing): the same g*, the same stage 1
+    gstar, se = by["train-causal_gstar_s1"].params, by["train-causal_se_s1"].params
+    assert gstar["anchor_graph"] == se["anchor_graph"] == str(tmp_path / "out" / "graphs" / "causal_wide_s1.npy")
+    assert gstar["policy_config"]["static_erasing"] == 0 and se["policy_config"]["static_erasing"] == 0.8
+    # random graphs at g*'s density need the search; at 0.5 and the demonstrations' graph do not
+    assert "search-causal_wide_s1" in by["graph-causal_rndgs_0_s1"].deps
+    assert by["graph-causal_rnd50_2_s1"].deps == ("record-distractors",) == by["graph-causal_demo_s1"].deps
+    rnd = by["train-causal_rnd50_2_s1"].params
+    assert rnd["anchor_graph"] == by["graph-causal_rnd50_2_s1"].params["graph"]
+    assert rnd["policy_config"]["static_erasing"] == 0.8 and rnd["policy_config"]["graph_p"] == 0
+    assert by["eval-rnd50_2_s1-shift-near-square"].params["graph_file"] == rnd["anchor_graph"]  # runs under it
+    # every row on ID, clean and each final shift; the shifts on the first suite_episodes of the same final seeds
+    for alias in SUITE_ROWS:
+        for shift in SHIFT_NAMES:
+            ev = by[f"eval-{alias}_s1-shift-{shift}"].params
+            assert ev["scene"] == scene_name("final", shift)
+            assert ev["seeds"] == [EVAL0, EVAL0 + 1] and by[f"eval-{alias}_s1-id"].params["seeds"][0] == EVAL0
+    suite = by["suite"]
+    assert len(suite.params["cells"]) == len(SUITE_ROWS) * (2 + len(SHIFT_NAMES)) == len(suite.deps)
+
+
+def test_suite_json_rows_hold_id_every_shift_and_the_worst_clutter_shift(tmp_path, fake_stages, monkeypatch):
+    from causal_act.sim.suite import SHIFT_NAMES
+    from causal_act.study.suite_report import build_suite
+
+    cfg = _cfg(tmp_path, methods=("act", "rnd50_0", "rnd50_1", "rnd50_2"), train_seeds=(0, 1), suite=True,
+               suite_episodes=2)
+    rates = {"shift-near-square": 0.0, "shift-light-dim": 0.1}  # a clutter and a lighting shift
+
+    def eval_with_rates(p, threads):
+        out = _fake_eval(p, threads)
+        rec = json.loads(Path(p["file"]).read_text())
+        n = rec["episodes"]
+        k = round(n * rates.get(p["split"], 1.0))
+        rec["transferred"] = {"rate": k / n, "successes": k, "n": n}
+        Path(p["file"]).write_text(json.dumps(rec))
+        return out
+
+    def fake_graph(p, threads):
+        Path(p["graph"]).parent.mkdir(parents=True, exist_ok=True)
+        np.save(p["graph"], np.ones(4, np.uint8))
+        return {}
+
+    monkeypatch.setitem(S.EXECUTORS, "eval", eval_with_rates)
+    monkeypatch.setitem(S.EXECUTORS, "graph", fake_graph)
+    report = run_study(cfg, pool="inline", **QUIET)
+    assert report.ok
+    suite = json.loads((cfg.out / "suite.json").read_text())
+    rows = {r["method"]: r for r in suite["rows"]}
+    act = rows["ACT"]
+    assert act["seeds"] == [0, 1] and act["id"] == 1.0
+    assert set(act["shifts"]) == {"clean", *SHIFT_NAMES}
+    assert act["worst_clutter_shift"] == 0.0 and act["worst_clutter_shift_name"] == "near-square"  # not light-dim
+    assert act["shifts"]["light-dim"]["family"] == "lighting" and act["shifts"]["clean"]["family"] == "removal"
+    pooled = rows["Causal-ACT, random graphs at 0.5 + erasing (3 a seed)"]
+    assert pooled["complete"] and pooled["shifts"]["near-square"]["episodes"] == 3 * 2 * 2  # 3 graphs, 2 seeds
+    assert suite["missing"] == [] and "near-square" in (cfg.out / "suite.md").read_text()
+    # a missing evaluation is listed, not filled
+    cells = next(s for s in plan_stages(cfg) if s.kind == "suite").params["cells"]
+    Path(next(c["file"] for c in cells if c["split"] == "shift-recolour")).unlink()
+    assert [m["split"] for m in build_suite(cells)["missing"]] == ["shift-recolour"]  # the one file removed
+
+
+def test_fixed_graph_stage_draws_random_graphs_by_count_and_reads_the_demonstrations(tmp_path):
+    from causal_act.data.record import RecordConfig, record_dataset
+    from causal_act.policies.causal_act.graph_io import load_graph, save_graph
+    from causal_act.study.methods import STATIC_ERASING_OVERRIDES
+
+    data = tmp_path / "ds"
+    record_dataset(RecordConfig(scene="distractors", episodes=2, out=data, image_size=(120, 160)), progress=False)
+    base = {"policy": "causal-act", "preset": "cpu", "overrides": dict(STATIC_ERASING_OVERRIDES), "data": str(data),
+            "train_seed": 1}
+    gstar = np.zeros((8, 10), np.uint8)  # the cpu preset's image-site graph: a bit per cell of 8 x 10
+    gstar[:2] = 1  # keeps 20 of 80 cells
+    save_graph(tmp_path / "gstar.npy", gstar)
+
+    def make(anchor: str, name: str, **extra) -> np.ndarray:
+        result = S.run_graph_stage({**base, "anchor": anchor, "graph": str(tmp_path / f"{name}.npy"), **extra}, 1)
+        graph, side = load_graph(tmp_path / f"{name}.npy")
+        assert side["granularity"] == "token" and result["kept"] == int(graph.sum())
+        return graph
+
+    half = make("random:0.5:0", "half")
+    assert half.shape == gstar.shape and half.sum() == half.size // 2
+    assert not np.array_equal(half, make("random:0.5:1", "half1"))  # another graph of the same seed
+    np.testing.assert_array_equal(half, make("random:0.5:0", "again"))  # drawn once: the same again
+    dense = make("random:gstar:0", "dense", graph_file=str(tmp_path / "gstar.npy"))
+    assert dense.sum() == gstar.sum() and not np.array_equal(dense, gstar)
+    demo = make("demo", "demo")
+    # the demonstrations move in the arms' band (rows 3-4 of the 8) and over the cube, never at the image's top and
+    # bottom (the far strip of the table, the floor)
+    assert demo[3:5].all() and demo[0].sum() == demo[-1].sum() == 0 and demo.sum() < demo.size // 2

@@ -15,7 +15,7 @@ from causal_act.study.config import (
     StudyConfig,
 )
 from causal_act.study.costs import format_duration
-from causal_act.study.methods import EXTRA_METHODS, METHOD_NAMES, METHODS, method_by_name
+from causal_act.study.methods import EXTRA_METHODS, METHOD_NAMES, METHODS, SUITE_ROWS, method_by_name
 from causal_act.study.plan import format_plan, measure_training_costs, plan_stages, threads_per_stage
 from causal_act.study.runner import run_study
 from causal_act.study.stage import CHANGED, RETRAINED, plan_status
@@ -65,16 +65,24 @@ def add_subcommands(sub) -> None:
     p.add_argument("--search-iterations", type=POSITIVE, default=DEFAULT_SEARCH_ITERATIONS)
     p.add_argument("--random-graphs", type=POSITIVE, default=STUDY_RANDOM_GRAPHS,
                    help="graphs of the random-graph ablation")
+    p.add_argument("--suite", action="store_true",
+                   help="also evaluate every row on each shift of the shift suite's final split and write "
+                        f"OUT/suite.json and suite.md (docs/suite.md); without --only: the suite's rows "
+                        f"({', '.join(SUITE_ROWS)})")
+    p.add_argument("--suite-episodes", type=POSITIVE, default=None,
+                   help="final seeds per suite shift (the first of --eval-episodes'; default: all of them)")
     p.set_defaults(func=cmd_reproduce)
 
 
 def study_config(args):
-    methods = METHOD_NAMES if args.only is None else tuple(dict.fromkeys(method_by_name(m).name for m in args.only))
+    default = SUITE_ROWS if args.suite else METHOD_NAMES
+    methods = tuple(dict.fromkeys(method_by_name(m).name for m in (args.only or default)))
     return StudyConfig(
         preset=args.preset, train_seeds=tuple(args.seeds), out=args.out or Path("results") / args.preset,
         work=args.work or Path("outputs") / f"study_{args.preset}", episodes=args.episodes,
         eval_episodes=args.eval_episodes, search_iterations=args.search_iterations,
-        random_graphs=args.random_graphs, steps=args.steps, methods=methods,
+        random_graphs=args.random_graphs, steps=args.steps, methods=methods, suite=args.suite,
+        suite_episodes=args.suite_episodes,
     )
 
 

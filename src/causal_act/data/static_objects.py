@@ -87,3 +87,13 @@ def varying_cells(frames: np.ndarray, grid: tuple[int, int], contrast: float = C
     differs = (np.abs(frames.astype(np.float32) - median) > contrast).any(axis=-1)  # (N, H, W)
     per_cell = differs.reshape(n, rows, h // rows, cols, w // cols).sum(axis=(2, 4))  # (N, R, C)
     return (per_cell >= min_pixels).any(axis=0)
+
+
+def demonstration_cells(demos, episodes: list[int], grid: tuple[int, int], every: int = FRAME_EVERY) -> np.ndarray:
+    """(R, C) bool: the cells where the frames of `episodes` of `demos` change, every `every`-th frame of each
+    (`varying_cells` over the whole episodes: where the arms and the cube pass). A graph read from the
+    demonstrations alone, no rollout (issue 44's demonstration graph)."""
+    if not episodes:
+        raise ValueError("demonstration_cells needs at least one episode")
+    frames = np.stack([demos.frame(e, t) for e in episodes for t in range(0, len(demos.qpos[e]), every)])
+    return varying_cells(frames, grid)

@@ -54,6 +54,10 @@ class StudyConfig:
     random_graphs: int = STUDY_RANDOM_GRAPHS
     steps: int | None = None
     methods: tuple[str, ...] = METHOD_NAMES
+    # Issue 44: every row also on each shift of the suite's final split (suite_episodes of the final seeds, the
+    # first ones of eval_episodes': paired with the ID and clean rows), and suite.json
+    suite: bool = False
+    suite_episodes: int | None = None  # None: eval_episodes
     overrides: dict = field(default_factory=dict, hash=False)
     pipeline: dict | None = field(default=None, hash=False)
 
@@ -64,7 +68,9 @@ class StudyConfig:
         object.__setattr__(self, "methods", tuple(method_by_name(m).name for m in self.methods))
         if not self.train_seeds or len(set(self.train_seeds)) != len(self.train_seeds):
             raise ValueError(f"train seeds must be distinct and at least one; got {list(self.train_seeds)}")
-        for name in ("episodes", "eval_episodes", "search_iterations", "random_graphs"):
+        if self.suite_episodes is None:
+            object.__setattr__(self, "suite_episodes", self.eval_episodes)
+        for name in ("episodes", "eval_episodes", "search_iterations", "random_graphs", "suite_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1; got {getattr(self, name)}")
         if self.steps is not None and self.steps < 1:
@@ -73,6 +79,9 @@ class StudyConfig:
             raise ValueError(f"unknown preset {self.preset!r}; one of {sorted(PRESETS)}")
         if self.eval_episodes > SEED_RANGES["eval"][1] - SEED_RANGES["eval"][0]:
             raise ValueError(f"eval_episodes {self.eval_episodes} exceeds the final-evaluation seed range")
+        if self.suite_episodes > self.eval_episodes:
+            raise ValueError(f"suite_episodes {self.suite_episodes} must be <= eval_episodes {self.eval_episodes} "
+                             "(the suite's seeds are the first of the rows' final seeds)")
 
     def image_pipeline(self) -> dict:
         return dict(self.pipeline) if self.pipeline is not None else recording_pipeline(self.preset, self.overrides)

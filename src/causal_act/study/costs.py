@@ -17,6 +17,7 @@ TRAIN_SECONDS_PER_STEP = {name: p.train_seconds_per_step for name, p in PRESETS.
 POLICY_STEP_FACTOR = {"causal_act": 1.4}
 EPISODE_SECONDS = {name: p.episode_seconds for name, p in PRESETS.items()}  # one policy rollout (eval or search)
 TABLES_SECONDS = 5.0
+GRAPH_SECONDS = 30.0  # a fixed graph: a random draw, or the demonstrations' frames read once
 
 
 def format_duration(seconds: float) -> str:

@@ -31,6 +31,14 @@ ANCHORED_OVERRIDES: tuple[tuple[str, object], ...] = (
 WIDE_SEARCH: tuple[tuple[str, object], ...] = (
     ("graphs_per_iteration", 4), ("keep_probability", 0.5), ("rule", "lcb:1.5"), ("iterations_scale", 15))
 STATIC_ERASING_OVERRIDES: tuple[tuple[str, object], ...] = (*ANCHORED_OVERRIDES, ("static_erasing", 0.8))
+# Issue 44's attribution (docs/suite.md): which part carries which kind of change. Each model below is the shipped
+# recipe with one part taken out or swapped: ACT with the erasing and no graph; g* without the erasing; and, in
+# place of the searched g*, a fixed graph the model is adapted to (stage 3 on that graph itself, with the erasing):
+# random graphs at g*'s density and at 0.5 (ATTRIBUTION_GRAPHS of each a seed), and the demonstration graph.
+ERASING_ONLY_OVERRIDES: tuple[tuple[str, object], ...] = (("static_erasing", 0.8),)
+ATTRIBUTION_DENSITIES = {"gs": "gstar", "50": "0.5"}  # alias tag -> density: g*'s own (same cell count) or 0.5
+DENSITY_LABELS = {"gs": "at g*'s density", "50": "at 0.5"}
+ATTRIBUTION_GRAPHS = 3
 
 
 @dataclass(frozen=True)
@@ -49,6 +57,10 @@ class ModelSpec:
     anchor_from: str | None = None
     # Not trained: the run of this model, searched with this spec's own search options.
     run_of: str | None = None
+    # Every training graph is this fixed graph (made by a `graph` stage: "random:<density>:<i>", i-th random graph
+    # of the training seed with round(density x cells) cells kept, density "gstar" = the seed's g* of
+    # `anchor_from`'s search; "demo" = the cells where the demonstrations' frames change); its row runs under it.
+    anchor: str | None = None
 
 
 @dataclass(frozen=True)
@@ -84,6 +96,18 @@ MODELS: dict[str, ModelSpec] = {
     "causal_wide": ModelSpec("causal_wide", "causal-act", ID_SCENE, search=WIDE_SEARCH, run_of="causal_ft3k"),
     "causal_se": ModelSpec("causal_se", "causal-act", ID_SCENE, overrides=STATIC_ERASING_OVERRIDES,
                            init_from="causal_ft3k", steps_fraction=0.25, anchor_from="causal_wide"),
+    # Issue 44's attribution
+    "act_se": ModelSpec("act_se", "act", ID_SCENE, overrides=ERASING_ONLY_OVERRIDES, init_from="act",
+                        steps_fraction=0.25),
+    "causal_gstar": ModelSpec("causal_gstar", "causal-act", ID_SCENE, overrides=ANCHORED_OVERRIDES,
+                              init_from="causal_ft3k", steps_fraction=0.25, anchor_from="causal_wide"),
+    **{f"causal_rnd{tag}_{i}": ModelSpec(f"causal_rnd{tag}_{i}", "causal-act", ID_SCENE,
+                                         overrides=STATIC_ERASING_OVERRIDES, init_from="causal_ft3k",
+                                         steps_fraction=0.25, anchor=f"random:{density}:{i}",
+                                         anchor_from="causal_wide" if density == "gstar" else None)
+       for tag, density in ATTRIBUTION_DENSITIES.items() for i in range(ATTRIBUTION_GRAPHS)},
+    "causal_demo": ModelSpec("causal_demo", "causal-act", ID_SCENE, overrides=STATIC_ERASING_OVERRIDES,
+                             init_from="causal_ft3k", steps_fraction=0.25, anchor="demo"),
 }
 METHODS: tuple[MethodSpec, ...] = (  # the paper's rows, in its table order
     MethodSpec("ACT", "act", "act"),
@@ -127,12 +151,30 @@ EXTRA_METHODS: tuple[MethodSpec, ...] = (
                compare_to=("Causal-ACT", "ACT", "ACT + DR (k=0)")),
     MethodSpec("Causal-ACT, static objects erased (full graph)", "full_se", "causal_se", graph="full",
                with_id=False, compare_to=("Causal-ACT (full graph)",)),
+    # Issue 44's attribution rows (`reproduce --suite`): the shipped recipe (`se`) with one part out or swapped.
+    MethodSpec("ACT + static erasing (no graph)", "act_se", "act_se", compare_to=("ACT",)),
+    MethodSpec("Causal-ACT, adapted to g*, no erasing", "gstar", "causal_gstar", graph="best",
+               compare_to=("Causal-ACT, static objects erased (searched graph)",)),
+    *(MethodSpec(f"Causal-ACT, adapted to random graph {i} ({DENSITY_LABELS[tag]}) + erasing", f"rnd{tag}_{i}",
+                 f"causal_rnd{tag}_{i}", graph="best",
+                 compare_to=("Causal-ACT, static objects erased (searched graph)",))
+      for tag in ATTRIBUTION_DENSITIES for i in range(ATTRIBUTION_GRAPHS)),
+    MethodSpec("Causal-ACT, demonstration graph + erasing", "demo", "causal_demo", graph="best",
+               compare_to=("Causal-ACT, static objects erased (searched graph)",)),
 )
+# The rows `reproduce --suite` runs by default: ACT, the shipped configuration and its attribution rows; each on
+# the ID scene, `clean` and every shift of the suite's final split (suite.json, suite.md).
+SUITE_ROWS = ("act", "act_se", "gstar", "se",
+              *(f"rnd{tag}_{i}" for tag in ATTRIBUTION_DENSITIES for i in range(ATTRIBUTION_GRAPHS)), "demo")
+# Rows pooled in the suite's table: the random graphs of one density, ATTRIBUTION_GRAPHS a seed.
+SUITE_GROUPS = {f"Causal-ACT, random graphs {DENSITY_LABELS[tag]} + erasing ({ATTRIBUTION_GRAPHS} a seed)":
+                tuple(f"rnd{tag}_{i}" for i in range(ATTRIBUTION_GRAPHS)) for tag in ATTRIBUTION_DENSITIES}
 ALL_METHODS = METHODS + EXTRA_METHODS
 # The order the study runs its rows in (the tables keep the paper's): the headline first, ACT and Causal-ACT
 # with the rows that only re-evaluate Causal-ACT's models, then the ends of the DR sweep, then its middle.
 RUN_ORDER = ("act", "causal", "random", "full", "dr0", "drinf", "dr6", "dr3", "mask", "img", "random_img", "full_img",
-             "ft", "random_ft", "full_ft", "anc", "random_anc", "full_anc", "se", "full_se")
+             "ft", "random_ft", "full_ft", "anc", "random_anc", "full_anc", "se", "full_se", *SUITE_ROWS[1:3],
+             *SUITE_ROWS[4:])
 TABLE1_METHODS = ("ACT", "Causal-ACT")
 METHOD_NAMES = tuple(m.name for m in METHODS)
 EXTRA_METHOD_NAMES = tuple(m.name for m in EXTRA_METHODS)

@@ -22,9 +22,11 @@ from pathlib import Path
 from causal_act.policies.factory import canonical_policy
 from causal_act.seeds import OOD_SCENE
 from causal_act.sim.scene import scene_tag
+from causal_act.sim.suite import SHIFT_NAMES, scene_name
 from causal_act.study.config import DEFAULT_EPISODES, DEFAULT_EVAL_EPISODES, StudyConfig, study_precision
 from causal_act.study.costs import (
     EPISODE_SECONDS,
+    GRAPH_SECONDS,
     POLICY_STEP_FACTOR,
     RECORD_SECONDS_PER_EPISODE,
     TABLES_SECONDS,
@@ -108,11 +110,29 @@ def plan_stages(cfg: StudyConfig) -> list[Stage]:
             deps.append(train(source, seed))
             steps = max(1, round(steps * model.steps_fraction))
             params.update(steps=steps, init_from=str(work / "runs" / model_name(source.key, seed) / "best"))
-        if model.anchor_from is not None:  # its training graphs keep that model's searched g*
+        if model.anchor is not None:  # trained on a fixed graph of its own (a random one, the demonstrations')
+            deps.append(fixed_graph(model, seed))
+            params["anchor_graph"] = str(anchor_file(model, seed))
+        elif model.anchor_from is not None:  # its training graphs keep that model's searched g*
             deps.append(search(MODELS[model.anchor_from], seed))
             params["anchor_graph"] = str(out / GRAPHS_DIR / f"{model_name(model.anchor_from, seed)}.npy")
         return add(f"train-{name}", "train", params, deps=deps, cost=builtin_step_seconds(params) * steps,
                    outputs=[run / "best" / "config.json", run / "summary.json"])
+
+    def anchor_file(model: ModelSpec, seed: int) -> Path:
+        return out / GRAPHS_DIR / f"{model_name(model.key, seed)}_anchor.npy"
+
+    def fixed_graph(model: ModelSpec, seed: int) -> str:
+        """The stage that makes a model's fixed graph (`ModelSpec.anchor`) from its seed, g* or demonstrations."""
+        name = model_name(model.key, seed)
+        params = {"model": name, "anchor": model.anchor, "train_seed": seed, "policy": model.policy,
+                  "preset": preset, "overrides": {**cfg.overrides, **dict(model.overrides)},
+                  "data": str(work / "data" / scene_tag(model.scene)), "graph": str(anchor_file(model, seed))}
+        deps = [record(model.scene)]
+        if model.anchor.startswith("random:gstar"):  # as many cells as the seed's g* keeps
+            deps.append(search(MODELS[model.anchor_from], seed))
+            params["graph_file"] = str(out / GRAPHS_DIR / f"{model_name(model.anchor_from, seed)}.npy")
+        return add(f"graph-{name}", "graph", params, deps=deps, cost=GRAPH_SECONDS, outputs=[anchor_file(model, seed)])
 
     def search(model: ModelSpec, seed: int) -> str:
         name = model_name(model.key, seed)
@@ -129,21 +149,26 @@ def plan_stages(cfg: StudyConfig) -> list[Stage]:
         return add(f"search-{name}", "search", params, deps=[train(model, seed)], cost=episode_s * episodes,
                    outputs=[graph])
 
-    rows = []
+    rows, suite_rows = [], []
+    suite = [(f"shift-{shift}", scene_name("final", shift)) for shift in SHIFT_NAMES] if cfg.suite else []
     for method in methods:
         model = MODELS[method.model]
         for seed in method_seeds(method, cfg.train_seeds):
             splits = (("id", model.scene), ("ood", OOD_SCENE)) if method.with_id else (("ood", OOD_SCENE),)
-            for split, scene in splits:
+            for split, scene in (*splits, *suite):
+                episodes = cfg.eval_episodes if split in ("id", "ood") else cfg.suite_episodes
                 deps = [train(model, seed)]
                 params = {"method": method.name, "train_seed": seed, "split": split, "scene": scene,
                           "run": str(work / "runs" / model_name(model.key, seed)), "graph_spec": method.graph,
-                          "seeds": [cfg.eval_seeds()[0], cfg.eval_seeds()[-1]],
+                          "seeds": [cfg.eval_seeds()[0], cfg.eval_seeds()[episodes - 1]],
                           "eval_dir": str(work / "evals" / f"{method.alias}_s{seed}_{split}"),
                           "file": str(eval_file(out, method, seed, split)), "ood_log": str(out / OOD_LOG_FILE),
                           "why": f"study {preset}: final {split.upper()} row {method.name!r}, train seed {seed}"}
                 graphs = 1
-                if method.graph == "best":  # its own g*, or, adapted to another model's, that one
+                if method.graph == "best" and model.anchor is not None:  # the fixed graph it was adapted to
+                    deps.append(fixed_graph(model, seed))
+                    params["graph_file"] = str(anchor_file(model, seed))
+                elif method.graph == "best":  # its own g*, or, adapted to another model's, that one
                     searched = MODELS[search_model(model.key)]
                     deps.append(search(searched, seed))
                     params["graph_file"] = str(out / GRAPHS_DIR / f"{model_name(searched.key, seed)}.npy")
@@ -151,14 +176,20 @@ def plan_stages(cfg: StudyConfig) -> list[Stage]:
                     params["graph_spec"] = f"random:{cfg.random_graphs}"
                     graphs = cfg.random_graphs
                 name = add(f"eval-{method.alias}_s{seed}-{split}", "eval", params, deps=deps,
-                           cost=episode_s * cfg.eval_episodes * graphs, outputs=[params["file"]])
-                rows.append(name)
+                           cost=episode_s * episodes * graphs, outputs=[params["file"]])
+                (rows if split in ("id", "ood") else suite_rows).append(name)
     all_rows = [{"method": m.name, "train_seed": s, "split": split, "file": str(eval_file(out, m, s, split))}
                 for m in ALL_METHODS for s in method_seeds(m, cfg.train_seeds)
                 for split in (("id", "ood") if m.with_id else ("ood",))]
     add("tables", "tables", {"out": str(out), "rows": all_rows, "preset": preset,
                              "train_seeds": list(cfg.train_seeds)},
         deps=rows, cost=TABLES_SECONDS, outputs=[out / "table1.md", out / "table2.md"])
+    if cfg.suite:  # suite.json: every suite row on the ID scene, clean and each final shift
+        cells = [{k: stages[n].params[k] for k in ("method", "train_seed", "split", "scene", "file")}
+                 for n in rows + suite_rows if stages[n].params["method"] in {m.name for m in methods}]
+        add("suite", "suite", {"out": str(out), "cells": cells, "preset": preset,
+                               "train_seeds": list(cfg.train_seeds)},
+            deps=rows + suite_rows, cost=TABLES_SECONDS, outputs=[out / "suite.json", out / "suite.md"])
     return _topological(list(stages.values()))
 
 

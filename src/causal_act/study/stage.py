@@ -14,7 +14,8 @@ from pathlib import Path
 from causal_act.policies.factory import policy_config, policy_config_class
 from causal_act.training.presets import schedule_preset
 
-KINDS = ("record", "train", "search", "eval", "tables")
+KINDS = ("record", "train", "search", "eval", "tables", "graph", "suite")
+REPORT_KINDS = ("tables", "suite")  # what the plan works backwards from: the study's reports, rebuilt every run
 
 
 @dataclass(frozen=True)
@@ -125,7 +126,7 @@ def plan_status(stages: list[Stage]) -> dict[str, str]:
     # Forwards first: a changed stage makes everything downstream of it changed too.
     changed: set[str] = set()
     for s in stages:
-        if s.kind != "tables" and s.is_done() and (s.is_changed() or changed & set(s.deps)):
+        if s.kind not in REPORT_KINDS and s.is_done() and (s.is_changed() or changed & set(s.deps)):
             changed.add(s.name)
     # A training rerun because its checkpoint is gone (a fresh machine) makes a new model: bit-exact only on the
     # same kind of CPU, so whatever measured the old model (its search, its evaluations) is measured again.
@@ -143,14 +144,14 @@ def _backwards(stages, dependents, changed, retrained) -> dict[str, str]:
     status: dict[str, str] = {}
     for s in reversed(stages):  # dependents come later in topological order: they are decided first
         done = s.is_done() and s.name not in changed
-        wanted = s.kind == "tables" or any(status[t] in TO_RUN for t in dependents[s.name])
+        wanted = s.kind in REPORT_KINDS or any(status[t] in TO_RUN for t in dependents[s.name])
         if s.name in changed:  # its result is stale, whatever needs it now
             status[s.name] = CHANGED
         elif s.name in retrained:
             status[s.name] = RETRAINED if done else NEEDED
         elif not wanted:
             status[s.name] = DONE if done else NOT_NEEDED
-        elif s.kind == "tables" or not done:  # the tables are rebuilt on every run: they are cheap
+        elif s.kind in REPORT_KINDS or not done:  # the tables are rebuilt on every run: they are cheap
             status[s.name] = NEEDED
         elif not s.outputs_ready():
             status[s.name] = RERUN
@@ -160,12 +161,12 @@ def _backwards(stages, dependents, changed, retrained) -> dict[str, str]:
 
 
 def dependents_of(name: str, stages) -> list[Stage]:
-    """Stages (among ``stages``) that need ``name`` directly or indirectly, except the tables."""
+    """Stages (among ``stages``) that need ``name`` directly or indirectly, except the reports (tables, suite)."""
     stages = list(stages)
     out: list[Stage] = []
     frontier = {name}
     while frontier:
-        nxt = {s.name for s in stages if s.kind != "tables" and frontier & set(s.deps) and s not in out}
+        nxt = {s.name for s in stages if s.kind not in REPORT_KINDS and frontier & set(s.deps) and s not in out}
         out += [s for s in stages if s.name in nxt and s not in out]
         frontier = nxt
     return out
@@ -176,10 +177,10 @@ TO_RUN = (NEEDED, RERUN, CHANGED, RETRAINED)
 
 def stage_ready(stage: Stage, names: set[str], settled: set[str]) -> bool:
     """Whether ``stage`` may start when ``names`` are the stages of this run and ``settled`` have finished: its
-    dependencies among them are settled; the tables, built from whatever rows exist, once everything else is.
-    The runner's rule, and the --dry-run's simulation of it."""
-    if stage.kind == "tables":
-        return len(settled) == len(names) - 1
+    dependencies among them are settled; the reports (the tables, the suite's; each named after its kind), built
+    from whatever rows exist, once everything else is. The runner's rule, and the --dry-run's simulation of it."""
+    if stage.kind in REPORT_KINDS:
+        return all(n in settled for n in names if n not in REPORT_KINDS)
     return all(d in settled for d in stage.deps if d in names)
 
 

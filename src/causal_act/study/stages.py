@@ -13,6 +13,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
 import torch
 
 from causal_act.evaluation.graphs import evaluate_graphs, resolve_graphs
@@ -23,11 +24,13 @@ from causal_act.evaluation.rollout import (
     supersede_evaluation_of_another_checkpoint,
 )
 from causal_act.policies.causal_act.graph import pack_graph
-from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, load_graph
+from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, load_graph, save_graph
 from causal_act.policies.checkpoint import MODEL_FILE
+from causal_act.policies.factory import policy_config
 from causal_act.search.run import CONFIG_FILE as SEARCH_CONFIG_FILE
 from causal_act.search.run import run_search
 from causal_act.study.stage import run_trained_config, with_new_field_defaults
+from causal_act.study.suite_report import write_suite
 from causal_act.study.tables import write_tables
 from causal_act.training import trainer  # the module: a test replaces trainer.train
 from causal_act.training.resume import ResumeMismatch
@@ -121,13 +124,47 @@ def run_eval(p: dict, threads: int) -> dict:
     return {"file": p["file"], **{k: record[k]["rate"] for k in RATES}}
 
 
+def run_graph_stage(p: dict, threads: int) -> dict:
+    """A model's fixed graph (`ModelSpec.anchor`), in the policy's compact shape, with its sidecar:
+    ``random:<density>:<i>``: round(density x cells) cells drawn uniformly, from a generator of (training seed, i,
+    density), density ``gstar`` the seed's g* kept fraction (same cell count); ``demo``: the cells where the
+    training demonstrations' frames change (`demonstration_cells`)."""
+    config = policy_config(p["policy"], p["preset"], p["overrides"])
+    shape = tuple(config.graph_shape())
+    anchor = p["anchor"]
+    if anchor == "demo":
+        from causal_act.data.static_objects import demonstration_cells
+        from causal_act.data.training_set import load_demonstrations, split_episodes
+
+        demos = load_demonstrations(p["data"], in_memory=False)
+        graph = demonstration_cells(demos, split_episodes(len(demos))[0], shape).astype(np.uint8)
+        source = f"the cells where the training demonstrations' frames change ({p['data']})"
+    else:
+        _, density, index = anchor.split(":")
+        fraction = float(load_graph(p["graph_file"])[0].mean()) if density == "gstar" else float(density)
+        kept = int(round(fraction * int(np.prod(shape))))
+        code = 0 if density == "gstar" else int(round(float(density) * 1000))
+        rng = np.random.default_rng([44, p["train_seed"], int(index), code])
+        graph = np.zeros(int(np.prod(shape)), np.uint8)
+        graph[rng.choice(graph.size, size=kept, replace=False)] = 1
+        graph = graph.reshape(shape)
+        source = f"random graph {index}: {kept} cells drawn uniformly ({density} density)"
+    save_graph(p["graph"], graph, meta={"granularity": config.graph_granularity, "source": source,
+                                        "anchor": anchor})
+    return {"graph": p["graph"], "kept": int(graph.sum()), "cells": int(graph.size)}
+
+
 def run_tables_stage(p: dict, threads: int) -> dict:
     return write_tables(Path(p["out"]), p["rows"], preset=p["preset"])
 
 
+def run_suite_stage(p: dict, threads: int) -> dict:
+    return write_suite(Path(p["out"]), p["cells"])
+
+
 EXECUTORS: dict[str, Callable[[dict, int], dict]] = {
     "record": run_record, "train": run_train, "search": run_search_stage, "eval": run_eval,
-    "tables": run_tables_stage,
+    "tables": run_tables_stage, "graph": run_graph_stage, "suite": run_suite_stage,
 }
 
 
