@@ -1015,6 +1015,6 @@ def test_fixed_graph_stage_draws_random_graphs_by_count_and_reads_the_demonstrat
     dense = make("random:gstar:0", "dense", graph_file=str(tmp_path / "gstar.npy"))
     assert dense.sum() == gstar.sum() and not np.array_equal(dense, gstar)
     demo = make("demo", "demo")
-    # the demonstrations move in the arms' band (rows 3-4 of the 8) and over the cube, never at the image's top and
+    # the demonstrations move in the arms' band (rows 4-5 of the 8) and over the cube, never at the image's top and
     # bottom (the far strip of the table, the floor)
-    assert demo[3:5].all() and demo[0].sum() == demo[-1].sum() == 0 and demo.sum() < demo.size // 2
+    assert demo[4:6].all() and demo[0].sum() == demo[-1].sum() == 0 and demo.sum() < demo.size // 2, demo
