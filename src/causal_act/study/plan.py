@@ -19,7 +19,7 @@ import statistics
 from dataclasses import replace
 from pathlib import Path
 
-from causal_act.policies.factory import canonical_policy
+from causal_act.policies.factory import canonical_policy, policy_config
 from causal_act.seeds import OOD_SCENE
 from causal_act.sim.scene import scene_tag
 from causal_act.study.config import DEFAULT_EPISODES, DEFAULT_EVAL_EPISODES, StudyConfig, study_precision
@@ -40,10 +40,10 @@ from causal_act.study.methods import (
     method_by_name,
     search_model,
 )
-from causal_act.study.stage import TO_RUN, Stage, plan_status, stage_ready, trained_config
+from causal_act.study.stage import STAGES_DIR, TO_RUN, Stage, plan_status, stage_ready, trained_config
 from causal_act.utils.provenance import machine_info
+from causal_act.utils.workers import OMP_SHARED_ENV
 
-STAGES_DIR = "stages"
 GRAPHS_DIR = "graphs"
 EVALS_DIR = "evals"
 OOD_LOG_FILE = "ood_log.jsonl"
@@ -225,8 +225,6 @@ def measure_training_costs(stages: list[Stage], jobs: int, threads: int, steps: 
     trained configuration's step is timed (`training.speed.step_seconds_side_by_side`: ``jobs`` processes of
     ``threads`` threads at once, as the runner would share the cores, with its OpenMP setting), times the
     stage's steps and `TRAIN_WALL_OVER_STEPS`. Finished stages and other kinds keep their costs."""
-    from causal_act.policies.factory import policy_config
-    from causal_act.study.runner import OMP_SHARED_ENV
     from causal_act.training.speed import step_seconds_side_by_side
     from causal_act.training.trainer import resolve_precision
 

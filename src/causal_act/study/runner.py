@@ -30,10 +30,9 @@ from causal_act.study.plan import STUDY_FILE, calibrate, format_plan, plan_stage
 from causal_act.study.stage import Stage, dependents_of, needed_stages, stage_ready
 from causal_act.utils.io import write_json_atomic
 from causal_act.utils.provenance import git_commit, machine_info, package_versions
-from causal_act.utils.workers import worker_pool
+from causal_act.utils.workers import OMP_SHARED_ENV, worker_pool
 
 POOLS = ("process", "thread", "inline", "ray")  # thread / inline run in this process (tests, fake stages)
-OMP_SHARED_ENV = {"OMP_WAIT_POLICY": "PASSIVE"}  # for jobs that share the cores
 
 
 def log_line(line: str) -> None:

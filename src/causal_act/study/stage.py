@@ -15,6 +15,7 @@ from causal_act.policies.factory import policy_config, policy_config_class
 from causal_act.training.presets import schedule_preset
 
 KINDS = ("record", "train", "search", "eval", "tables")
+STAGES_DIR = "stages"  # OUT/stages/NAME.json: a stage's result, its presence = done
 
 
 @dataclass(frozen=True)

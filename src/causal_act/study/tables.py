@@ -28,11 +28,10 @@ from causal_act.study.methods import (
     TABLE1_METHODS,
     search_model,
 )
-from causal_act.study.plan import STAGES_DIR
 from causal_act.study.search_vs_random import figure as search_vs_random_figure
 from causal_act.study.search_vs_random import markdown as search_vs_random_markdown
 from causal_act.study.search_vs_random import search_diagnostics, search_vs_random
-from causal_act.study.stage import KINDS
+from causal_act.study.stage import KINDS, STAGES_DIR
 from causal_act.study.targets import judge_targets, targets_markdown
 from causal_act.utils.io import atomic_path, write_json_atomic
 

@@ -34,6 +34,9 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Any, Callable, Iterable, Iterator
 
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+# For processes that share the cores (the study's parallel jobs, their timing): OpenMP threads that spin while
+# waiting made a shared 2-core machine ~5x slower; one job alone keeps OpenMP's default (PASSIVE made it 1.36x slower).
+OMP_SHARED_ENV = {"OMP_WAIT_POLICY": "PASSIVE"}
 WATCHDOG_SECONDS = 0.5
 
 
