@@ -296,7 +296,12 @@ def test_init_from_starts_causal_act_as_the_act_it_came_from(dataset, tmp_path):
     run = json.loads((tmp_path / "anchored" / "run.json").read_text())
     assert run["init_from"]["zeroed"] == [] and run["policy_config"]["graph_anchor"] == anchor
     # ... with static-object erasing too (a training option): the objects found in its training episodes' frames
-    assert run["policy_config"]["static_erasing"] == 0.5 and run["plan"]["static_objects"]["count"] >= 0
+    # are recorded, and they are the training scene's still objects (its distractors), found again from the frames
+    from causal_act.data.static_objects import find_static_objects
+    assert run["policy_config"]["static_erasing"] == 0.5
+    found = find_static_objects(load_demonstrations(dataset), run["dataset"]["train_episodes"])
+    assert found.count > 0, found.count
+    assert run["plan"]["static_objects"] == {"count": found.count, "pixels": found.sizes()}
 
 
 def test_init_from_another_network_or_dataset_is_a_clear_error(dataset, tmp_path):

@@ -24,14 +24,16 @@ class PolicyEntry:
     preset: str
 
 
+ACT_TYPE = "act"  # the policy_type of `ACTPolicy`
+CAUSAL_ACT_TYPE = "causal_act"  # the policy_type of `CausalACTPolicy`
 POLICIES: dict[str, PolicyEntry] = {
-    "act": PolicyEntry(policy="causal_act.policies.act.modeling:ACTPolicy",
-                       preset="causal_act.policies.act.configuration:act_preset"),
-    "causal_act": PolicyEntry(policy="causal_act.policies.causal_act.modeling:CausalACTPolicy",
-                              preset="causal_act.policies.causal_act.configuration:causal_act_preset"),
+    ACT_TYPE: PolicyEntry(policy="causal_act.policies.act.modeling:ACTPolicy",
+                          preset="causal_act.policies.act.configuration:act_preset"),
+    CAUSAL_ACT_TYPE: PolicyEntry(policy="causal_act.policies.causal_act.modeling:CausalACTPolicy",
+                                 preset="causal_act.policies.causal_act.configuration:causal_act_preset"),
 }
 # Other accepted names; "causal-act" is an alias of "causal_act" (the checkpoint's policy_type).
-_ALIASES = {"causal-act": "causal_act"}
+_ALIASES = {"causal-act": CAUSAL_ACT_TYPE}
 POLICY_TYPES = (*POLICIES, *_ALIASES)
 
 

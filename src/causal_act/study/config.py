@@ -6,7 +6,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from causal_act.policies.factory import policy_config
-from causal_act.presets import PRESETS
+from causal_act.presets import get_preset
 from causal_act.seeds import SEED_RANGES
 from causal_act.sim.constants import CAMERA_SIZE  # every preset renders at the camera's size, then area-downsamples
 from causal_act.study.methods import METHOD_NAMES, method_by_name
@@ -27,7 +27,7 @@ def study_precision(preset: str) -> str:
     (3.5x fp32's matmul speed there) and fp32 elsewhere, and a study's seeds would then differ in more than their
     seed. The cpu studies train in fp32, as every finished training of results/cpu did; the paper preset runs on
     CUDA, where auto means bf16."""
-    return PRESETS[preset].study_precision if preset in PRESETS else "fp32"
+    return get_preset(preset).study_precision
 
 
 def recording_pipeline(preset: str, overrides: dict | None = None) -> dict:
@@ -69,8 +69,7 @@ class StudyConfig:
                 raise ValueError(f"{name} must be >= 1; got {getattr(self, name)}")
         if self.steps is not None and self.steps < 1:
             raise ValueError(f"steps must be >= 1; got {self.steps}")
-        if self.preset not in PRESETS:
-            raise ValueError(f"unknown preset {self.preset!r}; one of {sorted(PRESETS)}")
+        get_preset(self.preset)  # ValueError naming the valid presets
         if self.eval_episodes > SEED_RANGES["eval"][1] - SEED_RANGES["eval"][0]:
             raise ValueError(f"eval_episodes {self.eval_episodes} exceeds the final-evaluation seed range")
 

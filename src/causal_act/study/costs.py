@@ -7,6 +7,7 @@ the CPU at hand.
 
 from __future__ import annotations
 
+from causal_act.policies.factory import CAUSAL_ACT_TYPE
 from causal_act.presets import PRESETS
 
 RECORD_SECONDS_PER_EPISODE = 10.0  # renders at 480 x 640 every step
@@ -14,7 +15,7 @@ RECORD_SECONDS_PER_EPISODE = 10.0  # renders at 480 x 640 every step
 TRAIN_SECONDS_PER_STEP = {name: p.train_seconds_per_step for name, p in PRESETS.items()}
 # A policy's step against ACT's: Causal-ACT's 80 graph tokens double the encoder's sequence (0.83 / 0.62 s side
 # by side, docs/journal/cpu_preset.md section 8; 1.46x alone on a 2-core AMD EPYC).
-POLICY_STEP_FACTOR = {"causal_act": 1.4}
+POLICY_STEP_FACTOR = {CAUSAL_ACT_TYPE: 1.4}
 EPISODE_SECONDS = {name: p.episode_seconds for name, p in PRESETS.items()}  # one policy rollout (eval or search)
 TABLES_SECONDS = 5.0
 

@@ -15,14 +15,15 @@ IMAGE_SITE_OVERRIDES: tuple[tuple[str, object], ...] = (
 # 50, about 4 minutes on 2 cores: an episode takes about 0.45 s).
 IMAGE_SITE_SEARCH: tuple[tuple[str, object], ...] = (
     ("graphs_per_iteration", 4), ("keep_probability", 0.5), ("rule", "lcb:2"), ("iterations_scale", 5))
-# Issue 27's round-2 configuration, chosen on development seeds (docs/causal_act.md): the same image-site graphs
-# (every bit kept with probability 0.5), fine-tuned for half the study's steps from the ACT of the same seed,
-# searched by the same paired design, g* = the paper's rule 1[w > 0].
+# Issue 27's round-2 configuration, chosen on development seeds (docs/journal/causal_act_image_site.md): the same
+# image-site graphs (every bit kept with probability 0.5), fine-tuned for half the study's steps from the ACT of
+# the same seed, searched by the same paired design, g* = the paper's rule 1[w > 0].
 FINE_TUNED_SEARCH: tuple[tuple[str, object], ...] = tuple(
     (key, "positive" if key == "rule" else value) for key, value in IMAGE_SITE_SEARCH)
-# Round 3, chosen on development seeds (docs/causal_act.md): a quarter of the study's steps on those random graphs
-# from the same seed's ACT, the paired search with the lcb:2 rule (g* = the cells whose effect the returns show),
-# then a quarter more on g* itself (every training graph anchored at g*, no other cell kept), run under g*.
+# Round 3, chosen on development seeds (docs/journal/causal_act_image_site.md): a quarter of the study's steps on
+# those random graphs from the same seed's ACT, the paired search with the lcb:2 rule (g* = the cells whose effect
+# the returns show), then a quarter more on g* itself (every training graph anchored at g*, no other cell kept),
+# run under g*.
 ANCHORED_OVERRIDES: tuple[tuple[str, object], ...] = (
     *(kv for kv in IMAGE_SITE_OVERRIDES if kv[0] != "graph_p"), ("graph_p", 0.0))
 # Round 10, chosen on development seeds (docs/causal_act.md): round 3's stage-1 model searched 3x longer (750 x 4 =

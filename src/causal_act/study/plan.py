@@ -215,7 +215,7 @@ def builtin_step_seconds(params: dict) -> float:
 
 # A training's wall time over its steps' as the step probe times them: the trainer's validation every 500 steps,
 # checkpoints every 250, data and logging (runs of the cpu preset, 2-core AMD EPYC: 3,399 s for 12,000 steps of
-# 0.251 s, bench/results/train_speed_cpu_act_epyc.json; docs/benchmarks.md).
+# 0.251 s, bench/results/train_speed_cpu_act_epyc.json; docs/journal/benchmarks.md).
 TRAIN_WALL_OVER_STEPS = 1.13
 
 

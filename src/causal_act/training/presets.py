@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-from causal_act.presets import PRESETS, Schedule
+from causal_act.presets import Schedule, get_preset
 
 __all__ = ["Schedule", "schedule_preset"]
 
 
 def schedule_preset(name: str) -> Schedule:
-    if name not in PRESETS:
-        raise ValueError(f"unknown preset '{name}'; one of {sorted(PRESETS)}")
-    return PRESETS[name].schedule
+    return get_preset(name).schedule

@@ -16,7 +16,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from causal_act.presets import PRESET_NAMES, PRESETS
+from causal_act.presets import get_preset
+from causal_act.sim.constants import ACTION_DIM, CAMERA_SIZE, STATE_DIM  # no MuJoCo: the task's facts
 
 # Valid values of the enumerated fields.
 # resnet10: torchvision's ResNet with one BasicBlock per stage (half of ResNet-18's convolutions; no ImageNet weights)
@@ -101,10 +102,10 @@ class ACTConfig:
     """
 
     # Input pipeline.
-    image_size: tuple[int, int] = (480, 640)
+    image_size: tuple[int, int] = CAMERA_SIZE
     input_mode: str = "image"
-    state_dim: int = 14
-    action_dim: int = 14
+    state_dim: int = STATE_DIM
+    action_dim: int = ACTION_DIM
 
     # Vision backbone.
     backbone: str = "resnet18"
@@ -297,9 +298,7 @@ class ACTConfig:
 # ----------------------------------------------------------------------------------------------------------
 def act_preset(name: str) -> ACTConfig:
     """A fresh `ACTConfig` for a named preset (`causal_act.presets.PRESET_NAMES`)."""
-    if name not in PRESETS:
-        raise ValueError(f"unknown ACT preset {name!r}; valid presets are {list(PRESET_NAMES)}")
-    return ACTConfig(**PRESETS[name].act)
+    return ACTConfig(**get_preset(name).act)
 
 
 # ----------------------------------------------------------------------------------------------------------

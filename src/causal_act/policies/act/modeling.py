@@ -38,6 +38,7 @@ from causal_act.policies.act.configuration import (
     CUBE_POSE_DIM,
     ACTConfig,
 )
+from causal_act.policies.factory import ACT_TYPE
 from causal_act.policies.keys import ACTION, ACTION_IS_PAD, OBS_CUBE_POSE, OBS_IMAGE, OBS_QPOS
 
 logger = logging.getLogger(__name__)
@@ -317,13 +318,18 @@ def _with_pos(x: Tensor, pos: Tensor | None) -> Tensor:
     return x if pos is None else x + pos.to(x.dtype)
 
 
-class TransformerEncoderLayer(nn.Module):
-    """DETR-style encoder layer: position embedding added to the queries and keys of the self-attention."""
+class _TransformerLayer(nn.Module):
+    """What DETR's encoder and decoder layers share: self-attention (and, for the decoder, cross-attention, made
+    here so that a seeded initialization draws its weights before the feed-forward's, as it always did), the
+    feed-forward block, and a LayerNorm and a dropout for each of the first two sub-layers (``dropout`` is the
+    feed-forward's own)."""
 
-    def __init__(self, config: ACTConfig) -> None:
+    def __init__(self, config: ACTConfig, cross_attention: bool) -> None:
         super().__init__()
         d, ff, p = config.hidden_dim, config.dim_feedforward, config.dropout
         self.self_attn = nn.MultiheadAttention(d, config.n_heads, dropout=p, batch_first=True)
+        if cross_attention:
+            self.cross_attn = nn.MultiheadAttention(d, config.n_heads, dropout=p, batch_first=True)
         self.linear1 = nn.Linear(d, ff)
         self.linear2 = nn.Linear(ff, d)
         self.norm1 = nn.LayerNorm(d)
@@ -336,6 +342,13 @@ class TransformerEncoderLayer(nn.Module):
 
     def _ff(self, x: Tensor) -> Tensor:
         return self.linear2(self.dropout(self.activation(self.linear1(x))))
+
+
+class TransformerEncoderLayer(_TransformerLayer):
+    """DETR-style encoder layer: position embedding added to the queries and keys of the self-attention."""
+
+    def __init__(self, config: ACTConfig) -> None:
+        super().__init__(config, cross_attention=False)
 
     def forward(
         self,
@@ -361,29 +374,14 @@ class TransformerEncoderLayer(nn.Module):
         return x  # (B, n_out or N, D)
 
 
-class TransformerDecoderLayer(nn.Module):
+class TransformerDecoderLayer(_TransformerLayer):
     """DETR-style decoder layer: query position added to self-attention q/k and to the cross-attention query;
     memory position added to the cross-attention keys."""
 
     def __init__(self, config: ACTConfig) -> None:
-        super().__init__()
-        d, ff, p = config.hidden_dim, config.dim_feedforward, config.dropout
-        self.self_attn = nn.MultiheadAttention(d, config.n_heads, dropout=p, batch_first=True)
-        self.cross_attn = nn.MultiheadAttention(d, config.n_heads, dropout=p, batch_first=True)
-        self.linear1 = nn.Linear(d, ff)
-        self.linear2 = nn.Linear(ff, d)
-        self.norm1 = nn.LayerNorm(d)
-        self.norm2 = nn.LayerNorm(d)
-        self.norm3 = nn.LayerNorm(d)
-        self.dropout = nn.Dropout(p)
-        self.dropout1 = nn.Dropout(p)
-        self.dropout2 = nn.Dropout(p)
-        self.dropout3 = nn.Dropout(p)
-        self.activation = _activation(config.activation)
-        self.pre_norm = config.pre_norm
-
-    def _ff(self, x: Tensor) -> Tensor:
-        return self.linear2(self.dropout(self.activation(self.linear1(x))))
+        super().__init__(config, cross_attention=True)
+        self.norm3 = nn.LayerNorm(config.hidden_dim)  # the feed-forward sub-layer's (no random initialization)
+        self.dropout3 = nn.Dropout(config.dropout)
 
     def forward(
         self,
@@ -634,7 +632,7 @@ class ACTPolicy(nn.Module):
             the weights will come from a checkpoint anyway (`load_checkpoint` does).
     """
 
-    policy_type = "act"
+    policy_type = ACT_TYPE
     config_class = ACTConfig
     network_class = ACT
     # Whether the policy takes a causal graph (Causal-ACT's): asked as `type(policy).takes_graph` or through

@@ -1,6 +1,6 @@
 """Causal-ACT: ACT with a binary causal graph over its image features (Chen et al. 2025), pure torch."""
 
-from causal_act.policies.causal_act.configuration import PRESET_NAMES, CausalACTConfig, causal_act_preset
+from causal_act.policies.causal_act.configuration import CausalACTConfig, causal_act_preset
 from causal_act.policies.causal_act.graph import (
     expand_graph,
     full_graph,
@@ -9,6 +9,7 @@ from causal_act.policies.causal_act.graph import (
     sample_graph,
 )
 from causal_act.policies.causal_act.modeling import CausalACT, CausalACTPolicy
+from causal_act.presets import PRESET_NAMES
 
 __all__ = [
     "CausalACT",

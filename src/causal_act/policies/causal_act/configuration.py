@@ -15,7 +15,7 @@ import numpy as np
 
 from causal_act.policies.act.configuration import ACTConfig, _is_number, act_preset
 from causal_act.policies.causal_act.graph import GRANULARITIES, graph_shape, parse_granularity, unpack_graph
-from causal_act.presets import PRESET_NAMES, PRESETS
+from causal_act.presets import get_preset
 
 GRAPH_ENCODINGS = ("tokens", "add", "none")
 GRAPH_SAMPLINGS = ("per_batch", "per_sample")
@@ -146,6 +146,4 @@ class CausalACTConfig(ACTConfig):
 
 def causal_act_preset(name: str) -> CausalACTConfig:
     """A fresh `CausalACTConfig`: ACT's preset `name` plus its graph settings (both from `causal_act.presets`)."""
-    if name not in PRESETS:
-        raise ValueError(f"unknown Causal-ACT preset {name!r}; valid presets are {list(PRESET_NAMES)}")
-    return CausalACTConfig.from_act_config(act_preset(name), **PRESETS[name].graph)
+    return CausalACTConfig.from_act_config(act_preset(name), **get_preset(name).graph)

@@ -63,6 +63,7 @@ from causal_act.policies.causal_act.graph import (
     sample_graph,
     split_batch,
 )
+from causal_act.policies.factory import CAUSAL_ACT_TYPE
 from causal_act.policies.keys import GRAPH, OBS_QPOS
 
 # Seed of the graphs drawn for eval-mode `compute_loss` calls without a graph (validation).
@@ -129,7 +130,7 @@ class CausalACTPolicy(ACTPolicy):
         load_backbone_weights: as for `ACTPolicy`.
     """
 
-    policy_type = "causal_act"
+    policy_type = CAUSAL_ACT_TYPE
     config_class = CausalACTConfig
     network_class = CausalACT
     takes_graph = True
