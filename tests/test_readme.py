@@ -101,7 +101,9 @@ def _links(page: Path) -> list[str]:
             if not re.match(r"[a-z]+:", target) and not target.startswith("#")]
 
 
-@pytest.mark.parametrize("page", [README, *sorted((ROOT / "docs").glob("*.md"))], ids=lambda p: p.name)
+@pytest.mark.parametrize("page", [README, *sorted((ROOT / "docs").glob("*.md")),
+                                  *sorted((ROOT / "docs" / "journal").glob("*.md"))],
+                         ids=lambda p: str(p.relative_to(ROOT)))
 def test_links_resolve(page):
     missing = [t for t in _links(page) if t and not (page.parent / t).exists()]
     assert not missing, f"{page.relative_to(ROOT)} links to missing files: {missing}"
