@@ -16,6 +16,7 @@ from causal_act.training.presets import schedule_preset
 
 KINDS = ("record", "train", "search", "eval", "tables", "graph", "suite")
 REPORT_KINDS = ("tables", "suite")  # what the plan works backwards from: the study's reports, rebuilt every run
+STAGES_DIR = "stages"  # OUT/stages/NAME.json: a stage's result, its presence = done
 
 
 @dataclass(frozen=True)
