@@ -2,8 +2,10 @@
 
 - A few training steps of the cpu preset's ACT and Causal-ACT (and of the image-site configuration with a
   keep-probability range), at a small image, compute the losses the old code computed. They were bit-identical
-  on the machine that recorded them; the tolerance (relative 1e-6) leaves room only for another CPU's float32
-  kernels.
+  on the machine that recorded them; the tolerance (relative 1e-5) leaves room only for another CPU's float32
+  kernels: on a 2-core AMD EPYC with AVX-512 (torch's AVX512 kernels) the image-site case's third KL came out
+  1.1e-6 relative from the pin (3.0739021 against 3.0738988), the same on the code before and after issue 46's
+  refactoring, where a code change moves a loss by far more.
 - Checkpoints saved by the old code (tests/fixtures/pinned, written by `tests/pinned_policies.py --checkpoints`)
   load into today's classes with every tensor unchanged and predict the chunks the old code predicted.
 """
@@ -53,7 +55,7 @@ def test_training_steps_compute_the_pinned_losses(name):
     assert [sorted(m) for m in got] == [sorted(m) for m in PINNED_LOSSES[name]]
     for step, (have, want) in enumerate(zip(got, PINNED_LOSSES[name])):
         for key, value in want.items():
-            assert have[key] == pytest.approx(value, rel=1e-6), (name, step, key)
+            assert have[key] == pytest.approx(value, rel=1e-5), (name, step, key)
 
 
 @pytest.mark.parametrize("name", sorted(P.CHECKPOINT_CASES))
