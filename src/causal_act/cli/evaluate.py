@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 from causal_act.cli.options import NON_NEGATIVE, OUT_FILE, OUT_FOLDER, POSITIVE, parse_hw
 from causal_act.evaluation.graph_spec import graph_tag
+from causal_act.utils.cpu_share import allowed_workers
 
 
 def add_subcommands(sub) -> None:
@@ -16,7 +16,9 @@ def add_subcommands(sub) -> None:
     p.add_argument("--episodes", type=POSITIVE, default=50, help="episodes (one per seed)")
     p.add_argument("--seed-start", type=NON_NEGATIVE, default=300_000,
                    help="first seed (final-eval seeds: 300000..399999)")
-    p.add_argument("--workers", type=POSITIVE, default=os.cpu_count() or 1, help="parallel worker processes")
+    p.add_argument("--workers", type=POSITIVE, default=allowed_workers(),
+                   help="parallel worker processes (default: the cores this process may use, by CPU affinity and "
+                        "cgroup quota)")
     p.add_argument("--out", type=OUT_FOLDER, default=None,
                    help="output folder (default RUN/eval/<scene>_<seed-start>_<episodes>[_te][_qN][_graph-NAME]; "
                         "for a shipped model models/NAME: outputs/models/NAME/eval/...); rerun to resume")

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 from causal_act.cli.options import NON_NEGATIVE, OUT_FILE, OUT_FOLDER, POSITIVE
+from causal_act.utils.cpu_share import allowed_workers
 
 
 def add_subcommands(sub) -> None:
@@ -22,8 +22,9 @@ def add_subcommands(sub) -> None:
     p.add_argument("--seed-start", type=NON_NEGATIVE, default=200_000,
                    help="seed of episode 0; episode e uses seed-start + e (search seeds: 200000..299999)")
     p.add_argument("--search-seed", type=NON_NEGATIVE, default=0, help="seed of the graph proposals")
-    p.add_argument("--workers", type=POSITIVE, default=os.cpu_count() or 1,
-                   help="processes for the episodes of one iteration (iterations are sequential)")
+    p.add_argument("--workers", type=POSITIVE, default=allowed_workers(),
+                   help="processes for the episodes of one iteration (iterations are sequential; default: the "
+                        "cores this process may use, by CPU affinity and cgroup quota)")
     p.add_argument("--out", type=OUT_FOLDER, default=None,
                    help="output folder for everything, the best graph included (default RUN/search_<scene>, with "
                         "the graph in RUN; for a shipped model models/NAME, outputs/models/NAME/search_<scene>); "

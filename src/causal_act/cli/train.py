@@ -50,7 +50,9 @@ def add_subcommands(sub) -> None:
                    help="auto: bf16 autocast on CUDA, and on CPUs where a matmul probe finds bf16 faster; else fp32")
     p.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None,
                    help="channels_last memory format (default: on a CPU, whichever this run's step measures faster)")
-    p.add_argument("--threads", type=POSITIVE, default=None, help="torch CPU threads")
+    p.add_argument("--threads", type=POSITIVE, default=None,
+                   help="torch CPU threads (default: what the machine gives: its cores, quota and other busy "
+                        "processes, looked at again when the step time changes; docs/training.md)")
     p.add_argument("--init-from", type=Path, default=None, metavar="CKPT",
                    help="start from this checkpoint's weights (fine-tuning; same network and data; weights only the "
                         "new policy has start at zero), e.g. Causal-ACT from the ACT of the same data")
@@ -63,6 +65,10 @@ def add_subcommands(sub) -> None:
 
 
 def cmd_train(args) -> int:
+    if args.threads is None:  # before torch loads: OpenMP reads its waiting policy once (utils/cpu_share.py)
+        from causal_act.utils.cpu_share import apply_wait_policy, initial_thread_choice
+
+        apply_wait_policy(initial_thread_choice())
     from causal_act.training.trainer import TrainConfig, train  # torch: only when run
 
     logging.basicConfig(level=logging.INFO, format="%(message)s")

@@ -38,6 +38,7 @@ from causal_act.training.init_from import init_from_checkpoint
 from causal_act.training.presets import Schedule, schedule_preset
 from causal_act.training.resume import check_resume_matches
 from causal_act.training.state import load_training_state, save_training_state
+from causal_act.utils.cpu_share import ThreadGovernor, initial_thread_choice
 from causal_act.utils.io import append_jsonl, atomic_dir, read_jsonl, recover_dir, rewrite_jsonl, write_json_atomic
 from causal_act.utils.provenance import git_commit, machine_info, package_versions
 
@@ -56,7 +57,7 @@ class TrainConfig:
     steps: int | None = None  # override the preset's training length
     precision: str = "auto"  # auto: bf16 where it is known (CUDA) or measured (CPU probe) to be faster, else fp32
     channels_last: bool | None = None  # None: measured on a CPU (this run's step both ways), off on CUDA
-    threads: int | None = None  # torch CPU threads (None: torch's default)
+    threads: int | None = None  # torch CPU threads; None: what the machine gives, watched (utils/cpu_share.py)
     val_every: int | None = None
     ckpt_every: int | None = None
     snapshot_steps: tuple[int, ...] | None = None  # override the preset's snapshot steps (learning curves)
@@ -300,8 +301,14 @@ def channels_last_step_speedup(plan: Plan, repeats: int = 3) -> float:
 
 
 def train(cfg: TrainConfig, dry_run: bool = False, progress: bool = True) -> dict:
+    governor = None
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    elif not torch.cuda.is_available():  # what the machine gives now, and again when the step time says it changed
+        choice = initial_thread_choice()
+        torch.set_num_threads(choice.threads)
+        governor = ThreadGovernor(choice)
+        log.info(choice.describe())
     plan = Plan(cfg)
     out = cfg.out
     last_dir, best_dir = out / "last", out / "best"
@@ -386,6 +393,7 @@ def train(cfg: TrainConfig, dry_run: bool = False, progress: bool = True) -> dic
         rng = step_random_streams(cfg.seed, rank, step)  # samples, dropout, z and graphs of this step
         batch = {k: v.to(accelerator.device) for k, v in sampler.batch(
             sampler.sample_indices(plan.policy_config.batch_size, rng)).items()}
+        step_start = time.perf_counter()
         loss, metrics = wrapped(batch)
         optimizer.zero_grad(set_to_none=True)
         accelerator.backward(loss)
@@ -393,6 +401,13 @@ def train(cfg: TrainConfig, dry_run: bool = False, progress: bool = True) -> dic
         window_steps += 1
         done = step + 1
         bar.update(1)
+        if governor is not None and (threads := governor.step(time.perf_counter() - step_start)) is not None:
+            torch.set_num_threads(threads)
+            change = governor.changes[-1]
+            bar.write(f"step {done}: the machine changed ({change['step_s']:.2f} s a step, others want "
+                      f"{change['busy']:.1f} cores): {change['from']} -> {threads} thread(s)")
+            if main:
+                append_jsonl(out / "metrics.jsonl", {"step": done, "threads": threads, **change})
 
         if done % plan.schedule.log_every == 0 or done == plan.total_steps:
             rate = window_steps * samples_per_step / (time.perf_counter() - window_start)
@@ -449,11 +464,13 @@ def check_checkpoint_set(directory: Path, step: int, weights_sha: str | None, ex
 
 
 def metrics_until(records: list[dict], step: int) -> list[dict]:
-    """The metrics lines up to ``step``, one per step and kind (training / validation), the last one logged."""
+    """The metrics lines up to ``step``, one per step and kind (training / validation / a thread change), the
+    last one logged."""
     kept: dict[tuple, dict] = {}
     for r in records:
         if isinstance(r.get("step"), int) and r["step"] <= step:
-            kept[(r["step"], any(k.startswith("val_") for k in r))] = r
+            kind = "val" if any(k.startswith("val_") for k in r) else "threads" if "threads" in r else "train"
+            kept[(r["step"], kind)] = r
     return list(kept.values())
 
 

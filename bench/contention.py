@@ -1,0 +1,159 @@
+"""A training step beside other busy processes: the default thread choice against every fixed one (issue 49).
+
+    .venv/bin/python bench/contention.py                          # about 10-15 minutes; a quiet machine
+    .venv/bin/python bench/contention.py --steps 20 --cases idle --out /tmp/contention_smoke.json   # smoke
+
+For each case (nothing else running; 1 or 2 busy loops at nice 0; the same at nice 19; a second training at
+today's default threads, at nice 0 and 19) it runs `causal-act train --policy act --preset cpu --steps N` on a
+small recorded dataset as a user would, once per configuration, in turn:
+
+| config | what it is |
+|---|---|
+| default | no `--threads`: threads and OpenMP waiting chosen from what the machine gives (utils/cpu_share.py) |
+| 1-spin, 2-spin | `--threads 1` / `2`, OpenMP's own waiting (2-spin is the previous default: torch's threads = cores) |
+| 1-passive, 2-passive | the same with OMP_WAIT_POLICY=PASSIVE |
+
+A configuration's figure is the median seconds a step over the training's logged windows after the first
+(metrics.jsonl: batch / samples_per_s of each 10-step window). The best fixed choice is the fastest of the four;
+the targets: default within 1.25x of it in every case, and never over 1.05x the previous default (2-spin) with
+nothing else running. Writes `bench/results/contention_<host>.json` with `rows` (case, default_s_per_step,
+best_s_per_step, best_config, previous_default_s_per_step, every config's figure, the threads the default chose).
+Run it alone: every case's competitors are started by the script.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+CLI = [sys.executable, "-m", "causal_act.cli.main"]
+PASSIVE = {"OMP_WAIT_POLICY": "PASSIVE"}
+CONFIGS = {"default": (None, {}), "1-spin": (1, {}), "2-spin": (2, {}), "1-passive": (1, PASSIVE),
+           "2-passive": (2, PASSIVE)}
+FIXED = ("1-spin", "2-spin", "1-passive", "2-passive")
+PREVIOUS_DEFAULT = "2-spin"
+CASES = {  # name: [(kind, nice)]
+    "idle": [], "1 busy, nice 0": [("loop", 0)], "1 busy, nice 19": [("loop", 19)],
+    "2 busy, nice 0": [("loop", 0), ("loop", 0)], "2 busy, nice 19": [("loop", 19), ("loop", 19)],
+    "a second training, nice 0": [("train", 0)], "a second training, nice 19": [("train", 19)],
+}
+SPIN = "import time\nend = time.time() + 3600\nwhile time.time() < end: pass\n"
+
+
+def _env(extra: dict) -> dict:
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    env["PYTHONPATH"] = str(ROOT / "src")
+    return {**env, **extra}
+
+
+def _competitor(kind: str, nice: int, data: Path, work: Path) -> subprocess.Popen:
+    if kind == "loop":
+        cmd = [sys.executable, "-c", SPIN]
+    else:  # a second user's training at the previous default (torch's threads = cores, spinning)
+        cmd = [*CLI, "train", "--data", str(data), "--out", str(work / f"competitor_{time.time_ns()}"), "--policy",
+               "act", "--preset", "cpu", "--steps", "100000", "--val-every", "100000", "--ckpt-every", "100000",
+               "--threads", str(os.cpu_count() or 1)]
+    return subprocess.Popen(cmd, env=_env({}), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            preexec_fn=lambda: os.nice(nice))
+
+
+def _train(config: str, data: Path, work: Path, steps: int) -> dict:
+    threads, extra = CONFIGS[config]
+    out = work / f"run_{config}_{time.time_ns()}"
+    cmd = [*CLI, "train", "--data", str(data), "--out", str(out), "--policy", "act", "--preset", "cpu",
+           "--steps", str(steps), "--val-every", str(10 * steps), "--ckpt-every", str(10 * steps)]
+    if threads is not None:
+        cmd += ["--threads", str(threads)]
+    proc = subprocess.run(cmd, env=_env(extra), capture_output=True, text=True, cwd=work)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{config}: {proc.stderr[-2000:]}")
+    lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    windows = [r for r in lines if "samples_per_s" in r][1:]  # the first window warms up
+    batch = json.loads((out / "run.json").read_text())["policy_config"]["batch_size"]
+    chosen = re.search(r"threads: (\d+) \((\w+) OpenMP waiting\)", proc.stderr + proc.stdout)
+    changes = [r for r in lines if "threads" in r and "from" in r]
+    return {"s_per_step": statistics.median(batch / r["samples_per_s"] for r in windows),
+            "chose": {"threads": int(chosen[1]), "waiting": chosen[2]} if chosen else None, "changes": changes}
+
+
+def _dataset(work: Path) -> Path:
+    data = work / "data"
+    cmd = [*CLI, "record", "--scene", "distractors", "--episodes", "4", "--preset", "cpu", "--out", str(data),
+           "--workers", "2"]
+    subprocess.run(cmd, env=_env({}), check=True, capture_output=True)
+    return data
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--steps", type=int, default=60)
+    p.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
+    p.add_argument("--data", type=Path, default=None, help="a recorded dataset (default: record 4 episodes)")
+    p.add_argument("--out", type=Path, default=None)
+    args = p.parse_args(argv)
+    host = platform.node() or "host"
+    out = args.out or ROOT / "bench" / "results" / f"contention_{_cpu_tag()}.json"
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        data = args.data or _dataset(work)
+        for case in args.cases:
+            competitors = [_competitor(kind, nice, data, work) for kind, nice in CASES[case]]
+            try:
+                time.sleep(8 if any(k == "train" for k, _ in CASES[case]) else 1)  # a training loads first
+                results = {config: _train(config, data, work, args.steps) for config in CONFIGS}
+            finally:
+                for c in competitors:
+                    c.kill()
+                    c.wait()
+            fixed = {c: results[c]["s_per_step"] for c in FIXED}
+            best = min(fixed, key=fixed.get)
+            row = {"case": case, "default_s_per_step": round(results["default"]["s_per_step"], 4),
+                   "best_s_per_step": round(fixed[best], 4), "best_config": best,
+                   "previous_default_s_per_step": round(fixed[PREVIOUS_DEFAULT], 4),
+                   "default_over_best": round(results["default"]["s_per_step"] / fixed[best], 3),
+                   "default_over_previous": round(results["default"]["s_per_step"] / fixed[PREVIOUS_DEFAULT], 3),
+                   "default_chose": results["default"]["chose"], "default_changes": results["default"]["changes"],
+                   "configs": {c: round(r["s_per_step"], 4) for c, r in results.items()}}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    result = {"bench": "contention", "host": host, "cpu": _cpu_name(), "cores": os.cpu_count(), "steps": args.steps,
+              "rows": rows, "targets": {"default_over_best_max": 1.25, "idle_default_over_previous_max": 1.05},
+              "met": {"default_within_1.25x_of_best": all(r["default_over_best"] <= 1.25 for r in rows),
+                      "idle_not_slower_than_previous": all(r["default_over_previous"] <= 1.05 for r in rows
+                                                           if r["case"] == "idle")},
+              "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=1) + "\n")
+    print(f"wrote {out}")
+    return 0
+
+
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _cpu_tag() -> str:
+    flags = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    vendor = "epyc" if "EPYC" in flags else "xeon" if "Xeon" in flags else "cpu"
+    return f"{vendor}_{'avx512' if 'avx512f' in flags else 'avx2'}"
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
