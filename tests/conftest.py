@@ -41,3 +41,14 @@ def run_expert(env, expert, seed: int, on_step=None):
         if on_step is not None:
             on_step(env, t)
     return np.array(actions), np.array(qpos), np.array(rewards), info
+
+
+def as_saved_before_the_checksums(meta: dict, weights: bool = True) -> dict:
+    """A checkpoint's config.json as a checkpoint saved before the checksums had it: no 'config_sha256' (issue
+    48) and, with `weights`, no 'weights_sha256' either, and the image normalization under its former name
+    'image_pipeline' (renamed after the weights checksum came, so a config.json of today's name needs one)."""
+    meta = {k: v for k, v in meta.items() if k != "config_sha256"}
+    if weights:
+        meta.pop("weights_sha256", None)
+        meta["image_pipeline"] = meta.pop("image_normalization")
+    return meta

@@ -283,6 +283,7 @@ def test_a_checkpoint_of_the_former_metadata_name_still_loads(tmp_path):
     meta = json.loads((ckpt / CONFIG_FILE).read_text())
     assert "image_pipeline" not in meta and meta["image_normalization"]["std"] == [0.229, 0.224, 0.225]
     meta["image_pipeline"] = meta.pop("image_normalization")
+    del meta["config_sha256"]  # the former name predates the config checksum
     (ckpt / CONFIG_FILE).write_text(json.dumps(meta))
     loaded, _, _ = load_checkpoint(ckpt)
     batch = make_batch(config)

@@ -189,7 +189,11 @@ def test_evaluate_one_episode_then_resume(run_dir, tmp_path):
     assert s2["episodes_run_now"] == 1 and s2["episodes_resumed"] == 1 and s2["n"] == 2
     assert [r["seed"] for r in read_jsonl(out / "episodes.jsonl")] == [EVAL, EVAL + 1]
 
-    # Another query mode is another evaluation: nothing is reused.
+    # Another query mode is another evaluation: nothing is reused, and its summary would not replace this one's
+    # without a word (issue 48): refused while summary.json is there.
+    with pytest.raises(ValueError, match=r"holds an evaluation of other settings \(query: .*'query_every': 100"):
+        evaluate(run_dir, "distractors", [EVAL], out, query_every=50, videos=0, ood_log=None, progress=False)
+    (out / "summary.json").unlink()
     s3 = evaluate(run_dir, "distractors", [EVAL], out, query_every=50, videos=0, ood_log=None, progress=False)
     assert s3["episodes_run_now"] == 1 and s3["query"]["query_every"] == 50
     assert read_jsonl(out / "episodes.jsonl")[-1]["queries"] == 8

@@ -38,7 +38,7 @@ from causal_act.sim.scene import SceneWarning, load_scene
 from causal_act.training.trainer import TrainConfig, train
 from causal_act.utils.io import TMP_SUFFIX, atomic_path, read_jsonl
 
-from conftest import SMALL
+from conftest import SMALL, as_saved_before_the_checksums
 from test_evaluation import EVAL, make_checkpoint, tiny_config
 from test_models import write_tiny_models
 
@@ -483,8 +483,7 @@ def test_unknown_top_level_key_is_refused_and_old_checkpoints_load(tmp_path):
     config.write_text(json.dumps({**meta, "policy_type": "gpt"}))
     with pytest.raises(CheckpointError, match=re.escape(f"checkpoint file {config}: unknown policy_type 'gpt'")):
         load_checkpoint(ckpt)
-    del meta["weights_sha256"]  # as written before the checksum existed
-    config.write_text(json.dumps(meta))
+    config.write_text(json.dumps(as_saved_before_the_checksums(meta)))  # as written before the checksum existed
     _, _, extra = load_checkpoint(ckpt)
     assert extra == {"step": 1}
 
@@ -806,7 +805,8 @@ def test_eval_out_of_another_checkpoint_is_refused_and_a_study_moves_it_aside(tm
             "--out", str(out), "--videos", "0", "--workers", "1"]
     assert main(argv) == 2
     err = capsys.readouterr().err
-    assert f"{out} holds the evaluation of another checkpoint ({first}" in err and len(err.strip().splitlines()) == 1
+    assert f"{out} holds the evaluation of another checkpoint: its weights differ ({first}" in err
+    assert len(err.strip().splitlines()) == 1
     assert (out / "summary.json").read_text() == summary and len(read_jsonl(out / "episodes.jsonl")) == 1
     # The same checkpoint resumes there; a study whose model was trained again moves the old folder aside.
     supersede_evaluation_of_another_checkpoint(out, first)
@@ -825,8 +825,8 @@ def test_an_evaluation_resumes_only_with_the_same_weights_and_config_json(tmp_pa
     assert again["episodes_resumed"] == 1
     (out / "summary.json").unlink()
     meta = json.loads((ckpt / "config.json").read_text())
-    meta["extra"]["step"] = 8  # config.json changed, the weights not
-    (ckpt / "config.json").write_text(json.dumps(meta))
+    meta["extra"]["step"] = 8  # config.json changed, the weights not (an old checkpoint: no config checksum)
+    (ckpt / "config.json").write_text(json.dumps(as_saved_before_the_checksums(meta, weights=False)))
     changed = evaluate(ckpt, "distractors", [EVAL], out, videos=0, ood_log=None, progress=False)
     assert changed["episodes_run_now"] == 1 and changed["episodes_resumed"] == 0
     assert changed["ckpt_config_sha256"] != again["ckpt_config_sha256"]
@@ -877,8 +877,7 @@ def _old_checkpoint(directory: Path, action_std: float) -> Path:
                          "image_pipeline": ImagePipeline(SMALL).to_dict()}, "step": 7, "train_seed": 3}
     save_checkpoint(directory, model, extra=extra)
     meta = json.loads((directory / "config.json").read_text())
-    del meta["weights_sha256"]
-    (directory / "config.json").write_text(json.dumps(meta))
+    (directory / "config.json").write_text(json.dumps(as_saved_before_the_checksums(meta)))
     load_checkpoint(directory)  # an old checkpoint: it loads
     return directory
 

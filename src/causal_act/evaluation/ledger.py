@@ -5,7 +5,9 @@ JSONL ledger of episodes, and the OOD log.
   mode, image pipeline, ...). Each ledger line carries it; a rerun reuses only the lines of its own key, so a
   killed job resumes and a job with other settings in the same folder starts afresh.
 - The OOD log records every look at the out-of-distribution test scene (`OOD_SCENE`) and at the development
-  shift (`DEV_SHIFT_SCENE`) with a reason, so that how often each was looked at is on record.
+  shift (`DEV_SHIFT_SCENE`) with a reason, so that how often each was looked at is on record. A scene is one of
+  them by its content (`logged_scene`), not by its name: a scene file with the layout of ``clean`` is logged
+  as ``clean``, a file that only calls itself ``clean`` is not.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from causal_act.seeds import LOGGED_SCENES
+from causal_act.sim.scene import Scene, builtin_scene_of, load_scene
 from causal_act.utils.io import append_jsonl, read_jsonl
 
 DEFAULT_OOD_LOG = Path("results/ood_log.jsonl")
@@ -35,8 +38,20 @@ def resumed_records(path: str | Path, key: str, by: str) -> tuple[dict[Any, dict
     return {r.get(by): r for r in same}, len(lines) - len(same)
 
 
-def log_ood(ood_log: str | Path | None, scene_name: str, record: dict[str, Any]) -> None:
-    """Append `record` to the OOD log when the scene is the OOD test scene or the development shift
-    (`LOGGED_SCENES`) and a log is given."""
-    if scene_name in LOGGED_SCENES and ood_log is not None:
-        append_jsonl(ood_log, record)
+def logged_scene(scene: Scene | str) -> str | None:
+    """The scene of `LOGGED_SCENES` (the OOD test scene, the development shift) whose content `scene` (a Scene,
+    or a scene name or file for `load_scene`) has, whatever it is called; None for any other scene."""
+    name = builtin_scene_of(scene if isinstance(scene, Scene) else load_scene(scene))
+    return name if name in LOGGED_SCENES else None
+
+
+def log_ood(ood_log: str | Path | None, scene: Scene | str, record: dict[str, Any]) -> None:
+    """Append `record` to the OOD log when the scene has the content of the OOD test scene or of the development
+    shift (`logged_scene`) and a log is given; its "scene" is that scene's name (with the name the scene gave
+    itself as "scene_name" when that differs)."""
+    if ood_log is None:
+        return
+    scene = scene if isinstance(scene, Scene) else load_scene(scene)
+    name = logged_scene(scene)
+    if name is not None:
+        append_jsonl(ood_log, {**record, "scene": name} | ({"scene_name": scene.name} if scene.name != name else {}))

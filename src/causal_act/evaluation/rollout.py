@@ -34,12 +34,13 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from causal_act.evaluation.ledger import DEFAULT_OOD_LOG, log_ood, resumed_records, settings_key
+from causal_act.evaluation.ledger import DEFAULT_OOD_LOG, log_ood, logged_scene, resumed_records, settings_key
 from causal_act.evaluation.policy_runner import PolicyRunner
 from causal_act.evaluation.stats import rate_with_interval
 from causal_act.policies.causal_act.graph_io import as_graph_array, describe_graph
 from causal_act.policies.checkpoint import CONFIG_FILE, MODEL_FILE, load_checkpoint, read_checkpoint_metadata
 from causal_act.seeds import OOD_SCENE, SEED_RANGES, purpose_of
+from causal_act.sim.scene import scene_content_key  # no MuJoCo
 from causal_act.utils.io import append_jsonl, file_sha256, supersede, write_json_atomic
 from causal_act.utils.provenance import provenance
 from causal_act.utils.workers import TaskRunner
@@ -217,6 +218,42 @@ def evaluation_of_another_checkpoint(folder: Path, ckpt_sha: str, config_sha: st
     return None
 
 
+def _checkpoint_difference(other: dict, ckpt_dir: Path, ckpt_sha: str, config_sha: str) -> str:
+    """What tells the checkpoint of summary `other` from this one: its weights, or its config.json."""
+    there = f"{other.get('ckpt')}" if str(other.get("ckpt")) != str(ckpt_dir) else "the same path"
+    if other.get("ckpt_sha256") != ckpt_sha:
+        return (f"its weights differ ({there}, model.safetensors {other.get('ckpt_sha256')}; this one: {ckpt_dir}, "
+                f"{ckpt_sha})")
+    return (f"the weights are the same but config.json differs ({there}, config.json key "
+            f"{other.get('ckpt_config_sha256')}; this one: {ckpt_dir}, {config_sha})")
+
+
+def _settings_difference(folder: Path, scene, graph_info: dict | None, query: dict, pipeline: dict) -> list[str]:
+    """What the evaluation summarized in ``folder`` (of the same checkpoint) did otherwise: its scene's content,
+    graph, query mode or image pipeline, each named (empty if none, or if there is no summary)."""
+    try:
+        summary = json.loads((Path(folder) / SUMMARY_FILE).read_text())
+    except (OSError, ValueError):
+        return []
+    if not isinstance(summary, dict):
+        return []
+    out = []
+    theirs = summary.get("scene")
+    if isinstance(theirs, dict) and scene_content_key(theirs) != scene_content_key(scene):
+        same_name = theirs.get("name") == scene.name
+        out.append(f"scene: {theirs.get('name')!r} there, {scene.name!r} here"
+                   + (" (the same name, another layout)" if same_name else ""))
+    their_graph = (summary.get("graph") or {}).get("sha256")
+    if "graph" in summary and their_graph != (graph_info and graph_info["sha256"]):
+        out.append(f"graph: {(summary.get('graph') or {}).get('name')!r} there, "
+                   f"{graph_info and graph_info.get('name')!r} here")
+    if "query" in summary and summary["query"] != json.loads(json.dumps(query)):
+        out.append(f"query: {summary['query']} there, {query} here")
+    if "image_pipeline" in summary and summary["image_pipeline"] != json.loads(json.dumps(pipeline)):
+        out.append(f"image pipeline: {summary['image_pipeline']} there, {pipeline} here")
+    return out
+
+
 def supersede_evaluation_of_another_checkpoint(eval_dir: str | Path, ckpt: str | Path) -> Path | None:
     """An evaluation folder (or one of its random:N subfolders) of another checkpoint than ``ckpt`` (one since
     retrained, or a shipped model since replaced) is moved aside (`utils.io.supersede`); its new name, or None."""
@@ -293,7 +330,7 @@ def init_worker(policy: "str | LoadedPolicy", scene, pipeline_dict: dict, runner
 
     if threads:
         torch.set_num_threads(threads)  # workers share the cores; oversubscribed threads stall every op
-    model = policy.model if isinstance(policy, LoadedPolicy) else load_checkpoint(policy)[0]
+    model = policy.model if isinstance(policy, LoadedPolicy) else load_checkpoint(policy, notes=False)[0]
     close_worker()
     _WORKER.update(model=model, runner_kwargs=runner_kwargs,
                    runner=PolicyRunner(model, graph=graph, **runner_kwargs),
@@ -380,7 +417,7 @@ def evaluate(
     if workers < 1:
         raise ValueError(f"workers must be >= 1; got {workers}")
     check_seeds(seeds, extra, allow_seed_overlap)
-    if scene.name == OOD_SCENE and why == "unspecified":
+    if logged_scene(scene) == OOD_SCENE and why == "unspecified":
         note("note: evaluating in the clean (out-of-distribution test) scene without a reason; "
              "say why (--why) so that the OOD log stays meaningful")
     pipeline = checkpoint_pipeline(extra, config, image_pipeline)
@@ -404,16 +441,21 @@ def evaluate(
 
     # What makes two evaluations the same: resuming only reuses episodes with the same key.
     ckpt_sha, config_sha = policy.weights_sha, policy.config_sha  # the weights and the whole config.json
-    settings = {"ckpt_sha256": ckpt_sha, "ckpt_config_sha256": config_sha, "scene": scene.to_dict(),
+    # The scene by its content (`scene_content_key`), not its name.
+    settings = {"ckpt_sha256": ckpt_sha, "ckpt_config_sha256": config_sha, "scene": scene_content_key(scene),
                 "graph": graph_info and graph_info["sha256"], "query": query, "image_pipeline": pipeline.to_dict()}
     key = settings_key(settings)
 
     out_dir = Path(out_dir)
     other = evaluation_of_another_checkpoint(out_dir, ckpt_sha, config_sha)
     if other is not None:
-        raise ValueError(f"{out_dir} holds the evaluation of another checkpoint ({other.get('ckpt')}, weights "
-                         f"{other.get('ckpt_sha256')}; this one: {ckpt_dir}, weights {ckpt_sha}): choose another "
-                         "--out, or move that folder away")
+        raise ValueError(f"{out_dir} holds the evaluation of another checkpoint: "
+                         + _checkpoint_difference(other, ckpt_dir, ckpt_sha, config_sha)
+                         + "; choose another --out, or move that folder away")
+    differs = _settings_difference(out_dir, scene, graph_info, query, pipeline.to_dict())
+    if differs:
+        raise ValueError(f"{out_dir} holds an evaluation of other settings ({'; '.join(differs)}), whose "
+                         f"{SUMMARY_FILE} this one would replace: choose another --out, or move that folder away")
     out_dir.mkdir(parents=True, exist_ok=True)
     episodes_path = out_dir / EPISODES_FILE
     resumed, others = resumed_records(episodes_path, key, by="seed")
@@ -448,7 +490,7 @@ def evaluate(
         except SimulationUnstable as exc:  # a failure, not a result: no summary; the finished episodes stay
             bar.close()
             finished = len(records)
-            log_ood(ood_log, scene.name, {
+            log_ood(ood_log, scene, {
                 "time": datetime.now(timezone.utc).isoformat(timespec="seconds"), "ckpt": str(ckpt_dir),
                 "ckpt_sha256": ckpt_sha, "scene": scene.name,
                 "seeds": {"first": min(seeds), "last": max(seeds), "count": len(seeds)},
@@ -499,7 +541,7 @@ def evaluate(
     }
     write_json_atomic(out_dir / SUMMARY_FILE, summary)
 
-    log_ood(ood_log, scene.name, {
+    log_ood(ood_log, scene, {
         "time": summary["created"], "ckpt": str(ckpt_dir), "ckpt_sha256": ckpt_sha, "scene": scene.name,
         "seeds": {"first": min(seeds), "last": max(seeds), "count": n}, "why": why,
         "transferred": summary["transferred"]["rate"], "episodes_run_now": len(todo), "out_dir": str(out_dir),

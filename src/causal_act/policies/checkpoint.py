@@ -2,7 +2,7 @@
 
     <dir>/model.safetensors   the state dict (parameters and persistent buffers, incl. normalisation stats)
     <dir>/config.json         {"format_version", "policy_type", "config", "backbone_init", "normalization",
-                               "image_normalization", "extra", "weights_sha256"}
+                               "image_normalization", "extra", "weights_sha256", "config_sha256"}
 
 "image_normalization" says what the model does to the images it is given (scaling, ImageNet mean / std); how
 those images are made (render size, downsampling, quality) is the training data's `ImagePipeline`, stored once,
@@ -11,8 +11,16 @@ they still load.
 
 No pickles are written or read. Both files are written to a temporary file in the same directory and moved into
 place with os.replace, so a crash never leaves a half-written file under the final name. config.json holds the
-SHA-256 of model.safetensors: loading refuses weights changed or damaged since (and non-finite weights), and a
-config.json with a top-level key it does not know. Checkpoints saved before the checksum existed still load.
+SHA-256 of model.safetensors ("weights_sha256") and the SHA-256 of its own content ("config_sha256", over the
+canonical JSON of everything else in it, `config_digest`): loading refuses weights changed or damaged since (and
+non-finite weights), a config.json edited since (an edited field changes what the model does without touching
+the weights) and a config.json with a top-level key it does not know.
+
+Checkpoints saved before a checksum existed still load: without "weights_sha256" (saved before 2ca30bd, whose
+config.json names the image normalization "image_pipeline"), and without "config_sha256" (saved before issue 48;
+they load with a one-line note that edits cannot be detected, except the shipped models of ``models/``, whose
+config.json digests are pinned here, `PINNED_CONFIG_SHA256`). A config.json that writes "image_normalization"
+(a key written only since the weights checksum) but lacks "weights_sha256" had it removed: refused.
 
 A policy class usable here has: class attributes `policy_type` (str) and `config_class` (with to_dict /
 from_dict), a constructor `(config, load_backbone_weights: bool)`, `.config` and `get_normalization()`, and
@@ -24,7 +32,9 @@ The policy types are those of `causal_act.policies.factory.POLICIES`.
 
 from __future__ import annotations
 
+import hashlib
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -41,9 +51,21 @@ MODEL_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
 FORMAT_VERSION = 1
 WEIGHTS_SHA256 = "weights_sha256"
+CONFIG_SHA256 = "config_sha256"
 META_KEYS = ("format_version", "policy_type", "config", "backbone_init", "normalization", "image_normalization",
-             "extra", WEIGHTS_SHA256)
+             "extra", WEIGHTS_SHA256, CONFIG_SHA256)
 LEGACY_META_KEYS = ("image_pipeline",)  # the former name of "image_normalization"; read, never written
+# Written by every save since the weights checksum (2ca30bd; "image_normalization" came after it, df6106b): a
+# config.json holding it without "weights_sha256" had its checksum removed.
+SAVED_WITH_WEIGHTS_SHA256 = "image_normalization"
+# config.json digests (`config_digest`) of checkpoints saved before "config_sha256", by their weights_sha256: the
+# shipped models (models/act-cpu, models/causal-act-cpu), whose files stay as they were shipped.
+PINNED_CONFIG_SHA256 = {
+    "78a2ffa926f2d58c9137d97083f3824d3a6d90771271fe55c9df779a2f316039":
+        "158f72ac8b7338dc61d04a538e9c1c2f21b6922d44ece758ab6fd9344e19f879",  # models/act-cpu
+    "f29d51953f842f7b7d035808904dcc632ad305280060cb066c3be6f2e8c50dcd":
+        "c1719917511538c4d5e02ab35f97b0b56829b5fd4eb57628c21dab4d1ccb04d2",  # models/causal-act-cpu
+}
 
 
 class CheckpointError(RuntimeError):
@@ -112,10 +134,23 @@ def save_checkpoint(directory: str | Path, model: nn.Module, config: Any = None,
     with atomic_path(directory / MODEL_FILE) as tmp:
         safetensors.torch.save_file(state, str(tmp), metadata={"format": "pt"})
         meta[WEIGHTS_SHA256] = file_sha256(tmp)
+    meta[CONFIG_SHA256] = config_digest(meta)
     text = json.dumps(meta, indent=2, allow_nan=False)
     with atomic_path(directory / CONFIG_FILE) as tmp:
         tmp.write_text(text)
     return directory
+
+
+def config_digest(meta: dict[str, Any]) -> str:
+    """The SHA-256 of a config.json's content without its "config_sha256": of its canonical JSON (sorted keys, no
+    spaces), so that re-indenting the file changes nothing and any edit of a value does."""
+    content = {k: v for k, v in meta.items() if k != CONFIG_SHA256}
+    return hashlib.sha256(json.dumps(content, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+                          ).hexdigest()
+
+
+def _note(message: str) -> None:
+    print(message, file=sys.stderr)
 
 
 def read_checkpoint_metadata(directory: str | Path) -> dict[str, Any]:
@@ -137,11 +172,20 @@ def read_checkpoint_metadata(directory: str | Path) -> dict[str, Any]:
     return meta
 
 
-def load_checkpoint(directory: str | Path, map_location: str | torch.device = "cpu") -> tuple[nn.Module, Any, dict]:
-    """Rebuild a policy from `directory`. Returns (model in eval mode, config, extra)."""
+def load_checkpoint(directory: str | Path, map_location: str | torch.device = "cpu",
+                    notes: bool = True) -> tuple[nn.Module, Any, dict]:
+    """Rebuild a policy from `directory`. Returns (model in eval mode, config, extra).
+
+    notes: print (to stderr) the one-line note on a checkpoint saved before the config checksum (a pool worker
+    loading what its parent has loaded already passes False)."""
     directory = Path(directory)
     meta = read_checkpoint_metadata(directory)
     config_path = directory / CONFIG_FILE
+    if WEIGHTS_SHA256 not in meta and SAVED_WITH_WEIGHTS_SHA256 in meta:
+        raise CheckpointError(
+            f"checkpoint file {config_path} lacks '{WEIGHTS_SHA256}' although it was saved with one (it writes "
+            f"'{SAVED_WITH_WEIGHTS_SHA256}', a key of the checkpoints saved since the checksum): it was removed, "
+            f"so nothing vouches for {directory / MODEL_FILE}; restore the original config.json")
     try:
         policy_cls = _policy_class(meta["policy_type"])
     except CheckpointError as exc:
@@ -190,9 +234,36 @@ def load_checkpoint(directory: str | Path, map_location: str | torch.device = "c
             )
     model.load_state_dict(state, strict=True)
     _check_normalization_metadata(meta.get("normalization"), model, config_path)
+    _check_config_digest(meta, config_path, notes)
     model.to(map_location)
     model.eval()
     return model, config, meta.get("extra", {})
+
+
+def _check_config_digest(meta: dict[str, Any], config_path: Path, notes: bool) -> None:
+    """config.json must be the one saved (its "config_sha256", or the pinned digest of a shipped model): an
+    edited field (graph_site, chunk_size, extra ...) would change results without a word. Checked after every
+    other check, so that a field that is invalid or disagrees with the weights is named by its own error."""
+    actual = config_digest(meta)
+    stored = meta.get(CONFIG_SHA256)
+    if stored is None:
+        stored = PINNED_CONFIG_SHA256.get(meta.get(WEIGHTS_SHA256))
+        if stored is None:
+            if notes and WEIGHTS_SHA256 in meta:
+                _note(f"note: {config_path} has no '{CONFIG_SHA256}' (saved before the config checksum): edits to it "
+                      "cannot be detected")
+            elif notes:
+                _note(f"note: {config_path} has neither '{WEIGHTS_SHA256}' nor '{CONFIG_SHA256}' (saved before the "
+                      "checksums): changes to the weights or to config.json cannot be detected")
+            return
+        where = "the digest pinned for this shipped model (causal_act.policies.checkpoint.PINNED_CONFIG_SHA256)"
+    else:
+        where = f"its '{CONFIG_SHA256}'"
+    if actual != stored:
+        raise CheckpointError(
+            f"checkpoint file {config_path} was edited after saving: its content (SHA-256 {actual[:16]}...) does "
+            f"not match {where} ({str(stored)[:16]}...); an edited field changes what the model does. Restore the "
+            "original config.json (git diff / git checkout for a shipped model), or train a new checkpoint")
 
 
 def _check_normalization_metadata(stored: Any, model: nn.Module, config_path: Path) -> None:

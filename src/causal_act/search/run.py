@@ -31,7 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 from causal_act.data.static_objects import varying_cells
-from causal_act.evaluation.ledger import DEFAULT_OOD_LOG, log_ood, resumed_records, settings_key
+from causal_act.evaluation.ledger import DEFAULT_OOD_LOG, log_ood, logged_scene, resumed_records, settings_key
 from causal_act.evaluation.policy_runner import PolicyRunner
 from causal_act.evaluation.rollout import (
     LoadedPolicy,
@@ -177,7 +177,7 @@ def run_search(
     if workers < 1:
         raise ValueError(f"workers must be >= 1; got {workers}")
     scene = training_scene(extra) if scene is None else load_scene(scene)
-    if scene.name == OOD_SCENE and not allow_test_scene:
+    if logged_scene(scene) == OOD_SCENE and not allow_test_scene:  # by content: a copy of clean is clean
         raise ValueError(f"refusing to search in {OOD_SCENE!r}, the out-of-distribution test scene: a graph "
                          "chosen there is selected on the test set. Search in the training scene (the default), "
                          "or pass allow_test_scene / --allow-test-scene (logged to the OOD log)")
@@ -222,10 +222,10 @@ def run_search(
     if support is not None:
         save_graph(out_dir / SUPPORT_FILE, to_policy_graph(support), meta={
             "granularity": config.graph_granularity, "source": str(within), "kept_fraction": float(support.mean())})
-    if scene.name == OOD_SCENE and why == "unspecified":
+    if logged_scene(scene) == OOD_SCENE and why == "unspecified":
         note("note: searching in the clean (out-of-distribution test) scene without a reason; say why (--why)")
     # Logged up front: a killed search has looked at the test scene too.
-    log_ood(ood_log, scene.name, {
+    log_ood(ood_log, scene, {
         "time": datetime.now(timezone.utc).isoformat(timespec="seconds"), "kind": "graph search",
         "ckpt": str(ckpt_dir), "ckpt_sha256": ckpt_sha, "scene": scene.name,
         "seeds": {"first": seeds[0], "last": seeds[-1], "count": n_episodes}, "why": why, "out_dir": str(out_dir),

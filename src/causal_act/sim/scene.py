@@ -9,8 +9,11 @@ to the table.
 from __future__ import annotations
 
 import colorsys
+import functools
+import hashlib
 import json
 import math
+import re
 import warnings
 from dataclasses import dataclass, field
 from importlib import resources
@@ -169,13 +172,66 @@ _SCENE_KEYS = {"name", "description", "physical", "distractors"}
 _DISTRACTOR_KEYS = {"pos", "size", "color", "rgba"}
 
 
+_UNSAFE_PATH_CHARS = re.compile(r"[^A-Za-z0-9._+-]+")
+MAX_TAG_LENGTH = 64
+
+
+def safe_path_component(name: str) -> str:
+    """``name`` as one safe file or folder name: any run of characters other than letters, digits and ``._+-``
+    becomes ``_`` (so no ``/``, ``..`` or control character survives), no leading dot, at most 64 characters,
+    never empty; a name that had to change gets 8 hex digits of its SHA-256, so that two names stay apart."""
+    safe = _UNSAFE_PATH_CHARS.sub("_", name).lstrip(".")[:MAX_TAG_LENGTH] or "scene"
+    if safe != name:
+        safe += "-" + hashlib.sha256(name.encode()).hexdigest()[:8]
+    return safe
+
+
+def scene_content_key(scene: "Scene | dict") -> str:
+    """16 hex digits of the SHA-256 of what a scene puts in the world: `Scene.to_dict()` (or such a dict, as
+    stored in a summary) without its ``name`` and ``description``, so that scenes are told apart by content: a
+    file with the layout of ``clean`` under another name is ``clean``, a file named ``distractors`` with another
+    layout is not. ``physical`` only changes distractors, so a scene without any drops it."""
+    content = {k: v for k, v in (scene.to_dict() if isinstance(scene, Scene) else dict(scene)).items()
+               if k not in ("name", "description")}
+    if not content.get("distractors") and content.get("randomize_k") is None:
+        content.pop("physical", None)
+    return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()[:16]
+
+
+@functools.cache
+def _builtin_content_keys() -> dict[str, str]:
+    return {scene_content_key(load_scene(name)): name for name in reversed(BUILTIN_SCENES)}
+
+
+def builtin_scene_of(scene: Scene) -> str | None:
+    """The built-in scene whose content `scene` has (whatever it is called), else None."""
+    return _builtin_content_keys().get(scene_content_key(scene))
+
+
 def scene_tag(spec: "str | Path", scene: Scene | None = None) -> str:
     """A scene as part of a file or folder name: a scene file's stem, else its name with ':' as '_'
-    (randomized:3 -> randomized_3); the name of the loaded `scene` when given (its canonical spelling)."""
+    (randomized:3 -> randomized_3); the name of the loaded `scene` when given (its canonical spelling). Always one
+    safe path component (`safe_path_component`): a scene's name comes from a user's file. With `scene` given, a
+    tag that is a built-in scene's or randomized:K's but names another content gets its `scene_content_key`'s
+    first 8 digits, so that it never shares that scene's folders."""
     text = str(spec)
-    if text.endswith(".json"):
-        return Path(text).stem
-    return (scene.name if scene is not None else text).replace(":", "_")
+    if text.endswith((".json", ".JSON")) or (scene is None and Path(text).is_file()):
+        tag = Path(text).stem
+    else:
+        tag = (scene.name if scene is not None else text).replace(":", "_")
+    tag = safe_path_component(tag)
+    if scene is not None:
+        reference = None
+        if tag in BUILTIN_SCENES:
+            reference = load_scene(tag)
+        elif tag.startswith("randomized_"):
+            try:
+                reference = _randomized_scene("randomized:" + tag.split("_", 1)[1])
+            except ValueError:
+                reference = None
+        if reference is not None and scene_content_key(reference) != scene_content_key(scene):
+            tag += "-" + scene_content_key(scene)[:8]
+    return tag
 
 
 def load_scene(spec: "str | Path | Scene", physical: bool | None = None) -> Scene:
@@ -215,9 +271,22 @@ def _k_to_json(k: float):
     return "inf" if math.isinf(k) else (int(k) if float(k).is_integer() else k)
 
 
+def _no_duplicate_keys(path: Path):
+    """A json object_pairs_hook refusing an object that gives a key twice (json keeps the last without a word)."""
+    def hook(pairs: list[tuple[str, object]]) -> dict:
+        seen: set[str] = set()
+        for key, _ in pairs:
+            if key in seen:
+                raise ValueError(f"Scene file {path}: the key {key!r} is given twice in one object "
+                                 f"({[k for k, _ in pairs]}); JSON would keep the last without a word")
+            seen.add(key)
+        return dict(pairs)
+    return hook
+
+
 def load_scene_file(path: Path) -> Scene:
     try:
-        data = json.loads(Path(path).read_text())
+        data = json.loads(Path(path).read_text(), object_pairs_hook=_no_duplicate_keys(path))
     except FileNotFoundError:
         raise FileNotFoundError(f"Scene file not found: {path}") from None
     except json.JSONDecodeError as exc:
@@ -300,8 +369,15 @@ def _check_placement(d: Distractor, index: int, placed: list[Distractor], where:
         raise ValueError(f"{where}: {at} it is off the table, whose top spans x {list(TABLE_X_RANGE)}, "
                          f"y {list(TABLE_Y_RANGE)} (the whole cube must rest on it)")
     if overlaps_target_area(d):
-        raise ValueError(f"{where}: {at} it overlaps the target cube's sampling square "
-                         f"(x {list(CUBE_X_RANGE)}, y {list(CUBE_Y_RANGE)})")
+        reach = d.half_size + CUBE_HALF_SIZE
+        footprint = [[round(lo - CUBE_HALF_SIZE, 6), round(hi + CUBE_HALF_SIZE, 6)] for lo, hi in (CUBE_X_RANGE,
+                                                                                                  CUBE_Y_RANGE)]
+        refused = [[round(lo - reach, 6), round(hi + reach, 6)] for lo, hi in (CUBE_X_RANGE, CUBE_Y_RANGE)]
+        raise ValueError(f"{where}: {at} it overlaps the target cube's sampling square, all the target can "
+                         f"cover (its centre is sampled in x {list(CUBE_X_RANGE)}, y {list(CUBE_Y_RANGE)}; its "
+                         f"footprint covers x {footprint[0]}, y {footprint[1]}): this distractor's centre must lie "
+                         f"outside x ({refused[0][0]:g}, {refused[0][1]:g}) or outside y ({refused[1][0]:g}, "
+                         f"{refused[1][1]:g})")
     for j, other in enumerate(placed):
         if boxes_overlap(d, other, gap=0.0):
             raise ValueError(f"{where}: {at} it overlaps distractors[{j}] at {list(other.pos)}")
@@ -334,7 +410,11 @@ __all__ = [
     "count_probabilities",
     "hue_distance_from_red",
     "in_allowed_region",
+    "builtin_scene_of",
     "load_scene",
     "on_table",
     "overlaps_target_area",
+    "safe_path_component",
+    "scene_content_key",
+    "scene_tag",
 ]
