@@ -33,6 +33,7 @@ import hashlib
 import json
 import os
 import shutil
+import sys
 import tempfile
 import time
 from collections.abc import Iterator
@@ -247,7 +248,10 @@ def export_lerobot(data: str | Path, out: str | Path, task: str = TASK, camera: 
 
     Resumable: each episode's video and stats are kept in ``out.episodes/`` as they are done, and a rerun (of the
     same recording) continues there; atomic: ``out`` appears only complete. A complete ``out`` of the same
-    recording is left as it is; of another recording (or a changed one), it is rebuilt."""
+    recording is left as it is when every file it wrote has its size of then; a damaged one, or one of a changed
+    state of the recording (an episode added or re-recorded), is rebuilt, saying why. An ``out`` that holds the
+    export of another recording (another folder), or of another task or camera, is refused, as is a folder
+    `causal-act export` did not write."""
     data, out = Path(data), Path(out)
     start = time.perf_counter()
     files = episode_files(data)
@@ -259,8 +263,20 @@ def export_lerobot(data: str | Path, out: str | Path, task: str = TASK, camera: 
     if done is None and out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise DatasetError(f"{out} exists and is not a folder written by `causal-act export`; it would be "
                            "replaced: choose another --out")
-    if done is not None and done.get("source") == fingerprint:
-        return _summary(out, done, 0, start)
+    if done is not None:
+        other = _other_export(done, data, files, task, camera)
+        if other:
+            raise DatasetError(f"{out} holds the export of {other}; it would be replaced: choose another --out, or "
+                               f"remove {out} to export there")
+        if done.get("source") == fingerprint:
+            damaged = _damaged_files(out, done)
+            if not damaged:
+                return _summary(out, done, 0, start)
+            _note(f"note: {out} is damaged ({damaged}): rebuilt")
+        else:
+            before = len(done.get("episodes") or [])
+            _note(f"note: {out} is the export of an older state of {data} ({before} episode(s) then, {len(files)} "
+                  "now, or files re-recorded since): rebuilt")
 
     work = out.with_name(out.name + ".episodes")
     manifest = work / "manifest.json"
@@ -465,11 +481,45 @@ def _assemble(root: Path, files: list[Path], work: Path, task: str, camera: str,
     }
     (root / INFO_PATH).write_text(json.dumps(info, indent=4) + "\n")
     (root / STATS_PATH).write_text(json.dumps(_jsonable_stats(aggregate_stats(all_stats)), indent=4) + "\n")
-    provenance = {"source": fingerprint, "source_folder": str(files[0].parent), "frames": first,
+    sizes = {p.relative_to(root).as_posix(): p.stat().st_size for p in sorted(root.rglob("*")) if p.is_file()}
+    provenance = {"source": fingerprint, "source_folder": str(files[0].parent),
+                  "source_path": str(files[0].parent.resolve()), "frames": first,
                   "episodes": [{"file": p.name, **pieces[i]["attrs"]} for i, p in enumerate(files)],
-                  "video_files": len(groups)}
+                  "video_files": len(groups), "sizes": sizes}
     (root / PROVENANCE_PATH).write_text(json.dumps(provenance, indent=2) + "\n")
     return provenance
+
+
+def _note(message: str) -> None:
+    print(message, file=sys.stderr)
+
+
+def _other_export(done: dict, data: Path, files: list[Path], task: str, camera: str) -> str | None:
+    """What tells the export described by provenance `done` from the export of `data` asked for: another
+    recording (folder), task or camera; None if it is an export of this recording (in any state)."""
+    source = done.get("source") or {}
+    folder = done.get("source_path") or str(Path(done.get("source_folder", "")).resolve())
+    if folder != str(data.resolve()):
+        return (f"another recording ({done.get('source_folder')}, {len(done.get('episodes') or [])} episode(s); "
+                f"this one: {data}, {len(files)} episode(s))")
+    differs = [f"{k} {source.get(k)!r} (this one: {v!r})" for k, v in (("task", task), ("camera", camera))
+               if source.get(k) != v]
+    return f"{data} with another {' and '.join(differs)}" if differs else None
+
+
+def _damaged_files(root: Path, done: dict) -> str | None:
+    """Which file the export wrote is missing or of another size than then (a truncated video, say), named;
+    None when all are as written. An export written before the sizes were recorded counts as damaged."""
+    sizes = done.get("sizes")
+    if not isinstance(sizes, dict):
+        return "written before the export recorded its files' sizes, so it cannot be checked"
+    for rel, size in sorted(sizes.items()):
+        path = root / rel
+        if not path.is_file():
+            return f"{path} is missing"
+        if path.stat().st_size != size:
+            return f"{path} is {path.stat().st_size} bytes, {size} when it was written"
+    return None
 
 
 def _read_provenance(root: Path) -> dict | None:
@@ -493,6 +543,18 @@ def _summary(out: Path, provenance: dict, exported_now: int, start: float) -> Ex
 def is_lerobot_dataset(path: str | Path) -> bool:
     """True for a folder with ``meta/info.json`` (a LeRobotDataset), False for anything else."""
     return (Path(path) / INFO_PATH).is_file()
+
+
+def looks_like_lerobot(path: str | Path) -> str | None:
+    """For a folder with a LeRobotDataset's parts (meta/, data/chunk-*, videos/) but no ``meta/info.json``: what
+    is wrong, to say instead of "no episode files"; None for anything else."""
+    path = Path(path)
+    parts = [name for name in ("meta", "data", "videos") if (path / name).is_dir()]
+    if not parts or (path / INFO_PATH).is_file():
+        return None
+    return (f"no {INFO_PATH}: the folder has a LeRobotDataset's {', '.join(p + '/' for p in parts)} but not its "
+            f"{INFO_PATH} (fps, features, paths), so it cannot be read as one (and it holds no episode_<i>.hdf5 "
+            "files either)")
 
 
 def read_info(root: str | Path) -> dict:
@@ -582,11 +644,13 @@ def _read_frames(root: Path, info: dict, keys: KeyMapping) -> dict[str, np.ndarr
             missing = [k for k in wanted if k not in schema.names]
             if missing:
                 raise DatasetError(f"{path}: missing column '{missing[0]}'")
-            tables.append(pq.read_table(path, columns=wanted + optional))
+            table = pq.read_table(path, columns=wanted + optional)
         except DatasetError:
             raise
         except Exception as exc:
             raise DatasetError(f"{path}: not a readable parquet file: {exc}") from None
+        _check_finite(path, table, [k for k in (keys.state, keys.action, keys.velocity) if k in table.column_names])
+        tables.append(table)
     table = pa.concat_tables(tables)
     out = {}
     for key in wanted + optional:
@@ -600,6 +664,28 @@ def _read_frames(root: Path, info: dict, keys: KeyMapping) -> dict[str, np.ndarr
             out[key] = column.to_numpy(zero_copy_only=False)
     order = np.argsort(out[INDEX], kind="stable")
     return {k: v[order] for k, v in out.items()}
+
+
+def _check_finite(path: Path, table, columns: list[str]) -> None:
+    """Every value of the numeric `columns` is finite, else a DatasetError naming the parquet file, the column
+    and the first bad row (its episode and frame), before anything is decoded or cached."""
+    import pyarrow as pa
+
+    for key in columns:
+        column = table.column(key).combine_chunks()
+        nested = pa.types.is_list(column.type) or pa.types.is_fixed_size_list(column.type)
+        values = column.flatten().to_numpy(zero_copy_only=False) if nested else column.to_numpy(zero_copy_only=False)
+        try:
+            values = np.asarray(values, dtype=np.float64).reshape(len(column), -1)
+        except (TypeError, ValueError):
+            raise DatasetError(f"{path}: column '{key}' does not hold numbers") from None
+        bad = ~np.isfinite(values)
+        if bad.any():
+            row, col = (int(v) for v in np.argwhere(bad)[0])
+            episode = table.column(EPISODE_INDEX)[row].as_py()
+            frame = table.column(FRAME_INDEX)[row].as_py()
+            raise DatasetError(f"{path}: column '{key}' holds {int(bad.sum())} non-finite value(s) (NaN or Inf), the "
+                               f"first at row {row} (episode {episode}, frame {frame}), index {col}")
 
 
 def _decode_frames(path: Path) -> Iterator[tuple[int, np.ndarray]]:

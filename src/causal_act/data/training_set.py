@@ -8,6 +8,7 @@ Sampling follows ACT: an episode uniformly, then a timestep uniformly within it.
 from __future__ import annotations
 
 import os
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -15,7 +16,7 @@ import numpy as np
 import torch
 
 from causal_act.data.hdf5 import CUBE_POSE, IMAGES, DatasetError, episode_files, open_episode, read_episode
-from causal_act.data.lerobot import KeyMapping, is_lerobot_dataset, training_cache
+from causal_act.data.lerobot import KeyMapping, is_lerobot_dataset, looks_like_lerobot, training_cache
 from causal_act.policies import keys as K
 
 STD_FLOOR = 1e-2  # ACT clips the normalization std here so constant joints do not blow up
@@ -69,10 +70,18 @@ def load_demonstrations(directory: str | Path, camera: str = "top", load_images:
     A LeRobotDataset v3 folder (``meta/info.json``) is read through its training cache: its videos decoded once
     into HDF5 episodes (`causal_act.data.lerobot.training_cache`; ``lerobot_keys`` maps its features)."""
     if is_lerobot_dataset(directory):
-        directory = training_cache(directory, KeyMapping.parse(lerobot_keys))
+        source = Path(directory)
+        cache = training_cache(directory, KeyMapping.parse(lerobot_keys))
+        try:
+            return load_demonstrations(cache, camera, load_images, in_memory)
+        except DatasetError as exc:  # a cache that does not read back is dropped: the next run decodes anew
+            shutil.rmtree(cache, ignore_errors=True)
+            raise DatasetError(f"{source}: its decoded training cache is refused ({exc}); the cache was removed"
+                               ) from None
     files = episode_files(directory)
     if not files:
-        raise DatasetError(f"{directory}: no episode_<i>.hdf5 files")
+        hint = looks_like_lerobot(directory)
+        raise DatasetError(f"{directory}: {hint}" if hint else f"{directory}: no episode_<i>.hdf5 files")
     qpos, action, cube, attrs, images = [], [], [], [], []
     image_shape = None
     if in_memory is None and load_images:

@@ -218,6 +218,8 @@ def run_search(
                 "graph_granularity": config.graph_granularity, "search_granularity": search_granularity,
                 "feature_shape": list(model.feature_shape()), "query": runner_kwargs,
                 "image_pipeline": pipeline.to_dict(), "search": search.settings()}
+    if keep_varying:  # changes g* (not the trace): a finished search rerun without it would rewrite g* otherwise
+        settings["keep_varying"] = True  # (absent when off, so that the searches written before it still resume)
     _check_or_write_settings(out_dir / CONFIG_FILE, settings)
     if support is not None:
         save_graph(out_dir / SUPPORT_FILE, to_policy_graph(support), meta={
@@ -446,10 +448,28 @@ def _check_or_write_settings(path: Path, settings: dict) -> None:
         old = json.loads(path.read_text())
         diffs = sorted(k for k in set(old) | set(plain) if old.get(k) != plain.get(k))
         if diffs:
-            raise ValueError(f"{path.parent} holds a search with other settings ({', '.join(diffs)} differ); "
-                             "rerun with the same settings to resume it, or choose another --out")
+            raise ValueError(f"{path.parent} holds a search with other settings ({', '.join(diffs)} differ"
+                             f"{_diff_values(old, plain, diffs)}); rerun with the same settings to resume it, or "
+                             "choose another --out")
     else:
         write_json_atomic(path, plain)
+
+
+def _diff_values(old: dict, new: dict, keys: list[str]) -> str:
+    """': K: X there, Y here; ...' for the differing settings whose values are short (a flag, a rule, a seed);
+    a nested setting (search) is named by its differing fields."""
+    def short(value) -> str:
+        return "absent" if value is None else json.dumps(value)
+
+    parts = []
+    for k in keys:
+        a, b = old.get(k), new.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            parts += [f"{k}.{f}: {short(a.get(f))} there, {short(b.get(f))} here" for f in sorted(set(a) | set(b))
+                      if a.get(f) != b.get(f) and len(short(a.get(f))) + len(short(b.get(f))) < 80]
+        elif len(short(a)) + len(short(b)) < 80:
+            parts.append(f"{k}: {short(a)} there, {short(b)} here")
+    return ": " + "; ".join(parts) if parts else ""
 
 
 def _search_episodes(path: Path, key: str, n: int, graphs_per_iteration: int = 1) -> list[dict]:

@@ -64,6 +64,13 @@ def load_graph(path: str | Path, expected_shape: Sequence[int] | None = None) ->
         g = np.load(path, allow_pickle=False)
     except (ValueError, OSError) as exc:
         raise ValueError(f"graph file {path} is not a .npy array: {exc}") from None
+    if not isinstance(g, np.ndarray):  # np.load opens a .npz archive (whatever its name) as a mapping of arrays
+        names = list(g.files)
+        g.close()
+        raise ValueError(f"graph file {path} is an .npz archive (of the array(s) {names}), not a .npy array: save "
+                         "one array with numpy.save (e.g. numpy.save('g.npy', archive['graph']))")
+    if g.dtype.kind not in "biuf":
+        raise ValueError(f"graph file {path} holds {g.dtype} values; a graph is an array of 0/1 numbers")
     check_binary(g, f"graph file {path}")
     meta: dict[str, Any] = {}
     side_path = path.with_suffix(SIDECAR_SUFFIX)
