@@ -924,9 +924,322 @@ def test_an_old_checkpoint_that_makes_the_simulation_unstable_fails_the_evaluati
             "--videos", "2", "--out", str(tmp_path / "ev"), "--ood-log", str(ood_log), "--why", "a test"]
     assert main(argv) == 2
     *bar, err = capsys.readouterr().err.strip().splitlines()  # the progress bar's lines, then one line of error
-    assert all(line.startswith("eval clean:") for line in bar) and "Traceback" not in err, (bar, err)
+    notes = [line for line in bar if line.startswith("note: ")]  # an old checkpoint: said once, by the parent
+    assert len(notes) == 1 and "saved before the checksums" in notes[0], bar
+    assert all(line.startswith("eval clean:") for line in bar if line not in notes) and "Traceback" not in err, (bar,
+                                                                                                               err)
     assert re.match(r"causal-act eval: error: seed 30000[01], step \d+: the action holds \d+ non-finite value\(s\) "
                     r"\(NaN or Inf\)", err), err
     assert not (tmp_path / "ev" / "summary.json").exists() and not list(tmp_path.rglob("*.partial.mp4"))
     (logged,) = read_jsonl(ood_log)  # the look at the test scene is on record, as a failure
     assert logged["why"] == "a test" and "non-finite" in logged["failed"] and "transferred" not in logged
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Issue 48: nothing written where it should not be, nothing changed without a word (each fails on 7b5902c)
+# --------------------------------------------------------------------------------------------------------------
+ROOT = Path(__file__).resolve().parents[1]
+HOSTILE_NAME = "a/../../../ESCAPED"
+
+
+def test_a_hostile_scene_name_never_becomes_a_path_outside_the_output_folder(tmp_path, capsys):
+    scene = tmp_path / "hostile.json"  # a valid layout under a name that is a path
+    scene.write_text(json.dumps({"name": HOSTILE_NAME, "distractors": [{"pos": [-0.2, 0.8]}]}))
+    run = tmp_path / "deep" / "er" / "run"
+    _checkpoint(run / "best", "causal_act")
+    # search's default output is RUN/search_<scene>: it stays in RUN
+    assert main(["search", "--ckpt", str(run), "--scene", str(scene), "--iterations", "1", "--workers", "1",
+                 "--ood-log", str(tmp_path / "ood.jsonl")]) == 0
+    # eval's default folder (named after the file) and show's default picture (outputs/, named after the scene)
+    np.save(tmp_path / "ones.npy", np.ones((2, 2), np.uint8))
+    assert main(["eval", "--ckpt", str(run), "--scene", str(scene), "--episodes", "1", "--workers", "1",
+                 "--videos", "0", "--graph", str(tmp_path / "ones.npy"), "--ood-log", str(tmp_path / "ood.jsonl")]) == 0
+    bare = tmp_path / "hostile_scene"  # a scene file without the .json ending
+    bare.write_text(scene.read_text())
+    cwd = os.getcwd()
+    os.chdir(tmp_path / "deep")
+    try:
+        assert main(["show", "--scene", str(bare), "--image-size", "48x64"]) == 0
+    finally:
+        os.chdir(cwd)
+    capsys.readouterr()
+    assert not list(tmp_path.rglob("ESCAPED*")), list(tmp_path.rglob("ESCAPED*"))
+    searched = [p for p in run.iterdir() if p.name.startswith("search_")]
+    assert len(searched) == 1 and (searched[0] / "trace.jsonl").is_file() and (run / "graph_best.npy").is_file()
+    assert (run / "eval").is_dir() and len(list((run / "eval").glob("hostile_*/summary.json"))) == 1
+    assert (tmp_path / "deep" / "outputs" / "scene_hostile_scene.png").is_file()
+    written = {p for p in tmp_path.rglob("*") if p.is_file()}
+    outside = [p for p in written if not (p.is_relative_to(run) or p.is_relative_to(tmp_path / "deep" / "outputs"))
+               and p.parent != tmp_path]
+    assert not outside, outside
+
+    from causal_act.sim.scene import safe_path_component, scene_tag  # the rule itself
+
+    for name in (HOSTILE_NAME, "..", ".", "/etc/passwd", "a\\b", "x" * 300, "nul\x00byte", "~", "randomized:3"):
+        tag = safe_path_component(name)
+        assert tag and "/" not in tag and "\\" not in tag and not tag.startswith(".") and len(tag) <= 73, tag
+        assert Path(tag).name == tag and tag not in (".", "..")
+    assert safe_path_component("a/b") != safe_path_component("a_b")  # changed names stay apart
+    assert scene_tag("distractors") == "distractors" and scene_tag("randomized:3") == "randomized_3"
+
+
+def _copy_shipped(tmp_path: Path, name: str) -> Path:
+    folder = tmp_path / "models" / name
+    shutil.copytree(ROOT / "models" / name, folder)
+    return folder
+
+
+def test_an_edited_config_json_is_refused_and_the_shipped_models_load_as_shipped(tmp_path, capsys):
+    CONFIG_SHA256 = "config_sha256"
+    for name in ("act-cpu", "causal-act-cpu"):  # no config checksum in them: their digests are pinned
+        meta = json.loads((ROOT / "models" / name / "config.json").read_text())
+        assert "weights_sha256" in meta and CONFIG_SHA256 not in meta
+        load_checkpoint(ROOT / "models" / name)
+    assert capsys.readouterr().err == ""  # as today: without a word
+
+    edited = _copy_shipped(tmp_path, "causal-act-cpu")  # graph_site image -> features: 668 -> 652 on seed 100000
+    meta = json.loads((edited / "config.json").read_text())
+    meta["config"]["graph_site"] = "features"
+    (edited / "config.json").write_text(json.dumps(meta, indent=2))
+    with pytest.raises(CheckpointError, match=re.escape(f"{edited / 'config.json'} was edited after saving")):
+        load_checkpoint(edited)
+    assert main(["eval", "--ckpt", str(edited), "--scene", "distractors", "--episodes", "1", "--graph", "full",
+                 "--out", str(tmp_path / "ev"), "--ood-log", str(tmp_path / "ood.jsonl")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "was edited after saving" in err[0] and not (tmp_path / "ev").exists()
+
+    ckpt = make_checkpoint(tmp_path / "new", tiny_config())  # a new checkpoint: config.json has its checksum
+    meta = json.loads((ckpt / "config.json").read_text())
+    assert meta[CONFIG_SHA256]
+    (ckpt / "config.json").write_text(json.dumps({**meta, "extra": {**meta["extra"], "train_seed": 4}}, indent=1))
+    with pytest.raises(CheckpointError, match="was edited after saving"):
+        load_checkpoint(ckpt)
+    (ckpt / "config.json").write_text(json.dumps(meta, indent=4))  # re-indented only: the same content
+    load_checkpoint(ckpt)
+    old = {k: v for k, v in meta.items() if k != CONFIG_SHA256}  # saved before the config checksum: a note
+    (ckpt / "config.json").write_text(json.dumps(old))
+    load_checkpoint(ckpt)
+    assert "has no 'config_sha256' (saved before the config checksum)" in capsys.readouterr().err
+
+
+def test_a_removed_weights_checksum_is_refused(tmp_path):
+    tampered = _copy_shipped(tmp_path, "act-cpu")  # one weight byte changed, weights_sha256 deleted
+    weights = tampered / "model.safetensors"
+    data = bytearray(weights.read_bytes())
+    data[len(data) // 2] ^= 1  # one bit of one weight, in the middle of the tensors
+    weights.write_bytes(bytes(data))
+    meta = json.loads((tampered / "config.json").read_text())
+    del meta["weights_sha256"]
+    (tampered / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="lacks 'weights_sha256' although it was saved with one"):
+        load_checkpoint(tampered)
+    meta["image_pipeline"] = meta.pop("image_normalization")  # truly as saved before the checksum: loads, said
+    (tampered / "config.json").write_text(json.dumps(meta))
+    load_checkpoint(tampered)
+
+
+def test_search_keep_varying_is_part_of_its_resume_settings(tmp_path):
+    from causal_act.policies.causal_act import CausalACTConfig, CausalACTPolicy
+    from causal_act.search.run import run_search
+
+    from test_search import TINY
+    from test_search import make_checkpoint as make_search_checkpoint
+
+    run = make_search_checkpoint(tmp_path / "img", CausalACTPolicy,
+                                 CausalACTConfig(**TINY, graph_granularity="token", graph_site="image"))
+    out = tmp_path / "s"
+    run_search(run, iterations=2, keep_varying=True, workers=1, out_dir=out, ood_log=None, progress=False)
+    graph = (out / "graph_best.npy").read_bytes()
+    with pytest.raises(ValueError, match=r"holds a search with other settings \(keep_varying differ: keep_varying: "
+                                         r"true there, absent here\)"):
+        run_search(run, iterations=2, workers=1, out_dir=out, ood_log=None, progress=False)
+    assert (out / "graph_best.npy").read_bytes() == graph  # g* not rewritten
+    again = run_search(run, iterations=2, keep_varying=True, workers=1, out_dir=out, ood_log=None, progress=False)
+    assert again["diagnostics"]["iterations_run_now"] == 0
+
+
+def _two_recordings(tmp_path: Path) -> tuple[Path, Path]:
+    from causal_act.data.hdf5 import write_episode
+
+    from test_lerobot_format import _episode
+
+    first, second = tmp_path / "rec_a", tmp_path / "rec_b"
+    for folder, lengths in ((first, (30, 24, 36)), (second, (20, 22))):
+        for i, steps in enumerate(lengths):
+            write_episode(folder / f"episode_{i}.hdf5", _episode(i, steps))
+    return first, second
+
+
+def test_export_refuses_an_export_of_another_recording(tmp_path, capsys):
+    from causal_act.data import lerobot as L
+
+    first, second = _two_recordings(tmp_path)
+    out = tmp_path / "ds"
+    assert main(["export", "--data", str(first), "--out", str(out)]) == 0
+    info = (out / L.INFO_PATH).read_text()
+    assert main(["export", "--data", str(second), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"{out} holds the export of another recording ({first}, 3 episode(s); this one: {second}, 2" in err
+    assert (out / L.INFO_PATH).read_text() == info  # 3 episodes, not rebuilt from the other 2
+    assert main(["export", "--data", str(first), "--out", str(out), "--task", "another task"]) == 2
+    assert "with another task" in capsys.readouterr().err
+
+
+def test_export_checks_its_files_sizes_before_saying_up_to_date(tmp_path, capsys):
+    first, _ = _two_recordings(tmp_path)
+    out = tmp_path / "ds"
+    assert main(["export", "--data", str(first), "--out", str(out)]) == 0
+    (video,) = (out / "videos").rglob("*.mp4")
+    size = video.stat().st_size
+    video.write_bytes(video.read_bytes()[: size // 2])  # a truncated video
+    assert main(["export", "--data", str(first), "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert "up to date" not in captured.out and "3 episode(s) encoded now" in captured.out
+    assert f"{out} is damaged ({video} is {size // 2} bytes, {size} when it was written): rebuilt" in captured.err
+    assert video.stat().st_size == size
+    assert main(["export", "--data", str(first), "--out", str(out)]) == 0
+    assert "up to date" in capsys.readouterr().out
+
+
+def _layout_file(path: Path, name: str, distractors: list) -> Path:
+    path.write_text(json.dumps({"name": name, "distractors": distractors}))
+    return path
+
+
+def test_a_scene_file_named_like_a_built_in_with_another_layout_never_replaces_its_evaluation(tmp_path):
+    ckpt = make_checkpoint(tmp_path / "ckpt", tiny_config())
+    # A file called distractors with another layout: its default folder is its own, the real one's stays.
+    fake = _layout_file(tmp_path / "distractors.json", "distractors", [{"pos": [-0.3, 0.27]}])
+    argv = ["eval", "--ckpt", str(ckpt), "--episodes", "1", "--seed-start", str(EVAL), "--workers", "1",
+            "--videos", "0", "--ood-log", str(tmp_path / "ood.jsonl")]
+    assert main(argv + ["--scene", "distractors"]) == 0
+    real = ckpt / "eval" / f"distractors_{EVAL}_1" / "summary.json"
+    before = real.read_text()
+    assert main(argv + ["--scene", str(fake)]) == 0
+    assert real.read_text() == before
+    (other,) = [p for p in (ckpt / "eval").iterdir() if p.name.startswith("distractors-")]
+    assert json.loads((other / "summary.json").read_text())["scene"]["distractors"][0]["pos"] == [-0.3, 0.27]
+    # ... and evaluated into the real one's folder, it is refused, not a note and a replaced summary.json
+    with pytest.raises(ValueError, match=re.escape("holds an evaluation of other settings (scene: 'distractors' "
+                                                   "there, 'distractors' here (the same name, another layout))")):
+        evaluate(ckpt, fake, [EVAL], real.parent, videos=0, ood_log=None, progress=False)
+    assert real.read_text() == before
+
+
+def test_the_ood_log_and_the_evaluation_key_know_a_scene_by_its_layout(tmp_path):
+    # The clean layout under another name is clean (logged, and the same evaluation key); a file that only
+    # calls itself clean is not.
+    ckpt = make_checkpoint(tmp_path / "ckpt", tiny_config())
+    log = tmp_path / "ood.jsonl"
+    copy = _layout_file(tmp_path / "mine.json", "mine", [])
+    first = evaluate(ckpt, "clean", [EVAL], tmp_path / "c1", videos=0, ood_log=log, why="test", progress=False)
+    second = evaluate(ckpt, copy, [EVAL], tmp_path / "c2", videos=0, ood_log=log, why="test", progress=False)
+    assert first["settings_key"] == second["settings_key"]
+    named = _layout_file(tmp_path / "clean.json", "clean", [{"pos": [-0.3, 0.27]}])
+    evaluate(ckpt, named, [EVAL], tmp_path / "c3", videos=0, ood_log=log, why="test", progress=False)
+    logged = read_jsonl(log)
+    assert [(r["scene"], r.get("scene_name"), Path(r["out_dir"]).name) for r in logged] == \
+        [("clean", None, "c1"), ("clean", "mine", "c2")]
+
+
+def test_duplicate_keys_in_a_scene_file_are_an_error(tmp_path):
+    # An error naming the key, at the top and in a distractor (JSON would keep the last).
+    for text, key in (('{"name": "a", "name": "b"}', "name"),
+                      ('{"name": "a", "distractors": [{"pos": [-0.3, 0.27], "pos": [0.3, 0.27]}]}', "pos")):
+        (tmp_path / "dup.json").write_text(text)
+        with pytest.raises(ValueError, match=re.escape(f"the key '{key}' is given twice in one object")):
+            load_scene(tmp_path / "dup.json")
+
+
+def _lerobot_export(tmp_path: Path, monkeypatch) -> tuple[Path, Path]:
+    """A small LeRobot export and the training cache folder (CAUSAL_ACT_CACHE) the test uses."""
+    from causal_act.data import lerobot as L
+    from causal_act.data.hdf5 import write_episode
+
+    from test_lerobot_format import _episode
+
+    recording, exported = tmp_path / "rec", tmp_path / "lerobot"
+    for i, steps in enumerate((30, 24)):
+        write_episode(recording / f"episode_{i}.hdf5", _episode(i, steps))
+    L.export_lerobot(recording, exported, progress=False)
+    cache = tmp_path / "cache"
+    monkeypatch.setenv(L.CACHE_ENV, str(cache))
+    return exported, cache
+
+
+def test_a_lerobot_folder_without_info_json_says_so(tmp_path, monkeypatch):
+    from causal_act.data import lerobot as L
+
+    exported, _ = _lerobot_export(tmp_path, monkeypatch)
+    no_info = tmp_path / "no_info"  # a LeRobot folder without meta/info.json
+    shutil.copytree(exported, no_info)
+    (no_info / L.INFO_PATH).unlink()
+    with pytest.raises(DatasetError, match=re.escape(f"{no_info}: no meta/info.json: the folder has a LeRobotDataset")):
+        load_demonstrations(no_info)
+
+
+def test_a_nan_in_a_lerobot_parquet_is_named_there_and_a_bad_cache_is_dropped(tmp_path, monkeypatch):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from causal_act.data import lerobot as L
+
+    exported, cache = _lerobot_export(tmp_path, monkeypatch)
+    nan = tmp_path / "nan"  # a NaN in the parquet frames: named there, and no cache made
+    shutil.copytree(exported, nan)
+    data = nan / L.DATA_PATH.format(chunk_index=0, file_index=0)
+    table = pq.read_table(data)
+    action = table.column(L.ACTION).combine_chunks()
+    values = action.flatten().to_numpy().copy()
+    values[14 * 5 + 2] = np.nan
+    column = pa.FixedSizeListArray.from_arrays(pa.array(values), 14)
+    pq.write_table(table.set_column(table.column_names.index(L.ACTION), L.ACTION, column), data)
+    with pytest.raises(DatasetError, match=re.escape(f"{data}: column 'action' holds 1 non-finite value(s) (NaN or "
+                                                     "Inf), the first at row 5 (episode 0, frame 5), index 2")):
+        load_demonstrations(nan)
+    assert not cache.exists() or not any(p.name.startswith("nan-") for p in cache.iterdir())
+
+    load_demonstrations(exported)  # a cache that does not read back is dropped
+    (made,) = cache.iterdir()
+    with h5py_file(made / "episode_1.hdf5") as f:
+        f["action"][3, 0] = np.inf
+    with pytest.raises(DatasetError, match=re.escape(f"{exported}: its decoded training cache is refused")):
+        load_demonstrations(exported)
+    assert not made.exists()
+    assert len(load_demonstrations(exported).qpos) == 2  # decoded anew
+
+
+def test_an_npz_graph_file_is_named_as_such(tmp_path):
+    from causal_act.policies.causal_act.graph_io import load_graph
+
+    archive = tmp_path / "g.npy"  # an .npz named .npy
+    with open(archive, "wb") as f:
+        np.savez(f, graph=np.ones((2, 2), np.uint8))
+    with pytest.raises(ValueError, match=re.escape(f"graph file {archive} is an .npz archive (of the array(s) "
+                                                   "['graph']), not a .npy array")):
+        load_graph(archive)
+
+
+def test_a_distractor_on_the_sampling_square_is_refused_citing_the_band_checked(tmp_path):
+    scene = tmp_path / "near.json"  # 1 mm inside the band the check refuses (the footprint, not the centres)
+    scene.write_text(json.dumps({"name": "near", "distractors": [{"pos": [0.239, 0.5]}]}))
+    with pytest.raises(ValueError, match=re.escape("its footprint covers x [-0.02, 0.22], y [0.38, 0.62]): this "
+                                                   "distractor's centre must lie outside x (-0.04, 0.24)")):
+        load_scene(scene)
+
+
+def test_another_checkpoints_evaluation_says_whether_weights_or_config_json_differ(tmp_path):
+    ckpt = make_checkpoint(tmp_path / "ckpt", tiny_config())  # the same path and weights, another config.json
+    out = tmp_path / "ev"
+    evaluate(ckpt, "distractors", [EVAL], out, videos=0, ood_log=None, progress=False)
+    model, _, extra = load_checkpoint(ckpt)
+    save_checkpoint(ckpt, model, extra={**extra, "step": 8})
+    with pytest.raises(ValueError, match=re.escape(f"{out} holds the evaluation of another checkpoint: the weights "
+                                                   "are the same but config.json differs (the same path")):
+        evaluate(ckpt, "distractors", [EVAL], out, videos=0, ood_log=None, progress=False)
+
+
+def h5py_file(path: Path):
+    import h5py
+
+    return h5py.File(path, "r+")
