@@ -922,12 +922,13 @@ def test_an_old_checkpoint_that_makes_the_simulation_unstable_fails_the_evaluati
     ood_log = tmp_path / "ood_log.jsonl"
     argv = ["eval", "--ckpt", str(overflow), "--scene", "clean", "--episodes", "2", "--workers", "2",
             "--videos", "2", "--out", str(tmp_path / "ev"), "--ood-log", str(ood_log), "--why", "a test"]
+    capsys.readouterr()
     assert main(argv) == 2
     *bar, err = capsys.readouterr().err.strip().splitlines()  # the progress bar's lines, then one line of error
     notes = [line for line in bar if line.startswith("note: ")]  # an old checkpoint: said once, by the parent
     assert len(notes) == 1 and "saved before the checksums" in notes[0], bar
-    assert all(line.startswith("eval clean:") for line in bar if line not in notes) and "Traceback" not in err, (bar,
-                                                                                                               err)
+    bar = [line for line in bar if line and line not in notes]  # (tqdm's first '\r' follows the note's newline)
+    assert all(line.startswith("eval clean:") for line in bar) and "Traceback" not in err, (bar, err)
     assert re.match(r"causal-act eval: error: seed 30000[01], step \d+: the action holds \d+ non-finite value\(s\) "
                     r"\(NaN or Inf\)", err), err
     assert not (tmp_path / "ev" / "summary.json").exists() and not list(tmp_path.rglob("*.partial.mp4"))

@@ -218,6 +218,19 @@ def evaluation_of_another_checkpoint(folder: Path, ckpt_sha: str, config_sha: st
     return None
 
 
+def scene_identity(scene) -> dict | str:
+    """The scene as an evaluation's settings know it: by its content, not its name. A scene with a built-in
+    scene's content (whatever its file calls it) is that scene's `to_dict()` (the keys of the evaluations written
+    before issue 48, which so still resume), randomized:K its own (a canonical name no file can take); any other
+    scene its `scene_content_key`."""
+    from causal_act.sim.scene import builtin_scene_of, load_scene
+
+    name = builtin_scene_of(scene)
+    if name is not None:
+        return load_scene(name).to_dict()
+    return scene.to_dict() if scene.is_randomized else scene_content_key(scene)
+
+
 def _checkpoint_difference(other: dict, ckpt_dir: Path, ckpt_sha: str, config_sha: str) -> str:
     """What tells the checkpoint of summary `other` from this one: its weights, or its config.json."""
     there = f"{other.get('ckpt')}" if str(other.get("ckpt")) != str(ckpt_dir) else "the same path"
@@ -441,8 +454,7 @@ def evaluate(
 
     # What makes two evaluations the same: resuming only reuses episodes with the same key.
     ckpt_sha, config_sha = policy.weights_sha, policy.config_sha  # the weights and the whole config.json
-    # The scene by its content (`scene_content_key`), not its name.
-    settings = {"ckpt_sha256": ckpt_sha, "ckpt_config_sha256": config_sha, "scene": scene_content_key(scene),
+    settings = {"ckpt_sha256": ckpt_sha, "ckpt_config_sha256": config_sha, "scene": scene_identity(scene),
                 "graph": graph_info and graph_info["sha256"], "query": query, "image_pipeline": pipeline.to_dict()}
     key = settings_key(settings)
 

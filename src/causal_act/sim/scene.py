@@ -9,6 +9,7 @@ to the table.
 from __future__ import annotations
 
 import colorsys
+import dataclasses
 import functools
 import hashlib
 import json
@@ -213,7 +214,7 @@ def scene_tag(spec: "str | Path", scene: Scene | None = None) -> str:
     (randomized:3 -> randomized_3); the name of the loaded `scene` when given (its canonical spelling). Always one
     safe path component (`safe_path_component`): a scene's name comes from a user's file. With `scene` given, a
     tag that is a built-in scene's or randomized:K's but names another content gets its `scene_content_key`'s
-    first 8 digits, so that it never shares that scene's folders."""
+    first 8 digits, so that it never shares that scene's folders (``physical`` aside: a command's flag)."""
     text = str(spec)
     if text.endswith((".json", ".JSON")) or (scene is None and Path(text).is_file()):
         tag = Path(text).stem
@@ -229,8 +230,9 @@ def scene_tag(spec: "str | Path", scene: Scene | None = None) -> str:
                 reference = _randomized_scene("randomized:" + tag.split("_", 1)[1])
             except ValueError:
                 reference = None
-        if reference is not None and scene_content_key(reference) != scene_content_key(scene):
-            tag += "-" + scene_content_key(scene)[:8]
+        layout = dataclasses.replace(scene, physical=False)  # --physical is the command's, not the layout's
+        if reference is not None and scene_content_key(reference) != scene_content_key(layout):
+            tag += "-" + scene_content_key(layout)[:8]
     return tag
 
 
