@@ -40,7 +40,7 @@ from causal_act.evaluation.stats import rate_with_interval
 from causal_act.policies.causal_act.graph_io import as_graph_array, describe_graph
 from causal_act.policies.checkpoint import CONFIG_FILE, MODEL_FILE, load_checkpoint, read_checkpoint_metadata
 from causal_act.seeds import OOD_SCENE, SEED_RANGES, purpose_of
-from causal_act.sim.scene import scene_content_key  # no MuJoCo
+from causal_act.sim.scene import builtin_scene_of, load_scene, scene_content_key  # no MuJoCo
 from causal_act.utils.io import append_jsonl, file_sha256, supersede, write_json_atomic
 from causal_act.utils.provenance import provenance
 from causal_act.utils.workers import TaskRunner
@@ -223,8 +223,6 @@ def scene_identity(scene) -> dict | str:
     scene's content (whatever its file calls it) is that scene's `to_dict()` (the keys of the evaluations written
     before issue 48, which so still resume), randomized:K its own (a canonical name no file can take); any other
     scene its `scene_content_key`."""
-    from causal_act.sim.scene import builtin_scene_of, load_scene
-
     name = builtin_scene_of(scene)
     if name is not None:
         return load_scene(name).to_dict()
