@@ -9,7 +9,7 @@ import warnings
 import numpy as np
 import pytest
 
-from causal_act.evaluation.ledger import log_ood
+from causal_act.evaluation.ledger import held_out_scene, log_ood
 from causal_act.seeds import is_logged_scene, is_test_scene
 from causal_act.sim import constants as C
 from causal_act.sim.assets import transfer_cube_xml
@@ -252,3 +252,9 @@ def test_final_split_is_a_test_scene_logged_like_clean(tmp_path):
     log_ood(log, final, {"scene": final})
     log_ood(log, dev, {"scene": dev})
     assert [r["scene"] for r in read_jsonl(log)] == [final]
+    # by content, not by name: a copy of a final shift under another name is that shift
+    copy = tmp_path / "my-table.json"
+    copy.write_text(json.dumps({**json.loads(builtin_suite_file(final).read_text()), "name": "my-table"}))
+    assert held_out_scene(str(copy)) == final and held_out_scene(dev) is None and held_out_scene("clean") == "clean"
+    log_ood(log, str(copy), {"scene": "my-table"})
+    assert read_jsonl(log)[-1]["scene"] == final and read_jsonl(log)[-1]["scene_name"] == "my-table"

@@ -31,7 +31,13 @@ import numpy as np
 from tqdm import tqdm
 
 from causal_act.data.static_objects import varying_cells
-from causal_act.evaluation.ledger import DEFAULT_OOD_LOG, log_ood, resumed_records, settings_key
+from causal_act.evaluation.ledger import (
+    DEFAULT_OOD_LOG,
+    held_out_scene,
+    log_ood,
+    resumed_records,
+    settings_key,
+)
 from causal_act.evaluation.policy_runner import PolicyRunner
 from causal_act.evaluation.rollout import (
     LoadedPolicy,
@@ -52,7 +58,7 @@ from causal_act.policies.causal_act.graph import (
 )
 from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, load_graph, save_graph
 from causal_act.search.intervention import TargetedInterventionSearch
-from causal_act.seeds import SEED_RANGES, is_test_scene, purpose_of
+from causal_act.seeds import SEED_RANGES, purpose_of
 from causal_act.utils.io import append_jsonl, read_jsonl, write_json_atomic
 from causal_act.utils.provenance import provenance
 
@@ -177,8 +183,8 @@ def run_search(
     if workers < 1:
         raise ValueError(f"workers must be >= 1; got {workers}")
     scene = training_scene(extra) if scene is None else load_scene(scene)
-    if is_test_scene(scene.name) and not allow_test_scene:
-        raise ValueError(f"refusing to search in {scene.name!r}, a test scene: a graph "
+    if (held := held_out_scene(scene)) is not None and not allow_test_scene:  # by content: a copy of clean is clean
+        raise ValueError(f"refusing to search in {held!r}, a test scene: a graph "
                          "chosen there is selected on the test set. Search in the training scene (the default), "
                          "or pass allow_test_scene / --allow-test-scene (logged to the OOD log)")
     search_granularity, to_policy_graph = _search_space(config, granularity)
@@ -218,14 +224,16 @@ def run_search(
                 "graph_granularity": config.graph_granularity, "search_granularity": search_granularity,
                 "feature_shape": list(model.feature_shape()), "query": runner_kwargs,
                 "image_pipeline": pipeline.to_dict(), "search": search.settings()}
+    if keep_varying:  # changes g* (not the trace): a finished search rerun without it would rewrite g* otherwise
+        settings["keep_varying"] = True  # (absent when off, so that the searches written before it still resume)
     _check_or_write_settings(out_dir / CONFIG_FILE, settings)
     if support is not None:
         save_graph(out_dir / SUPPORT_FILE, to_policy_graph(support), meta={
             "granularity": config.graph_granularity, "source": str(within), "kept_fraction": float(support.mean())})
-    if is_test_scene(scene.name) and why == "unspecified":
-        note(f"note: searching in {scene.name!r}, a test scene, without a reason; say why (--why)")
+    if (held := held_out_scene(scene)) is not None and why == "unspecified":
+        note(f"note: searching in {held!r}, a test scene, without a reason; say why (--why)")
     # Logged up front: a killed search has looked at the test scene too.
-    log_ood(ood_log, scene.name, {
+    log_ood(ood_log, scene, {
         "time": datetime.now(timezone.utc).isoformat(timespec="seconds"), "kind": "graph search",
         "ckpt": str(ckpt_dir), "ckpt_sha256": ckpt_sha, "scene": scene.name,
         "seeds": {"first": seeds[0], "last": seeds[-1], "count": n_episodes}, "why": why, "out_dir": str(out_dir),
@@ -446,10 +454,28 @@ def _check_or_write_settings(path: Path, settings: dict) -> None:
         old = json.loads(path.read_text())
         diffs = sorted(k for k in set(old) | set(plain) if old.get(k) != plain.get(k))
         if diffs:
-            raise ValueError(f"{path.parent} holds a search with other settings ({', '.join(diffs)} differ); "
-                             "rerun with the same settings to resume it, or choose another --out")
+            raise ValueError(f"{path.parent} holds a search with other settings ({', '.join(diffs)} differ"
+                             f"{_diff_values(old, plain, diffs)}); rerun with the same settings to resume it, or "
+                             "choose another --out")
     else:
         write_json_atomic(path, plain)
+
+
+def _diff_values(old: dict, new: dict, keys: list[str]) -> str:
+    """': K: X there, Y here; ...' for the differing settings whose values are short (a flag, a rule, a seed);
+    a nested setting (search) is named by its differing fields."""
+    def short(value) -> str:
+        return "absent" if value is None else json.dumps(value)
+
+    parts = []
+    for k in keys:
+        a, b = old.get(k), new.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            parts += [f"{k}.{f}: {short(a.get(f))} there, {short(b.get(f))} here" for f in sorted(set(a) | set(b))
+                      if a.get(f) != b.get(f) and len(short(a.get(f))) + len(short(b.get(f))) < 80]
+        elif len(short(a)) + len(short(b)) < 80:
+            parts.append(f"{k}: {short(a)} there, {short(b)} here")
+    return ": " + "; ".join(parts) if parts else ""
 
 
 def _search_episodes(path: Path, key: str, n: int, graphs_per_iteration: int = 1) -> list[dict]:
