@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from causal_act.cli import evaluate, export, quickstart, search, train
+from causal_act.cli import evaluate, export, quickstart, robust, search, train
 from causal_act.cli.options import (
     NON_NEGATIVE,
     OUT_FOLDER,
@@ -80,6 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_subcommands(sub)
     evaluate.add_subcommands(sub)
     search.add_subcommands(sub)
+    robust.add_subcommands(sub)
     add_reproduce_subcommands(sub)
     return parser
 

@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from causal_act.evaluation.graphs import resolve_graphs
 from causal_act.evaluation.ledger import resumed_records
+from causal_act.evaluation.model_card import RATES_FILE
 from causal_act.evaluation.rollout import (
     EPISODES_FILE,
     VIDEO_DIR,
@@ -47,7 +48,7 @@ TABLE_FILE = "table.md"
 RESULT_FILE = "showcase.json"
 STUDY_TABLE = "table1.json"  # the committed study's Table 1, in results/<preset>/
 STUDY_EXTRAS = "extras.json"  # its rows outside the paper's tables, beside it
-CARD_RATES = "rates.json"  # in a shipped model's folder: its model card's rates
+CARD_RATES = RATES_FILE  # in a shipped model's folder: its model card's rates
 
 
 def showcase_seeds(episodes: int, first: int | None = None) -> list[int]:
@@ -256,8 +257,8 @@ def committed_study(study_dir: Path, method: str) -> dict | None:
 
 
 def card_rates(model: Path) -> dict | None:
-    """The shipped model's own final-seed transfer rates from its rates.json (written with its model card by
-    bench/release_model.py): {"ID": {...}, "OOD": {...}} with rate, wilson95 and episodes; None without one."""
+    """The shipped model's own final-seed transfer rates from its rates.json (written with its model card,
+    `model_card.write_rates`): {"ID": {...}, "OOD": {...}} with rate, wilson95 and episodes; None without one."""
     try:
         evaluations = json.loads((Path(model) / CARD_RATES).read_text())["evaluations"]
     except (OSError, ValueError, KeyError):

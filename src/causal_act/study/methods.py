@@ -207,6 +207,31 @@ def method_by_name(text: str) -> MethodSpec:
     raise ValueError(f"unknown method {text!r}; one of {valid}")
 
 
+@dataclass(frozen=True)
+class Recipe:
+    """The way from demonstrations to a robust policy that the project recommends (`causal-act robust`): a row of
+    the study, whose model is made by the stages the study plans for it (its trainings, fine-tunings and
+    searches, `plan.plan_stages`) and which runs under that row's graph."""
+
+    method: str  # the row's alias
+    summary: str  # one line for the command's help and the model card
+
+    @property
+    def row(self) -> MethodSpec:
+        return method_by_name(self.method)
+
+    @property
+    def model(self) -> ModelSpec:
+        return MODELS[self.row.model]
+
+
+# Issue 27's round-10 configuration, the shipped models/causal-act-cpu (docs/causal_act.md, "The image-site
+# configuration"): ACT; stage 1 on random image-site graphs from it (a quarter of the steps); the wide paired search
+# (3,000 episodes at the default 50 iterations, lcb:1.5); stage 3 on g* with static objects erased (a quarter more).
+RECOMMENDED = Recipe("se", "ACT, then Causal-ACT fine-tuned from it on random image-site graphs, its graph searched "
+                           "(3,000 paired episodes, lcb:1.5), then fine-tuned on g* with static objects erased")
+
+
 CONFIGURATIONS: tuple[Configuration, ...] = tuple(
     Configuration(method_by_name(best), method_by_name(random), method_by_name(full), stem)
     for best, random, full, stem in (("causal", "random", "full", "search_vs_random"),

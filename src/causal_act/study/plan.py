@@ -251,16 +251,19 @@ TRAIN_WALL_OVER_STEPS = 1.13
 
 
 def measure_training_costs(stages: list[Stage], jobs: int, threads: int, steps: int = 4,
-                           log=print) -> list[Stage]:
+                           log=print, only: set[str] | None = None) -> list[Stage]:
     """The stages with every training still to run costed by this machine's own step time: each distinct
     trained configuration's step is timed (`training.speed.step_seconds_side_by_side`: ``jobs`` processes of
     ``threads`` threads at once, as the runner would share the cores, with its OpenMP setting), times the
-    stage's steps and `TRAIN_WALL_OVER_STEPS`. Finished stages and other kinds keep their costs."""
+    stage's steps and `TRAIN_WALL_OVER_STEPS`. Finished stages and other kinds keep their costs. ``only``: the
+    stages to cost (default: those the plan must run, `plan_status`)."""
     from causal_act.training.speed import step_seconds_side_by_side
     from causal_act.training.trainer import resolve_precision
 
-    status = plan_status(stages)
-    todo = [s for s in stages if s.kind == "train" and status[s.name] in TO_RUN]
+    if only is None:
+        status = plan_status(stages)
+        only = {s.name for s in stages if status[s.name] in TO_RUN}
+    todo = [s for s in stages if s.kind == "train" and s.name in only]
     configs: dict[str, tuple] = {}  # key: the resolved policy config (and precision), as JSON
     for s in todo:
         p = s.params

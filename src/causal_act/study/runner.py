@@ -53,14 +53,16 @@ class StudyRun:
         return not self.failed and not self.skipped
 
 
-def execute_stage(stage: dict, threads: int, env: dict[str, str]) -> dict:
-    """Run one stage (in a worker process or here); returns its result with wall time."""
+def execute_stage(stage: dict, threads: int, env: dict[str, str], progress: bool = False) -> dict:
+    """Run one stage (in a worker process or here); returns its result with wall time. ``progress``: the
+    stage's own progress bar (trainings, searches, the release's evaluation)."""
     os.environ.update(env)
     from causal_act.study.stages import EXECUTORS  # in the stage's own process: it imports what it runs
 
     start = time.perf_counter()
     started = _now()
-    result = EXECUTORS[stage["kind"]](stage["params"], threads)
+    run = EXECUTORS[stage["kind"]]
+    result = run(stage["params"], threads, progress=True) if progress else run(stage["params"], threads)
     return {"stage": stage["name"], "kind": stage["kind"], "params": stage["params"], "result": result,
             "wall_seconds": round(time.perf_counter() - start, 2), "started": started, "finished": _now(),
             "threads": threads, "env": env}
@@ -130,7 +132,7 @@ def run_stages(todo: list[Stage], jobs: int = 1, pool: str = "process", gpus: tu
                 report.skipped.append(dependent.name)
                 log(f"[{_clock()}] skip {dependent.name} (needs {stage.name})")
             return
-        write_json_atomic(stage.result, {**record, "jobs": jobs, "commit": git_commit(), "machine": machine_info()})
+        write_stage_result(stage, record, jobs)
         report.ran.append(stage.name)
         log(f"[{_clock()}] done {stage.name} in {format_duration(record['wall_seconds'])} "
             f"({len(settled)}/{len(names)})")
@@ -179,6 +181,11 @@ def run_stages(todo: list[Stage], jobs: int = 1, pool: str = "process", gpus: tu
             executor.shutdown(wait=True, cancel_futures=True)
     report.wall_seconds = round(time.perf_counter() - wall_start, 2)
     return report
+
+
+def write_stage_result(stage: Stage, record: dict, jobs: int = 1) -> None:
+    """OUT/stages/NAME.json, whose presence makes the stage done: `execute_stage`'s record with provenance."""
+    write_json_atomic(stage.result, {**record, "jobs": jobs, "commit": git_commit(), "machine": machine_info()})
 
 
 def write_study_json(cfg: StudyConfig, session: dict) -> dict:

@@ -14,7 +14,7 @@ from pathlib import Path
 from causal_act.policies.factory import policy_config, policy_config_class
 from causal_act.training.presets import schedule_preset
 
-KINDS = ("record", "train", "search", "eval", "tables", "graph", "suite")
+KINDS = ("record", "train", "search", "eval", "tables", "graph", "suite", "release")  # release: `causal-act robust`
 REPORT_KINDS = ("tables", "suite")  # what the plan works backwards from: the study's reports, rebuilt every run
 STAGES_DIR = "stages"  # OUT/stages/NAME.json: a stage's result, its presence = done
 

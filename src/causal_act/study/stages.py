@@ -1,7 +1,9 @@
 """What each kind of stage does: thin calls of the project's own recorder, trainer, search and evaluation.
 
 Each executor takes the stage's parameters and a CPU thread budget and returns its small result (the runner
-adds wall time and provenance and writes it to OUT/stages/). Big outputs go under WORK; the small ones a
+adds wall time and provenance and writes it to OUT/stages/); those that have one show their own progress bar
+with ``progress=True`` (`causal-act robust`, which also gives a budget of 0: what the machine gives, chosen by
+the trainer and `allowed_workers`). Big outputs go under WORK; the small ones a
 table or a later session needs (graphs, evaluation summaries, the OOD log) go under OUT.
 """
 
@@ -28,12 +30,13 @@ from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, load_graph,
 from causal_act.policies.checkpoint import MODEL_FILE
 from causal_act.policies.factory import policy_config
 from causal_act.search.run import CONFIG_FILE as SEARCH_CONFIG_FILE
-from causal_act.search.run import run_search
+from causal_act.search.run import FIT_FILE, SUMMARY_FILE, VIEW_FILE, run_search
 from causal_act.study.stage import run_trained_config, with_new_field_defaults
 from causal_act.study.suite_report import write_suite
 from causal_act.study.tables import write_tables
 from causal_act.training import trainer  # the module: a test replaces trainer.train
 from causal_act.training.resume import ResumeMismatch
+from causal_act.utils.cpu_share import allowed_workers
 from causal_act.utils.io import atomic_path, recover_dir, supersede, write_json_atomic
 
 RATES = ("touched", "lifted", "transferred")
@@ -51,7 +54,7 @@ def run_record(p: dict, threads: int) -> dict:
     return asdict(summary)
 
 
-def run_train(p: dict, threads: int) -> dict:
+def run_train(p: dict, threads: int, progress: bool = False) -> dict:
     run = Path(p["run"])
     overrides, planned = dict(p["overrides"]), p.get("policy_config")
     if p.get("anchor_graph"):  # known only now: the g* its search found
@@ -63,23 +66,23 @@ def run_train(p: dict, threads: int) -> dict:
     resume = (run / "last" / "config.json").exists()  # a killed (or finished) run continues from RUN/last
     cfg = trainer.TrainConfig(data=Path(p["data"]), out=run, policy=p["policy"], preset=p["preset"], seed=p["seed"],
                               overrides=overrides, steps=p["steps"], precision=p.get("precision", "auto"),
-                              threads=max(1, threads), resume=resume, init_from=p.get("init_from"))
+                              threads=threads or None, resume=resume, init_from=p.get("init_from"))
     try:
-        summary = trainer.train(cfg, progress=False)
+        summary = trainer.train(cfg, progress=progress)
     except ResumeMismatch:  # RUN trained on other data (the study's --episodes changed): train anew, keep it beside
         supersede(run)
         resume = False
-        summary = trainer.train(replace(cfg, resume=False), progress=False)
+        summary = trainer.train(replace(cfg, resume=False), progress=progress)
     return {**summary, "resumed": resume, "run": str(run)}
 
 
-def run_search_stage(p: dict, threads: int) -> dict:
+def run_search_stage(p: dict, threads: int, progress: bool = False) -> dict:
     _set_threads(threads)
     run = Path(p["run"])
     _supersede_search_of_another_model(Path(p["search_dir"]), run)
     summary = run_search(run, iterations=p["iterations"], seed_start=p["seed_start"], out_dir=p["search_dir"],
-                         ood_log=p["ood_log"], why="study graph search (training scene)", progress=False,
-                         workers=max(1, threads), **p.get("search_options", {}))
+                         ood_log=p["ood_log"], why="study graph search (training scene)", progress=progress,
+                         workers=threads or allowed_workers(), **p.get("search_options", {}))
     graph = Path(p["graph"])  # the committed copy under OUT/graphs, which evaluations read
     _copy_graph(Path(summary["best_graph"]), graph)
     # The pictures, committed too: what g* looks like, and (searches that have them) the fit and the policy's view.
@@ -162,9 +165,40 @@ def run_suite_stage(p: dict, threads: int) -> dict:
     return write_suite(Path(p["out"]), p["cells"])
 
 
-EXECUTORS: dict[str, Callable[[dict, int], dict]] = {
+def run_release_stage(p: dict, threads: int, progress: bool = False) -> dict:
+    """A trained model as a normal checkpoint folder (`causal-act robust`'s OUT/policy): RUN/best's files, the
+    searched g* as graph_best.npy with its sidecar, the search's summary and pictures; evaluated under g* on
+    development seeds of the training scene (never a test scene; the evaluation resumes), with its model card
+    (README.md, named after the folder OUT/policy is in) and rates.json (`evaluation.model_card`)."""
+    from causal_act.evaluation.model_card import README_FILE, model_card, write_rates
+
+    _set_threads(threads or 1)
+    run, dest = Path(p["run"]), Path(p["out"])
+    dest.mkdir(parents=True, exist_ok=True)
+    for name in ("config.json", MODEL_FILE):
+        _copy_file(run / "best" / name, dest / name)
+    _copy_graph(Path(p["graph_file"]), dest / BEST_GRAPH_FILE)
+    for name in (SUMMARY_FILE, FIT_FILE, VIEW_FILE):
+        if (Path(p["search_dir"]) / name).is_file():
+            _copy_file(Path(p["search_dir"]) / name, dest / name)
+    policy = load_policy(dest)
+    supersede_evaluation_of_another_checkpoint(Path(p["eval_dir"]), policy.ckpt_dir)
+    first, last = p["seeds"]
+    summaries, _ = evaluate_graphs(policy, p["scene"], range(first, last + 1), p["eval_dir"],
+                                   resolve_graphs("best", policy), workers=threads or allowed_workers(), videos=0,
+                                   ood_log=p["ood_log"], why="model card (development seeds)", progress=progress)
+    results = [(p["label"], summaries[0])]
+    write_rates(dest, results)  # first: the card's file table lists it
+    card = model_card(dest.resolve().parent.name, run, dest, results, graph=True, notes=p.get("notes", ()),
+                      location=str(dest))
+    with atomic_path(dest / README_FILE) as tmp:
+        tmp.write_text(card)
+    return {"policy": str(dest), **{k: summaries[0][k]["rate"] for k in RATES}, "episodes": summaries[0]["n"]}
+
+
+EXECUTORS: dict[str, Callable[..., dict]] = {  # (params, threads[, progress=...]) -> result
     "record": run_record, "train": run_train, "search": run_search_stage, "eval": run_eval,
-    "tables": run_tables_stage, "graph": run_graph_stage, "suite": run_suite_stage,
+    "tables": run_tables_stage, "graph": run_graph_stage, "suite": run_suite_stage, "release": run_release_stage,
 }
 
 
@@ -206,6 +240,14 @@ def _copy_graph(src: Path, dst: Path) -> None:
             continue
         with atomic_path(b) as tmp:
             shutil.copyfile(a, tmp)
+
+
+def _copy_file(src: Path, dst: Path) -> None:
+    """A file copied atomically (skipped when already identical)."""
+    if dst.exists() and dst.read_bytes() == src.read_bytes():
+        return
+    with atomic_path(dst) as tmp:
+        shutil.copyfile(src, tmp)
 
 
 def _set_threads(threads: int) -> None:
