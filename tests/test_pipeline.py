@@ -113,7 +113,9 @@ def test_the_dry_run_estimates_every_stage_from_the_timed_steps_and_writes_nothi
     assert list(lines) == STAGES and all(line.endswith("to run") for line in lines.values())
     assert "act 12000 steps" in lines["train-act_s0"]  # the preset's, at the default sizes: the real recipe
     assert "750 iterations x 4 graphs = 3000 episodes" in lines["search-causal_wide_s0"]
-    assert "trainings timed on this machine now" in printed and "x ACT's training alone" in printed
+    assert "timed on this machine now" in printed and "an episode: " in printed and "x ACT's training alone" in printed
+    # The trainings by the timed step (x the trainer's overheads), the rollouts by the timed episode.
+    assert " 113 min  to run" in lines["train-act_s0"]  # 0.5 s x 12,000 steps x 1.13 (TRAIN_WALL_OVER_STEPS)
     assert not (out / "robust.json").exists() and not (out / "stages").exists()
 
 

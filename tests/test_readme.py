@@ -58,7 +58,8 @@ def drop_option(argv: list[str], name: str) -> list[str]:
 
 def tiny(argv: list[str]) -> list[str]:
     """The same command at a test's size: 2 demonstrations at 48 x 64, 2 training steps of a tiny model,
-    a 2-iteration search, 1 evaluation episode; one process and thread each."""
+    a 2-iteration search (`robust`: 1 of 4 graphs, 1 card episode), 1 evaluation episode; one process and thread
+    each."""
     command = argv[0]
     if command == "record":
         if "--preset" in argv:  # the preset's size, made tiny the way a tiny study does it
@@ -72,6 +73,12 @@ def tiny(argv: list[str]) -> list[str]:
         for key, value in TINY.items():
             argv += ["--set", f"{key}={json.dumps(value)}"]
         return argv
+    if command == "robust":  # every training tiny, one search iteration (of the recipe's 4 graphs), one card episode
+        argv = set_option(set_option(argv, "--steps", "2"), "--search-iterations", "1")
+        argv = set_option(set_option(set_option(argv, "--card-episodes", "1"), "--threads", "1"), "--no-timing")
+        for key, value in TINY.items():
+            argv += ["--set", f"{key}={json.dumps(value)}"]
+        return argv
     if command == "search":
         return set_option(set_option(argv, "--iterations", "2"), "--workers", "1")
     if command == "eval":
@@ -81,8 +88,7 @@ def tiny(argv: list[str]) -> list[str]:
 
 def test_walkthrough_has_the_stages_in_order():
     commands = [argv[0] for argv, _ in walkthrough()]
-    assert commands[:3] == ["record", "train", "search"] and set(commands[3:]) == {"eval"}, commands
-    assert len(commands) == 5
+    assert commands == ["record", "robust", "eval"], commands  # the demonstrations, one command, the OOD test
 
 
 def test_readme_walkthrough_runs_and_its_paths_chain(tmp_path, monkeypatch):

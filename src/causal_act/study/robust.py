@@ -18,6 +18,8 @@ import json
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
+
 from causal_act.presets import get_preset
 from causal_act.seeds import ID_SCENE, SEED_RANGES
 from causal_act.study.config import StudyConfig
@@ -86,22 +88,22 @@ class RobustConfig:
                 "recipe": self.recipe.method}
 
 
-def count_demonstrations(data: Path) -> int:
-    """The episodes of a dataset folder (HDF5 or LeRobotDataset v3), as the trainer reads them."""
+def read_demonstrations(data: Path):
+    """The demonstrations of a dataset folder (HDF5 or LeRobotDataset v3), as the trainer reads them."""
     from causal_act.data.training_set import load_demonstrations  # torch: only when planned
 
     if not Path(data).is_dir():
         raise FileNotFoundError(f"--data {data}: no such folder (record it with `causal-act record`)")
-    n = len(load_demonstrations(data, in_memory=False))
-    if n < 2:
-        raise ValueError(f"--data {data}: {n} episode(s); training needs at least 2 (one to validate on)")
-    return n
+    demos = load_demonstrations(data, in_memory=False)
+    if len(demos) < 2:
+        raise ValueError(f"--data {data}: {len(demos)} episode(s); training needs at least 2 (one to validate on)")
+    return demos
 
 
 def plan_robust(cfg: RobustConfig, episodes: int | None = None) -> list[Stage]:
     """The recipe's stages in order: the study's stages that make its model (for ``cfg.seed``, on ``cfg.data``),
     then the release of OUT/policy."""
-    episodes = count_demonstrations(cfg.data) if episodes is None else episodes
+    episodes = len(read_demonstrations(cfg.data)) if episodes is None else episodes
     row, model = cfg.recipe.row, cfg.recipe.model
     by_name = {s.name: s for s in plan_stages(cfg.study(episodes))}
     target = f"train-{model_name(model.key, cfg.seed)}"
@@ -118,12 +120,11 @@ def plan_robust(cfg: RobustConfig, episodes: int | None = None) -> list[Stage]:
     for name in needed:
         s = by_name[name]
         params = {**s.params, "data": str(cfg.data)} if "data" in s.params else dict(s.params)
-        if s.kind == "search":  # its graphs of an iteration run side by side, one a rollout worker
+        if s.kind == "search":
             params["iterations"] = cfg.search_iterations or params["iterations"]
-            per = (params.get("search_options") or {}).get("graphs_per_iteration", 1)
-            s = replace(s, cost_s=round(EPISODE_SECONDS[cfg.preset] * params["iterations"] * per
-                                        / min(per, cfg.workers()), 1))
-        stages.append(replace(s, params=params, deps=tuple(d for d in s.deps if d in needed)))
+        s = replace(s, params=params, deps=tuple(d for d in s.deps if d in needed))
+        stages.append(replace(s, cost_s=rollout_cost(s, EPISODE_SECONDS[cfg.preset], cfg.workers()))
+                      if s.kind == "search" else s)
     search = next(s for s in stages if s.name == f"search-{model_name(search_model(model.key), cfg.seed)}")
     first = SEED_RANGES["dev"][0]
     policy = cfg.out / POLICY_DIR
@@ -134,11 +135,56 @@ def plan_robust(cfg: RobustConfig, episodes: int | None = None) -> list[Stage]:
                "ood_log": str(cfg.out / OOD_LOG_FILE),
                "notes": [f"made by `causal-act robust --preset {cfg.preset} --seed {cfg.seed}`: {cfg.recipe.summary} "
                          f"(the study's row {row.name!r}, docs/causal_act.md); SOURCE is its stage 1"]}
-    stages.append(Stage(RELEASE_STAGE, "release", release, deps=(target, search.name),
-                        cost_s=round(EPISODE_SECONDS[cfg.preset] * cfg.card_episodes / cfg.workers(), 1),
-                        outputs=tuple(str(policy / f) for f in ("model.safetensors", "graph_best.npy", "README.md")),
-                        result=str(cfg.out / STAGES_DIR / f"{RELEASE_STAGE}.json")))
-    return stages
+    card = Stage(RELEASE_STAGE, "release", release, deps=(target, search.name),
+                 outputs=tuple(str(policy / f) for f in ("model.safetensors", "graph_best.npy", "README.md")),
+                 result=str(cfg.out / STAGES_DIR / f"{RELEASE_STAGE}.json"))
+    return stages + [replace(card, cost_s=rollout_cost(card, EPISODE_SECONDS[cfg.preset], cfg.workers()))]
+
+
+def rollout_episodes(stage: Stage) -> tuple[int, int]:
+    """(episodes, how many of them can run at once) of a search or a card's evaluation: a search runs an
+    iteration's graphs side by side, one a rollout worker; an evaluation its episodes."""
+    p = stage.params
+    if stage.kind == "search":
+        per = (p.get("search_options") or {}).get("graphs_per_iteration", 1)
+        return p["iterations"] * per, per
+    first, last = p["seeds"]
+    return last - first + 1, last - first + 1
+
+
+def rollout_cost(stage: Stage, episode_seconds: float, workers: int) -> float:
+    episodes, at_once = rollout_episodes(stage)
+    return round(episode_seconds * episodes / max(1, min(at_once, workers)), 1)
+
+
+def time_episode(demos, stages: list[Stage], preset: str, seed: int) -> float:
+    """Seconds of one rollout of the recipe's final model on this machine, as a one-thread worker runs it: an
+    episode of the training scene (always its full length) by a fresh model of that configuration, after one
+    untimed episode (the renderer's start)."""
+    import torch
+
+    from causal_act.evaluation.policy_runner import PolicyRunner
+    from causal_act.evaluation.rollout import make_env, run_episode
+    from causal_act.policies.factory import policy_config
+    from causal_act.sim.env import ImagePipeline
+    from causal_act.training.speed import build_for_timing
+
+    final = [s for s in stages if s.kind == "train"][-1].params
+    config = policy_config(final["policy"], preset, final["overrides"])
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        model = build_for_timing(final["policy"], config, channels_last=False, seed=seed).eval()
+        graph = np.ones(config.graph_shape(), np.float32) if getattr(model, "takes_graph", False) else None
+        runner = PolicyRunner(model, graph=graph)
+        env = make_env(ID_SCENE, ImagePipeline.from_dict(demos.image_pipeline or {}))
+        try:
+            with torch.no_grad():
+                return min(run_episode(env, runner, seed=SEED_RANGES["dev"][0] + i)["seconds"] for i in range(2))
+        finally:
+            env.close()
+    finally:
+        torch.set_num_threads(threads)
 
 
 def describe(stage: Stage, train_steps: int) -> str:
@@ -267,15 +313,20 @@ def run_robust(cfg: RobustConfig, timing: bool = True, dry_run: bool = False, lo
     from causal_act.study.runner import execute_stage, write_stage_result  # torch: only when run
     from causal_act.utils.cpu_share import initial_thread_choice
 
-    episodes = count_demonstrations(cfg.data)
+    demos = read_demonstrations(cfg.data)
+    episodes = len(demos)
     check_settings(cfg, episodes, write=not dry_run)
     stages = plan_robust(cfg, episodes)
     status = stage_status(stages)
     threads = cfg.threads or initial_thread_choice().threads
-    basis = "trainings from the preset's record, rollouts from its episode time"
-    if timing and any(status[s.name] != DONE for s in stages if s.kind == "train"):
+    basis = "from the preset's record: its training step and episode times"
+    if timing and any(status[s.name] != DONE for s in stages):
         stages = timed(stages, status, threads, log=log)
-        basis = f"trainings timed on this machine now at {threads} thread(s), rollouts from the preset's record"
+        episode_s = time_episode(demos, stages, cfg.preset, cfg.seed)
+        log(f"  an episode: {episode_s:.2f} s (one thread; {cfg.workers()} rollout worker(s))")
+        stages = [replace(s, cost_s=rollout_cost(s, episode_s, cfg.workers())) if s.kind in ("search", "release")
+                  and status[s.name] != DONE else s for s in stages]
+        basis = f"timed on this machine now: training steps at {threads} thread(s), an episode"
     seconds = estimate(stages, status)
     train_steps = cfg.study(episodes).train_steps()
     log(format_robust_plan(stages, status, seconds, basis, train_steps))
