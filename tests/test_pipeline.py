@@ -65,6 +65,12 @@ def test_robust_makes_a_policy_with_its_graph_and_card_resumes_and_refuses_other
     for name in STAGES:
         record = json.loads((out / "stages" / f"{name}.json").read_text())
         assert record["wall_seconds"] > 0 and record["estimated_s"] > 0
+    # robust.json: the settings, and each session's stage times, the whole way against ACT's training.
+    session = json.loads((out / "robust.json").read_text())["sessions"][-1]
+    assert session["ran"] == STAGES and set(session["stage_seconds"]) == set(STAGES)
+    assert session["over_act_training"] == pytest.approx(session["total_seconds"] / session["act_training_seconds"],
+                                                         rel=1e-2)
+    assert "--steps 4 --search-iterations 1 --card-episodes 1" in card  # the card says how it was made
     # A normal checkpoint folder with its graph.
     assert main(["eval", "--ckpt", str(policy), "--graph", "best", "--scene", "distractors", "--episodes", "1",
                  "--workers", "1", "--videos", "0"]) == 0
@@ -117,6 +123,14 @@ def test_the_dry_run_estimates_every_stage_from_the_timed_steps_and_writes_nothi
     # The trainings by the timed step (x the trainer's overheads), the rollouts by the timed episode.
     assert " 113 min  to run" in lines["train-act_s0"]  # 0.5 s x 12,000 steps x 1.13 (TRAIN_WALL_OVER_STEPS)
     assert not (out / "robust.json").exists() and not (out / "stages").exists()
+
+
+def test_demonstrations_of_another_scene_are_refused(demos, tmp_path, capsys, monkeypatch):
+    from causal_act.data.training_set import Demonstrations
+
+    monkeypatch.setattr(Demonstrations, "scene", property(lambda self: {"name": "clean"}))  # as if recorded there
+    assert robust(demos, tmp_path / "out") == 2
+    assert "demonstrations of scene 'clean'; the recipe trains on 'distractors'" in capsys.readouterr().err
 
 
 def test_its_stages_are_the_studys_for_the_recommended_row(demos, tmp_path):

@@ -15,7 +15,9 @@ stages already run here took against their estimates.
 from __future__ import annotations
 
 import json
+import shlex
 from dataclasses import asdict, dataclass, field, replace
+from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +30,7 @@ from causal_act.study.methods import RECOMMENDED, Recipe, search_model
 from causal_act.study.plan import OOD_LOG_FILE, measure_training_costs, model_name, plan_stages
 from causal_act.study.stage import STAGES_DIR, Stage
 from causal_act.utils.io import supersede, write_json_atomic
+from causal_act.utils.provenance import git_commit, machine_info
 
 SETTINGS_FILE = "robust.json"
 POLICY_DIR = "policy"
@@ -74,6 +77,19 @@ class RobustConfig:
                            episodes=episodes, eval_episodes=1, steps=self.steps, methods=(self.recipe.row.name,),
                            overrides=dict(self.overrides))
 
+    def command(self) -> list[str]:
+        """The `causal-act robust` command of these settings (DATA and OUT for the folders)."""
+        argv = ["causal-act", "robust", "--data", "DATA", "--out", "OUT", "--preset", self.preset,
+                "--seed", str(self.seed)]
+        for name in ("steps", "search_iterations"):
+            if getattr(self, name) is not None:
+                argv += [OPTION[name], str(getattr(self, name))]
+        if self.card_episodes != DEFAULT_CARD_EPISODES:
+            argv += ["--card-episodes", str(self.card_episodes)]
+        for key, value in self.overrides.items():
+            argv += ["--set", f"{key}={json.dumps(value)}"]
+        return argv
+
     def workers(self) -> int:
         """Rollout processes of the search and the card's evaluation."""
         from causal_act.utils.cpu_share import allowed_workers
@@ -88,8 +104,9 @@ class RobustConfig:
                 "recipe": self.recipe.method}
 
 
-def read_demonstrations(data: Path):
-    """The demonstrations of a dataset folder (HDF5 or LeRobotDataset v3), as the trainer reads them."""
+def read_demonstrations(data: Path, scene: str = ID_SCENE):
+    """The demonstrations of a dataset folder (HDF5 or LeRobotDataset v3), as the trainer reads them; they must
+    be of ``scene`` (the recipe's training scene, where it was chosen and where its card is measured)."""
     from causal_act.data.training_set import load_demonstrations  # torch: only when planned
 
     if not Path(data).is_dir():
@@ -97,14 +114,18 @@ def read_demonstrations(data: Path):
     demos = load_demonstrations(data, in_memory=False)
     if len(demos) < 2:
         raise ValueError(f"--data {data}: {len(demos)} episode(s); training needs at least 2 (one to validate on)")
+    recorded_in = (demos.scene or {}).get("name")
+    if recorded_in != scene:
+        raise ValueError(f"--data {data}: demonstrations of scene {recorded_in!r}; the recipe trains on {scene!r} "
+                         f"(`causal-act record --scene {scene} --preset PRESET`)")
     return demos
 
 
 def plan_robust(cfg: RobustConfig, episodes: int | None = None) -> list[Stage]:
     """The recipe's stages in order: the study's stages that make its model (for ``cfg.seed``, on ``cfg.data``),
     then the release of OUT/policy."""
-    episodes = len(read_demonstrations(cfg.data)) if episodes is None else episodes
     row, model = cfg.recipe.row, cfg.recipe.model
+    episodes = len(read_demonstrations(cfg.data, model.scene)) if episodes is None else episodes
     by_name = {s.name: s for s in plan_stages(cfg.study(episodes))}
     target = f"train-{model_name(model.key, cfg.seed)}"
     needed: list[str] = []
@@ -130,11 +151,11 @@ def plan_robust(cfg: RobustConfig, episodes: int | None = None) -> list[Stage]:
     policy = cfg.out / POLICY_DIR
     release = {"model": model_name(model.key, cfg.seed), "run": by_name[target].params["run"],
                "graph_file": search.params["graph"], "search_dir": search.params["search_dir"], "out": str(policy),
-               "scene": ID_SCENE, "seeds": [first, first + cfg.card_episodes - 1],
+               "scene": model.scene, "seeds": [first, first + cfg.card_episodes - 1],
                "label": "development, training scene", "eval_dir": str(cfg.out / CARD_EVAL_DIR),
                "ood_log": str(cfg.out / OOD_LOG_FILE),
-               "notes": [f"made by `causal-act robust --preset {cfg.preset} --seed {cfg.seed}`: {cfg.recipe.summary} "
-                         f"(the study's row {row.name!r}, docs/causal_act.md); SOURCE is its stage 1"]}
+               "notes": [f"made by `{shlex.join(cfg.command())}`: {cfg.recipe.summary} (the study's row "
+                         f"{row.name!r}, docs/causal_act.md); SOURCE is its stage 1"]}
     card = Stage(RELEASE_STAGE, "release", release, deps=(target, search.name),
                  outputs=tuple(str(policy / f) for f in ("model.safetensors", "graph_best.npy", "README.md")),
                  result=str(cfg.out / STAGES_DIR / f"{RELEASE_STAGE}.json"))
@@ -177,7 +198,7 @@ def time_episode(demos, stages: list[Stage], preset: str, seed: int) -> float:
         model = build_for_timing(final["policy"], config, channels_last=False, seed=seed).eval()
         graph = np.ones(config.graph_shape(), np.float32) if getattr(model, "takes_graph", False) else None
         runner = PolicyRunner(model, graph=graph)
-        env = make_env(ID_SCENE, ImagePipeline.from_dict(demos.image_pipeline or {}))
+        env = make_env(demos.scene["name"], ImagePipeline.from_dict(demos.image_pipeline or {}))
         try:
             with torch.no_grad():
                 return min(run_episode(env, runner, seed=SEED_RANGES["dev"][0] + i)["seconds"] for i in range(2))
@@ -313,7 +334,7 @@ def run_robust(cfg: RobustConfig, timing: bool = True, dry_run: bool = False, lo
     from causal_act.study.runner import execute_stage, write_stage_result  # torch: only when run
     from causal_act.utils.cpu_share import initial_thread_choice
 
-    demos = read_demonstrations(cfg.data)
+    demos = read_demonstrations(cfg.data, cfg.recipe.model.scene)
     episodes = len(demos)
     check_settings(cfg, episodes, write=not dry_run)
     stages = plan_robust(cfg, episodes)
@@ -334,6 +355,7 @@ def run_robust(cfg: RobustConfig, timing: bool = True, dry_run: bool = False, lo
               "policy": str(cfg.out / POLICY_DIR), "seconds": seconds}
     if dry_run:
         return report
+    started = _now()
     for i, s in enumerate(stages, 1):
         if status[s.name] == DONE:
             continue
@@ -355,5 +377,20 @@ def run_robust(cfg: RobustConfig, timing: bool = True, dry_run: bool = False, lo
     log(f"{cfg.out / POLICY_DIR}: the policy, its graph (graph_best.npy) and model card (README.md); the whole way "
         f"{format_duration(total)} of stage time, {total / act:.1f}x ACT's training ({format_duration(act)})")
     report["seconds"] = seconds
+    _add_session(cfg.out / SETTINGS_FILE, {
+        "started": started, "finished": _now(), "ran": report["ran"], "stage_seconds": seconds,
+        "total_seconds": round(total, 1), "act_training_seconds": act, "over_act_training": round(total / act, 3),
+        "machine": machine_info(), "commit": git_commit()})
     return report
+
+
+def _add_session(path: Path, session: dict) -> None:
+    """robust.json keeps one entry a run: what it ran, every stage's time (a finished one's measured), the
+    whole way against ACT's training, on which machine."""
+    doc = json.loads(path.read_text())
+    write_json_atomic(path, {**doc, "sessions": [*doc.get("sessions", []), session]})
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
