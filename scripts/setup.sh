@@ -27,5 +27,8 @@ if [ ! -x .venv/bin/python ]; then
   "$PYTHON" -m venv .venv
 fi
 .venv/bin/python -m pip install --quiet --upgrade pip
-.venv/bin/python -m pip install --quiet -e ".[test]"
+# The package asks for torch and torchvision ranges (it installs beside LeRobot's torch); this set-up installs the
+# exact releases whose wheels lie on this machine's disk, the versions the repository's results were made with.
+TORCH_PINS=("torch==2.14.1" "torchvision==0.29.1")
+.venv/bin/python -m pip install --quiet -e ".[test]" "${TORCH_PINS[@]}"
 .venv/bin/python -c "import causal_act, mujoco, torch; print('causal-act', causal_act.__version__, '| mujoco', mujoco.__version__, '| torch', torch.__version__)"
