@@ -37,6 +37,7 @@ from tqdm import tqdm
 from causal_act.evaluation.ledger import DEFAULT_OOD_LOG, log_ood, resumed_records, settings_key
 from causal_act.evaluation.policy_runner import PolicyRunner
 from causal_act.evaluation.stats import rate_with_interval
+from causal_act.interop import is_lerobot_policy, is_onnx, load_any
 from causal_act.policies.causal_act.graph_io import as_graph_array, describe_graph
 from causal_act.policies.checkpoint import CONFIG_FILE, MODEL_FILE, load_checkpoint, read_checkpoint_metadata
 from causal_act.seeds import OOD_SCENE, SEED_RANGES, purpose_of
@@ -61,7 +62,7 @@ def note(message: str) -> None:
 def resolve_checkpoint(path: str | Path) -> Path:
     """A checkpoint directory, or a run folder (whose best/ checkpoint is used)."""
     path = Path(path)
-    if (path / CONFIG_FILE).exists() or (path / MODEL_FILE).exists():
+    if (path / CONFIG_FILE).exists() or (path / MODEL_FILE).exists() or (is_onnx(path) and path.is_file()):
         return path
     if (path / "best").is_dir():
         return path / "best"
@@ -77,6 +78,8 @@ def run_folder(ckpt: str | Path) -> Path:
     """Where a checkpoint's default outputs go: the run folder RUN for RUN, RUN/best or RUN/last; else the
     checkpoint directory itself."""
     ckpt = Path(ckpt)
+    if is_onnx(ckpt):  # an exported file: a folder beside it, named after it
+        return ckpt.with_name(f"{ckpt.stem}-onnx")
     return ckpt.parent if ckpt.name in ("best", "last") else ckpt
 
 
@@ -166,7 +169,21 @@ def make_env(scene, pipeline):
 def checkpoint_identity(ckpt_dir: Path) -> tuple[str, str]:
     """(weights hash, config hash) of a checkpoint: the SHA-256 of model.safetensors and a settings key of the
     whole config.json (normalization and extra included), so that no change of either resumes old episodes."""
-    return file_sha256(ckpt_dir / MODEL_FILE)[:16], settings_key(read_checkpoint_metadata(ckpt_dir))
+    if is_onnx(ckpt_dir):  # the whole file is the model; its metadata holds the config
+        from causal_act.interop.onnx import read_onnx_metadata
+
+        return file_sha256(ckpt_dir)[:16], settings_key(read_onnx_metadata(ckpt_dir))
+    meta = json.loads((ckpt_dir / CONFIG_FILE).read_text()) if is_lerobot_policy(ckpt_dir) \
+        else read_checkpoint_metadata(ckpt_dir)
+    return file_sha256(ckpt_dir / MODEL_FILE)[:16], settings_key(meta)
+
+
+def load_model(path: str | Path):
+    """(model, config, extra) of one of our checkpoints, or of an ONNX export or a LeRobot plugin folder
+    (`causal_act.interop.load_any`)."""
+    if is_onnx(path) or is_lerobot_policy(path):
+        return load_any(path)
+    return load_checkpoint(path)
 
 
 @dataclass(frozen=True)
@@ -199,7 +216,7 @@ def load_policy(ckpt: "str | Path | LoadedPolicy") -> LoadedPolicy:
     if isinstance(ckpt, LoadedPolicy):
         return ckpt
     ckpt_dir = resolve_checkpoint(ckpt)
-    model, config, extra = load_checkpoint(ckpt_dir)  # fails early, with the file named, on a bad checkpoint
+    model, config, extra = load_model(ckpt_dir)  # fails early, with the file named, on a bad checkpoint
     weights_sha, config_sha = checkpoint_identity(ckpt_dir)
     return LoadedPolicy(ckpt_dir, model, config, extra, weights_sha, config_sha)
 
@@ -293,7 +310,7 @@ def init_worker(policy: "str | LoadedPolicy", scene, pipeline_dict: dict, runner
 
     if threads:
         torch.set_num_threads(threads)  # workers share the cores; oversubscribed threads stall every op
-    model = policy.model if isinstance(policy, LoadedPolicy) else load_checkpoint(policy)[0]
+    model = policy.model if isinstance(policy, LoadedPolicy) else load_model(policy)[0]
     close_worker()
     _WORKER.update(model=model, runner_kwargs=runner_kwargs,
                    runner=PolicyRunner(model, graph=graph, **runner_kwargs),
