@@ -52,7 +52,8 @@ OOD_LOG = ROOT / "bench" / "results" / "lerobot_plugin_ood_log.jsonl"
 WHY = "issue 47 bench: lerobot-eval of the plugin beside causal-act eval on the same seeds"
 
 
-def run(cmd: list[str], log: Path, timeout: int = 3600, env: dict | None = None) -> tuple[float, str]:
+def run(cmd: list[str], log: Path, timeout: int = 3600, env: dict | None = None,
+        check: bool = True) -> tuple[float, str]:
     """Run `cmd` (its output to `log`); (seconds, output). RuntimeError with the output's tail on failure."""
     env = {**{k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}, "OMP_NUM_THREADS": "1",
            "MKL_NUM_THREADS": "1", **(env or {})}
@@ -62,7 +63,7 @@ def run(cmd: list[str], log: Path, timeout: int = 3600, env: dict | None = None)
     seconds = time.perf_counter() - start
     out = proc.stdout + proc.stderr
     log.write_text(out)
-    if proc.returncode != 0:
+    if check and proc.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed (exit {proc.returncode}), see {log}:\n{out[-3000:]}")
     return seconds, out
 
@@ -174,9 +175,9 @@ def main() -> None:
 
     if not args.skip_tests:  # item 1: the low end of the torch range
         seconds, out = run([python, "-m", "pytest", *TESTS, "-q", "-p", "no:cacheprovider"], logs / "pytest.log",
-                           env={"CAUSAL_ACT_TEST_THREADS": "1"})
+                           env={"CAUSAL_ACT_TEST_THREADS": "1"}, check=False)
         result["tests"] = {"files": TESTS, "torch": result["venv_versions"]["torch"], "seconds": round(seconds),
-                           **pytest_counts(out)}
+                           **pytest_counts(out), "failures": re.findall(r"^FAILED (\S+)", out, re.M)}
         print(result["tests"], flush=True)
 
     # the dataset: the recording's first episodes, exported
