@@ -69,11 +69,12 @@ def run(cmd: list[str], log: Path, timeout: int = 3600, env: dict | None = None,
 
 
 def build(venv: Path, log_dir: Path) -> list[str]:
-    commands = []
+    commands = [f"python3 -m venv {venv} && {venv}/bin/pip install {LEROBOT}"]
     if not (venv / "bin" / "lerobot-train").exists():
         subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
-        commands.append(f"python3 -m venv {venv} && {venv}/bin/pip install {LEROBOT}")
         run([str(venv / "bin" / "pip"), "install", LEROBOT], log_dir / "pip_lerobot.log", timeout=5400)
+    else:
+        commands[0] += " (done before this run)"
     pip = [str(venv / "bin" / "pip"), "install", "--quiet"]
     run([*pip, "-e", f"{ROOT}[test]"], log_dir / "pip_causal_act.log")
     run([*pip, "--no-deps", "-e", str(PLUGIN)], log_dir / "pip_plugin.log")
