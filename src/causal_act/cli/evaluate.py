@@ -11,7 +11,9 @@ from causal_act.evaluation.graph_spec import graph_tag
 
 def add_subcommands(sub) -> None:
     p = sub.add_parser("eval", help="roll a policy checkpoint out in a scene: success rates with 95%% intervals")
-    p.add_argument("--ckpt", type=Path, required=True, help="run folder (uses RUN/best) or checkpoint directory")
+    p.add_argument("--ckpt", type=Path, required=True,
+                   help="run folder (uses RUN/best), checkpoint directory, LeRobot plugin folder (pretrained_model) "
+                        "or .onnx file (`causal-act export`; its graph is fixed, so no --graph)")
     p.add_argument("--scene", required=True, help="clean | distractors | randomized:K | path/to/scene.json")
     p.add_argument("--episodes", type=POSITIVE, default=50, help="episodes (one per seed)")
     p.add_argument("--seed-start", type=NON_NEGATIVE, default=300_000,

@@ -12,8 +12,9 @@ metadata (its image pipeline and seeds, so that `causal-act eval` renders the sa
 the graph it was exported with, and the SHA-256 of the checkpoint's weights.
 
 `verify_onnx` runs both on given observations and returns the largest absolute difference of the chunks.
-onnx / onnxruntime are the optional extra ``causal-act[onnx]``; torch's exporter needs onnxscript (a dependency
-of torch's ONNX exporter, installed with onnx's).
+onnx / onnxruntime are the optional extra ``causal-act[onnx]``. The export traces the policy with torch's
+TorchScript-based exporter (``dynamo=False``: no onnxscript needed; `torch.export` refuses the policy's checks of
+its statistics and shapes, which are data-dependent branches that tracing runs once, on the example).
 """
 
 from __future__ import annotations
