@@ -178,11 +178,12 @@ def test_shipped_model_round_trip_gives_the_same_actions(tmp_path):
 
 
 def test_eval_and_search_read_the_folder(tmp_path, capsys):
-    out = tmp_path / "pretrained_model"
+    out = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"  # where lerobot-train saves it
     assert main(["export", "--format", "lerobot-policy", "--ckpt", str(MODELS / "causal-act-cpu"), "--graph", "best",
                  "--out", str(out)]) == 0
-    assert main(["eval", "--ckpt", str(out), "--scene", "distractors", "--graph", "best", "--episodes", "1",
-                 "--workers", "1", "--videos", "0", "--out", str(tmp_path / "ev")]) == 0
+    # the lerobot-train output folder stands for its last checkpoint
+    assert main(["eval", "--ckpt", str(tmp_path / "train"), "--scene", "distractors", "--graph", "best",
+                 "--episodes", "1", "--workers", "1", "--videos", "0", "--out", str(tmp_path / "ev")]) == 0
     summary = json.loads((tmp_path / "ev" / "summary.json").read_text())
     assert summary["n"] == 1 and summary["policy_type"] == "causal_act"
     assert main(["search", "--ckpt", str(out), "--iterations", "3", "--workers", "1",

@@ -49,6 +49,7 @@ EPISODES_FILE = "episodes.jsonl"
 SUMMARY_FILE = "summary.json"
 VIDEO_DIR = "videos"
 VIDEO_FPS = 50  # the control rate: videos play in real time
+LEROBOT_LAST = Path("checkpoints") / "last" / "pretrained_model"  # in a lerobot-train output folder
 
 
 def note(message: str) -> None:
@@ -60,12 +61,15 @@ def note(message: str) -> None:
 # Checkpoint, image pipeline, graph, seeds: everything checked before any episode runs.
 # ----------------------------------------------------------------------------------------------------------
 def resolve_checkpoint(path: str | Path) -> Path:
-    """A checkpoint directory, or a run folder (whose best/ checkpoint is used)."""
+    """A checkpoint directory or ONNX file, a run folder (whose best/ checkpoint is used), or a lerobot-train
+    output folder (its checkpoints/last/pretrained_model)."""
     path = Path(path)
     if (path / CONFIG_FILE).exists() or (path / MODEL_FILE).exists() or (is_onnx(path) and path.is_file()):
         return path
     if (path / "best").is_dir():
         return path / "best"
+    if (path / LEROBOT_LAST).is_dir():  # a lerobot-train output folder: its last checkpoint
+        return path / LEROBOT_LAST
     if not path.exists():
         raise FileNotFoundError(f"checkpoint not found: {path}")
     raise FileNotFoundError(
