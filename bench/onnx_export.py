@@ -9,12 +9,15 @@ onnx`, takes every 20th frame (and its joint state) of the recording's episodes,
 onnxruntime and torch on them (max and mean |difference|, in the actions' units: radians and gripper fraction).
 Latency: one query (state + image -> chunk) at batch 1, `--threads` intra-op threads in both, the median and
 90th percentile over `--queries` queries after 10 warm-up queries, alternating the two so that a load change on
-the machine hits both alike. The result goes to bench/results/onnx_export.json, with the machine's load.
+the machine hits both alike. Then `causal-act eval --ckpt X.onnx` and `causal-act eval` of the checkpoint on the
+same `--eval-episodes` seeds of `distractors` (from 300000): the rates, and the seeds on which they agree. The
+result goes to bench/results/onnx_export.json, with the machine's load.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import tempfile
 import time
@@ -60,11 +63,32 @@ def latency(torch_fn, onnx_fn, queries: int) -> dict:
     return out
 
 
+def eval_pair(ckpt: Path, onnx_file: Path, graph: str | None, episodes: int, out: Path) -> dict:
+    """`causal-act eval` of the ONNX file and of the checkpoint, same seeds: the rates and the agreeing seeds."""
+    from causal_act.cli.main import main as cli
+
+    runs = {}
+    for tool, path, g in (("onnxruntime", onnx_file, None), ("torch", ckpt, graph)):
+        argv = ["eval", "--ckpt", str(path), "--scene", "distractors", "--episodes", str(episodes), "--workers", "1",
+                "--videos", "0", "--out", str(out / tool)] + (["--graph", g] if g else [])
+        start = time.perf_counter()
+        if cli(argv) != 0:
+            raise RuntimeError(f"causal-act {' '.join(argv)} failed")
+        records = [json.loads(line) for line in (out / tool / "episodes.jsonl").read_text().splitlines()]
+        runs[tool] = {"seconds": round(time.perf_counter() - start, 1),
+                      "transferred": {r["seed"]: bool(r["transferred"]) for r in records}}
+    a, b = runs["onnxruntime"]["transferred"], runs["torch"]["transferred"]
+    return {"episodes": episodes, "onnxruntime_rate": sum(a.values()) / len(a), "torch_rate": sum(b.values()) / len(b),
+            "seeds_agreeing": sum(a[s] == b[s] for s in a),
+            "seconds": {k: v["seconds"] for k, v in runs.items()}}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=Path, required=True, help="a recording at the cpu preset's 120 x 160")
     parser.add_argument("--queries", type=int, default=200)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "onnx_export.json")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -94,6 +118,8 @@ def main() -> None:
                 "mean_abs_diff": float(diff.mean()), "within_1e-4": bool(diff.max() <= 1e-4),
                 "latency_batch1": latency(torch_fn, lambda s=sess, o=one: s.run([OUTPUT], o), args.queries),
             }
+            results[name]["eval_distractors"] = eval_pair(ROOT / "models" / name, exported.path, graph,
+                                                          args.eval_episodes, Path(tmp) / f"eval_{name}")
             print(name, results[name])
     result = {"what": "ONNX export of the shipped models: onnxruntime vs torch on recorded frames; query latency",
               "data": str(args.data), "every": EVERY, "threads": args.threads, "queries": args.queries,
