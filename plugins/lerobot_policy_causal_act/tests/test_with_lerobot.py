@@ -51,13 +51,15 @@ def test_registered_by_lerobots_discovery():
     assert EnvConfig.get_choice_class("causal_act") is CausalActEnv
 
 
-def test_exported_shipped_model_loads_strictly_and_acts_as_causal_act(tmp_path):
-    out = export_lerobot_policy(MODELS / "causal-act-cpu", tmp_path / "pretrained_model", graph="best").path
+@pytest.mark.parametrize("name, graph", [("causal-act-cpu", "best"), ("act-cpu", None)])
+def test_exported_shipped_model_loads_strictly_and_acts_as_causal_act(name, graph, tmp_path):
+    out = export_lerobot_policy(MODELS / name, tmp_path / "pretrained_model", graph=graph).path
     cfg = PreTrainedConfig.from_pretrained(out)
     policy = get_policy_class(cfg.type).from_pretrained(out, config=cfg, strict=True)  # every tensor named
     pre, post = make_pre_post_processors(cfg, pretrained_path=str(out))  # our hand-written processor files load
-    original = load_policy(MODELS / "causal-act-cpu")
-    mask = original.model.graph_mask(resolve_graphs("best", original)[0][1])
+    original = load_policy(MODELS / name)
+    mask = None if graph is None else original.model.graph_mask(resolve_graphs(graph, original)[0][1])
+    assert cfg.policy == original.model.policy_type
     torch.manual_seed(0)
     state, image = torch.randn(14) * 0.3, torch.randint(0, 256, (3, 120, 160), dtype=torch.uint8)
     want = original.model.predict_chunk({OBS_QPOS: state[None], OBS_IMAGE: image[None]}, feature_mask=mask)[0]
