@@ -79,6 +79,10 @@ def test_onnx_export_needs_one_fixed_graph_for_causal_act(tmp_path, capsys):
     assert main(["export", "--format", "onnx", "--data", str(tmp_path), "--out", str(tmp_path / "m.onnx")]) == 2
     assert "give --ckpt" in capsys.readouterr().err
     assert not (tmp_path / "m.onnx").exists()
+    act = tmp_path / "act.onnx"
+    assert main(["export", "--format", "onnx", "--ckpt", str(MODELS / "act-cpu"), "--out", str(act)]) == 0
+    assert main(["export", "--format", "onnx", "--ckpt", str(act), "--out", str(tmp_path / "again.onnx")]) == 2
+    assert "ONNX file already" in capsys.readouterr().err
 
 
 def test_eval_runs_the_onnx_file_and_refuses_a_graph(tmp_path, capsys):

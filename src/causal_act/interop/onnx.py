@@ -94,6 +94,8 @@ def export_onnx(ckpt: str | Path, out: str | Path, graph: str | None = None,
     start = time.perf_counter()
     loaded = load_policy(ckpt)
     policy, config = loaded.model, loaded.config
+    if not isinstance(policy, nn.Module):
+        raise ValueError(f"{ckpt} is an ONNX file already; export one of our checkpoints or a LeRobot plugin folder")
     if policy.takes_graph and graph is None:
         raise ValueError("a causal_act policy needs --graph best|full|FILE.npy: the graph is fixed in the ONNX file")
     if graph is not None and graph.startswith("random"):
