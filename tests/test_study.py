@@ -688,7 +688,8 @@ def test_the_headline_rows_run_first_and_the_tables_keep_the_papers_order(tmp_pa
         "Causal-ACT, adapted to g*, no erasing",
         *(f"Causal-ACT, adapted to random graph {i} ({d}) + erasing" for d in ("at g*'s density", "at 0.5")
           for i in range(3)),
-        "Causal-ACT, demonstration graph + erasing"]  # the paper's, extras (issue 44's attribution rows last)
+        "Causal-ACT, demonstration graph + erasing",
+        "Causal-ACT, a 48-episode search + erasing"]  # the paper's, extras (issues 44-45's suite rows last)
 
 
 def test_the_masking_only_row_is_an_extra_on_seed_0_outside_the_papers_tables(tmp_path, fake_stages):
@@ -945,6 +946,11 @@ def test_suite_rows_plan_their_fixed_graphs_and_every_final_shift(tmp_path):
             assert ev["seeds"] == [EVAL0, EVAL0 + 1] and by[f"eval-{alias}_s1-id"].params["seeds"][0] == EVAL0
     suite = by["suite"]
     assert len(suite.params["cells"]) == len(SUITE_ROWS) * (2 + len(SHIFT_NAMES)) == len(suite.deps)
+    # issue 45's budget row: g*'s search on the same stage-1 model at 12 x 4 = 48 episodes, then the same stage 3
+    s48 = by["search-causal_s48_s1"].params
+    assert s48["run"] == by["search-causal_wide_s1"].params["run"] and s48["iterations"] == 12
+    assert s48["search_options"] == {**by["search-causal_wide_s1"].params["search_options"]}
+    assert by["train-causal_s48se_s1"].params["anchor_graph"].endswith("causal_s48_s1.npy")
 
 
 def test_suite_json_rows_hold_id_every_shift_and_the_worst_clutter_shift(tmp_path, fake_stages, monkeypatch):

@@ -40,6 +40,10 @@ ERASING_ONLY_OVERRIDES: tuple[tuple[str, object], ...] = (("static_erasing", 0.8
 ATTRIBUTION_DENSITIES = {"gs": "gstar", "50": "0.5"}  # alias tag -> density: g*'s own (same cell count) or 0.5
 DENSITY_LABELS = {"gs": "at g*'s density", "50": "at 0.5"}
 ATTRIBUTION_GRAPHS = 3
+# Issue 45's budget row: g*'s own search (the same stage-1 model, paired design, lcb:1.5) at a real robot's budget,
+# 12 iterations x 4 graphs = 48 episodes (the paper's search took 50), then the same stage 3 on that graph.
+BUDGET_SEARCH: tuple[tuple[str, object], ...] = (
+    *((k, v) for k, v in WIDE_SEARCH if k != "iterations_scale"), ("iterations", 12))
 
 
 @dataclass(frozen=True)
@@ -109,6 +113,10 @@ MODELS: dict[str, ModelSpec] = {
        for tag, density in ATTRIBUTION_DENSITIES.items() for i in range(ATTRIBUTION_GRAPHS)},
     "causal_demo": ModelSpec("causal_demo", "causal-act", ID_SCENE, overrides=STATIC_ERASING_OVERRIDES,
                              init_from="causal_ft3k", steps_fraction=0.25, anchor="demo"),
+    # Issue 45's budget row
+    "causal_s48": ModelSpec("causal_s48", "causal-act", ID_SCENE, search=BUDGET_SEARCH, run_of="causal_ft3k"),
+    "causal_s48se": ModelSpec("causal_s48se", "causal-act", ID_SCENE, overrides=STATIC_ERASING_OVERRIDES,
+                              init_from="causal_ft3k", steps_fraction=0.25, anchor_from="causal_s48"),
 }
 METHODS: tuple[MethodSpec, ...] = (  # the paper's rows, in its table order
     MethodSpec("ACT", "act", "act"),
@@ -162,11 +170,13 @@ EXTRA_METHODS: tuple[MethodSpec, ...] = (
       for tag in ATTRIBUTION_DENSITIES for i in range(ATTRIBUTION_GRAPHS)),
     MethodSpec("Causal-ACT, demonstration graph + erasing", "demo", "causal_demo", graph="best",
                compare_to=("Causal-ACT, static objects erased (searched graph)",)),
+    MethodSpec("Causal-ACT, a 48-episode search + erasing", "s48", "causal_s48se", graph="best",
+               compare_to=("Causal-ACT, static objects erased (searched graph)",)),
 )
 # The rows `reproduce --suite` runs by default: ACT, the shipped configuration and its attribution rows; each on
 # the ID scene, `clean` and every shift of the suite's final split (suite.json, suite.md).
 SUITE_ROWS = ("act", "act_se", "gstar", "se",
-              *(f"rnd{tag}_{i}" for tag in ATTRIBUTION_DENSITIES for i in range(ATTRIBUTION_GRAPHS)), "demo")
+              *(f"rnd{tag}_{i}" for tag in ATTRIBUTION_DENSITIES for i in range(ATTRIBUTION_GRAPHS)), "demo", "s48")
 # Rows pooled in the suite's table: the random graphs of one density, ATTRIBUTION_GRAPHS a seed.
 SUITE_GROUPS = {f"Causal-ACT, random graphs {DENSITY_LABELS[tag]} + erasing ({ATTRIBUTION_GRAPHS} a seed)":
                 tuple(f"rnd{tag}_{i}" for i in range(ATTRIBUTION_GRAPHS)) for tag in ATTRIBUTION_DENSITIES}

@@ -138,7 +138,8 @@ def plan_stages(cfg: StudyConfig) -> list[Stage]:
         name = model_name(model.key, seed)
         graph = out / GRAPHS_DIR / f"{name}.npy"
         options = dict(model.search)
-        iterations = cfg.search_iterations * options.pop("iterations_scale", 1)
+        scale = options.pop("iterations_scale", 1)
+        iterations = options.pop("iterations", cfg.search_iterations * scale)  # a fixed budget, or the study's
         params = {"model": name, "run": str(work / "runs" / model_name(model.run_of or model.key, seed)),
                   "iterations": iterations,
                   "seed_start": cfg.search_seeds()[0], "search_dir": str(work / "search" / name),
