@@ -9,15 +9,15 @@ from pathlib import Path
 from causal_act.cli.options import NON_NEGATIVE, OUT_FOLDER, POSITIVE
 from causal_act.cli.train import parse_override
 from causal_act.presets import PRESET_NAMES, presets_help
+from causal_act.study.methods import RECOMMENDED
 from causal_act.study.robust import DEFAULT_CARD_EPISODES  # the planner only: torch is not loaded here
 
 
 def add_subcommands(sub) -> None:
     p = sub.add_parser(
         "robust", help="one command from demonstrations to a robust policy: OUT/policy with its graph and model card",
-        description="Train ACT, fine-tune Causal-ACT from it on random image-site graphs, search its graph, "
-                    "fine-tune on that graph with static objects erased (the study's recommended row, "
-                    "docs/causal_act.md), and write OUT/policy: a checkpoint folder with graph_best.npy and a model "
+        description=f"{RECOMMENDED.summary} (the study's recommended row, docs/causal_act.md), "
+                    "and write OUT/policy: a checkpoint folder with graph_best.npy and a model "
                     "card measured on development seeds of the training scene. Rerun the same command to resume: "
                     "finished stages (OUT/stages/*.json) are skipped, a killed training or search continues.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -34,7 +34,8 @@ def add_subcommands(sub) -> None:
     p.add_argument("--dry-run", action="store_true",
                    help="print the stages, their status and estimated time on this machine; run nothing")
     p.add_argument("--no-timing", action="store_true",
-                   help="estimate the trainings from the preset's record instead of timing their steps here")
+                   help="estimate from the preset's record (its training step and episode times) instead of "
+                        "timing them here")
     short = p.add_argument_group("short runs (tests, trials; the recipe is measured at the defaults)")
     short.add_argument("--steps", type=POSITIVE, default=None,
                        help="ACT's training steps (the fine-tunings a quarter each; default: the preset's)")
