@@ -43,26 +43,25 @@ def _spin(nice: int) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-c", code])
 
 
+def _all_but(pid: int) -> set[int]:
+    """Every process now except `pid`: what busy_cores should leave out to see that one alone."""
+    return {int(e.name) for e in os.scandir("/proc") if e.name.isdigit()} - {pid}
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_a_busy_process_counts_whole_at_our_priority_and_hardly_when_nicer():
-    own = {os.getpid()}
-    before = busy_cores(0.5, exclude=own)
-    loop = _spin(0)
-    try:
-        time.sleep(0.3)  # let it start
-        at_our_priority = busy_cores(0.5, exclude=own) - before
-    finally:
-        loop.kill()
-        loop.wait()
-    nice_loop = _spin(19)
-    try:
-        time.sleep(0.3)
-        nicer = busy_cores(0.5, exclude=own) - before
-    finally:
-        nice_loop.kill()
-        nice_loop.wait()
-    assert at_our_priority > 0.6  # one core (less what the machine's other work takes from it)
-    assert nicer < 0.2  # a nice-19 process yields ~98.5% of a shared core to us
+    # Each loop measured alone (every other process left out), so the machine's other work does not blur it.
+    measured = {}
+    for nice in (0, 19):
+        loop = _spin(nice)
+        try:
+            time.sleep(0.3)  # let it start spinning
+            measured[nice] = busy_cores(1.0, exclude=_all_but(loop.pid), samples=20)
+        finally:
+            loop.kill()
+            loop.wait()
+    assert measured[0] > 0.5  # runnable whenever looked at (less when the machine is full and it waits its turn)
+    assert measured[19] < 0.05  # a nice-19 thread weighs 15 / 1024 of ours: it hardly competes
 
 
 def _choice(threads: int, cores: float = 2.0) -> ThreadChoice:
