@@ -24,6 +24,7 @@ from train_speed import build, synthetic_batch
 
 from causal_act.cli.train import parse_override
 from causal_act.policies.factory import policy_config
+from causal_act.training.optim import make_optimizer
 from causal_act.utils.io import write_json_atomic
 from causal_act.utils.provenance import machine_info, package_versions
 
@@ -59,7 +60,7 @@ def main() -> None:
     eager = build(args.policy, cfg, False)
     compiled = copy.deepcopy(eager)
     compiled.network = torch.compile(compiled.network, dynamic=False)
-    opt_e, opt_c = eager.make_optimizer(), compiled.make_optimizer()
+    opt_e, opt_c = make_optimizer(eager), make_optimizer(compiled)
     times_e, times_c, rel = [], [], []
     compile_s = None
     for i in range(args.steps + 2):

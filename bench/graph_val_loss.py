@@ -58,7 +58,7 @@ def losses(model, sampler: ChunkSampler, indices, graph, causal: bool, early: in
             totals[k] = totals.get(k, 0.0) + v * len(chunk)
         obs = {k: v for k, v in batch.items() if k not in (K.ACTION, K.ACTION_IS_PAD)}
         pred, _ = model.forward(obs, mask)  # (B, S, A) normalized, z = 0
-        target = model._z(batch[K.ACTION], model.action_mean, model.action_std)  # (B, S, A)
+        target = model.normalizer.normalize_actions(batch[K.ACTION])  # (B, S, A)
         err = (pred.float() - target).abs().mean(-1)  # (B, S)
         valid = ~batch[K.ACTION_IS_PAD].bool()  # (B, S)
         err_all += float(err[valid].sum())

@@ -19,13 +19,14 @@ import torch
 from train_speed import build, synthetic_batch
 
 from causal_act.policies.factory import policy_config
+from causal_act.training.optim import optim_param_groups
 from causal_act.utils.io import write_json_atomic
 from causal_act.utils.provenance import machine_info, package_versions
 
 
 def adamw(model, foreach: bool | None) -> torch.optim.AdamW:
     c = model.config
-    return torch.optim.AdamW(model.optim_param_groups(), lr=c.lr, betas=c.betas, weight_decay=c.weight_decay,
+    return torch.optim.AdamW(optim_param_groups(model), lr=c.lr, betas=c.betas, weight_decay=c.weight_decay,
                              foreach=foreach)
 
 

@@ -32,6 +32,7 @@ def worker(args) -> None:
 
     from causal_act.policies.factory import policy_config
     from causal_act.study.config import study_precision
+    from causal_act.training.optim import make_optimizer
     from causal_act.training.trainer import resolve_precision
 
     torch.set_num_threads(args.threads)
@@ -41,7 +42,7 @@ def worker(args) -> None:
     precision = study_precision(args.preset)
     bf16 = (resolve_precision("auto")[0] if precision == "auto" else precision) == "bf16"
     model = build("act", cfg, channels_last=bf16)
-    opt = model.make_optimizer()
+    opt = make_optimizer(model)
     batch = synthetic_batch(cfg, cfg.batch_size)
 
     def step():

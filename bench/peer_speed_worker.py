@@ -73,7 +73,12 @@ def build_causal_act(args):
         K.ACTION: torch.randn(b, cfg.chunk_size, cfg.action_dim, generator=g),
         K.ACTION_IS_PAD: torch.zeros(b, cfg.chunk_size, dtype=torch.bool),
     }
-    opt = model.make_optimizer()  # the trainer's optimizer (its commit's AdamW settings)
+    try:  # the trainer's optimizer (its commit's AdamW settings)
+        from causal_act.training.optim import make_optimizer
+    except ImportError:  # code before issue 46: the policy made it
+        opt = model.make_optimizer()
+    else:
+        opt = make_optimizer(model)
     info = {"code": os.path.dirname(os.path.dirname(os.path.abspath(causal_act.__file__))),
             "config": cfg.to_dict(), "parameters": model.num_parameters(),
             "backbone_parameters": n_params(getattr(model, "network", model).backbone),  # older code: no network
@@ -90,7 +95,10 @@ class _FeatureMap(torch.nn.Module):
     def __init__(self, c: dict):
         super().__init__()
         from causal_act.policies.act.configuration import ACTConfig
-        from causal_act.policies.act.modeling import ResNetBackbone
+        try:
+            from causal_act.policies.act.backbone import ResNetBackbone
+        except ImportError:  # code before issue 46's split
+            from causal_act.policies.act.modeling import ResNetBackbone
 
         self.body = ResNetBackbone(ACTConfig.from_dict(c))
 

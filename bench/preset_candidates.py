@@ -18,6 +18,7 @@ import torch
 from train_speed import build, matmul_peak, step_flops, synthetic_batch
 
 from causal_act.policies.factory import policy_config
+from causal_act.training.optim import make_optimizer
 from causal_act.utils.io import write_json_atomic
 from causal_act.utils.provenance import machine_info, package_versions
 
@@ -34,7 +35,7 @@ CANDIDATES = {  # name -> changes to cpu-3k
 
 
 def median_step(model, batch, steps: int) -> float:
-    optimizer = model.make_optimizer()
+    optimizer = make_optimizer(model)
     times = []
     for i in range(steps + 2):
         start = time.perf_counter()

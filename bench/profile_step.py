@@ -20,6 +20,7 @@ from torch.profiler import ProfilerActivity, profile
 from train_speed import build, synthetic_batch  # noqa: E402  (bench/ is the script's folder)
 
 from causal_act.policies.factory import policy_config
+from causal_act.training.optim import make_optimizer
 from causal_act.utils.io import write_json_atomic
 from causal_act.utils.provenance import machine_info, package_versions
 
@@ -54,7 +55,7 @@ def main() -> None:
     cfg = policy_config(args.policy, args.preset)
     batch = synthetic_batch(cfg, cfg.batch_size)
     model = build(args.policy, cfg, channels_last=True)  # the trainer's CPU default
-    opt = model.make_optimizer()
+    opt = make_optimizer(model)
 
     def step() -> None:
         loss, _ = model.compute_loss(batch)

@@ -1,8 +1,8 @@
 """Pinned numbers of the policies: a few training steps' losses and two tiny checkpoints, from commit 98f7d75.
 
 Only public API that every version of the policies has (`policy_config`, `make_policy`, `set_normalization`,
-`make_optimizer`, `compute_loss`, `predict_chunk`, `save_checkpoint`), so the same code ran with the code before
-the policy network was split from its wrapper (issue 26) and runs with today's:
+the trainer's optimizer, `compute_loss`, `predict_chunk`, `save_checkpoint`), so the same code ran with the code
+before the policy network was split from its wrapper (issue 26) and runs with today's:
 
     PYTHONPATH=/path/to/98f7d75/src python tests/pinned_policies.py --losses        # print the pinned losses
     PYTHONPATH=/path/to/98f7d75/src python tests/pinned_policies.py --checkpoints tests/fixtures/pinned
@@ -62,6 +62,15 @@ def batch(config, seed: int) -> dict:
             OBS_IMAGE: torch.randint(0, 256, (b, 3, *config.image_size), generator=g, dtype=torch.uint8)}
 
 
+def make_optimizer(model):
+    """The trainer's optimizer: `training.optim.make_optimizer` (issue 46), the policy's own before."""
+    try:
+        from causal_act.training.optim import make_optimizer as trainer_optimizer
+    except ImportError:  # the code before issue 46
+        return model.make_optimizer()
+    return trainer_optimizer(model)
+
+
 def build(policy: str, preset: str, overrides: dict, seed: int = 0):
     torch.manual_seed(seed)
     model = make_policy(policy, policy_config(policy, preset, overrides))
@@ -74,7 +83,7 @@ def train_losses(name: str) -> list[dict]:
     does), then of one validation loss (eval mode)."""
     policy, preset, overrides = LOSS_CASES[name]
     model = build(policy, preset, overrides)
-    optimizer = model.make_optimizer()
+    optimizer = make_optimizer(model)
     model.train()
     out = []
     for step in range(TRAIN_STEPS):
@@ -100,7 +109,7 @@ def write_checkpoints(root: Path) -> None:
 
     for name, (policy, preset, overrides) in CHECKPOINT_CASES.items():
         model = build(policy, preset, overrides, seed=3)
-        optimizer = model.make_optimizer()
+        optimizer = make_optimizer(model)
         model.train()
         torch.manual_seed(5)
         loss, _ = model.compute_loss(batch(model.config, seed=1))  # one step: weights away from their init

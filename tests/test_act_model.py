@@ -11,8 +11,9 @@ import pytest
 import torch
 import torchvision
 
+from causal_act.data.erasing import ImageErasing, erase_rectangles
 from causal_act.policies.act import ACTConfig, ACTPolicy, act_preset
-from causal_act.policies.act.modeling import TORCHVISION_RESNET18_FILE, ResNetBackbone, _group_norm
+from causal_act.policies.act.backbone import TORCHVISION_RESNET18_FILE, ResNetBackbone, _group_norm
 from causal_act.policies.checkpoint import (
     CONFIG_FILE,
     MODEL_FILE,
@@ -22,6 +23,7 @@ from causal_act.policies.checkpoint import (
     save_checkpoint,
 )
 from causal_act.policies.keys import ACTION, ACTION_IS_PAD, OBS_CUBE_POSE, OBS_IMAGE, OBS_QPOS
+from causal_act.training.optim import make_optimizer, optim_param_groups
 
 # 2 cores. Override with CAUSAL_ACT_TEST_THREADS=1 when other jobs load the machine: oversubscribed OpenMP
 # threads make every op wait for a descheduled thread (measured: 35x slower).
@@ -108,7 +110,7 @@ def test_cpu_preset_shapes(preset, features, chunk_size):
     with torch.no_grad():
         norm_pred, (mu0, _) = model(obs)
     assert mu0 is None
-    torch.testing.assert_close(chunk, norm_pred * model.action_std + model.action_mean)
+    torch.testing.assert_close(chunk, norm_pred * model.normalizer.action_std + model.normalizer.action_mean)
 
 
 def test_paper_preset_parameter_count_and_one_step():
@@ -168,7 +170,7 @@ def test_loss_is_mean_over_valid_entries_and_kl_is_ace_style():
     model = make_model(config).eval()
     batch = make_batch(config, n_pad=4)
     pred, (mu, logvar) = model(batch)
-    target = (batch[ACTION] - model.action_mean) / model.action_std
+    target = (batch[ACTION] - model.normalizer.action_mean) / model.normalizer.action_std
     valid = ~batch[ACTION_IS_PAD]
     expected = (pred - target).abs()[valid].mean()
     loss, info = model.compute_loss(batch)
@@ -264,7 +266,7 @@ def test_save_load_round_trip(tmp_path):
     assert (tmp_path / "ckpt" / MODEL_FILE).is_file()
     meta = json.loads((tmp_path / "ckpt" / CONFIG_FILE).read_text())
     assert meta["backbone_init"] == "scratch" and meta["policy_type"] == "act"
-    assert meta["normalization"][OBS_QPOS]["mean"] == pytest.approx(model.qpos_mean.tolist())
+    assert meta["normalization"][OBS_QPOS]["mean"] == pytest.approx(model.normalizer.qpos_mean.tolist())
     assert not [p for p in (tmp_path / "ckpt").iterdir() if p.name.endswith(".tmp")]
 
     loaded, loaded_config, loaded_extra = load_checkpoint(tmp_path / "ckpt")
@@ -272,7 +274,7 @@ def test_save_load_round_trip(tmp_path):
     assert loaded_extra == {"step": 7, "dataset": "train_6_distractors", "stats_mean": [0.0, 1.0, 2.0]}
     assert not loaded.training
     assert torch.equal(model.predict_chunk(batch), loaded.predict_chunk(batch))
-    torch.testing.assert_close(loaded.action_std, model.action_std)
+    torch.testing.assert_close(loaded.normalizer.action_std, model.normalizer.action_std)
 
 
 def test_a_checkpoint_of_the_former_metadata_name_still_loads(tmp_path):
@@ -431,7 +433,7 @@ def test_normalization_must_be_set_and_std_is_clipped():
     stats = random_stats(config)
     stats[ACTION]["std"] = torch.zeros(14)
     model.set_normalization(stats)
-    assert torch.all(model.action_std == 1e-2)
+    assert torch.all(model.normalizer.action_std == 1e-2)
     with pytest.raises(ValueError, match="shape"):
         model.set_normalization({**stats, OBS_QPOS: {"mean": [0.0] * 3, "std": [1.0] * 3}})
 
@@ -452,7 +454,7 @@ def test_auto_backbone_weights_from_torch_hub_cache(tmp_path, monkeypatch, caplo
     torch.save(state, tmp_path / "checkpoints" / TORCHVISION_RESNET18_FILE)
     monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path))
     config = tiny_config(backbone_init=None, backbone_weights="auto", norm="frozen_bn")
-    with caplog.at_level(logging.INFO, logger="causal_act.policies.act.modeling"):
+    with caplog.at_level(logging.INFO, logger="causal_act.policies.act.backbone"):
         model = make_model(config)
     assert model.config.backbone_init == "imagenet" and model.config.norm == "frozen_bn"
     assert len([r for r in caplog.records if "ACT backbone" in r.getMessage()]) == 1
@@ -478,7 +480,7 @@ def test_backbone_weights_from_safetensors_path_layer3(tmp_path):
 def test_missing_backbone_weights_fall_back_to_scratch(tmp_path, monkeypatch, caplog):
     monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path))  # empty cache
     config = tiny_config(backbone_init=None, backbone_weights="auto", norm="frozen_bn")
-    with caplog.at_level(logging.INFO, logger="causal_act.policies.act.modeling"):
+    with caplog.at_level(logging.INFO, logger="causal_act.policies.act.backbone"):
         model = make_model(config)
     assert model.config.backbone_init == "scratch" and model.config.norm == "group_norm"
     lines = [r.getMessage() for r in caplog.records if "ACT backbone" in r.getMessage()]
@@ -524,8 +526,6 @@ def test_backbone_width_validation():
 # Random Erasing with the local background (an augmentation of training images).
 # --------------------------------------------------------------------------------------------------------------
 def test_an_erased_rectangle_is_filled_with_the_patch_beside_it():
-    from causal_act.policies.act.modeling import erase_rectangles
-
     x = torch.arange(2 * 3 * 20 * 30, dtype=torch.float32).view(2, 3, 20, 30)  # every pixel distinct
     y = erase_rectangles(x, 1, (3, 6), generator=torch.Generator().manual_seed(4))
     assert y.shape == x.shape and not torch.equal(x, y)
@@ -545,16 +545,29 @@ def test_an_erased_rectangle_is_filled_with_the_patch_beside_it():
     assert set(many.unique().tolist()) <= set(x.unique().tolist())  # only the image's own pixels
 
 
-def test_image_erasing_acts_on_training_images_only():
+def test_image_erasing_is_a_transform_of_training_batches_only():
+    from causal_act.training.trainer import LossModule
+
     cfg = tiny_config(image_erasing=6, image_erasing_size=(4, 10))
     model = make_model(cfg)
     batch = make_batch(cfg)
-    model.train()
+    erasing = ImageErasing.for_policy(cfg)
+    assert ImageErasing.for_policy(tiny_config()) is None  # nothing to erase
     torch.manual_seed(0)
-    erased = model.preprocess(batch)[OBS_IMAGE]
-    model.eval()
-    assert torch.equal(model.preprocess(batch)[OBS_IMAGE], make_model(tiny_config()).preprocess(batch)[OBS_IMAGE])
-    assert not torch.equal(erased, model.preprocess(batch)[OBS_IMAGE])
+    erased = erasing(batch)[OBS_IMAGE]
+    assert erased.dtype == torch.float32 and not torch.equal(erased, batch[OBS_IMAGE].float() / 255.0)
+    assert set(erasing(batch)) == set(batch) and batch[OBS_IMAGE].dtype == torch.uint8  # a copy, not in place
+    model.train()  # the policy itself erases nothing, in either mode
+    trained = model.normalizer.preprocess(batch)[OBS_IMAGE]
+    assert torch.equal(trained, model.eval().normalizer.preprocess(batch)[OBS_IMAGE])
+    wrapped = LossModule(model, erasing)  # the trainer's loss: erasing first, in training mode only
+    assert wrapped.eval()(batch)[1] == model.compute_loss(batch)[1]
+    wrapped.train()
+    losses = []
+    for erase_by_hand in (None, erasing, lambda b: b):
+        torch.manual_seed(0)
+        losses.append(wrapped(batch)[1] if erase_by_hand is None else model.compute_loss(erase_by_hand(batch))[1])
+    assert losses[0] == losses[1] != losses[2]
     assert ACTConfig.from_dict(cfg.to_dict()) == cfg  # the size survives a JSON round trip as a tuple
     for bad in ({"image_erasing": -1}, {"image_erasing_size": (0, 3)}, {"image_erasing_size": (9, 5)},
                 {"image_erasing_size": (4, 65)}):
@@ -616,7 +629,7 @@ def test_varying_cells_are_where_the_frames_place_something_anew():
         varying_cells(frames, (5, 8))
 
 
-def test_static_erasing_replaces_the_objects_where_they_show_in_training_images_only():
+def test_static_erasing_replaces_the_objects_where_they_show():
     import numpy as np
 
     from causal_act.data.static_objects import static_objects_of
@@ -628,22 +641,18 @@ def test_static_erasing_replaces_the_objects_where_they_show_in_training_images_
     image = torch.from_numpy(frames[:2]).permute(0, 3, 1, 2).contiguous()  # (2, 3, 64, 64)
     image[1, :, 10:12, 20:24] = 0  # an arm over half of the square in the second image
     batch[OBS_IMAGE] = image
-    model.train()
-    with pytest.raises(ValueError, match="set_static_objects"):
-        model.preprocess(batch)
-    model.set_static_objects(static_objects_of(frames))
-    erased = model.preprocess(batch)[OBS_IMAGE]
-    plain = make_model(tiny_config()).preprocess(batch)[OBS_IMAGE]
+    with pytest.raises(ValueError, match="static objects"):
+        ImageErasing.for_policy(cfg)(batch)
+    objects = static_objects_of(frames)
+    erased = ImageErasing.for_policy(cfg, objects)(batch)[OBS_IMAGE]
+    plain = batch[OBS_IMAGE].float() / 255.0
     changed = (erased != plain).any(dim=1)  # (2, 64, 64)
     assert changed[0].sum() == 16 and changed[0, 10:14, 20:24].all()  # the whole square, nothing else
     assert changed[1].sum() == 8 and changed[1, 12:14, 20:24].all()  # only where the square still shows
-    model.eval()
-    assert torch.equal(model.preprocess(batch)[OBS_IMAGE], plain)
-    assert not any(k.startswith("static") for k in model.state_dict())  # training state, not weights
-    none = make_model(tiny_config(static_erasing=0.0))
-    none.set_static_objects(static_objects_of(frames))
-    none.train()
-    assert torch.equal(none.preprocess(batch)[OBS_IMAGE], plain)
+    assert not any(k.startswith("static") for k in model.state_dict())  # training data, not weights
+    assert ImageErasing.for_policy(tiny_config(static_erasing=0.0), objects) is None
+    with pytest.raises(ValueError, match="static objects found at"):
+        ImageErasing.for_policy(tiny_config(static_erasing=1.0, image_size=(32, 32)), objects)
     for bad in (-0.1, 1.5, "half"):
         with pytest.raises(ValueError, match="static_erasing"):
             tiny_config(static_erasing=bad)
@@ -651,12 +660,12 @@ def test_static_erasing_replaces_the_objects_where_they_show_in_training_images_
 
 
 def test_the_optimizer_is_adamws_foreach_path_and_computes_what_the_loop_does():
-    """make_optimizer asks for foreach (faster on CPUs, bench/optimizer_step.py) because it is the same arithmetic
-    as torch's per-tensor loop: the same steps leave the same weights, bit for bit."""
+    """The trainer's make_optimizer asks for foreach (faster on CPUs, bench/optimizer_step.py) because it is the
+    same arithmetic as torch's per-tensor loop: the same steps leave the same weights, bit for bit."""
     config = tiny_config()
     models = [make_model(config), make_model(config)]
-    optimizers = [models[0].make_optimizer(), torch.optim.AdamW(
-        models[1].optim_param_groups(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay,
+    optimizers = [make_optimizer(models[0]), torch.optim.AdamW(
+        optim_param_groups(models[1]), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay,
         foreach=False)]
     assert optimizers[0].defaults["foreach"] is True
     for step in range(3):

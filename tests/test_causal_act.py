@@ -28,6 +28,7 @@ from causal_act.policies.factory import make_policy, policy_config
 from causal_act.policies.keys import ACTION, ACTION_IS_PAD, GRAPH, OBS_IMAGE, OBS_QPOS
 from causal_act.search import TargetedInterventionSearch
 from causal_act.search.intervention import _loo_r2
+from causal_act.training.optim import make_optimizer
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -316,7 +317,7 @@ def test_added_graph_encoding_keeps_acts_encoder_length():
         model = make_model(tiny_config(graph_encoding=encoding, graph_granularity="token")).eval()
         batch = obs_only(make_batch(model.config))
         mask = model.expand_graph(model.full_graph())
-        obs = model.preprocess(batch)  # the network's normalised inputs
+        obs = model.normalizer.preprocess(batch)  # the network's normalised inputs
         qpos = obs[OBS_QPOS]
         latent = torch.zeros(qpos.shape[0], model.config.hidden_dim)
         x, pos = model.network.build_encoder_input(obs, qpos, latent, mask)  # (B, N, D), (1, N, D)
@@ -340,7 +341,7 @@ def test_training_step_samples_from_the_global_rng_and_is_deterministic():
 
     def one_step(seed):
         model = make_model(config).train()
-        opt = model.make_optimizer()
+        opt = make_optimizer(model)
         torch.manual_seed(seed)
         loss, _ = model.compute_loss(batch)
         loss.backward()

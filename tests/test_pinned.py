@@ -99,5 +99,5 @@ def test_a_state_dict_of_the_old_names_loads_through_load_state_dict():
     fresh.load_state_dict(stored, strict=True)
     assert all(torch.equal(v, model.state_dict()[k]) for k, v in fresh.state_dict().items())
     assert torch.equal(fresh.network.backbone.conv1.weight, stored["backbone.conv1.weight"])
-    assert torch.equal(fresh.qpos_mean, stored["qpos_mean"])
+    assert torch.equal(fresh.normalizer.qpos_mean, stored["qpos_mean"])
     assert "network.backbone.conv1.weight" in fresh.state_dict() and "qpos_mean" in fresh.state_dict()

@@ -103,7 +103,7 @@ def test_a_policy_from_dataset_stats_trains_and_predicts_on_lerobot_batches():
     stats = {"observation.state": {"mean": np.zeros(14), "std": np.ones(14)},
              "action": {"mean": np.full(14, 0.1), "std": np.full(14, 2.0)}}
     policy = make_network_policy(config, stats, f)
-    assert torch.allclose(policy.action_mean, torch.full((14,), 0.1))
+    assert torch.allclose(policy.normalizer.action_mean, torch.full((14,), 0.1))
     batch = {"observation.state": torch.randn(2, 14), "observation.images.a": torch.rand(2, 3, 64, 64),
              "observation.images.b": torch.rand(2, 3, 64, 64), "action": torch.randn(2, 10, 14),
              "action_is_pad": torch.zeros(2, 10, dtype=torch.bool), "task": ["x", "y"]}

@@ -8,7 +8,7 @@ is placed anew each episode, so neither survives the median; the arms' most freq
 are the pixels that differ from a median filter of the background over a window larger than them (`window`) by
 more than `contrast` levels in some colour channel; each connected group of them is one static object, and the
 filtered background is what lies around it (its *fill*). The training images of a policy with
-`static_erasing = p` have each object replaced by its fill with probability p (`policies.act.modeling.
+`static_erasing = p` have each object replaced by its fill with probability p (`data.erasing.
 erase_static_objects`), where the image still shows the background there (an arm over it is left alone), so the
 policy learns to act with or without the things that were always there. It uses the camera images of the
 demonstrations only (what a real robot has), not the simulator's object list.

@@ -56,7 +56,7 @@ class QueryModule(nn.Module):
         if self.uses_image:
             batch[OBS_IMAGE] = image
         pred, _ = self.policy.forward(batch, self.feature_mask)  # normalised (B, S, A); no actions: z = 0
-        return self.policy.postprocess(pred)  # (B, S, A) raw
+        return self.policy.normalizer.postprocess(pred)  # (B, S, A) raw
 
 
 @dataclass(frozen=True)

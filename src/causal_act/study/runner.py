@@ -209,7 +209,7 @@ def write_study_json(cfg: StudyConfig, session: dict) -> dict:
 
 
 def _backbone_init(cfg: StudyConfig) -> str | None:
-    from causal_act.policies.act.modeling import resolve_backbone  # torch: the planner does not load it
+    from causal_act.policies.act.backbone import resolve_backbone  # torch: the planner does not load it
 
     return resolve_backbone(policy_config("act", cfg.preset, cfg.overrides)).backbone_init
 

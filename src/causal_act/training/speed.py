@@ -24,6 +24,7 @@ import torch
 
 from causal_act.policies import keys as K
 from causal_act.policies.factory import make_policy
+from causal_act.training.optim import make_optimizer
 
 
 def synthetic_batch(cfg, batch_size: int, device: str = "cpu") -> dict:
@@ -56,7 +57,7 @@ def time_interleaved(variants: dict, batch, steps: int, batches: dict | None = N
     """Median seconds of an optimizer step for each variant ``name: (model, bf16, loss_fn)``, the variants taking
     their steps in turn (step i of every variant before step i + 1 of any), so that all see the same load on the
     machine; two untimed warm-up steps each. ``batches`` (name: batch) overrides ``batch`` for a variant."""
-    opts = {name: model.make_optimizer() for name, (model, _, _) in variants.items()}
+    opts = {name: make_optimizer(model) for name, (model, _, _) in variants.items()}
     times = {name: [] for name in variants}
     for i in range(steps + 2):
         for name, (model, bf16, loss_fn) in variants.items():

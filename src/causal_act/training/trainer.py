@@ -24,6 +24,7 @@ from accelerate import Accelerator
 from torch import nn
 from tqdm import tqdm
 
+from causal_act.data.erasing import ImageErasing
 from causal_act.data.static_objects import find_static_objects
 from causal_act.data.training_set import (
     ChunkSampler,
@@ -35,6 +36,7 @@ from causal_act.data.training_set import (
 from causal_act.policies.checkpoint import WEIGHTS_SHA256, load_checkpoint, read_checkpoint_metadata, save_checkpoint
 from causal_act.policies.factory import make_policy, policy_config
 from causal_act.training.init_from import init_from_checkpoint
+from causal_act.training.optim import make_optimizer
 from causal_act.training.presets import Schedule, schedule_preset
 from causal_act.training.resume import check_resume_matches
 from causal_act.training.state import load_training_state, save_training_state
@@ -121,13 +123,17 @@ def cpu_bf16_speedup(n: int = 512, reps: int = 8) -> float:
 
 
 class LossModule(nn.Module):
-    """forward(batch) -> (loss, metrics): lets DDP see the loss computation as the wrapped forward."""
+    """forward(batch) -> (loss, metrics): lets DDP see the loss computation as the wrapped forward. In training
+    mode the batch's images are erased first (`erasing`, the config's `data.erasing.ImageErasing`, if any)."""
 
-    def __init__(self, policy: nn.Module):
+    def __init__(self, policy: nn.Module, erasing: ImageErasing | None = None):
         super().__init__()
         self.policy = policy
+        self.erasing = erasing
 
     def forward(self, batch):
+        if self.training and self.erasing is not None:
+            batch = self.erasing(batch, self.policy)
         return self.policy.compute_loss(batch)
 
 
@@ -174,6 +180,7 @@ class Plan:
         # static_erasing's objects, found in the training episodes' frames (again, the same, when a run resumes)
         self.static_objects = find_static_objects(self.demos, self.train_eps) \
             if getattr(pc, "static_erasing", 0) else None
+        self.erasing = ImageErasing.for_policy(pc, self.static_objects)  # of the training images (LossModule)
         # A run keeps the memory format and precision it started with: "auto" is not measured again on resume
         # (another choice would change the arithmetic, and the bit-exact resume with it).
         started = _started_plan(cfg)
@@ -230,8 +237,6 @@ def _build(plan: Plan, seed: int, channels_last: bool | None = None):
     torch.manual_seed(seed)
     model = make_policy(plan.cfg.policy, plan.policy_config)
     model.set_normalization(plan.stats)
-    if plan.static_objects is not None:
-        model.set_static_objects(plan.static_objects)
     if plan.channels_last if channels_last is None else channels_last:
         model = model.to(memory_format=torch.channels_last)
     return model
@@ -280,7 +285,7 @@ def _step_times(plan: Plan, variants: dict[str, tuple[bool, bool]], repeats: int
                 model = models[name]
                 start = time.perf_counter()
                 with torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext():
-                    loss, _ = model.compute_loss(batches[cl])
+                    loss, _ = LossModule(model, plan.erasing)(batches[cl])
                 loss.backward()
                 model.zero_grad(set_to_none=True)
                 if i > 0:  # the first round pays kernel selection
@@ -328,7 +333,7 @@ def train(cfg: TrainConfig, dry_run: bool = False, progress: bool = True) -> dic
     val_sampler = plan.sampler(plan.val_eps)
     val_indices = val_sampler.fixed_indices(every=20)
     rank = accelerator.process_index
-    optimizer = model.make_optimizer()
+    optimizer = make_optimizer(model)
     base_lrs = [g["lr"] for g in optimizer.param_groups]
     n_params = model.num_parameters()
     backbone_init = model.config.backbone_init
@@ -367,7 +372,7 @@ def train(cfg: TrainConfig, dry_run: bool = False, progress: bool = True) -> dic
             h, w = model.config.image_size
             print(f"images {h}x{w}: {plan.image_size_source}")
 
-    wrapped, optimizer = accelerator.prepare(LossModule(model), optimizer)
+    wrapped, optimizer = accelerator.prepare(LossModule(model, plan.erasing), optimizer)
     extra = {"train_seed": cfg.seed, "preset": cfg.preset, "dataset": plan.dataset_info(),
              "parameters": n_params, "precision": plan.precision}
 
@@ -508,11 +513,12 @@ def _dry_run(plan, model, optimizer, sampler, rng, n_params, backbone_init) -> d
     ctx = torch.autocast("cpu", dtype=torch.bfloat16) if plan.precision == "bf16" else contextlib.nullcontext()
     times = []
     model.train()
+    loss_of = LossModule(model, plan.erasing)
     for _ in range(3):
         batch = sampler.batch(sampler.sample_indices(plan.policy_config.batch_size, rng))
         start = time.perf_counter()
         with ctx:
-            loss, _ = model.compute_loss(batch)
+            loss, _ = loss_of(batch)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()

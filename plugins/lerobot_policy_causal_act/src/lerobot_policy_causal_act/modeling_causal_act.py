@@ -11,6 +11,7 @@ import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor
 
+from causal_act.data.erasing import ImageErasing
 from causal_act.interop.lerobot_policy import (
     extra_from_dataset,
     features_of,
@@ -21,6 +22,7 @@ from causal_act.interop.lerobot_policy import (
     settings_of,
     static_objects_from_lerobot,
 )
+from causal_act.training.optim import optim_param_groups
 from lerobot_policy_causal_act.configuration_causal_act import CausalACTConfig
 
 
@@ -44,16 +46,17 @@ class CausalACTPolicy(PreTrainedPolicy):
         root = getattr(dataset_meta, "root", None)
         if config.causal_act_extra is None and root is not None:
             config.causal_act_extra = json.dumps(extra_from_dataset(root))
+        objects = None
         if getattr(self.model.config, "static_erasing", 0) and root is not None:
             # found in the dataset's own frames (every 10th of the first episodes), cameras side by side
-            self.model.set_static_objects(static_objects_from_lerobot(root, self.features,
-                                                                      settings.static_objects_episodes))
+            objects = static_objects_from_lerobot(root, self.features, settings.static_objects_episodes)
+        self.erasing = ImageErasing.for_policy(self.model.config, objects)  # of the training images, as our trainer's
         graph = inference_graph(settings, self.model.config)
         self.register_buffer("graph_mask", None if graph is None else self.model.graph_mask(graph), persistent=False)
         self.reset()
 
     def get_optim_params(self) -> list[dict]:
-        return self.model.optim_param_groups()  # the backbone at lr_backbone, the rest at lr
+        return optim_param_groups(self.model)  # the backbone at lr_backbone, the rest at lr
 
     def reset(self) -> None:
         self._action_queue: deque[Tensor] = deque([], maxlen=self.config.action_steps)
@@ -76,5 +79,8 @@ class CausalACTPolicy(PreTrainedPolicy):
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         """Training / validation loss: our loss (L1 or MSE over the unpadded chunk + kl_weight * KL) under a
         graph drawn as the config says."""
-        loss, info = self.model.compute_loss(network_batch(batch, self.features))
+        ours = network_batch(batch, self.features)
+        if self.training and self.erasing is not None:
+            ours = self.erasing(ours, self.model)
+        loss, info = self.model.compute_loss(ours)
         return loss, info

@@ -91,14 +91,14 @@ class ACTConfig:
         batch_size: training minibatch size.
         image_erasing: Random Erasing (Zhong et al. 2020) of each training image, in train mode only: this
             many rectangles per image (0: none, ACT), placed uniformly, each filled with the patch beside it
-            (the local background; `modeling.erase_rectangles`), so the policy learns that a small thing
+            (the local background; `data.erasing.erase_rectangles`), so the policy learns that a small thing
             appearing or going is not a reason to act otherwise.
         image_erasing_size: (smallest, largest) side of an erased rectangle in pixels of `image_size`, each
             side drawn uniformly from it.
         static_erasing: probability that each static object of the demonstrations (a small detail that lies in
             the same pixels of every frame: `data.static_objects`) is replaced by what lies around it in a
             training image (0: never, ACT). The trainer finds the objects in the training episodes' frames;
-            train mode only.
+            train mode only (`data.erasing.ImageErasing`).
     """
 
     # Input pipeline.

@@ -8,7 +8,8 @@ from causal_act.policies.causal_act.graph import (
     graph_to_cells,
     sample_graph,
 )
-from causal_act.policies.causal_act.modeling import CausalACT, CausalACTPolicy
+from causal_act.policies.causal_act.modeling import CausalACTPolicy
+from causal_act.policies.causal_act.network import CausalACT
 from causal_act.presets import PRESET_NAMES
 
 __all__ = [

@@ -269,6 +269,27 @@ def sample_graph(
     return (torch.rand(size, generator=generator) < p).float()
 
 
+def training_graph(shape: Sequence[int], p: float, p_max: float | None = None, batch: int | None = None,
+                   generator: torch.Generator | None = None, anchor: Tensor | None = None,
+                   anchor_mode: str = "union") -> Tensor:
+    """A random training graph (CPU, float32): `shape`, or (batch, *shape) when `batch` is given. Bernoulli(p), or,
+    with `p_max`, each graph first draws its own keep probability from [p, p_max]; with an `anchor` (`shape`),
+    the anchor's bits are kept by every graph ("union") or the graph is a random part of it ("within")."""
+    if p_max is None:
+        g = sample_graph(shape, p, generator, batch=batch)
+    else:  # each graph first draws its own keep probability from [p, p_max]
+        n = 1 if batch is None else batch
+        keep = p + (p_max - p) * torch.rand(n, generator=generator)  # (n,)
+        u = torch.rand((n, *shape), generator=generator)  # (n, *shape)
+        g = (u < keep.view(n, *([1] * len(shape)))).float()
+        g = g if batch is not None else g[0]
+    if anchor is not None and anchor_mode == "within":  # a random part of the anchor
+        g = torch.minimum(g, anchor)
+    elif anchor is not None:  # "union": the anchor's bits are kept by every graph
+        g = torch.maximum(g, anchor)
+    return g
+
+
 def full_graph(shape: Sequence[int], batch: int | None = None) -> Tensor:
     """All-ones graph (keep everything), float32: `shape` or (batch, *shape)."""
     size = tuple(int(v) for v in shape) if batch is None else (int(batch), *map(int, shape))

@@ -1,0 +1,108 @@
+"""The erasing of training images, a transform of the training data path (issue 27): applied to a raw batch
+before the policy's loss, in training only (the trainer's `LossModule`, the LeRobot plugin's `forward`).
+
+    erasing = ImageErasing.for_policy(config, static_objects)   # None when the config erases nothing
+    batch = erasing(batch, policy)                               # OBS_IMAGE as float in [0, 1], erased
+
+Two kinds, in this order (each draws from torch's global RNG, seeded per step by the trainer):
+- Random Erasing with the local background (`ACTConfig.image_erasing` rectangles an image, `erase_rectangles`);
+- static-object erasing (`ACTConfig.static_erasing`): each of the demonstrations' static objects
+  (`data.static_objects`) replaced by its fill with that probability where the image still shows the background.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from causal_act.policies.act.normalization import to_unit_range
+from causal_act.policies.keys import GRAPH, OBS_IMAGE, OBS_QPOS
+
+
+def erase_rectangles(x: Tensor, n: int, size: tuple[int, int], generator: torch.Generator | None = None) -> Tensor:
+    """Random Erasing with the local background: ``n`` rectangles in each image of ``x`` (B, C, H, W), sides
+    drawn uniformly from ``size`` = (smallest, largest) pixels, placed uniformly, each filled with the patch of
+    its own size next to it (one of the four neighbours, at random; clipped at the image's border), so that a
+    small object under a rectangle goes and one beside it may appear. Where rectangles overlap the last one's
+    fill wins. Draws from ``generator`` (None: torch's global RNG)."""
+    b, c, h, w = x.shape
+    lo, hi = size
+    kw = {"generator": generator, "device": x.device}
+    sides = torch.randint(lo, hi + 1, (2, b, n), **kw)  # (2, B, n): heights, widths
+    top = (torch.rand(b, n, **kw) * (h - sides[0] + 1)).long()  # (B, n)
+    left = (torch.rand(b, n, **kw) * (w - sides[1] + 1)).long()  # (B, n)
+    direction = torch.randint(0, 4, (b, n), **kw)  # (B, n): the neighbour above, below, left or right
+    dy = torch.where(direction == 0, -sides[0], torch.where(direction == 1, sides[0], 0))  # (B, n)
+    dx = torch.where(direction == 2, -sides[1], torch.where(direction == 3, sides[1], 0))  # (B, n)
+    src = torch.arange(h * w, device=x.device).view(1, h, w).repeat(b, 1, 1)  # (B, H, W): each pixel's source
+    rows, cols = torch.arange(h, device=x.device), torch.arange(w, device=x.device)
+    for i, (hs, ws, t, lft, oy, ox) in enumerate(zip(*(v.tolist() for v in (sides[0], sides[1], top, left, dy, dx)))):
+        for k in range(n):  # in order, so the last rectangle's fill wins where they overlap
+            rr = (rows[t[k]:t[k] + hs[k]] + oy[k]).clamp(0, h - 1)  # (hs,) source rows
+            cc = (cols[lft[k]:lft[k] + ws[k]] + ox[k]).clamp(0, w - 1)  # (ws,) source columns
+            src[i, t[k]:t[k] + hs[k], lft[k]:lft[k] + ws[k]] = rr[:, None] * w + cc[None, :]
+    return x.flatten(2).gather(2, src.flatten(1)[:, None].expand(b, c, h * w)).view(b, c, h, w)  # (B, C, H, W)
+
+
+def erase_static_objects(x: Tensor, background: Tensor, fill: Tensor, labels: Tensor, count: int, p: float,
+                         tolerance: float = 30 / 255, generator: torch.Generator | None = None) -> Tensor:
+    """Static-object erasing: each of the ``count`` objects of ``labels`` (H, W; 0 = none, 1..count) is replaced in
+    each image of ``x`` (B, 3, H, W, in [0, 1]) by ``fill`` (3, H, W) with probability ``p``, at the pixels where
+    the image still shows ``background`` (3, H, W; within ``tolerance`` in every channel), so an arm over an object
+    is left as it is (`data.static_objects`). Draws from ``generator`` (None: torch's global RNG)."""
+    b = x.shape[0]
+    erased = torch.rand(b, count + 1, generator=generator, device=x.device) < p  # (B, count + 1)
+    erased[:, 0] = False  # label 0: no object
+    where = erased[:, labels.long()]  # (B, H, W)
+    shown = ((x - background[None]).abs() <= tolerance).all(dim=1)  # (B, H, W): the background is visible
+    return torch.where((where & shown)[:, None], fill[None].to(x.dtype), x)  # (B, 3, H, W)
+
+
+class ImageErasing:
+    """The erasing `ACTConfig.image_erasing` / `static_erasing` ask for, of a batch's OBS_IMAGE (B, 3, H, W)."""
+
+    def __init__(self, rectangles: int = 0, rectangle_size: tuple[int, int] = (4, 12), static_p: float = 0.0,
+                 static_objects: Any = None) -> None:
+        self.rectangles, self.rectangle_size, self.static_p = int(rectangles), tuple(rectangle_size), float(static_p)
+        self.static_count, self.static_labels = 0, None
+        if static_objects is not None:
+            def chw(img):  # (H, W, 3) uint8 -> (3, H, W) in [0, 1]
+                return torch.as_tensor(img).permute(2, 0, 1).float() / 255.0
+
+            self.static_background, self.static_fill = chw(static_objects.background), chw(static_objects.fill)
+            self.static_labels = torch.as_tensor(static_objects.labels).long()  # (H, W)
+            self.static_count = int(static_objects.count)
+
+    @classmethod
+    def for_policy(cls, config: Any, static_objects: Any = None) -> ImageErasing | None:
+        """The erasing of a policy config's training images (None if it erases none); ``static_objects``
+        (`data.static_objects.StaticObjects`, found at the config's image size) when it asks for static erasing."""
+        image_erasing, static_p = getattr(config, "image_erasing", 0), getattr(config, "static_erasing", 0.0)
+        if config.input_mode != "image" or not (image_erasing or static_p):
+            return None
+        if static_p and static_objects is not None and static_objects.labels.shape != tuple(config.image_size):
+            raise ValueError(f"static objects found at {static_objects.labels.shape} but the policy's images are "
+                             f"{tuple(config.image_size)}")
+        return cls(image_erasing, config.image_erasing_size, static_p, static_objects if static_p else None)
+
+    def __call__(self, batch: Mapping[str, Tensor], policy: Any = None) -> dict[str, Tensor]:
+        """A copy of ``batch`` whose OBS_IMAGE is the erased image, float in [0, 1]. With a ``policy`` that takes
+        a graph (Causal-ACT) and a batch without one, the policy's training graph is drawn first and put in the
+        batch (GRAPH), as its loss would have drawn it before the erasing's draws: the random draws of a training
+        step come in the order they did when the policy erased its own images."""
+        if policy is not None and getattr(type(policy), "takes_graph", False) and batch.get(GRAPH) is None:
+            batch = {**batch, GRAPH: policy.sample_graph(batch[OBS_QPOS].shape[0])}
+        x = to_unit_range(batch[OBS_IMAGE])  # (B, 3, H, W)
+        if self.rectangles:
+            x = erase_rectangles(x, self.rectangles, self.rectangle_size)
+        if self.static_p:
+            if self.static_labels is None:
+                raise ValueError("ACTConfig.static_erasing needs the demonstrations' static objects: "
+                                 "ImageErasing.for_policy(config, find_static_objects(...)) (the trainer does)")
+            dev = x.device
+            x = erase_static_objects(x, self.static_background.to(dev), self.static_fill.to(dev),
+                                     self.static_labels.to(dev), self.static_count, self.static_p)
+        return {**batch, OBS_IMAGE: x}
