@@ -108,6 +108,34 @@ def test_fresh_policy_from_dataset_features_trains_and_saves_what_causal_act_rea
     assert (policy.predict_action_chunk(obs) - ours).abs().max().item() <= 1e-5
 
 
+def test_the_plugin_erases_its_training_images_as_our_trainer_does():
+    from lerobot_policy_causal_act.configuration_causal_act import CausalACTConfig
+    from lerobot_policy_causal_act.modeling_causal_act import CausalACTPolicy
+
+    from causal_act.interop.lerobot_policy import network_batch
+
+    def make(**settings):
+        cfg = CausalACTConfig(device="cpu", chunk_size=10, graph_granularity="token", **settings)
+        cfg.input_features = {"observation.state": PolicyFeature(FeatureType.STATE, (14,)),
+                              "observation.images.top": PolicyFeature(FeatureType.VISUAL, (3, 32, 32))}
+        cfg.output_features = {"action": PolicyFeature(FeatureType.ACTION, (14,))}
+        stats = {k: {"mean": torch.zeros(14), "std": torch.ones(14)} for k in ("observation.state", "action")}
+        return CausalACTPolicy(cfg, dataset_stats=stats).train()
+
+    batch = {"observation.state": torch.randn(2, 14), "observation.images.top": torch.rand(2, 3, 32, 32),
+             "action": torch.randn(2, 10, 14), "action_is_pad": torch.zeros(2, 10, dtype=torch.bool)}
+    policy = make(image_erasing=4)
+    ours = network_batch(batch, policy.features)
+    losses = []
+    for loss_of in (policy.forward, lambda b: policy.model.compute_loss(policy.erasing(ours, policy.model)),
+                    lambda b: policy.model.compute_loss(ours)):
+        torch.manual_seed(0)
+        losses.append(loss_of(batch)[1])
+    assert losses[0] == losses[1] != losses[2]  # erased first, the graph drawn before the erasing's draws
+    with pytest.raises(ValueError, match="static objects"):  # no dataset to find them in
+        make(static_erasing=0.5).forward(batch)
+
+
 def test_env_gives_lerobots_observations_and_the_policy_reads_them(tmp_path):
     from lerobot_policy_causal_act.env_causal_act import CausalActEnv
 
