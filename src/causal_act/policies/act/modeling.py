@@ -21,8 +21,8 @@ from causal_act.policies.act.network import ACT, as_float_tensor, check_feature_
 from causal_act.policies.act.normalization import (
     STAT_NAMES,
     Normalizer,
+    checkpoint_names_hook,
     from_checkpoint_names,
-    to_checkpoint_names,
 )
 from causal_act.policies.factory import ACT_TYPE
 from causal_act.policies.keys import ACTION, ACTION_IS_PAD
@@ -55,7 +55,7 @@ class ACTPolicy(nn.Module):
         self.normalizer = Normalizer(config)  # the statistics: saved under their own names ("qpos_mean")
         self.network = self.network_class(config)
         self._register_load_state_dict_pre_hook(self._upgrade_state_dict_hook)
-        self.register_state_dict_post_hook(lambda module, state, prefix, meta: to_checkpoint_names(state, prefix))
+        self.register_state_dict_post_hook(checkpoint_names_hook)
         if config.input_mode == "image" and config.backbone_init == "imagenet" and load_backbone_weights:
             load_imagenet_weights(self.network.backbone, config)
 

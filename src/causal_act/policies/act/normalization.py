@@ -47,6 +47,11 @@ def from_checkpoint_names(state: dict[str, Tensor], prefix: str = "") -> None:
         state[prefix + NORMALIZER + "." + name if name in STAT_NAMES else key] = value
 
 
+def checkpoint_names_hook(module: nn.Module, state: dict[str, Tensor], prefix: str, local_metadata: Any) -> None:
+    """A policy's state-dict post-hook (`nn.Module.register_state_dict_post_hook`): `to_checkpoint_names`."""
+    to_checkpoint_names(state, prefix)
+
+
 def z_score(x: Tensor, mean: Tensor, std: Tensor) -> Tensor:
     return (x.float() - mean) / std
 
