@@ -20,7 +20,6 @@ import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 
-import numpy as np
 import torch
 
 from causal_act.policies import keys as K
@@ -48,28 +47,10 @@ def build_for_timing(policy: str, cfg, channels_last: bool, device: str = "cpu",
     stats = {K.OBS_QPOS: {"mean": [0.0] * cfg.state_dim, "std": [1.0] * cfg.state_dim},
              K.ACTION: {"mean": [0.0] * cfg.action_dim, "std": [1.0] * cfg.action_dim}}
     model.set_normalization(stats)
-    if getattr(cfg, "static_erasing", 0):  # the trainer sets the demonstrations' objects; here six like theirs
-        model.set_static_objects(synthetic_static_objects(cfg.image_size))
     model = model.to(device)
     if channels_last:
         model = model.to(memory_format=torch.channels_last)
     return model.train()
-
-
-def synthetic_static_objects(image_size: tuple[int, int], count: int = 6):
-    """`StaticObjects` of ``image_size`` with ``count`` square objects in a row (the distractors' six cubes, each
-    about 1/16 of the image's height): what `static_erasing` erases, for timing a step without a dataset."""
-    from causal_act.data.static_objects import StaticObjects
-
-    h, w = image_size
-    rng = np.random.default_rng(0)
-    background = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
-    labels = np.zeros((h, w), np.int32)
-    side = max(1, h // 16)
-    for i in range(count):
-        x = (i + 1) * w // (count + 1)
-        labels[h // 2:h // 2 + side, x:x + side] = i + 1
-    return StaticObjects(background=background, fill=background.copy(), labels=labels, count=count)
 
 
 def time_interleaved(variants: dict, batch, steps: int, batches: dict | None = None) -> dict[str, float]:
