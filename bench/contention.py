@@ -14,7 +14,9 @@ small recorded dataset as a user would, once per configuration, in turn:
 | 1-passive, 2-passive | the same with OMP_WAIT_POLICY=PASSIVE |
 
 A configuration's figure is the median seconds a step over the training's logged windows after the first
-(metrics.jsonl: batch / samples_per_s of each 10-step window). The best fixed choice is the fastest of the four;
+(metrics.jsonl: batch / samples_per_s of each 10-step window), and with `--repeats R` the median over R interleaved
+rounds (one run of a configuration varies by up to 30% on a shared VM: use R >= 3 to compare within 1.25x).
+The best fixed choice is the fastest of the four;
 the targets: default within 1.25x of it in every case, and never over 1.05x the previous default (2-spin) with
 nothing else running. Writes `bench/results/contention_<host>.json` with `rows` (case, default_s_per_step,
 best_s_per_step, best_config, previous_default_s_per_step, every config's figure, the threads the default chose).
@@ -97,6 +99,7 @@ def _dataset(work: Path) -> Path:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--steps", type=int, default=60)
+    p.add_argument("--repeats", type=int, default=1, help="interleaved rounds over the configs; the median counts")
     p.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
     p.add_argument("--data", type=Path, default=None, help="a recorded dataset (default: record 4 episodes)")
     p.add_argument("--out", type=Path, default=None)
@@ -111,7 +114,12 @@ def main(argv=None) -> int:
             competitors = [_competitor(kind, nice, data, work) for kind, nice in CASES[case]]
             try:
                 time.sleep(8 if any(k == "train" for k, _ in CASES[case]) else 1)  # a training loads first
-                results = {config: _train(config, data, work, args.steps) for config in CONFIGS}
+                runs = {config: [] for config in CONFIGS}
+                for _ in range(args.repeats):  # interleaved: a slow phase of the machine hits every config
+                    for config in CONFIGS:
+                        runs[config].append(_train(config, data, work, args.steps))
+                results = {c: {**r[-1], "s_per_step": statistics.median(x["s_per_step"] for x in r),
+                               "repeats": [round(x["s_per_step"], 4) for x in r]} for c, r in runs.items()}
             finally:
                 for c in competitors:
                     c.kill()
@@ -124,10 +132,12 @@ def main(argv=None) -> int:
                    "default_over_best": round(results["default"]["s_per_step"] / fixed[best], 3),
                    "default_over_previous": round(results["default"]["s_per_step"] / fixed[PREVIOUS_DEFAULT], 3),
                    "default_chose": results["default"]["chose"], "default_changes": results["default"]["changes"],
-                   "configs": {c: round(r["s_per_step"], 4) for c, r in results.items()}}
+                   "configs": {c: round(r["s_per_step"], 4) for c, r in results.items()},
+                   "repeats": {c: r["repeats"] for c, r in results.items()}}
             rows.append(row)
             print(json.dumps(row), flush=True)
     result = {"bench": "contention", "host": host, "cpu": _cpu_name(), "cores": os.cpu_count(), "steps": args.steps,
+              "repeats": args.repeats,
               "rows": rows, "targets": {"default_over_best_max": 1.25, "idle_default_over_previous_max": 1.05},
               "met": {"default_within_1.25x_of_best": all(r["default_over_best"] <= 1.25 for r in rows),
                       "idle_not_slower_than_previous": all(r["default_over_previous"] <= 1.05 for r in rows
