@@ -241,6 +241,39 @@ def test_rerun_skips_finished_stages_and_a_fresh_clone_retrains_only_what_a_miss
     assert [s.name for s in needed_stages(plan_stages(cfg))] == ["tables"]
 
 
+@pytest.mark.parametrize("same_weights", [True, False])
+def test_a_model_trained_again_to_the_same_weights_keeps_what_measured_it(tmp_path, fake_stages, monkeypatch,
+                                                                         same_weights):
+    from causal_act.study.stage import WEIGHTS_KEY
+    from causal_act.utils.io import file_sha256
+
+    trainings = []
+
+    def train(p, threads):  # a fake whose weights are its model's name (+ a count where they must differ)
+        trainings.append(p["model"])
+        _fake_train(p, threads)
+        weights = Path(p["run"]) / "best" / "model.safetensors"
+        weights.write_bytes(p["model"].encode() + (b"" if same_weights else bytes([len(trainings)])))
+        return {"run": p["run"], WEIGHTS_KEY: file_sha256(weights)}
+
+    monkeypatch.setitem(S.EXECUTORS, "train", train)
+    cfg = _cfg(tmp_path, methods=("ACT", "Causal-ACT"))
+    run_study(cfg, pool="inline", **QUIET)
+    # A fresh clone with one evaluation missing: its model is trained again (its checkpoint is gone).
+    shutil.rmtree(cfg.work)
+    (cfg.out / "stages" / "eval-causal_s1-ood.json").unlink()
+    fake_stages.clear()
+    report = run_study(cfg, pool="inline", **QUIET)
+    assert report.ok and fake_stages[0] == ("record", "distractors") and trainings[-1] == "causal_s1"
+    rerun = {name for kind, name in fake_stages[1:]}
+    ood, id_ = (str(cfg.out / "evals" / f"causal_s1_{split}.json") for split in ("ood", "id"))
+    if same_weights:  # the same model: its search and its ID evaluation stand; only the missing cell is run
+        assert rerun == {ood} and set(report.kept) == {"search-causal_s1", "eval-causal_s1-id"}
+    else:  # another model: whatever measured the old one is measured again
+        assert rerun == {"causal_s1", ood, id_} and report.kept == []
+    assert [s.name for s in needed_stages(plan_stages(cfg))] == ["tables"]
+
+
 def test_a_study_moved_to_other_folders_is_the_same_study(tmp_path, fake_stages):
     cfg = _cfg(tmp_path / "a", methods=("ACT", "Causal-ACT"), train_seeds=(0,))
     run_study(cfg, pool="inline", **QUIET)
@@ -434,11 +467,21 @@ def test_independent_stages_run_in_parallel_and_after_their_dependencies(tmp_pat
         assert finished.index(f"act_s{seed}") < finished.index(str(cfg.out / "evals" / f"act_s{seed}_ood.json"))
 
 
+def _fake_trainer(note):
+    """trainer.train's stand-in: tells ``note`` its config and writes, like the trainer, the best model."""
+    def train(cfg, progress=True):
+        note(cfg)
+        (cfg.out / "best").mkdir(parents=True, exist_ok=True)
+        (cfg.out / "best" / "model.safetensors").write_bytes(b"weights")
+        return {"steps": 1}
+    return train
+
+
 def test_training_stage_resumes_a_partial_run(tmp_path, monkeypatch):
     import causal_act.training.trainer as trainer
 
     seen = []
-    monkeypatch.setattr(trainer, "train", lambda cfg, progress=True: seen.append(cfg.resume) or {"steps": 1})
+    monkeypatch.setattr(trainer, "train", _fake_trainer(lambda cfg: seen.append(cfg.resume)))
     params = {"run": str(tmp_path / "run"), "data": str(tmp_path / "data"), "policy": "act", "preset": "cpu",
               "seed": 0, "overrides": {}, "steps": 5}
     assert S.run_train(params, 1)["resumed"] is False
@@ -454,7 +497,7 @@ def test_an_anchored_training_stage_trains_around_the_graph_its_search_wrote(tmp
     from causal_act.policies.causal_act.graph_io import save_graph
 
     seen = []
-    monkeypatch.setattr(trainer, "train", lambda cfg, progress=True: seen.append(cfg.overrides) or {"steps": 1})
+    monkeypatch.setattr(trainer, "train", _fake_trainer(lambda cfg: seen.append(cfg.overrides)))
     g = np.zeros((8, 10), np.uint8)
     g[4, 5] = g[5, 6] = 1
     save_graph(tmp_path / "g.npy", g)

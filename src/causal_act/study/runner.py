@@ -27,7 +27,7 @@ from causal_act.seeds import SEED_RANGES
 from causal_act.study.config import StudyConfig
 from causal_act.study.costs import format_duration
 from causal_act.study.plan import STUDY_FILE, calibrate, format_plan, plan_stages, threads_per_stage
-from causal_act.study.stage import Stage, dependents_of, needed_stages, stage_ready
+from causal_act.study.stage import REPORT_KINDS, WEIGHTS_KEY, Stage, dependents_of, needed_stages, stage_ready
 from causal_act.utils.io import write_json_atomic
 from causal_act.utils.provenance import git_commit, machine_info, package_versions
 from causal_act.utils.workers import OMP_SHARED_ENV, worker_pool
@@ -46,6 +46,7 @@ class StudyRun:
     ran: list[str] = field(default_factory=list)
     failed: dict[str, str] = field(default_factory=dict)
     skipped: list[str] = field(default_factory=list)
+    kept: list[str] = field(default_factory=list)  # not rerun: their model was trained again to the same weights
     wall_seconds: float = 0.0
 
     @property
@@ -118,8 +119,20 @@ def run_stages(todo: list[Stage], jobs: int = 1, pool: str = "process", gpus: tu
     running: dict[Future, tuple[Stage, str | None, float]] = {}
     wall_start = time.perf_counter()
 
+    # A training rerun because its checkpoint is gone (a fresh machine) may come out bit-for-bit the same (same
+    # CPU kind, same data): then what measured the old model measures this one, and is kept, not rerun.
+    old_weights = {s.name: s.recorded_weights() for s in todo if s.kind == "train" and s.is_done()}
+    kept: set[str] = set()
+
     def ready(s: Stage) -> bool:
         return stage_ready(s, names, settled)
+
+    def still_valid(s: Stage) -> bool:
+        """Done, unchanged, its outputs there, and every dependency of this run a model trained to the same
+        weights again (or a stage kept for that reason): its only reason to run is gone."""
+        deps = [d for d in s.deps if d in names]
+        return (bool(deps) and all(d in kept for d in deps) and s.kind not in REPORT_KINDS and s.is_done()
+                and not s.is_changed() and s.outputs_ready())
 
     def settle(stage: Stage, record: dict | None, error: str | None) -> None:
         settled.add(stage.name)
@@ -134,6 +147,11 @@ def run_stages(todo: list[Stage], jobs: int = 1, pool: str = "process", gpus: tu
             return
         write_stage_result(stage, record, jobs)
         report.ran.append(stage.name)
+        if stage.kind == "train" and old_weights.get(stage.name) and \
+                record["result"].get(WEIGHTS_KEY) == old_weights[stage.name]:
+            kept.add(stage.name)
+            log(f"[{_clock()}] {stage.name}: the same weights as its record (sha256 {old_weights[stage.name][:12]}):"
+                f" what measured it stays")
         log(f"[{_clock()}] done {stage.name} in {format_duration(record['wall_seconds'])} "
             f"({len(settled)}/{len(names)})")
 
@@ -145,6 +163,15 @@ def run_stages(todo: list[Stage], jobs: int = 1, pool: str = "process", gpus: tu
     try:
         while waiting or running:
             for s in [s for s in waiting.values() if ready(s)]:
+                if still_valid(s):
+                    del waiting[s.name]
+                    kept.add(s.name)
+                    report.kept.append(s.name)
+                    settled.add(s.name)
+                    log(f"[{_clock()}] keep {s.name} (its model came out the same) ({len(settled)}/{len(names)})")
+                    if progress is not None:
+                        progress(len(settled), len(names))
+                    continue
                 if len(running) >= jobs:
                     break
                 gpu = None

@@ -17,6 +17,7 @@ from causal_act.training.presets import schedule_preset
 KINDS = ("record", "train", "search", "eval", "tables", "graph", "suite", "release")  # release: `causal-act robust`
 REPORT_KINDS = ("tables", "suite")  # what the plan works backwards from: the study's reports, rebuilt every run
 STAGES_DIR = "stages"  # OUT/stages/NAME.json: a stage's result, its presence = done
+WEIGHTS_KEY = "weights_sha256"  # a training's result: the SHA-256 of the model its dependents read
 
 
 @dataclass(frozen=True)
@@ -53,6 +54,13 @@ class Stage:
             if "precision" not in old and "precision" in record.get("result", {}):
                 old = {**old, "precision": record["result"]["precision"]}  # from before precision was a parameter
         return _what(old) != _what(json.loads(json.dumps(self.params)))
+
+    def recorded_weights(self) -> str | None:
+        """A done training's weights digest as its record has it (None: not done, or recorded before digests)."""
+        try:
+            return json.loads(Path(self.result).read_text())["result"].get(WEIGHTS_KEY)
+        except (OSError, ValueError, KeyError, AttributeError):
+            return None
 
     def outputs_ready(self) -> bool:
         """Whether what dependents read is on disk."""

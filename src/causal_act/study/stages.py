@@ -31,7 +31,7 @@ from causal_act.policies.checkpoint import MODEL_FILE
 from causal_act.policies.factory import policy_config
 from causal_act.search.run import CONFIG_FILE as SEARCH_CONFIG_FILE
 from causal_act.search.run import FIT_FILE, SUMMARY_FILE, VIEW_FILE, run_search
-from causal_act.study.stage import run_trained_config, with_new_field_defaults
+from causal_act.study.stage import WEIGHTS_KEY, run_trained_config, with_new_field_defaults
 from causal_act.study.suite_report import write_suite
 from causal_act.study.tables import write_tables
 from causal_act.training import trainer  # the module: a test replaces trainer.train
@@ -73,7 +73,10 @@ def run_train(p: dict, threads: int, progress: bool = False) -> dict:
         supersede(run)
         resume = False
         summary = trainer.train(replace(cfg, resume=False), progress=progress)
-    return {**summary, "resumed": resume, "run": str(run)}
+    # What the dependents read, by content: a model trained again on a fresh machine that comes out the same
+    # (same CPU kind, same data) keeps what measured it (the runner compares this with the old record's).
+    weights = file_sha256(run / "best" / MODEL_FILE)
+    return {**summary, "resumed": resume, "run": str(run), WEIGHTS_KEY: weights}
 
 
 def run_search_stage(p: dict, threads: int, progress: bool = False) -> dict:
