@@ -182,10 +182,12 @@ SUITE_GROUPS = {f"Causal-ACT, random graphs {DENSITY_LABELS[tag]} + erasing ({AT
                 tuple(f"rnd{tag}_{i}" for i in range(ATTRIBUTION_GRAPHS)) for tag in ATTRIBUTION_DENSITIES}
 ALL_METHODS = METHODS + EXTRA_METHODS
 # The order the study runs its rows in (the tables keep the paper's): the headline first, ACT and Causal-ACT
-# with the rows that only re-evaluate Causal-ACT's models, then the ends of the DR sweep, then its middle.
+# with the rows that only re-evaluate Causal-ACT's models, then the ends of the DR sweep, then its middle; the
+# suite's rows that do not wait for the long search first (the cheap-search and no-search graphs of issue 45, one
+# random graph of each density), so that a session cut short leaves whole rows.
 RUN_ORDER = ("act", "causal", "random", "full", "dr0", "drinf", "dr6", "dr3", "mask", "img", "random_img", "full_img",
-             "ft", "random_ft", "full_ft", "anc", "random_anc", "full_anc", "se", "full_se", *SUITE_ROWS[1:3],
-             *SUITE_ROWS[4:])
+             "ft", "random_ft", "full_ft", "anc", "random_anc", "full_anc", "se", "full_se", "act_se", "s48", "demo",
+             "rnd50_0", "gstar", "rndgs_0", "rnd50_1", "rnd50_2", "rndgs_1", "rndgs_2")
 TABLE1_METHODS = ("ACT", "Causal-ACT")
 METHOD_NAMES = tuple(m.name for m in METHODS)
 EXTRA_METHOD_NAMES = tuple(m.name for m in EXTRA_METHODS)
