@@ -679,3 +679,43 @@ def test_the_optimizer_is_adamws_foreach_path_and_computes_what_the_loop_does():
     assert all(torch.equal(a[k], b[k]) for k in a)
     head = "network.action_head.weight"  # and the steps did change it
     assert not torch.equal(a[head], dict(make_model(config).named_parameters())[head])
+
+
+def test_static_pasting_copies_the_objects_to_new_places_never_over_the_arms_or_the_cube():
+    import numpy as np
+
+    from causal_act.data.erasing import paste_static_objects
+    from causal_act.data.static_objects import static_objects_of
+
+    frames = _table_frames(n=31)
+    objects = static_objects_of(frames)  # one 4 x 4 yellow square on a grey table (the red one moves)
+    background = torch.from_numpy(objects.background).permute(2, 0, 1).float() / 255.0  # (3, 64, 64)
+    labels = torch.from_numpy(objects.labels)
+    x = torch.from_numpy(frames[:8]).permute(0, 3, 1, 2).float() / 255.0  # (8, 3, 64, 64)
+    torch.manual_seed(0)
+    out = paste_static_objects(x, background, labels, objects.count, p=1.0, scale=(1.0, 1.0))
+    changed = (out != x).any(dim=1)  # (8, 64, 64)
+    assert changed.any(dim=(1, 2)).all()  # every image got its copy
+    assert changed.sum(dim=(1, 2)).max() <= 16  # one copy of the 4 x 4 square at its own size
+    colours = {tuple(out[i, :, changed[i]].mean(dim=1).round(decimals=2).tolist()) for i in range(8)}
+    assert len(colours) == 8  # each copy's colour is drawn anew
+    armed = x.clone()
+    armed[:, :, 32:64, :] = 0.0  # an "arm" over the lower half of every image: never painted on
+    shown = ((armed - background[None]).abs() <= 30 / 255).all(dim=1)  # (8, 64, 64); the red cube is not either
+    torch.manual_seed(0)
+    changed = (paste_static_objects(armed, background, labels, objects.count, p=1.0) != armed).any(dim=1)
+    assert changed.any() and not (changed & ~shown).any()  # copies only where the still background shows
+    torch.manual_seed(0)
+    np.testing.assert_array_equal(paste_static_objects(x, background, labels, objects.count, p=1.0,
+                                                       scale=(1.0, 1.0)), out)  # seeded: the same copies
+    assert torch.equal(paste_static_objects(x, background, labels, objects.count, p=0.0), x)
+    # Through the config, after the erasing; a probability outside [0, 1] is refused by name.
+    cfg = tiny_config(static_paste=1.0)
+    batch = make_batch(cfg)
+    batch[OBS_IMAGE] = torch.from_numpy(frames[:2]).permute(0, 3, 1, 2).contiguous()
+    assert ImageErasing.for_policy(cfg, objects)(batch)[OBS_IMAGE].shape == (2, 3, 64, 64)
+    with pytest.raises(ValueError, match="static objects"):
+        ImageErasing.for_policy(cfg)(batch)
+    for bad in (-0.1, 1.5, "half"):
+        with pytest.raises(ValueError, match="static_paste"):
+            tiny_config(static_paste=bad)

@@ -4,10 +4,12 @@ before the policy's loss, in training only (the trainer's `LossModule`, the LeRo
     erasing = ImageErasing.for_policy(config, static_objects)   # None when the config erases nothing
     batch = erasing(batch, policy)                               # OBS_IMAGE as float in [0, 1], erased
 
-Two kinds, in this order (each draws from torch's global RNG, seeded per step by the trainer):
+Three kinds, in this order (each draws from torch's global RNG, seeded per step by the trainer):
 - Random Erasing with the local background (`ACTConfig.image_erasing` rectangles an image, `erase_rectangles`);
 - static-object erasing (`ACTConfig.static_erasing`): each of the demonstrations' static objects
-  (`data.static_objects`) replaced by its fill with that probability where the image still shows the background.
+  (`data.static_objects`) replaced by its fill with that probability where the image still shows the background;
+- static-object pasting (`ACTConfig.static_paste`, issue 45): each of them copied, with that probability, to a
+  random place, size and colour, where the image shows the background (never over the arms or the cube).
 """
 
 from __future__ import annotations
@@ -61,12 +63,54 @@ def erase_static_objects(x: Tensor, background: Tensor, fill: Tensor, labels: Te
     return torch.where((where & shown)[:, None], fill[None].to(x.dtype), x)  # (B, 3, H, W)
 
 
+def paste_static_objects(x: Tensor, background: Tensor, labels: Tensor, count: int, p: float,
+                         scale: tuple[float, float] = (0.75, 1.5), tolerance: float = 30 / 255,
+                         generator: torch.Generator | None = None) -> Tensor:
+    """Static-object pasting, the converse of erasing: each of the ``count`` objects of ``labels`` (H, W; 0 = none)
+    is, with probability ``p`` in each image of ``x`` (B, 3, H, W, in [0, 1]), copied from ``background`` (3, H, W)
+    to a place drawn uniformly over the image, its size scaled by a factor drawn from ``scale``, its colour drawn
+    anew (its shading, the object's luminance over its mean, times a uniform RGB colour), and drawn only where the
+    image shows ``background`` there (within ``tolerance`` in every channel): never over an arm or the cube, which
+    differ from the still background. So the policy sees things it never met, anywhere, and learns to act the same.
+    Draws from ``generator`` (None: torch's global RNG)."""
+    b, _, h, w = x.shape
+    kw = {"generator": generator, "device": x.device}
+    shown = ((x - background[None]).abs() <= tolerance).all(dim=1)  # (B, H, W): the background is visible
+    out = x.clone()
+    pasted = torch.rand(b, count, **kw) < p  # (B, count)
+    factors = scale[0] + (scale[1] - scale[0]) * torch.rand(b, count, **kw)  # (B, count)
+    colours = torch.rand(b, count, 3, **kw)  # (B, count, 3)
+    where = torch.rand(b, count, 2, **kw)  # (B, count, 2): the top-left corner, as a fraction of the free range
+    for k in range(count):
+        ys, xs = torch.nonzero(labels == k + 1, as_tuple=True)
+        if ys.numel() == 0:
+            continue
+        top, left = int(ys.min()), int(xs.min())
+        patch = background[:, top:int(ys.max()) + 1, left:int(xs.max()) + 1]  # (3, h_k, w_k)
+        mask = (labels[top:int(ys.max()) + 1, left:int(xs.max()) + 1] == k + 1).float()  # (h_k, w_k)
+        luma = patch.mean(dim=0)  # (h_k, w_k)
+        shading = luma / luma[mask > 0].mean().clamp_min(1e-3)  # (h_k, w_k): ~1 on average over the object
+        for i in torch.nonzero(pasted[:, k]).flatten().tolist():
+            size = [max(1, min(d, round(float(factors[i, k]) * d))) for d in (patch.shape[1], patch.shape[2])]
+            size = [min(size[0], h), min(size[1], w)]
+            m = torch.nn.functional.interpolate(mask[None, None], size=size, mode="nearest")[0, 0] > 0  # (h', w')
+            s = torch.nn.functional.interpolate(shading[None, None], size=size, mode="nearest")[0, 0]  # (h', w')
+            y0 = int(float(where[i, k, 0]) * (h - size[0] + 1))
+            x0 = int(float(where[i, k, 1]) * (w - size[1] + 1))
+            region = out[i, :, y0:y0 + size[0], x0:x0 + size[1]]  # (3, h', w'), a view
+            draw = m & shown[i, y0:y0 + size[0], x0:x0 + size[1]]  # (h', w')
+            colour = (s[None] * colours[i, k, :, None, None]).clamp(0.0, 1.0).to(x.dtype)  # (3, h', w')
+            region.copy_(torch.where(draw[None], colour, region))
+    return out
+
+
 class ImageErasing:
     """The erasing `ACTConfig.image_erasing` / `static_erasing` ask for, of a batch's OBS_IMAGE (B, 3, H, W)."""
 
     def __init__(self, rectangles: int = 0, rectangle_size: tuple[int, int] = (4, 12), static_p: float = 0.0,
-                 static_objects: Any = None) -> None:
+                 static_objects: Any = None, paste_p: float = 0.0) -> None:
         self.rectangles, self.rectangle_size, self.static_p = int(rectangles), tuple(rectangle_size), float(static_p)
+        self.paste_p = float(paste_p)
         self.static_count, self.static_labels = 0, None
         if static_objects is not None:
             def chw(img):  # (H, W, 3) uint8 -> (3, H, W) in [0, 1]
@@ -81,12 +125,15 @@ class ImageErasing:
         """The erasing of a policy config's training images (None if it erases none); ``static_objects``
         (`data.static_objects.StaticObjects`, found at the config's image size) when it asks for static erasing."""
         image_erasing, static_p = getattr(config, "image_erasing", 0), getattr(config, "static_erasing", 0.0)
-        if config.input_mode != "image" or not (image_erasing or static_p):
+        paste_p = getattr(config, "static_paste", 0.0)
+        if config.input_mode != "image" or not (image_erasing or static_p or paste_p):
             return None
-        if static_p and static_objects is not None and static_objects.labels.shape != tuple(config.image_size):
+        if (static_p or paste_p) and static_objects is not None and \
+                static_objects.labels.shape != tuple(config.image_size):
             raise ValueError(f"static objects found at {static_objects.labels.shape} but the policy's images are "
                              f"{tuple(config.image_size)}")
-        return cls(image_erasing, config.image_erasing_size, static_p, static_objects if static_p else None)
+        return cls(image_erasing, config.image_erasing_size, static_p,
+                   static_objects if static_p or paste_p else None, paste_p)
 
     def __call__(self, batch: Mapping[str, Tensor], policy: Any = None) -> dict[str, Tensor]:
         """A copy of ``batch`` whose OBS_IMAGE is the erased image, float in [0, 1]. With a ``policy`` that takes
@@ -98,11 +145,14 @@ class ImageErasing:
         x = to_unit_range(batch[OBS_IMAGE])  # (B, 3, H, W)
         if self.rectangles:
             x = erase_rectangles(x, self.rectangles, self.rectangle_size)
+        if (self.static_p or self.paste_p) and self.static_labels is None:
+            raise ValueError("ACTConfig.static_erasing / static_paste need the demonstrations' static objects: "
+                             "ImageErasing.for_policy(config, find_static_objects(...)) (the trainer does)")
+        dev = x.device
         if self.static_p:
-            if self.static_labels is None:
-                raise ValueError("ACTConfig.static_erasing needs the demonstrations' static objects: "
-                                 "ImageErasing.for_policy(config, find_static_objects(...)) (the trainer does)")
-            dev = x.device
             x = erase_static_objects(x, self.static_background.to(dev), self.static_fill.to(dev),
                                      self.static_labels.to(dev), self.static_count, self.static_p)
+        if self.paste_p:  # after the erasing: an object may go from its place and appear at another
+            x = paste_static_objects(x, self.static_background.to(dev), self.static_labels.to(dev),
+                                     self.static_count, self.paste_p)
         return {**batch, OBS_IMAGE: x}

@@ -47,7 +47,8 @@ class CausalACTPolicy(PreTrainedPolicy):
         if config.causal_act_extra is None and root is not None:
             config.causal_act_extra = json.dumps(extra_from_dataset(root))
         objects = None
-        if getattr(self.model.config, "static_erasing", 0) and root is not None:
+        if (getattr(self.model.config, "static_erasing", 0) or getattr(self.model.config, "static_paste", 0)) \
+                and root is not None:
             # found in the dataset's own frames (every 10th of the first episodes), cameras side by side
             objects = static_objects_from_lerobot(root, self.features, settings.static_objects_episodes)
         self.erasing = ImageErasing.for_policy(self.model.config, objects)  # of the training images, as our trainer's

@@ -99,6 +99,10 @@ class ACTConfig:
             the same pixels of every frame: `data.static_objects`) is replaced by what lies around it in a
             training image (0: never, ACT). The trainer finds the objects in the training episodes' frames;
             train mode only (`data.erasing.ImageErasing`).
+        static_paste: probability that each static object of the demonstrations is also copied, in a training
+            image, to a place, size and colour drawn at random, where the image shows the still background (never
+            over the arms or the cube; `data.erasing.paste_static_objects`), so that things appearing anywhere,
+            near the task too, are no reason to act otherwise (0: never). Train mode only.
     """
 
     # Input pipeline.
@@ -143,6 +147,7 @@ class ACTConfig:
     image_erasing: int = 0
     image_erasing_size: tuple[int, int] = field(default=(4, 12))
     static_erasing: float = 0.0
+    static_paste: float = 0.0
 
     def __post_init__(self) -> None:
         # JSON gives lists; store tuples so that configs compare equal after a round trip.
@@ -217,6 +222,8 @@ class ACTConfig:
 
         if not _is_number(self.static_erasing) or not 0.0 <= self.static_erasing <= 1.0:
             raise ValueError(f"ACTConfig.static_erasing must be a probability in [0, 1]; got {self.static_erasing!r}")
+        if not _is_number(self.static_paste) or not 0.0 <= self.static_paste <= 1.0:
+            raise ValueError(f"ACTConfig.static_paste must be a probability in [0, 1]; got {self.static_paste!r}")
 
         _check_int("backbone_width", self.backbone_width, minimum=8)
         if self.backbone_width % 8 != 0:
