@@ -177,7 +177,7 @@ class Plan:
         self.schedule = Schedule(**{**sched.to_dict(), **changes})
         self.total_steps = self.schedule.total_steps(len(self.train_eps), pc.batch_size)
         self.stats = normalization_stats(self.demos, self.train_eps)
-        # static_erasing's / static_paste's objects, found in the training episodes' frames (again, the same, when a run resumes)
+        # the static objects erasing and pasting use, found in the training episodes' frames (the same on resume)
         self.static_objects = find_static_objects(self.demos, self.train_eps) \
             if getattr(pc, "static_erasing", 0) or getattr(pc, "static_paste", 0) else None
         self.erasing = ImageErasing.for_policy(pc, self.static_objects)  # of the training images (LossModule)
