@@ -688,27 +688,32 @@ def test_static_pasting_copies_the_objects_to_new_places_never_over_the_arms_or_
     from causal_act.data.static_objects import static_objects_of
 
     frames = _table_frames(n=31)
-    objects = static_objects_of(frames)  # one 4 x 4 yellow square on a grey table (the red one moves)
-    background = torch.from_numpy(objects.background).permute(2, 0, 1).float() / 255.0  # (3, 64, 64)
-    labels = torch.from_numpy(objects.labels)
+    frames[:, :, 56:] = 0  # a black floor beside the grey table: not the surface the square lies on
+    frames[:, 30:31, 2:30] = (200, 200, 200)  # a thin static edge (of the robot, say): an object, not a compact one
+    objects = static_objects_of(frames)
+    assert objects.count == 2 and objects.compact() == [int(objects.labels[11, 21])]  # the yellow square only
+    chw = [torch.from_numpy(a).permute(2, 0, 1).float() / 255.0 for a in (objects.background, objects.fill)]
+    labels, compact = torch.from_numpy(objects.labels), objects.compact()
     x = torch.from_numpy(frames[:8]).permute(0, 3, 1, 2).float() / 255.0  # (8, 3, 64, 64)
-    torch.manual_seed(0)
-    out = paste_static_objects(x, background, labels, objects.count, p=1.0, scale=(1.0, 1.0))
+
+    def paste(images, **kw):
+        torch.manual_seed(0)
+        return paste_static_objects(images, *chw, labels, compact, **kw)
+
+    out = paste(x, p=1.0, scale=(1.0, 1.0))
     changed = (out != x).any(dim=1)  # (8, 64, 64)
     assert changed.any(dim=(1, 2)).all()  # every image got its copy
     assert changed.sum(dim=(1, 2)).max() <= 16  # one copy of the 4 x 4 square at its own size
+    assert not changed[:, :, 56:].any()  # on the table, never on the floor
     colours = {tuple(out[i, :, changed[i]].mean(dim=1).round(decimals=2).tolist()) for i in range(8)}
     assert len(colours) == 8  # each copy's colour is drawn anew
+    np.testing.assert_array_equal(paste(x, p=1.0, scale=(1.0, 1.0)), out)  # seeded: the same copies
+    assert torch.equal(paste(x, p=0.0), x)
     armed = x.clone()
-    armed[:, :, 32:64, :] = 0.0  # an "arm" over the lower half of every image: never painted on
-    shown = ((armed - background[None]).abs() <= 30 / 255).all(dim=1)  # (8, 64, 64); the red cube is not either
-    torch.manual_seed(0)
-    changed = (paste_static_objects(armed, background, labels, objects.count, p=1.0) != armed).any(dim=1)
+    armed[:, :, 32:64, :] = 0.5  # an "arm" over the lower half of every image: never painted on
+    shown = ((armed - chw[0][None]).abs() <= 30 / 255).all(dim=1)  # (8, 64, 64); the red cube is not either
+    changed = (paste(armed, p=1.0) != armed).any(dim=1)
     assert changed.any() and not (changed & ~shown).any()  # copies only where the still background shows
-    torch.manual_seed(0)
-    np.testing.assert_array_equal(paste_static_objects(x, background, labels, objects.count, p=1.0,
-                                                       scale=(1.0, 1.0)), out)  # seeded: the same copies
-    assert torch.equal(paste_static_objects(x, background, labels, objects.count, p=0.0), x)
     # Through the config, after the erasing; a probability outside [0, 1] is refused by name.
     cfg = tiny_config(static_paste=1.0)
     batch = make_batch(cfg)

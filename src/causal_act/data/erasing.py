@@ -8,8 +8,9 @@ Three kinds, in this order (each draws from torch's global RNG, seeded per step 
 - Random Erasing with the local background (`ACTConfig.image_erasing` rectangles an image, `erase_rectangles`);
 - static-object erasing (`ACTConfig.static_erasing`): each of the demonstrations' static objects
   (`data.static_objects`) replaced by its fill with that probability where the image still shows the background;
-- static-object pasting (`ACTConfig.static_paste`, issue 45): each of them copied, with that probability, to a
-  random place, size and colour, where the image shows the background (never over the arms or the cube).
+- static-object pasting (`ACTConfig.static_paste`, issue 45): each compact one (`StaticObjects.compact`) copied,
+  with that probability, to a random place on the surface it lies on, at a random size and colour, where the
+  image shows the background (never over the arms or the cube).
 """
 
 from __future__ import annotations
@@ -63,44 +64,47 @@ def erase_static_objects(x: Tensor, background: Tensor, fill: Tensor, labels: Te
     return torch.where((where & shown)[:, None], fill[None].to(x.dtype), x)  # (B, 3, H, W)
 
 
-def paste_static_objects(x: Tensor, background: Tensor, labels: Tensor, count: int, p: float,
-                         scale: tuple[float, float] = (0.75, 1.5), tolerance: float = 30 / 255,
+def paste_static_objects(x: Tensor, background: Tensor, fill: Tensor, labels: Tensor, objects: list[int],
+                         p: float, scale: tuple[float, float] = (0.75, 1.5), tolerance: float = 30 / 255,
                          generator: torch.Generator | None = None) -> Tensor:
-    """Static-object pasting, the converse of erasing: each of the ``count`` objects of ``labels`` (H, W; 0 = none)
-    is, with probability ``p`` in each image of ``x`` (B, 3, H, W, in [0, 1]), copied from ``background`` (3, H, W)
-    to a place drawn uniformly over the image, its size scaled by a factor drawn from ``scale``, its colour drawn
-    anew (its shading, the object's luminance over its mean, times a uniform RGB colour), and drawn only where the
-    image shows ``background`` there (within ``tolerance`` in every channel): never over an arm or the cube, which
-    differ from the still background. So the policy sees things it never met, anywhere, and learns to act the same.
-    Draws from ``generator`` (None: torch's global RNG)."""
+    """Static-object pasting, the converse of erasing: each object of ``objects`` (labels of ``labels``, (H, W)) is,
+    with probability ``p`` in each image of ``x`` (B, 3, H, W, in [0, 1]), copied from ``background`` (3, H, W) to
+    another place on the surface it lies on, its size scaled by a factor drawn from ``scale`` and its colour drawn
+    anew (its shading, the object's luminance over its mean, times a uniform RGB colour). Its surface is where the
+    background has the colour of what surrounds the object (its mean ``fill``, (3, H, W), within ``tolerance``): the
+    table, not the robot or the floor; the copy's centre is drawn uniformly among the surface's pixels that the
+    image shows (the image equals the still background there), and it is drawn only on such pixels: never over an
+    arm or the cube, which differ from the background. So the policy meets things it never saw, anywhere on the
+    table, near the task too, and learns to act the same. Draws from ``generator`` (None: torch's global RNG)."""
     b, _, h, w = x.shape
     kw = {"generator": generator, "device": x.device}
     shown = ((x - background[None]).abs() <= tolerance).all(dim=1)  # (B, H, W): the background is visible
     out = x.clone()
-    pasted = torch.rand(b, count, **kw) < p  # (B, count)
-    factors = scale[0] + (scale[1] - scale[0]) * torch.rand(b, count, **kw)  # (B, count)
-    colours = torch.rand(b, count, 3, **kw)  # (B, count, 3)
-    where = torch.rand(b, count, 2, **kw)  # (B, count, 2): the top-left corner, as a fraction of the free range
-    for k in range(count):
-        ys, xs = torch.nonzero(labels == k + 1, as_tuple=True)
-        if ys.numel() == 0:
-            continue
-        top, left = int(ys.min()), int(xs.min())
-        patch = background[:, top:int(ys.max()) + 1, left:int(xs.max()) + 1]  # (3, h_k, w_k)
-        mask = (labels[top:int(ys.max()) + 1, left:int(xs.max()) + 1] == k + 1).float()  # (h_k, w_k)
-        luma = patch.mean(dim=0)  # (h_k, w_k)
-        shading = luma / luma[mask > 0].mean().clamp_min(1e-3)  # (h_k, w_k): ~1 on average over the object
-        for i in torch.nonzero(pasted[:, k]).flatten().tolist():
-            size = [max(1, min(d, round(float(factors[i, k]) * d))) for d in (patch.shape[1], patch.shape[2])]
-            size = [min(size[0], h), min(size[1], w)]
+    pasted = torch.rand(b, len(objects), **kw) < p  # (B, K)
+    factors = scale[0] + (scale[1] - scale[0]) * torch.rand(b, len(objects), **kw)  # (B, K)
+    colours = torch.rand(b, len(objects), 3, **kw)  # (B, K, 3)
+    for j, k in enumerate(objects):
+        ys, xs = torch.nonzero(labels == k, as_tuple=True)
+        y0, y1, x0, x1 = int(ys.min()), int(ys.max()) + 1, int(xs.min()), int(xs.max()) + 1
+        mask = (labels[y0:y1, x0:x1] == k).float()  # (h_k, w_k)
+        luma = background[:, y0:y1, x0:x1].mean(dim=0)  # (h_k, w_k)
+        shading = luma / luma[mask > 0].mean().clamp_min(1e-3)  # (h_k, w_k): 1 on average over the object
+        surface_colour = fill[:, ys, xs].mean(dim=1)  # (3,): what lies around the object
+        surface = ((background - surface_colour[:, None, None]).abs() <= tolerance).all(dim=0)  # (H, W)
+        for i in torch.nonzero(pasted[:, j]).flatten().tolist():
+            free = (surface & shown[i]).flatten()  # (H * W,)
+            if not free.any():
+                continue
+            centre = int(torch.multinomial(free.float(), 1, generator=generator))
+            size = [max(1, min(d, round(float(factors[i, j]) * d))) for d in (y1 - y0, x1 - x0)]
             m = torch.nn.functional.interpolate(mask[None, None], size=size, mode="nearest")[0, 0] > 0  # (h', w')
             s = torch.nn.functional.interpolate(shading[None, None], size=size, mode="nearest")[0, 0]  # (h', w')
-            y0 = int(float(where[i, k, 0]) * (h - size[0] + 1))
-            x0 = int(float(where[i, k, 1]) * (w - size[1] + 1))
-            region = out[i, :, y0:y0 + size[0], x0:x0 + size[1]]  # (3, h', w'), a view
-            draw = m & shown[i, y0:y0 + size[0], x0:x0 + size[1]]  # (h', w')
-            colour = (s[None] * colours[i, k, :, None, None]).clamp(0.0, 1.0).to(x.dtype)  # (3, h', w')
-            region.copy_(torch.where(draw[None], colour, region))
+            top = min(max(centre // w - size[0] // 2, 0), h - size[0])
+            left = min(max(centre % w - size[1] // 2, 0), w - size[1])
+            rows, cols = slice(top, top + size[0]), slice(left, left + size[1])
+            draw = m & shown[i, rows, cols] & surface[rows, cols]  # (h', w')
+            colour = (s[None] * colours[i, j, :, None, None]).clamp(0.0, 1.0).to(x.dtype)  # (3, h', w')
+            out[i, :, rows, cols] = torch.where(draw[None], colour, out[i, :, rows, cols])
     return out
 
 
@@ -119,6 +123,7 @@ class ImageErasing:
             self.static_background, self.static_fill = chw(static_objects.background), chw(static_objects.fill)
             self.static_labels = torch.as_tensor(static_objects.labels).long()  # (H, W)
             self.static_count = int(static_objects.count)
+            self.compact_objects = static_objects.compact()  # what pasting copies
 
     @classmethod
     def for_policy(cls, config: Any, static_objects: Any = None) -> ImageErasing | None:
@@ -153,6 +158,6 @@ class ImageErasing:
             x = erase_static_objects(x, self.static_background.to(dev), self.static_fill.to(dev),
                                      self.static_labels.to(dev), self.static_count, self.static_p)
         if self.paste_p:  # after the erasing: an object may go from its place and appear at another
-            x = paste_static_objects(x, self.static_background.to(dev), self.static_labels.to(dev),
-                                     self.static_count, self.paste_p)
+            x = paste_static_objects(x, self.static_background.to(dev), self.static_fill.to(dev),
+                                     self.static_labels.to(dev), self.compact_objects, self.paste_p)
         return {**batch, OBS_IMAGE: x}

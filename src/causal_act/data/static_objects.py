@@ -32,6 +32,8 @@ FRAME_EVERY = 10  # every 10th frame of each episode: 40 of 400, plenty for a me
 WINDOW = 15  # pixels: the median filter's window, larger than the objects it finds
 CONTRAST = 40  # levels (of 255) in some channel between an object's pixel and the filtered background
 MIN_PIXELS = 4  # varying_cells: pixels of a cell that must differ in one frame (a 2 x 2 patch, not a stray pixel)
+COMPACT_SIDE = 3  # a compact object (a thing on the table, not an edge of the robot): at least 3 pixels each way ...
+COMPACT_FILL = 0.8  # ... filling at least 80% of its bounding box
 
 
 @dataclass(frozen=True)
@@ -47,6 +49,19 @@ class StaticObjects:
     def sizes(self) -> list[int]:
         """Pixels of each object, in label order."""
         return np.bincount(self.labels.ravel(), minlength=self.count + 1)[1:].tolist()
+
+    def compact(self, min_side: int = COMPACT_SIDE, min_fill: float = COMPACT_FILL) -> list[int]:
+        """The labels of the compact objects: a bounding box at least ``min_side`` pixels each way, at least
+        ``min_fill`` of it the object's (the things lying on the table; the thin edges and arcs of the robot's
+        resting arms, which the median frame also holds, are not). What static-object pasting copies."""
+        out = []
+        for k, box in enumerate(ndimage.find_objects(self.labels, self.count), start=1):
+            if box is None:
+                continue
+            height, width = box[0].stop - box[0].start, box[1].stop - box[1].start
+            if min(height, width) >= min_side and (self.labels[box] == k).sum() >= min_fill * height * width:
+                out.append(k)
+        return out
 
 
 def find_static_objects(demos, episodes: list[int], every: int = FRAME_EVERY, window: int = WINDOW,
