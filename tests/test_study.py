@@ -1067,3 +1067,34 @@ def test_fixed_graph_stage_draws_random_graphs_by_count_and_reads_the_demonstrat
     # the demonstrations move in the arms' band (rows 4-5 of the 8) and over the cube, never at the image's top and
     # bottom (the far strip of the table, the floor)
     assert demo[4:6].all() and demo[0].sum() == demo[-1].sum() == 0 and demo.sum() < demo.size // 2, demo
+
+
+def test_the_budget_rule_pairs_seeds_on_the_worst_clutter_shift_and_says_whether_the_search_matters():
+    from causal_act.study.methods import SUITE_GROUPS
+    from causal_act.study.suite_report import CLUTTER, SHIFT_LABEL, budget_comparison
+
+    def row(alias, worst, id_rate=0.9, seeds=("0", "1", "2")):  # every clutter shift at 0.95 but one
+        shifts = {SHIFT_LABEL[s]: {"clutter": c, "per_seed": {seed: 0.95 for seed in seeds}}
+                  for s, c in CLUTTER.items()}
+        shifts["near-square"]["per_seed"] = {seed: w for seed, w in zip(seeds, worst)}
+        return {"alias": alias, "shifts": shifts, "id_intervals": {"per_seed": {seed: id_rate for seed in seeds}}}
+
+    groups = ["+".join(a) for a in SUITE_GROUPS.values()]
+    assert "not measured" in budget_comparison([row("act", [0.1] * 3)])["verdict"]
+    # g* clearly above both random groups, seed by seed; s48 within 0.03 of it, demo not
+    rows = [row("se", [0.90, 0.85, 0.88]), row(groups[0], [0.70, 0.72, 0.69]), row(groups[1], [0.60, 0.66, 0.61]),
+            row("s48", [0.89, 0.84, 0.86]), row("demo", [0.60, 0.55, 0.58])]
+    b = budget_comparison(rows)
+    assert all(v["beats"] for v in b["versus_random"].values())
+    assert b["cheap"]["s48"]["within"] and not b["cheap"]["demo"]["within"]
+    assert b["cheap"]["demo"]["worst_clutter"]["mean"] == -0.3 and b["verdict"].startswith("the search is worth it")
+    # random graphs as good as g* (differences straddle 0): no search needed
+    rows[1], rows[2] = row(groups[0], [0.92, 0.80, 0.90]), row(groups[1], [0.88, 0.86, 0.86])
+    assert "does not matter" in budget_comparison(rows)["verdict"]
+    # a seed missing a clutter shift is left out of the pairing; one seed is not enough for the rule
+    one = [row(a, [0.9], seeds=("0",)) for a in ("se", *groups)]
+    assert "not enough seeds" in budget_comparison(one)["verdict"]
+    partial = row("se", [0.9, 0.9, 0.9])
+    del partial["shifts"]["recolour"]["per_seed"]["2"]
+    assert budget_comparison([partial, rows[1], rows[2]])["versus_random"][list(SUITE_GROUPS)[0]][
+        "worst_clutter"]["seeds"] == [0, 1]

@@ -7,6 +7,12 @@ seeds and the pooled Wilson interval over episodes; `worst_clutter_shift` is the
 mean (removal, move, recolour, unseen, added, near), the number a user's cluttered table is judged by; lighting,
 table and camera shifts are reported apart. The random graphs of one density are also pooled into one row
 (`SUITE_GROUPS`: a seed's value is the mean over its graphs). Missing cells are listed, never filled.
+
+`budget_comparison` is issue 45's rule, fixed before its results: does the 3,000-episode search's g* (row `se`)
+beat the adapted random graphs of both densities, and do the <= 50-episode search (`s48`) and the
+demonstration graph (`demo`, no rollout) come within `BUDGET_MARGIN` of it? Each comparison is paired by training
+seed on a seed's worst clutter shift (its lowest clutter-family rate) and on ID, with a 95% t-interval over
+seeds; "beats" means the interval of the difference lies above 0.
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from causal_act.evaluation.stats import t_interval
 from causal_act.seeds import ID_SCENE, OOD_SCENE
 from causal_act.sim.suite import SHIFTS
 from causal_act.study.methods import SUITE_GROUPS, method_by_name
@@ -81,6 +88,61 @@ def _pooled_records(records_by_method: list[list[dict]]) -> list[dict]:
     return out
 
 
+BUDGET_MARGIN = 0.03  # issue 45: a cheap graph "comes within 0.03" of the 3,000-episode one
+SEARCHED, CHEAP = "se", ("s48", "demo")  # aliases: g* + erasing; the 48-episode search's and the demonstrations'
+
+
+def _seed_values(row: dict) -> dict[str, dict[str, float]]:
+    """{seed: {"worst_clutter": its lowest clutter-shift rate, "id": its ID rate}} for the seeds with every
+    clutter shift and ID measured."""
+    clutter = [v for v in row["shifts"].values() if v["clutter"]]
+    ids = row.get("id_intervals", {}).get("per_seed", {})
+    out = {}
+    for seed in ids:
+        rates = [v["per_seed"].get(seed) for v in clutter]
+        if rates and None not in rates and len(clutter) == sum(CLUTTER.values()):
+            out[seed] = {"worst_clutter": min(rates), "id": ids[seed]}
+    return out
+
+
+def _paired(a: dict, b: dict, key: str) -> dict:
+    seeds = sorted(set(a) & set(b), key=int)
+    diffs = [a[s][key] - b[s][key] for s in seeds]
+    return {"seeds": [int(s) for s in seeds], "mean": round(sum(diffs) / len(diffs), 4) if diffs else None,
+            "t95": t_interval(diffs, bounds=(-1.0, 1.0))}
+
+
+def budget_comparison(rows: list[dict]) -> dict:
+    """Issue 45's comparison of the searched graph, the cheap ones and the adapted random graphs (module doc)."""
+    by_alias = {r["alias"]: _seed_values(r) for r in rows}
+    searched = by_alias.get(SEARCHED)
+    if not searched:
+        return {"verdict": f"not measured yet: row {SEARCHED!r} has no complete seed"}
+    out: dict = {"margin": BUDGET_MARGIN, "searched": SEARCHED, "versus_random": {}, "cheap": {}}
+    for group, aliases in SUITE_GROUPS.items():
+        random = by_alias.get("+".join(aliases))
+        if random:
+            cmp = {key: _paired(searched, random, key) for key in ("worst_clutter", "id")}
+            t = cmp["worst_clutter"]["t95"]
+            out["versus_random"][group] = {**cmp, "beats": bool(t and t[0] > 0)}
+    for alias in CHEAP:
+        cheap = by_alias.get(alias)
+        if cheap:
+            cmp = {key: _paired(cheap, searched, key) for key in ("worst_clutter", "id")}
+            out["cheap"][alias] = {**cmp, "within": all(c["mean"] is not None and c["mean"] >= -BUDGET_MARGIN
+                                                        for c in cmp.values())}
+    seeds = min((len(v["worst_clutter"]["seeds"]) for v in out["versus_random"].values()), default=0)
+    if len(out["versus_random"]) < len(SUITE_GROUPS) or seeds < 2:
+        out["verdict"] = "not enough seeds yet (the rule needs both random groups on at least two seeds)"
+    elif all(v["beats"] for v in out["versus_random"].values()):
+        within = [a for a, v in out["cheap"].items() if v["within"]]
+        out["verdict"] = (f"the search is worth it, and {' and '.join(within)} come(s) within {BUDGET_MARGIN}"
+                          if within else "the search is worth it, but no cheap graph comes within the margin")
+    else:
+        out["verdict"] = "the choice of graph does not matter here: the recommended configuration needs no search"
+    return out
+
+
 def build_suite(cells: list[dict]) -> dict:
     found, missing = _records(cells)
     methods = list(dict.fromkeys(c["method"] for c in cells))
@@ -101,7 +163,7 @@ def build_suite(cells: list[dict]) -> dict:
             rows.append({**_row(group, "+".join(aliases), by_split), "pooled_from": members,
                          "complete": complete})
     return {"id_scene": ID_SCENE, "clutter_families": sorted({s.family for s in SHIFTS if s.clutter} | {"removal"}),
-            "rows": rows, "missing": missing,
+            "rows": rows, "budget": budget_comparison(rows), "missing": missing,
             "note": "mean transfer over training seeds; seed_t95: 95% t-interval over training seeds (None with "
                     "one seed); pooled_wilson95: over all episodes; worst_clutter_shift: the lowest clutter-family "
                     "shift's mean (clean counts as removal)"}
@@ -112,6 +174,13 @@ def _fmt(entry: dict | None) -> str:
         return ""
     t = entry["seed_t95"]
     return f"{entry['mean']:.2f}" + (f" [{t[0]:.2f}, {t[1]:.2f}]" if t else "")
+
+
+def _fmt_diff(d: dict) -> str:
+    if d["mean"] is None:
+        return "no common seed"
+    t = d["t95"]
+    return f"{d['mean']:+.2f}" + (f" [{t[0]:+.2f}, {t[1]:+.2f}]" if t else "") + f", {len(d['seeds'])} seed(s)"
 
 
 def markdown(suite: dict) -> str:
@@ -133,6 +202,17 @@ def markdown(suite: dict) -> str:
             lines.append(f"| {r['method']} | {len(r['seeds'])} | {_fmt(r.get('id_intervals'))} | "
                          + " | ".join(cells) + worst + " |")
         lines.append("")
+    budget = suite.get("budget", {})
+    lines += ["## The graph's search, at a real robot's budget (issue 45)", "",
+              "Paired by training seed, on a seed's worst clutter shift [95% t-interval over seeds]: "
+              f"verdict: **{budget.get('verdict', 'not measured')}**.", ""]
+    for group, v in budget.get("versus_random", {}).items():
+        lines.append(f"- g* (3,000 episodes) minus {group}: {_fmt_diff(v['worst_clutter'])} "
+                     f"(ID {_fmt_diff(v['id'])}); beats: {v['beats']}")
+    for alias, v in budget.get("cheap", {}).items():
+        lines.append(f"- {alias} minus g* (3,000 episodes): {_fmt_diff(v['worst_clutter'])} "
+                     f"(ID {_fmt_diff(v['id'])}); within {budget['margin']}: {v['within']}")
+    lines.append("")
     if suite["missing"]:
         lines += [f"Missing cells (not yet run): {len(suite['missing'])}.", ""]
     return "\n".join(lines)
