@@ -724,3 +724,22 @@ def test_static_pasting_copies_the_objects_to_new_places_never_over_the_arms_or_
     for bad in (-0.1, 1.5, "half"):
         with pytest.raises(ValueError, match="static_paste"):
             tiny_config(static_paste=bad)
+
+
+def test_brightness_jitter_dims_or_brightens_each_training_image_by_its_own_factor():
+    from causal_act.data.erasing import jitter_brightness
+
+    x = torch.full((64, 3, 4, 4), 0.5)
+    torch.manual_seed(0)
+    out = jitter_brightness(x, 0.4)
+    factors = out[:, 0, 0, 0] / 0.5  # (64,)
+    assert (out == out[:, :1, :1, :1]).all()  # one factor an image, the same on every pixel and channel
+    assert factors.min() >= 0.6 - 1e-6 and factors.max() <= 1.4 + 1e-6 and factors.std() > 0.1
+    assert factors.min() < 0.8 and factors.max() > 1.2  # both dimmer and brighter
+    assert jitter_brightness(torch.ones(2, 3, 4, 4), 0.4).max() <= 1.0  # clipped
+    cfg = tiny_config(brightness_jitter=0.4)
+    assert ImageErasing.for_policy(cfg).brightness == 0.4  # needs no static objects
+    assert ImageErasing.for_policy(tiny_config()) is None
+    for bad in (-0.1, 1.0, "dim"):
+        with pytest.raises(ValueError, match="brightness_jitter"):
+            tiny_config(brightness_jitter=bad)

@@ -4,13 +4,16 @@ before the policy's loss, in training only (the trainer's `LossModule`, the LeRo
     erasing = ImageErasing.for_policy(config, static_objects)   # None when the config erases nothing
     batch = erasing(batch, policy)                               # OBS_IMAGE as float in [0, 1], erased
 
-Three kinds, in this order (each draws from torch's global RNG, seeded per step by the trainer):
+Three kinds, in this order, then a change of light (each draws from torch's global RNG, seeded per step by the
+trainer):
 - Random Erasing with the local background (`ACTConfig.image_erasing` rectangles an image, `erase_rectangles`);
 - static-object erasing (`ACTConfig.static_erasing`): each of the demonstrations' static objects
   (`data.static_objects`) replaced by its fill with that probability where the image still shows the background;
 - static-object pasting (`ACTConfig.static_paste`, issue 45): each compact one (`StaticObjects.compact`) copied,
   with that probability, to a random place on the surface it lies on, at a random size and colour, where the
-  image shows the background (never over the arms or the cube).
+  image shows the background (never over the arms or the cube);
+- brightness jitter (`ACTConfig.brightness_jitter` = a): each image multiplied by a factor drawn from
+  [1 - a, 1 + a] (a dimmer or brighter light), last, since the others compare the image with the background.
 """
 
 from __future__ import annotations
@@ -108,13 +111,20 @@ def paste_static_objects(x: Tensor, background: Tensor, fill: Tensor, labels: Te
     return out
 
 
+def jitter_brightness(x: Tensor, amount: float, generator: torch.Generator | None = None) -> Tensor:
+    """Each image of ``x`` (B, 3, H, W, in [0, 1]) times its own factor drawn uniformly from [1 - amount,
+    1 + amount], clipped to [0, 1]: the scene under a dimmer or brighter light. Draws from ``generator``."""
+    factors = 1.0 + amount * (2.0 * torch.rand(x.shape[0], 1, 1, 1, generator=generator, device=x.device) - 1.0)
+    return (x * factors.to(x.dtype)).clamp(0.0, 1.0)  # (B, 3, H, W)
+
+
 class ImageErasing:
     """The erasing `ACTConfig.image_erasing` / `static_erasing` ask for, of a batch's OBS_IMAGE (B, 3, H, W)."""
 
     def __init__(self, rectangles: int = 0, rectangle_size: tuple[int, int] = (4, 12), static_p: float = 0.0,
-                 static_objects: Any = None, paste_p: float = 0.0) -> None:
+                 static_objects: Any = None, paste_p: float = 0.0, brightness: float = 0.0) -> None:
         self.rectangles, self.rectangle_size, self.static_p = int(rectangles), tuple(rectangle_size), float(static_p)
-        self.paste_p = float(paste_p)
+        self.paste_p, self.brightness = float(paste_p), float(brightness)
         self.static_count, self.static_labels = 0, None
         if static_objects is not None:
             def chw(img):  # (H, W, 3) uint8 -> (3, H, W) in [0, 1]
@@ -130,15 +140,15 @@ class ImageErasing:
         """The erasing of a policy config's training images (None if it erases none); ``static_objects``
         (`data.static_objects.StaticObjects`, found at the config's image size) when it asks for static erasing."""
         image_erasing, static_p = getattr(config, "image_erasing", 0), getattr(config, "static_erasing", 0.0)
-        paste_p = getattr(config, "static_paste", 0.0)
-        if config.input_mode != "image" or not (image_erasing or static_p or paste_p):
+        paste_p, brightness = getattr(config, "static_paste", 0.0), getattr(config, "brightness_jitter", 0.0)
+        if config.input_mode != "image" or not (image_erasing or static_p or paste_p or brightness):
             return None
         if (static_p or paste_p) and static_objects is not None and \
                 static_objects.labels.shape != tuple(config.image_size):
             raise ValueError(f"static objects found at {static_objects.labels.shape} but the policy's images are "
                              f"{tuple(config.image_size)}")
         return cls(image_erasing, config.image_erasing_size, static_p,
-                   static_objects if static_p or paste_p else None, paste_p)
+                   static_objects if static_p or paste_p else None, paste_p, brightness)
 
     def __call__(self, batch: Mapping[str, Tensor], policy: Any = None) -> dict[str, Tensor]:
         """A copy of ``batch`` whose OBS_IMAGE is the erased image, float in [0, 1]. With a ``policy`` that takes
@@ -160,4 +170,6 @@ class ImageErasing:
         if self.paste_p:  # after the erasing: an object may go from its place and appear at another
             x = paste_static_objects(x, self.static_background.to(dev), self.static_fill.to(dev),
                                      self.static_labels.to(dev), self.compact_objects, self.paste_p)
+        if self.brightness:
+            x = jitter_brightness(x, self.brightness)
         return {**batch, OBS_IMAGE: x}
