@@ -32,12 +32,13 @@ sys.path.insert(0, str(Path(__file__).parent))
 from learning_curve import checkpoints  # noqa: E402
 
 from causal_act.data.training_set import ChunkSampler, load_demonstrations, split_episodes  # noqa: E402
+from causal_act.evaluation.evaluate import evaluate  # noqa: E402
 from causal_act.evaluation.graphs import combine_summaries, resolve_graphs  # noqa: E402
-from causal_act.evaluation.rollout import evaluate  # noqa: E402
 from causal_act.evaluation.stats import rate_with_interval  # noqa: E402
 from causal_act.policies import keys as K  # noqa: E402
 from causal_act.policies.checkpoint import load_checkpoint  # noqa: E402
 from causal_act.policies.factory import takes_graph  # noqa: E402
+from causal_act.policies.loaded import load_policy  # noqa: E402
 from causal_act.seeds import seed_range  # noqa: E402
 from causal_act.utils.io import read_jsonl, write_json_atomic  # noqa: E402
 
@@ -78,9 +79,10 @@ def evaluate_point(ckpt: Path, run: Path, step: int, seeds: list[int], graphs: i
     meta = json.loads((ckpt / "config.json").read_text())
     out = run / "dev_eval" / f"step_{step}"
     if not takes_graph(meta["policy_type"]):
-        return evaluate(ckpt, "distractors", seeds, out, workers=workers, videos=0, progress=False)
-    named = resolve_graphs(f"random:{graphs}", ckpt, run)
-    summaries = [evaluate(ckpt, "distractors", seeds, out / name, workers=workers, videos=0, graph=g,
+        return evaluate(load_policy(ckpt), "distractors", seeds, out, workers=workers, videos=0, progress=False)
+    policy = load_policy(ckpt)
+    named = resolve_graphs(f"random:{graphs}", policy)
+    summaries = [evaluate(policy, "distractors", seeds, out / name, workers=workers, videos=0, graph=g,
                           graph_name=name, progress=False) for name, g in named]
     combined = combine_summaries(summaries, [n for n, _ in named])
     # Pooled rates with a Wilson interval over all graph-episodes, beside the per-graph range.

@@ -25,10 +25,10 @@ import torch
 
 from causal_act.data.training_set import ChunkSampler, load_demonstrations
 from causal_act.evaluation.graphs import resolve_graphs
-from causal_act.evaluation.rollout import resolve_checkpoint
 from causal_act.policies import keys as K
 from causal_act.policies.causal_act.configuration import CausalACTConfig
 from causal_act.policies.checkpoint import load_checkpoint
+from causal_act.policies.loaded import load_policy, resolve_checkpoint
 from causal_act.utils.io import write_json_atomic
 from causal_act.utils.provenance import git_commit, machine_info
 
@@ -93,7 +93,7 @@ def main() -> None:
     graphs = [("random per sample", None)] if causal else [("none (ACT)", None)]
     for spec in ("best", "full", f"random:{args.random}") if causal else ():
         try:
-            graphs += resolve_graphs(spec, ckpt, args.run)
+            graphs += resolve_graphs(spec, load_policy(args.run))
         except FileNotFoundError as exc:
             print(f"skip {spec}: {exc}")
     graphs += [(str(p), np.load(p)) for p in args.graph]

@@ -19,7 +19,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from causal_act.evaluation.rollout import evaluate  # noqa: E402
+from causal_act.evaluation.evaluate import evaluate  # noqa: E402
+from causal_act.policies.loaded import load_policy  # noqa: E402
 from causal_act.seeds import seed_range  # noqa: E402
 from causal_act.utils.io import read_jsonl, write_json_atomic  # noqa: E402
 
@@ -50,7 +51,8 @@ def main() -> None:
     val = {r["step"]: r["val_loss"] for r in read_jsonl(args.run / "metrics.jsonl") if "val_loss" in r}
     points = []
     for step, ckpt in checkpoints(args.run):
-        summary = evaluate(ckpt, args.scene, seeds, args.run / "dev_eval" / f"step_{step}", workers=args.workers,
+        summary = evaluate(load_policy(ckpt), args.scene, seeds, args.run / "dev_eval" / f"step_{step}",
+                           workers=args.workers,
                            videos=1, progress=False)
         points.append({"step": step, "val_loss": val.get(step),
                        **{k: summary[k] for k in ("touched", "lifted", "transferred")},

@@ -26,9 +26,9 @@ def actions(args) -> dict:
 
     from causal_act.data.hdf5 import episode_files, read_episode
     from causal_act.evaluation.graphs import resolve_graphs
-    from causal_act.evaluation.rollout import load_policy
     from causal_act.interop.lerobot_policy import inference_graph, load_lerobot_policy, settings_of
     from causal_act.policies.keys import OBS_IMAGE, OBS_QPOS
+    from causal_act.policies.loaded import load_policy
 
     register_third_party_plugins()
     torch.set_num_threads(1)

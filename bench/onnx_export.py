@@ -28,9 +28,9 @@ import torch
 
 from causal_act.data.hdf5 import episode_files, read_episode
 from causal_act.evaluation.graphs import resolve_graphs
-from causal_act.evaluation.rollout import load_policy
 from causal_act.interop.exports import export_onnx
 from causal_act.interop.onnx import IMAGE_INPUT, OUTPUT, STATE_INPUT, session, torch_chunk
+from causal_act.policies.loaded import load_policy
 from causal_act.utils.io import write_json_atomic
 from causal_act.utils.provenance import git_commit, machine_info, package_versions
 

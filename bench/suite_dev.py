@@ -21,8 +21,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
+from causal_act.evaluation.evaluate import evaluate  # noqa: E402
 from causal_act.evaluation.graphs import resolve_graphs  # noqa: E402
-from causal_act.evaluation.rollout import evaluate, load_policy  # noqa: E402
+from causal_act.policies.loaded import load_policy  # noqa: E402
 from causal_act.seeds import ID_SCENE, SEED_RANGES  # noqa: E402
 from causal_act.sim.suite import SHIFTS, scene_name  # noqa: E402
 

@@ -10,7 +10,8 @@ from gymnasium.utils.env_checker import check_env
 
 import causal_act.sim  # noqa: F401  (registers the environment)
 from causal_act.sim import ENV_ID, TransferCubeEnv
-from causal_act.sim.env import ImagePipeline, area_downsample
+from causal_act.sim.env import area_downsample
+from causal_act.sim.pipeline import ImagePipeline
 
 from conftest import SMALL
 

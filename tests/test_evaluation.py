@@ -13,14 +13,15 @@ import pytest
 import torch
 
 from causal_act.cli.main import main
+from causal_act.evaluation.evaluate import evaluate
 from causal_act.evaluation.policy_runner import PolicyRunner
-from causal_act.evaluation.rollout import evaluate, resolve_checkpoint
 from causal_act.evaluation.sensitivity import sensitivity
 from causal_act.evaluation.stats import wilson_interval
 from causal_act.policies.act import ACTConfig, ACTPolicy
 from causal_act.policies.checkpoint import CheckpointError, save_checkpoint
 from causal_act.policies.keys import ACTION, OBS_CUBE_POSE, OBS_IMAGE, OBS_QPOS
-from causal_act.sim.env import ImagePipeline
+from causal_act.policies.loaded import load_policy, resolve_checkpoint
+from causal_act.sim.pipeline import ImagePipeline
 from causal_act.utils.io import read_jsonl
 
 from conftest import SMALL
@@ -163,7 +164,7 @@ EPISODE_KEYS = {"seed", "max_reward", "return", "touched", "lifted", "transferre
 
 def test_evaluate_one_episode_then_resume(run_dir, tmp_path):
     out = tmp_path / "eval"
-    s = evaluate(run_dir, "distractors", [EVAL], out, videos=1, ood_log=None, progress=False)
+    s = evaluate(load_policy(run_dir), "distractors", [EVAL], out, videos=1, ood_log=None, progress=False)
     assert resolve_checkpoint(run_dir) == run_dir / "best"
 
     (rec,) = read_jsonl(out / "episodes.jsonl")
@@ -185,16 +186,18 @@ def test_evaluate_one_episode_then_resume(run_dir, tmp_path):
         assert key in on_disk
 
     # Resume: the finished seed is skipped, only the new one runs.
-    s2 = evaluate(run_dir, "distractors", [EVAL, EVAL + 1], out, videos=0, ood_log=None, progress=False)
+    s2 = evaluate(load_policy(run_dir), "distractors", [EVAL, EVAL + 1], out, videos=0, ood_log=None, progress=False)
     assert s2["episodes_run_now"] == 1 and s2["episodes_resumed"] == 1 and s2["n"] == 2
     assert [r["seed"] for r in read_jsonl(out / "episodes.jsonl")] == [EVAL, EVAL + 1]
 
     # Another query mode is another evaluation: nothing is reused, and its summary would not replace this one's
     # without a word (issue 48): refused while summary.json is there.
     with pytest.raises(ValueError, match=r"holds an evaluation of other settings \(query: .*'query_every': 100"):
-        evaluate(run_dir, "distractors", [EVAL], out, query_every=50, videos=0, ood_log=None, progress=False)
+        evaluate(load_policy(run_dir), "distractors", [EVAL], out, query_every=50, videos=0, ood_log=None,
+                 progress=False)
     (out / "summary.json").unlink()
-    s3 = evaluate(run_dir, "distractors", [EVAL], out, query_every=50, videos=0, ood_log=None, progress=False)
+    s3 = evaluate(load_policy(run_dir), "distractors", [EVAL], out, query_every=50, videos=0, ood_log=None,
+                  progress=False)
     assert s3["episodes_run_now"] == 1 and s3["query"]["query_every"] == 50
     assert read_jsonl(out / "episodes.jsonl")[-1]["queries"] == 8
 
@@ -204,43 +207,45 @@ def test_graph_and_oracle(tmp_path):
     ckpt = make_checkpoint(tmp_path / "ckpt", tiny_config())
     d, h, w = ACTPolicy(tiny_config()).feature_shape()
     np.save(tmp_path / "g.npy", np.zeros((d, h, w), np.float32))
-    s = evaluate(ckpt, "distractors", [EVAL], tmp_path / "e", graph=tmp_path / "g.npy", graph_name="zeros",
+    s = evaluate(load_policy(ckpt), "distractors", [EVAL], tmp_path / "e", graph=tmp_path / "g.npy", graph_name="zeros",
                  videos=0, ood_log=None, progress=False)
     assert s["graph"]["name"] == "zeros" and s["graph"]["kept_fraction"] == 0 and s["graph"]["shape"] == [d, h, w]
     with pytest.raises(ValueError, match="does not broadcast"):
-        evaluate(ckpt, "distractors", [EVAL], tmp_path / "e2", graph=np.ones((d + 1, h, w)), ood_log=None,
+        evaluate(load_policy(ckpt), "distractors", [EVAL], tmp_path / "e2", graph=np.ones((d + 1, h, w)), ood_log=None,
                  progress=False)
 
     oracle = make_checkpoint(tmp_path / "oracle", tiny_config(input_mode="oracle", chunk_size=50))
-    s = evaluate(oracle, "distractors", [EVAL], tmp_path / "o", videos=0, ood_log=None, progress=False)
+    s = evaluate(load_policy(oracle), "distractors", [EVAL], tmp_path / "o", videos=0, ood_log=None, progress=False)
     assert s["input_mode"] == "oracle" and s["n"] == 1
 
 
 def test_seed_overlap_is_refused(run_dir, tmp_path, capsys):
     with pytest.raises(ValueError, match="used by the checkpoint's training data"):
-        evaluate(run_dir, "distractors", [1, 5], tmp_path, ood_log=None, progress=False)
+        evaluate(load_policy(run_dir), "distractors", [1, 5], tmp_path, ood_log=None, progress=False)
     assert not (tmp_path / "episodes.jsonl").exists()
     # Dev seeds are allowed but flagged.
-    evaluate(run_dir, "distractors", [100_000], tmp_path, videos=0, ood_log=None, progress=False)
+    evaluate(load_policy(run_dir), "distractors", [100_000], tmp_path, videos=0, ood_log=None, progress=False)
     assert "outside the final-eval range" in capsys.readouterr().err
 
 
 def test_pipeline_mismatch_is_an_error(run_dir, tmp_path):
     with pytest.raises(ValueError, match=r"differs from the checkpoint's training pipeline.*image_size"):
-        evaluate(run_dir, "distractors", [EVAL], tmp_path, image_pipeline={"image_size": (96, 128)},
+        evaluate(load_policy(run_dir), "distractors", [EVAL], tmp_path, image_pipeline={"image_size": (96, 128)},
                  ood_log=None, progress=False)
     with pytest.raises(ValueError, match="quality"):
-        evaluate(run_dir, "distractors", [EVAL], tmp_path, image_pipeline=ImagePipeline(SMALL, quality="full"),
+        evaluate(load_policy(run_dir), "distractors", [EVAL], tmp_path, image_pipeline=ImagePipeline(SMALL,
+                 quality="full"),
                  ood_log=None, progress=False)
 
 
 def test_ood_log_for_clean_only(run_dir, tmp_path):
     log = tmp_path / "ood_log.jsonl"
-    evaluate(run_dir, "clean", [EVAL], tmp_path / "c", videos=0, ood_log=log, why="unit test", progress=False)
+    evaluate(load_policy(run_dir), "clean", [EVAL], tmp_path / "c", videos=0, ood_log=log, why="unit test",
+             progress=False)
     (line,) = read_jsonl(log)
     assert line["why"] == "unit test" and line["scene"] == "clean" and line["seeds"]["count"] == 1
     assert line["transferred"] in (0.0, 1.0) and line["out_dir"] == str(tmp_path / "c") and "time" in line
-    evaluate(run_dir, "distractors", [EVAL], tmp_path / "d", videos=0, ood_log=log, progress=False)
+    evaluate(load_policy(run_dir), "distractors", [EVAL], tmp_path / "d", videos=0, ood_log=log, progress=False)
     assert len(read_jsonl(log)) == 1  # the training scene is not the test scene
 
 
@@ -267,7 +272,7 @@ def test_bad_checkpoint_is_a_clear_error(tmp_path, capsys):
                  str(tmp_path / "log.jsonl")]) == 2
     assert "corrupt" in capsys.readouterr().err
     with pytest.raises(CheckpointError):
-        evaluate(broken, "clean", [EVAL], tmp_path / "x", ood_log=None, progress=False)
+        evaluate(load_policy(broken), "clean", [EVAL], tmp_path / "x", ood_log=None, progress=False)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -283,7 +288,7 @@ def recorded(tmp_path_factory):
 
 
 def test_sensitivity(run_dir, recorded, tmp_path):
-    s = sensitivity(run_dir, recorded, tmp_path / "sens", every=100, progress=False)
+    s = sensitivity(load_policy(run_dir), recorded, tmp_path / "sens", every=100, progress=False)
     assert s["states"] == 4 and s["episodes"] == 1 and s["curve"]["t"] == [0, 100, 200, 300]
     for key in ("raw", "joints_rad", "gripper", "normalized"):
         assert all(math.isfinite(v) and v >= 0 for v in s[key].values())
@@ -307,7 +312,7 @@ def test_sensitivity_refuses_a_clean_dataset(run_dir, recorded, tmp_path):
         scene = json.loads(f.attrs["scene"])
         f.attrs["scene"] = json.dumps({**scene, "name": "clean", "distractors": []})
     with pytest.raises(ValueError, match="already the clean scene"):
-        sensitivity(run_dir, clean, tmp_path / "s", progress=False)
+        sensitivity(load_policy(run_dir), clean, tmp_path / "s", progress=False)
 
 
 def test_image_batch_key_is_uint8_chw(run_dir):

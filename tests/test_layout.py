@@ -169,3 +169,23 @@ def test_layout_names_every_module():
                               f"{sorted(files - named)}"
     unknown = sorted(n for n in named if not (PACKAGE / n).is_file())
     assert not unknown, f"docs/layout.md's tree names modules src/causal_act does not have: {unknown}"
+
+
+def _imports_mujoco(path: Path) -> bool:
+    return any(isinstance(node, (ast.Import, ast.ImportFrom))
+               and any(name.split(".")[0] == "mujoco" for name in _imported(node, ""))
+               for node in ast.walk(ast.parse(path.read_text(), str(path))))
+
+
+def test_policies_never_reach_mujoco():
+    """No module of policies/ (the loaded policy and its identity included) reaches MuJoCo through any import, a
+    function-level one included: a checkpoint loads, is identified and checks its image pipeline without the
+    simulator."""
+    graph, mods = import_graph(), modules()
+    reached, todo = set(), [m for m in graph if m.startswith("causal_act.policies")]
+    while todo:
+        module = todo.pop()
+        if module not in reached:
+            reached.add(module)
+            todo += graph[module]
+    assert not sorted(m for m in reached if _imports_mujoco(mods[m]))

@@ -17,13 +17,14 @@ import pytest
 from causal_act.cli.main import main
 from causal_act.evaluation.graphs import resolve_graphs
 from causal_act.evaluation.policy_runner import PolicyRunner
-from causal_act.evaluation.rollout import checkpoint_pipeline, make_env
+from causal_act.evaluation.runner import make_env
 from causal_act.evaluation.shipped import SHIPPED_POLICIES, is_shipped_model, outputs_folder
 from causal_act.evaluation.showcase import committed_study, preset_differences, run_showcase
 from causal_act.policies.act import ACTConfig, ACTPolicy
 from causal_act.policies.causal_act import CausalACTConfig, CausalACTPolicy
 from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, save_graph
 from causal_act.policies.checkpoint import load_checkpoint
+from causal_act.policies.loaded import checkpoint_pipeline, load_policy
 from causal_act.sim import constants as C
 from causal_act.sim.scene import load_scene
 
@@ -51,7 +52,7 @@ def test_shipped_model_loads_and_rolls_out_in_both_scenes(policy):
     model, config, extra = load_checkpoint(path)  # verifies the weights' sha256 against config.json
     assert extra.get("preset") == "cpu" and config.hidden_dim == 128
     assert (path / "README.md").is_file(), "a shipped model has a model card"
-    graph = None if policy.graph is None else resolve_graphs(policy.graph, path)[0][1]
+    graph = None if policy.graph is None else resolve_graphs(policy.graph, load_policy(path))[0][1]
     runner = PolicyRunner(model, graph=graph)
     pipeline = checkpoint_pipeline(extra, config)
     for scene in ("distractors", "clean"):

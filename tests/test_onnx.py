@@ -15,7 +15,7 @@ pytest.importorskip("onnxruntime", reason="the [onnx] extra (onnx, onnxruntime) 
 
 from causal_act.cli.main import main  # noqa: E402
 from causal_act.evaluation.graphs import resolve_graphs  # noqa: E402
-from causal_act.evaluation.rollout import checkpoint_pipeline, load_policy, make_env  # noqa: E402
+from causal_act.evaluation.runner import make_env  # noqa: E402
 from causal_act.interop.onnx import (  # noqa: E402
     IMAGE_INPUT,
     STATE_INPUT,
@@ -24,6 +24,7 @@ from causal_act.interop.onnx import (  # noqa: E402
     session,
     torch_chunk,
 )
+from causal_act.policies.loaded import load_policy  # noqa: E402
 from causal_act.sim import constants as C  # noqa: E402
 from causal_act.sim.scene import load_scene  # noqa: E402
 
@@ -34,7 +35,7 @@ MODELS = Path(__file__).resolve().parents[1] / "models"
 def recorded_frames(loaded, n: int = 3) -> dict[str, np.ndarray]:
     """Observations the policy meets: the first frame (and state) of n seeds in the training scene, rendered
     by the checkpoint's own image pipeline."""
-    env = make_env(load_scene("distractors"), checkpoint_pipeline(loaded.extra, loaded.config))
+    env = make_env(load_scene("distractors"), loaded.image_pipeline())
     states, images = [], []
     try:
         for seed in range(300_000, 300_000 + n):

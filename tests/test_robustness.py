@@ -29,11 +29,12 @@ from causal_act._gl import GL_LIBRARIES
 from causal_act.cli.main import main
 from causal_act.data.hdf5 import DatasetError, Episode, write_episode
 from causal_act.data.training_set import load_demonstrations, split_episodes
-from causal_act.evaluation.rollout import evaluate, supersede_evaluation_of_another_checkpoint
+from causal_act.evaluation.evaluate import evaluate, supersede_evaluation_of_another_checkpoint
 from causal_act.policies.act import ACTConfig, ACTPolicy
 from causal_act.policies.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from causal_act.policies.keys import ACTION, OBS_QPOS
-from causal_act.sim.env import ImagePipeline
+from causal_act.policies.loaded import load_policy
+from causal_act.sim.pipeline import ImagePipeline
 from causal_act.sim.scene import SceneWarning, load_scene
 from causal_act.training.trainer import TrainConfig, train
 from causal_act.utils.io import TMP_SUFFIX, atomic_path, read_jsonl
@@ -310,30 +311,51 @@ def test_pool_workers_end_with_their_parent(tmp_path):
     _kill_parent_and_check_children([sys.executable, str(script)], 2, tmp_path)
 
 
+def _product(worker, a: int, b: int) -> int:
+    """A task: its process's worker (None: the TaskRunner has no factory), then its arguments."""
+    assert worker is None
+    return a * b
+
+
+def _total(worker, a: int, b: int) -> int:
+    assert worker is None
+    return a + b
+
+
 @pytest.mark.parametrize("workers", [1, 2])
 def test_task_runner_runs_every_task_and_stops_when_told(workers):
     """The one episode loop of evaluate / run_search / record_dataset: here or in a pool, same results."""
     import itertools
-    import operator
 
     from causal_act.utils.workers import TaskRunner
 
     with TaskRunner(workers) as tasks:
-        assert sorted(tasks.run(operator.mul, [(i, i) for i in range(5)])) == [0, 1, 4, 9, 16]
+        assert sorted(tasks.run(_product, [(i, i) for i in range(5)])) == [0, 1, 4, 9, 16]
     got: list[int] = []
     with TaskRunner(workers) as tasks:  # an endless supply, ended by `more` (a recording's enough successes)
-        for result in tasks.run(operator.add, ((i, 0) for i in itertools.count()), more=lambda n: len(got) + n < 3):
+        for result in tasks.run(_total, ((i, 0) for i in itertools.count()), more=lambda n: len(got) + n < 3):
             got.append(result)
     assert len(got) == 3 and len(set(got)) == 3
 
 
-def test_task_runner_builds_and_releases_the_state_here():
+class _Worker:
+    """A process's worker that says when it is built and closed."""
+
+    def __init__(self, calls: list) -> None:
+        self.calls = calls
+        calls.append("init")
+
+    def close(self) -> None:
+        self.calls.append("close")
+
+
+def test_task_runner_builds_and_releases_the_worker_here():
     from causal_act.utils.workers import TaskRunner
 
     calls = []
-    with TaskRunner(1, calls.append, ("init",), close=lambda: calls.append("close")) as tasks:
+    with TaskRunner(1, _Worker, (calls,)) as tasks:
         assert calls == ["init"]
-        assert list(tasks.run(len, [("ab",)])) == [2]
+        assert list(tasks.run(lambda worker, s: (isinstance(worker, _Worker), len(s)), [("ab",)])) == [(True, 2)]
     assert calls == ["init", "close"]
     with pytest.raises(ValueError, match="workers"):
         TaskRunner(0)
@@ -799,7 +821,7 @@ def test_eval_out_of_another_checkpoint_is_refused_and_a_study_moves_it_aside(tm
     first, second = make_checkpoint(tmp_path / "a", tiny_config()), make_checkpoint(tmp_path / "b",
                                                                                      tiny_config(hidden_dim=16))
     out = tmp_path / "eval"
-    evaluate(first, "distractors", [EVAL], out, videos=0, ood_log=None, progress=False)
+    evaluate(load_policy(first), "distractors", [EVAL], out, videos=0, ood_log=None, progress=False)
     summary = (out / "summary.json").read_text()
     argv = ["eval", "--ckpt", str(second), "--scene", "distractors", "--episodes", "1", "--seed-start", str(EVAL),
             "--out", str(out), "--videos", "0", "--workers", "1"]
@@ -819,15 +841,15 @@ def test_an_evaluation_resumes_only_with_the_same_weights_and_config_json(tmp_pa
 
     ckpt = make_checkpoint(tmp_path / "ckpt", tiny_config())
     out = tmp_path / "eval"
-    evaluate(ckpt, "distractors", [EVAL], out, videos=0, ood_log=None, progress=False)
+    evaluate(load_policy(ckpt), "distractors", [EVAL], out, videos=0, ood_log=None, progress=False)
     (out / "summary.json").unlink()  # killed before its summary
-    again = evaluate(ckpt, "distractors", [EVAL], out, videos=0, ood_log=None, progress=False)
+    again = evaluate(load_policy(ckpt), "distractors", [EVAL], out, videos=0, ood_log=None, progress=False)
     assert again["episodes_resumed"] == 1
     (out / "summary.json").unlink()
     meta = json.loads((ckpt / "config.json").read_text())
     meta["extra"]["step"] = 8  # config.json changed, the weights not (an old checkpoint: no config checksum)
     (ckpt / "config.json").write_text(json.dumps(as_saved_before_the_checksums(meta, weights=False)))
-    changed = evaluate(ckpt, "distractors", [EVAL], out, videos=0, ood_log=None, progress=False)
+    changed = evaluate(load_policy(ckpt), "distractors", [EVAL], out, videos=0, ood_log=None, progress=False)
     assert changed["episodes_run_now"] == 1 and changed["episodes_resumed"] == 0
     assert changed["ckpt_config_sha256"] != again["ckpt_config_sha256"]
 
@@ -914,7 +936,8 @@ def test_an_old_checkpoint_that_makes_the_simulation_unstable_fails_the_evaluati
     out = tmp_path / "eval"
     with pytest.raises(SimulationUnstable, match=r"seed 300000, step \d+: the simulation became unstable \(MuJoCo's "
                                                  r"mjWARN_BADQACC.* no summary\.json written \(1 of 2 episodes"):
-        evaluate(ckpt, "distractors", [EVAL + 1, EVAL], out, videos=0, ood_log=None, progress=False, workers=1)
+        evaluate(load_policy(ckpt), "distractors", [EVAL + 1, EVAL], out, videos=0, ood_log=None, progress=False,
+                 workers=1)
     assert [r["seed"] for r in read_jsonl(out / "episodes.jsonl")] == [EVAL + 1]  # the stable episode stays
     assert not (out / "summary.json").exists()
 
@@ -1049,13 +1072,14 @@ def test_search_keep_varying_is_part_of_its_resume_settings(tmp_path):
     run = make_search_checkpoint(tmp_path / "img", CausalACTPolicy,
                                  CausalACTConfig(**TINY, graph_granularity="token", graph_site="image"))
     out = tmp_path / "s"
-    run_search(run, iterations=2, keep_varying=True, workers=1, out_dir=out, ood_log=None, progress=False)
+    run_search(load_policy(run), iterations=2, keep_varying=True, workers=1, out_dir=out, ood_log=None, progress=False)
     graph = (out / "graph_best.npy").read_bytes()
     with pytest.raises(ValueError, match=r"holds a search with other settings \(keep_varying differ: keep_varying: "
                                          r"true there, absent here\)"):
-        run_search(run, iterations=2, workers=1, out_dir=out, ood_log=None, progress=False)
+        run_search(load_policy(run), iterations=2, workers=1, out_dir=out, ood_log=None, progress=False)
     assert (out / "graph_best.npy").read_bytes() == graph  # g* not rewritten
-    again = run_search(run, iterations=2, keep_varying=True, workers=1, out_dir=out, ood_log=None, progress=False)
+    again = run_search(load_policy(run), iterations=2, keep_varying=True, workers=1, out_dir=out, ood_log=None,
+                       progress=False)
     assert again["diagnostics"]["iterations_run_now"] == 0
 
 
@@ -1123,7 +1147,7 @@ def test_a_scene_file_named_like_a_built_in_with_another_layout_never_replaces_i
     # ... and evaluated into the real one's folder, it is refused, not a note and a replaced summary.json
     with pytest.raises(ValueError, match=re.escape("holds an evaluation of other settings (scene: 'distractors' "
                                                    "there, 'distractors' here (the same name, another layout))")):
-        evaluate(ckpt, fake, [EVAL], real.parent, videos=0, ood_log=None, progress=False)
+        evaluate(load_policy(ckpt), fake, [EVAL], real.parent, videos=0, ood_log=None, progress=False)
     assert real.read_text() == before
 
 
@@ -1133,11 +1157,13 @@ def test_the_ood_log_and_the_evaluation_key_know_a_scene_by_its_layout(tmp_path)
     ckpt = make_checkpoint(tmp_path / "ckpt", tiny_config())
     log = tmp_path / "ood.jsonl"
     copy = _layout_file(tmp_path / "mine.json", "mine", [])
-    first = evaluate(ckpt, "clean", [EVAL], tmp_path / "c1", videos=0, ood_log=log, why="test", progress=False)
-    second = evaluate(ckpt, copy, [EVAL], tmp_path / "c2", videos=0, ood_log=log, why="test", progress=False)
+    first = evaluate(load_policy(ckpt), "clean", [EVAL], tmp_path / "c1", videos=0, ood_log=log, why="test",
+                     progress=False)
+    second = evaluate(load_policy(ckpt), copy, [EVAL], tmp_path / "c2", videos=0, ood_log=log, why="test",
+                      progress=False)
     assert first["settings_key"] == second["settings_key"]
     named = _layout_file(tmp_path / "clean.json", "clean", [{"pos": [-0.3, 0.27]}])
-    evaluate(ckpt, named, [EVAL], tmp_path / "c3", videos=0, ood_log=log, why="test", progress=False)
+    evaluate(load_policy(ckpt), named, [EVAL], tmp_path / "c3", videos=0, ood_log=log, why="test", progress=False)
     logged = read_jsonl(log)
     assert [(r["scene"], r.get("scene_name"), Path(r["out_dir"]).name) for r in logged] == \
         [("clean", None, "c1"), ("clean", "mine", "c2")]
@@ -1232,12 +1258,12 @@ def test_a_distractor_on_the_sampling_square_is_refused_citing_the_band_checked(
 def test_another_checkpoints_evaluation_says_whether_weights_or_config_json_differ(tmp_path):
     ckpt = make_checkpoint(tmp_path / "ckpt", tiny_config())  # the same path and weights, another config.json
     out = tmp_path / "ev"
-    evaluate(ckpt, "distractors", [EVAL], out, videos=0, ood_log=None, progress=False)
+    evaluate(load_policy(ckpt), "distractors", [EVAL], out, videos=0, ood_log=None, progress=False)
     model, _, extra = load_checkpoint(ckpt)
     save_checkpoint(ckpt, model, extra={**extra, "step": 8})
     with pytest.raises(ValueError, match=re.escape(f"{out} holds the evaluation of another checkpoint: the weights "
                                                    "are the same but config.json differs (the same path")):
-        evaluate(ckpt, "distractors", [EVAL], out, videos=0, ood_log=None, progress=False)
+        evaluate(load_policy(ckpt), "distractors", [EVAL], out, videos=0, ood_log=None, progress=False)
 
 
 def h5py_file(path: Path):

@@ -12,15 +12,16 @@ import torch
 
 from causal_act.cli.main import main
 from causal_act.evaluation.policy_runner import PolicyRunner
+from causal_act.evaluation.runner import EpisodeWorker
 from causal_act.policies.act import ACTConfig, ACTPolicy
 from causal_act.policies.causal_act import CausalACTConfig, CausalACTPolicy, expand_graph
 from causal_act.policies.causal_act.graph import unpack_graph
 from causal_act.policies.causal_act.graph_io import load_graph
 from causal_act.policies.checkpoint import save_checkpoint
 from causal_act.policies.keys import ACTION, OBS_QPOS
-from causal_act.search import run as search_run
+from causal_act.policies.loaded import load_policy
 from causal_act.search.run import run_search
-from causal_act.sim.env import ImagePipeline
+from causal_act.sim.pipeline import ImagePipeline
 from causal_act.utils.io import read_jsonl
 
 from conftest import SMALL
@@ -57,7 +58,7 @@ def run_dir(tmp_path_factory):
 @pytest.fixture(scope="module")
 def searched(run_dir):
     """An uninterrupted 3-iteration search with the default outputs (RUN/search_<scene>, RUN/graph_best.npy)."""
-    summary = run_search(run_dir, iterations=3, ood_log=None, progress=False)
+    summary = run_search(load_policy(run_dir), iterations=3, ood_log=None, progress=False)
     out = Path(summary["files"]["trace"]).parent
     assert out == run_dir / "search_distractors" and Path(summary["best_graph"]) == run_dir / "graph_best.npy"
     return summary, out
@@ -120,7 +121,7 @@ def test_killed_search_resumes_to_the_same_result(run_dir, searched, tmp_path, m
     best = np.load(run_dir / "graph_best.npy")
     untouched = (run_dir / "graph_best.npy").stat().st_mtime_ns
     out = tmp_path / "killed"
-    real = search_run.worker_episode
+    real = EpisodeWorker.episode
     calls = []
 
     def dies_on_third_episode(*args):
@@ -129,10 +130,10 @@ def test_killed_search_resumes_to_the_same_result(run_dir, searched, tmp_path, m
             raise Killed  # a kill in the middle of iteration 2
         return real(*args)
 
-    monkeypatch.setattr(search_run, "worker_episode", dies_on_third_episode)
+    monkeypatch.setattr(EpisodeWorker, "episode", dies_on_third_episode)
     with pytest.raises(Killed):
-        run_search(run_dir, iterations=3, out_dir=out, ood_log=None, progress=False)
-    monkeypatch.setattr(search_run, "worker_episode", real)
+        run_search(load_policy(run_dir), iterations=3, out_dir=out, ood_log=None, progress=False)
+    monkeypatch.setattr(EpisodeWorker, "episode", real)
     assert len(iteration_lines(out / "trace.jsonl")) == 2
     with open(out / "trace.jsonl", "a") as f:
         f.write('{"type": "iteration", "iter')  # and a torn last line, as from a kill mid-write
@@ -150,19 +151,20 @@ def test_killed_search_resumes_to_the_same_result(run_dir, searched, tmp_path, m
 
     # Other settings in the same folder are refused rather than mixed.
     with pytest.raises(ValueError, match="seed_start"):
-        run_search(run_dir, iterations=3, out_dir=out, seed_start=SEARCH + 50, ood_log=None, progress=False)
+        run_search(load_policy(run_dir), iterations=3, out_dir=out, seed_start=SEARCH + 50, ood_log=None,
+                   progress=False)
 
 
 def test_search_refusals(run_dir, tmp_path, capsys):
     assert main(["search", "--ckpt", str(run_dir), "--scene", "clean", "--out", str(tmp_path / "c")]) == 2
     assert "refusing to search in 'clean'" in capsys.readouterr().err
     with pytest.raises(ValueError, match="training data"):
-        run_search(run_dir, iterations=2, seed_start=1, out_dir=tmp_path / "s", progress=False)
+        run_search(load_policy(run_dir), iterations=2, seed_start=1, out_dir=tmp_path / "s", progress=False)
     with pytest.raises(ValueError, match="final-evaluation range"):
-        run_search(run_dir, iterations=2, seed_start=300_000, out_dir=tmp_path / "s", progress=False)
+        run_search(load_policy(run_dir), iterations=2, seed_start=300_000, out_dir=tmp_path / "s", progress=False)
     act = make_checkpoint(tmp_path / "act", ACTPolicy, ACTConfig(**TINY))
     with pytest.raises(ValueError, match="needs a causal_act checkpoint"):
-        run_search(act, iterations=1, out_dir=tmp_path / "a", progress=False)
+        run_search(load_policy(act), iterations=1, out_dir=tmp_path / "a", progress=False)
 
     # With the flag it runs, and the use of the test scene is logged (in its own run: it writes graph_best.npy).
     log = tmp_path / "ood.jsonl"
@@ -175,7 +177,7 @@ def test_search_refusals(run_dir, tmp_path, capsys):
 
 def test_coarse_search_space_on_an_element_policy(tmp_path):
     run = make_checkpoint(tmp_path / "elem", CausalACTPolicy, CausalACTConfig(**TINY, graph_granularity="element"))
-    summary = run_search(run, iterations=2, granularity="token", ood_log=None, progress=False)
+    summary = run_search(load_policy(run), iterations=2, granularity="token", ood_log=None, progress=False)
     assert summary["search_granularity"] == "token" and summary["graph_shape"] == [2, 2]
     assert Path(summary["files"]["trace"]).parent.name == "search_distractors_token"
     # Saved at the policy's element level, so `eval --graph FILE` takes it as is; the 2x2 search graph beside.
@@ -185,16 +187,16 @@ def test_coarse_search_space_on_an_element_policy(tmp_path):
     assert not (run / "graph_best.npy").exists()  # the default search's file is left alone
     token_run = make_checkpoint(tmp_path / "tok", CausalACTPolicy, CausalACTConfig(**TINY, graph_granularity="token"))
     with pytest.raises(ValueError, match="needs an 'element' policy"):
-        run_search(token_run, iterations=1, granularity="channel", ood_log=None, progress=False)
+        run_search(load_policy(token_run), iterations=1, granularity="channel", ood_log=None, progress=False)
     with pytest.raises(ValueError, match="--granularity 'grid:5x5'"):
-        run_search(run, iterations=1, granularity="grid:5x5", ood_log=None, progress=False)
+        run_search(load_policy(run), iterations=1, granularity="grid:5x5", ood_log=None, progress=False)
 
 
 def test_paired_search_runs_every_graph_of_an_iteration_on_its_seeds(tmp_path):
     # An image-site token policy searched at grid:1x2 (each block a column of cells) with a paired design.
     run = make_checkpoint(tmp_path / "img", CausalACTPolicy,
                           CausalACTConfig(**TINY, graph_granularity="token", graph_site="image", graph_encoding="add"))
-    summary = run_search(run, iterations=2, graphs_per_iteration=3, keep_probability=0.5, rule="lcb:1",
+    summary = run_search(load_policy(run), iterations=2, graphs_per_iteration=3, keep_probability=0.5, rule="lcb:1",
                          granularity="grid:1x2", workers=2, out_dir=tmp_path / "s", ood_log=None, progress=False)
     episodes = read_jsonl(tmp_path / "s" / "episodes.jsonl")
     # In job order, although the two workers finish in either order: the graphs of an iteration share its seed.
@@ -214,9 +216,9 @@ def test_a_paired_search_with_several_seeds_a_graph_runs_each_graph_on_each_seed
     # Round 16's design in small: 3 iterations x 2 graphs x 2 seeds; both graphs of an iteration run on its seeds.
     run = make_checkpoint(tmp_path / "img", CausalACTPolicy,
                           CausalACTConfig(**TINY, graph_granularity="token", graph_site="image", graph_encoding="add"))
-    summary = run_search(run, iterations=3, graphs_per_iteration=2, episodes_per_iteration=2, keep_probability=0.5,
-                         rule="lcb:1", granularity="grid:1x2", workers=2, out_dir=tmp_path / "s", ood_log=None,
-                         progress=False)
+    summary = run_search(load_policy(run), iterations=3, graphs_per_iteration=2, episodes_per_iteration=2,
+                         keep_probability=0.5, rule="lcb:1", granularity="grid:1x2", workers=2,
+                         out_dir=tmp_path / "s", ood_log=None, progress=False)
     episodes = read_jsonl(tmp_path / "s" / "episodes.jsonl")
     assert sorted((r["iteration"], r["graph_index"], r["seed"]) for r in episodes) == \
         sorted((k, j, SEARCH + 2 * k + e) for k in range(3) for j in range(2) for e in range(2))
@@ -232,7 +234,7 @@ def test_keep_varying_adds_the_cells_where_the_cube_lies_at_some_reset(tmp_path,
 
     run = make_checkpoint(tmp_path / "img", CausalACTPolicy,
                           CausalACTConfig(**TINY, graph_granularity="token", graph_site="image", graph_encoding="add"))
-    summary = run_search(run, iterations=3, graphs_per_iteration=2, keep_probability=0.5, rule="lcb:1",
+    summary = run_search(load_policy(run), iterations=3, graphs_per_iteration=2, keep_probability=0.5, rule="lcb:1",
                          keep_varying=True, workers=2, out_dir=tmp_path / "s", ood_log=None, progress=False)
     env = TransferCubeEnv("distractors", image_size=SMALL)
     cube_cells = np.zeros((2, 2), bool)
@@ -256,7 +258,8 @@ def test_keep_varying_adds_the_cells_where_the_cube_lies_at_some_reset(tmp_path,
         in capsys.readouterr().out
     assert len(read_jsonl(tmp_path / "s" / "episodes.jsonl")) == 6
     with pytest.raises(ValueError, match="keep_varying.*image-site"):  # a feature-site policy: refused up front
-        run_search(run_dir, iterations=1, keep_varying=True, out_dir=tmp_path / "f", ood_log=None, progress=False)
+        run_search(load_policy(run_dir), iterations=1, keep_varying=True, out_dir=tmp_path / "f", ood_log=None,
+                   progress=False)
     assert not (tmp_path / "f" / "trace.jsonl").exists()
 
 
@@ -318,11 +321,12 @@ def test_eval_full_random_best(run_dir, searched, tmp_path):
 def test_eval_reads_the_checkpoint_once_for_every_graph(run_dir, tmp_path, monkeypatch):
     # `eval --graph random:3` with one worker: one read of the checkpoint in this process, not one to resolve the
     # graphs, one per evaluation and one per job.
-    from causal_act.evaluation import rollout
+    from causal_act.policies import loaded
 
     reads = []
-    real = rollout.load_checkpoint
-    monkeypatch.setattr(rollout, "load_checkpoint", lambda path, *a, **k: reads.append(path) or real(path, *a, **k))
+    for name in ("read_checkpoint", "load_checkpoint"):  # the one read of load_policy, and a worker's
+        real = getattr(loaded, name)
+        monkeypatch.setattr(loaded, name, lambda path, *a, real=real, **k: reads.append(path) or real(path, *a, **k))
     assert main(eval_argv(run_dir, tmp_path / "rand", "random:3")) == 0
     assert len(reads) == 1
     assert len(list((tmp_path / "rand").glob("random_*/summary.json"))) == 3
@@ -353,13 +357,14 @@ def test_random_graphs_are_draws_of_the_policys_training_distribution(run_dir, t
     from causal_act.evaluation.graphs import resolve_graphs
     from causal_act.policies.causal_act.graph import pack_graph, sample_graph
 
-    plain = resolve_graphs("random:3", run_dir)  # Bernoulli(0.5): the graphs every committed random row ran under
+    # Bernoulli(0.5): the graphs every committed random row ran under
+    plain = resolve_graphs("random:3", load_policy(run_dir))
     for i, (name, g) in enumerate(plain):
         assert name == f"random_{i}"
         np.testing.assert_array_equal(g, sample_graph((2, 2), 0.5, generator=torch.Generator().manual_seed(i)))
     anchor = np.array([[1, 0], [0, 0]], np.uint8)
     anchored = make_checkpoint(tmp_path / "anc", CausalACTPolicy, CausalACTConfig(
         **TINY, graph_granularity="token", graph_p=0.0, graph_p_max=1.0, graph_anchor=pack_graph(anchor)))
-    graphs = [g for _, g in resolve_graphs("random:8", anchored)]
+    graphs = [g for _, g in resolve_graphs("random:8", load_policy(anchored))]
     assert all(g[0, 0] == 1 for g in graphs)  # every one keeps the anchor's cell ...
     assert len({g.tobytes() for g in graphs}) > 1  # ... and draws the others

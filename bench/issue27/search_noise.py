@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 from search_ceiling import centred, load  # this folder's: the paired search's episodes and its fixed effects
 
-from causal_act.evaluation.rollout import evaluate
+from causal_act.evaluation.evaluate import evaluate
+from causal_act.policies.loaded import load_policy
 from causal_act.utils.io import read_jsonl, write_json_atomic
 
 
@@ -55,7 +56,7 @@ def noise(search_dir: Path, out: Path, graphs: int, episodes: int, seed_start: i
         folders = []
         for name, graph in (("drawn", g), ("cell_off", g_off)):
             folder = out / f"{search_dir.name}_g{k}_{name}"
-            evaluate(summary["ckpt"], "distractors", seeds, folder, workers=workers, videos=0, graph=graph,
+            evaluate(load_policy(summary["ckpt"]), "distractors", seeds, folder, workers=workers, videos=0, graph=graph,
                      graph_name=f"random {k} {name}", ood_log=None, why="issue 27 search noise")
             folders.append(folder)
         a, b = returns(folders[0]), returns(folders[1])

@@ -37,12 +37,13 @@ from search_ceiling import ALPHA, load, logo_r2  # noqa: E402  (the same reading
 
 def first_frames(ckpt: Path, seeds: list[int]) -> np.ndarray:
     """(N, H, W, 3) uint8: each search seed's top-camera frame at reset, as the policy's pipeline makes it."""
-    from causal_act.evaluation.rollout import checkpoint_pipeline, load_policy, make_env
+    from causal_act.evaluation.runner import make_env
+    from causal_act.policies.loaded import load_policy
     from causal_act.search.run import training_scene
     from causal_act.sim import constants as C
 
     policy = load_policy(ckpt)
-    scene, pipeline = training_scene(policy.extra), checkpoint_pipeline(policy.extra, policy.config)
+    scene, pipeline = training_scene(policy.extra), policy.image_pipeline()
     frames = []
     with closing(make_env(scene, pipeline)) as env:
         for s in seeds:

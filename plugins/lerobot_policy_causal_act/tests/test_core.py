@@ -18,7 +18,6 @@ from causal_act.cli.main import main
 from causal_act.data import lerobot as L
 from causal_act.data.hdf5 import Episode, write_episode
 from causal_act.evaluation.graphs import resolve_graphs
-from causal_act.evaluation.rollout import load_policy
 from causal_act.interop import is_lerobot_policy
 from causal_act.interop.exports import export_lerobot_policy
 from causal_act.interop.lerobot_policy import (
@@ -39,6 +38,7 @@ from causal_act.interop.lerobot_policy import (
 from causal_act.policies.causal_act.graph import pack_graph
 from causal_act.policies.checkpoint import CheckpointError
 from causal_act.policies.keys import ACTION, OBS_IMAGE, OBS_QPOS
+from causal_act.policies.loaded import load_policy
 
 MODELS = Path(__file__).resolve().parents[3] / "models"
 H, W = 60, 80

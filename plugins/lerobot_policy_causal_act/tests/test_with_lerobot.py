@@ -27,10 +27,10 @@ from lerobot.policies.factory import get_policy_class, make_policy, make_pre_pos
 from lerobot.utils.import_utils import register_third_party_plugins  # noqa: E402
 
 from causal_act.evaluation.graphs import resolve_graphs  # noqa: E402
-from causal_act.evaluation.rollout import load_policy  # noqa: E402
 from causal_act.interop.exports import export_lerobot_policy  # noqa: E402
 from causal_act.interop.lerobot_policy import load_lerobot_policy  # noqa: E402
 from causal_act.policies.keys import OBS_IMAGE, OBS_QPOS  # noqa: E402
+from causal_act.policies.loaded import load_policy  # noqa: E402
 
 MODELS = Path(__file__).resolve().parents[3] / "models"
 

@@ -61,9 +61,10 @@ def add_subcommands(sub) -> None:
 
 def cmd_eval(args) -> int:
     # torch and MuJoCo: each command imports what it runs (`causal-act --help` loads neither)
+    from causal_act.evaluation.evaluate import markdown_table
     from causal_act.evaluation.graphs import RANDOM_SUMMARY_FILE, evaluate_graphs, resolve_graphs
-    from causal_act.evaluation.rollout import load_policy, markdown_table
     from causal_act.evaluation.shipped import outputs_folder
+    from causal_act.policies.loaded import load_policy
     from causal_act.sim.scene import load_scene, scene_tag
 
     scene = load_scene(args.scene)  # fail fast on a bad scene name or file
@@ -105,9 +106,10 @@ def cmd_eval(args) -> int:
 def cmd_sensitivity(args) -> int:
     from causal_act.evaluation.sensitivity import sensitivity  # torch and MuJoCo: only when run
     from causal_act.evaluation.shipped import outputs_folder
+    from causal_act.policies.loaded import load_policy
 
     out = args.out or outputs_folder(args.ckpt) / "sensitivity" / args.data.name
-    s = sensitivity(args.ckpt, args.data, out, episodes=args.episodes, every=args.every, graph=args.graph,
+    s = sensitivity(load_policy(args.ckpt), args.data, out, episodes=args.episodes, every=args.every, graph=args.graph,
                     graph_name=args.graph and Path(args.graph).name)
     print(f"{s['scene']['name']} vs clean over {s['states']} states: mean |delta action| "
           f"{s['raw']['mean']:.4f} raw (median {s['raw']['median']:.4f}, p90 {s['raw']['p90']:.4f}), "

@@ -58,10 +58,12 @@ def add_subcommands(sub) -> None:
 
 
 def cmd_search(args) -> int:
+    from causal_act.policies.loaded import load_policy
     from causal_act.search.run import run_search  # torch and MuJoCo: only when run
 
     s = run_search(
-        args.ckpt, scene=args.scene, iterations=args.iterations, episodes_per_iteration=args.episodes_per_iteration,
+        load_policy(args.ckpt), scene=args.scene, iterations=args.iterations,
+        episodes_per_iteration=args.episodes_per_iteration,
         temperature=args.temperature, alpha=args.alpha, seed_start=args.seed_start, search_seed=args.search_seed,
         workers=args.workers, out_dir=args.out, query_every=args.query_every,
         temporal_ensemble=args.temporal_ensemble, allow_test_scene=args.allow_test_scene, ood_log=args.ood_log,

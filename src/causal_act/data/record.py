@@ -18,7 +18,7 @@ from causal_act.data.hdf5 import DatasetError, Episode, read_attrs, write_episod
 from causal_act.expert.scripted import ScriptedExpert
 from causal_act.sim import TransferCubeEnv
 from causal_act.sim import constants as C
-from causal_act.sim.env import ImagePipeline
+from causal_act.sim.pipeline import ImagePipeline
 from causal_act.sim.scene import load_scene
 from causal_act.utils.io import append_jsonl, read_jsonl
 from causal_act.utils.provenance import package_versions
@@ -97,28 +97,21 @@ def rollout_expert(env, expert, seed: int, images: bool = True) -> Episode:
     )
 
 
-# ----------------------------------------------------------------------------------------------------------
-# The per-process state: one environment and one expert, built once by `init_recorder` (in each pool worker,
-# or here; see `TaskRunner`). A GL context must not cross a fork: pool workers are spawned.
+class Recorder:
+    """One process's environment and expert, built once (in each pool worker, or here; see `TaskRunner`). A GL
+    context must not cross a fork: pool workers are spawned."""
 
-_WORKER: dict = {}
+    def __init__(self, env_kwargs: dict) -> None:
+        self.env = TransferCubeEnv(**env_kwargs)
+        self.expert = ScriptedExpert()
 
-
-def init_recorder(env_kwargs: dict) -> None:
-    close_recorder()
-    _WORKER.update(env=TransferCubeEnv(**env_kwargs), expert=ScriptedExpert())
-
-
-def close_recorder() -> None:
-    env = _WORKER.pop("env", None)
-    if env is not None:
-        env.close()
-    _WORKER.clear()
+    def close(self) -> None:
+        self.env.close()
 
 
-def record_one(seed: int, path: str, keep_failed: bool) -> dict:
+def record_one(recorder: Recorder, seed: int, path: str, keep_failed: bool) -> dict:
     """Roll out the expert on `seed`; write the episode to `path` if it succeeded (or `keep_failed`)."""
-    env, expert = _WORKER["env"], _WORKER["expert"]
+    env, expert = recorder.env, recorder.expert
     start = time.perf_counter()
     episode = rollout_expert(env, expert, seed)
     success = episode.attrs["success"]
@@ -205,7 +198,7 @@ def record_dataset(cfg: RecordConfig, progress: bool = True) -> RecordSummary:
 
     if kept < cfg.episodes:
         tasks = ((seed, path_for(seed), cfg.keep_failed) for seed in candidates)
-        with TaskRunner(max(1, cfg.workers), init_recorder, (env_kwargs,), close=close_recorder) as runner:
+        with TaskRunner(max(1, cfg.workers), Recorder, (env_kwargs,)) as runner:
             for result in runner.run(record_one, tasks, more=more):
                 account(result)
     bar.close()

@@ -22,22 +22,23 @@ from typing import Any
 import numpy as np
 import torch
 
+from causal_act.evaluation.evaluate import evaluate
 from causal_act.evaluation.graph_spec import parse_graph_spec
-from causal_act.evaluation.rollout import LoadedPolicy, evaluate, load_policy, note
+from causal_act.evaluation.runner import note
 from causal_act.policies.causal_act.graph import pack_graph
 from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, as_graph_array, load_graph
+from causal_act.policies.loaded import LoadedPolicy
 from causal_act.utils.io import write_json_atomic
 
 RANDOM_SUMMARY_FILE = "random_summary.json"
 
 
-def resolve_graphs(spec: str, policy: "LoadedPolicy | str | Path") -> list[tuple[str, np.ndarray]]:
-    """(name, graph) pairs to evaluate for a --graph spec and a Causal-ACT policy (a `LoadedPolicy`, or a
-    checkpoint or run folder to load); ``best`` is read from the policy's run folder (`LoadedPolicy.run_dir`).
+def resolve_graphs(spec: str, policy: LoadedPolicy) -> list[tuple[str, np.ndarray]]:
+    """(name, graph) pairs to evaluate for a --graph spec and a Causal-ACT policy; ``best`` is read from the
+    policy's run folder (`LoadedPolicy.run_dir`).
 
     ValueError for a policy that takes no graph; FileNotFoundError for a missing file."""
     kind, n = parse_graph_spec(spec)
-    policy = load_policy(policy)
     ckpt_dir, run_dir, config = policy.ckpt_dir, policy.run_dir, policy.config
     if not policy.takes_graph:
         raise ValueError(f"--graph needs a causal_act checkpoint; {ckpt_dir} holds a {policy.model.policy_type!r} "
@@ -69,7 +70,7 @@ def resolve_graphs(spec: str, policy: "LoadedPolicy | str | Path") -> list[tuple
 
 
 def evaluate_graphs(
-    ckpt: "LoadedPolicy | str | Path",
+    policy: LoadedPolicy,
     scene: Any,
     seeds: Iterable[int],
     out: str | Path,
@@ -84,7 +85,6 @@ def evaluate_graphs(
     Returns (the per-graph summaries, the combined summary or None)."""
     out = Path(out)
     seeds = list(seeds)
-    policy = load_policy(ckpt)  # read once for all the graphs
     several = len(graphs) > 1  # random:N: one subfolder per graph, the combined summary beside them
     summaries = []
     for name, graph in graphs:

@@ -1,9 +1,10 @@
 """The bookkeeping every rollout job (an evaluation, a graph search) shares: its settings key, its resumable
 JSONL ledger of episodes, and the OOD log.
 
-- The settings key is a short hash of everything that makes two jobs the same (checkpoint, scene, graph, query
-  mode, image pipeline, ...). Each ledger line carries it; a rerun reuses only the lines of its own key, so a
-  killed job resumes and a job with other settings in the same folder starts afresh.
+- The settings key (`utils.io.settings_key`) is a short hash of everything that makes two jobs the same
+  (checkpoint, scene, graph, query mode, image pipeline, ...). Each ledger line carries it; a rerun reuses only
+  the lines of its own key, so a killed job resumes and a job with other settings in the same folder starts
+  afresh.
 - The OOD log records every look at a test scene (`clean`, the shift suite's final split) and at the
   development shift (`DEV_SHIFT_SCENE`) with a reason, so that how often each was looked at is on record. A scene
   is one of them by its content (`logged_scene`), not by its name: a scene file with the layout of ``clean`` is
@@ -13,8 +14,6 @@ JSONL ledger of episodes, and the OOD log.
 from __future__ import annotations
 
 import functools
-import hashlib
-import json
 from pathlib import Path
 from typing import Any
 
@@ -24,11 +23,6 @@ from causal_act.utils.io import append_jsonl, read_jsonl
 
 DEFAULT_OOD_LOG = Path("results/ood_log.jsonl")
 SETTINGS_KEY = "settings_key"  # the ledger field that names a line's settings
-
-
-def settings_key(settings: dict[str, Any]) -> str:
-    """16 hex digits of the SHA-256 of `settings` as sorted JSON."""
-    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def resumed_records(path: str | Path, key: str, by: str) -> tuple[dict[Any, dict], int]:

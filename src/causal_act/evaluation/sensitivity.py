@@ -20,9 +20,10 @@ import torch
 from tqdm import tqdm
 
 from causal_act.data.hdf5 import DatasetError, episode_files, read_attrs, read_episode
-from causal_act.evaluation.rollout import checkpoint_pipeline, load_policy, make_env, note
+from causal_act.evaluation.runner import make_env, note
 from causal_act.policies.causal_act.graph_io import as_graph_array
 from causal_act.policies.keys import ACTION, OBS_IMAGE, OBS_QPOS
+from causal_act.policies.loaded import LoadedPolicy
 from causal_act.utils.io import write_json_atomic
 from causal_act.utils.provenance import git_commit, machine_info, package_versions
 
@@ -48,12 +49,12 @@ def stats(values) -> dict:
             "max": float(v.max())}
 
 
-def sensitivity(ckpt, data_dir, out_dir, episodes: int | None = None, every: int = 20, graph=None,
+def sensitivity(policy: LoadedPolicy, data_dir, out_dir, episodes: int | None = None, every: int = 20, graph=None,
                 graph_name: str | None = None, progress: bool = True) -> dict:
     """Measure the change of the predicted chunk between the dataset's scene and the clean scene.
 
     Args:
-        ckpt: a `LoadedPolicy`, or a checkpoint directory or run folder (best/) to load.
+        policy: the `LoadedPolicy` (`causal_act.policies.loaded.load_policy`).
         data_dir: a recorded dataset (needs /sim/qpos and /sim/qvel, which causal-act recordings have).
         out_dir: where sensitivity.json and sensitivity.png go.
         episodes: use the first this-many episodes (None = all).
@@ -66,8 +67,7 @@ def sensitivity(ckpt, data_dir, out_dir, episodes: int | None = None, every: int
     start = time.perf_counter()
     if every < 1:
         raise ValueError(f"every must be >= 1; got {every}")
-    policy = load_policy(ckpt)
-    ckpt_dir, model, config, extra = policy.ckpt_dir, policy.model, policy.config, policy.extra
+    ckpt_dir, model, config = policy.ckpt_dir, policy.model, policy.config
     if config.input_mode != "image":
         raise ValueError(f"the policy's input_mode is {config.input_mode!r}: it reads no image, so the scene "
                          "cannot change its actions")
@@ -84,7 +84,7 @@ def sensitivity(ckpt, data_dir, out_dir, episodes: int | None = None, every: int
                          "so there is nothing to compare; use a dataset recorded with distractors")
 
     # The images the policy was trained on; the dataset's own pipeline if the checkpoint does not say.
-    pipeline = checkpoint_pipeline(extra, config, fallback=first.get("image_pipeline"))
+    pipeline = policy.image_pipeline(fallback=first.get("image_pipeline"))
     graph = as_graph_array(graph)
     mask = None if graph is None else model.graph_mask(graph)
     action_std = np.asarray(model.get_normalization()[ACTION]["std"])  # (14,) the policy's action units

@@ -17,7 +17,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from causal_act.evaluation.rollout import resolve_checkpoint, run_folder
+from causal_act.policies.loaded import resolve_checkpoint, run_folder
 
 MODELS_DIR = Path("models")  # relative to the repository's root, where the commands are run
 SHIPPED_OUTPUTS = Path("outputs") / "models"  # beside models/: ignored by git

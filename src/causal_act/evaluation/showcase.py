@@ -21,18 +21,14 @@ from typing import Any
 
 from tqdm import tqdm
 
+from causal_act.evaluation.evaluate import evaluate, supersede_evaluation_of_another_checkpoint
 from causal_act.evaluation.graphs import resolve_graphs
 from causal_act.evaluation.ledger import resumed_records
 from causal_act.evaluation.model_card import RATES_FILE
-from causal_act.evaluation.rollout import (
-    EPISODES_FILE,
-    VIDEO_DIR,
-    evaluate,
-    load_policy,
-    supersede_evaluation_of_another_checkpoint,
-)
+from causal_act.evaluation.runner import EPISODES_FILE, VIDEO_DIR
 from causal_act.evaluation.shipped import MODELS_DIR, SHIPPED_POLICIES, ShippedPolicy
 from causal_act.policies.checkpoint import read_checkpoint_metadata
+from causal_act.policies.loaded import load_policy
 from causal_act.seeds import ID_SCENE, OOD_SCENE, SEED_RANGES
 from causal_act.utils.io import read_jsonl, write_json_atomic
 from causal_act.utils.workers import TaskRunner
@@ -160,14 +156,14 @@ def _shipped_path(shipped: ShippedPolicy, models_dir: str | Path) -> Path:
 
 
 def torch_threads(threads: int) -> None:
-    """A pool worker's initializer: torch at `threads` threads."""
+    """A pool process's worker factory: torch at `threads` threads (no worker object: the tasks get None)."""
     import torch
 
     torch.set_num_threads(threads)
 
 
-def evaluate_shipped(ckpt: str, graph_spec: str | None, scene: str, seeds: list[int], out_dir: str, videos: int,
-                     ood_log: str, why: str) -> dict:
+def evaluate_shipped(_worker: None, ckpt: str, graph_spec: str | None, scene: str, seeds: list[int], out_dir: str,
+                     videos: int, ood_log: str, why: str) -> dict:
     """One shipped policy in one scene, here (a task of `run_showcase`): `evaluate` under its graph, one episode
     at a time, silently."""
     policy = load_policy(ckpt)  # checks the weights' sha256

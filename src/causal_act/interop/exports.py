@@ -15,7 +15,6 @@ import torch
 from torch import nn
 
 from causal_act.evaluation.graphs import resolve_graphs
-from causal_act.evaluation.rollout import load_policy
 from causal_act.interop.lerobot_policy import (
     CONFIG_FILE,
     LEROBOT_ACTION,
@@ -45,6 +44,7 @@ from causal_act.interop.onnx import (
 )
 from causal_act.policies.causal_act.graph import pack_graph
 from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, save_graph
+from causal_act.policies.loaded import load_policy
 from causal_act.utils.io import atomic_dir, atomic_path, file_sha256
 
 

@@ -178,6 +178,15 @@ def load_checkpoint(directory: str | Path, map_location: str | torch.device = "c
 
     notes: print (to stderr) the one-line note on a checkpoint saved before the config checksum (a pool worker
     loading what its parent has loaded already passes False)."""
+    model, config, meta, _ = read_checkpoint(directory, map_location, notes)
+    return model, config, meta.get("extra", {})
+
+
+def read_checkpoint(directory: str | Path, map_location: str | torch.device = "cpu",
+                    notes: bool = True) -> tuple[nn.Module, Any, dict[str, Any], str]:
+    """`load_checkpoint`, with what identifies the checkpoint read in the same pass: (model in eval mode, config,
+    the whole parsed config.json, the SHA-256 of model.safetensors). config.json is read once and the weights
+    hashed once (`causal_act.policies.loaded.LoadedPolicy` keeps both)."""
     directory = Path(directory)
     meta = read_checkpoint_metadata(directory)
     config_path = directory / CONFIG_FILE
@@ -199,7 +208,8 @@ def load_checkpoint(directory: str | Path, map_location: str | torch.device = "c
     if not model_path.is_file():
         raise CheckpointError(f"checkpoint file {model_path} is missing")
     expected_sha = meta.get(WEIGHTS_SHA256)
-    if expected_sha is not None and file_sha256(model_path) != expected_sha:
+    weights_sha = file_sha256(model_path)
+    if expected_sha is not None and weights_sha != expected_sha:
         raise CheckpointError(
             f"checkpoint file {model_path} does not match the checksum '{WEIGHTS_SHA256}' in {config_path}: "
             "the weights were changed or damaged after saving (or the two files come from different checkpoints)"
@@ -237,7 +247,7 @@ def load_checkpoint(directory: str | Path, map_location: str | torch.device = "c
     _check_config_digest(meta, config_path, notes)
     model.to(map_location)
     model.eval()
-    return model, config, meta.get("extra", {})
+    return model, config, meta, weights_sha
 
 
 def _check_config_digest(meta: dict[str, Any], config_path: Path, notes: bool) -> None:

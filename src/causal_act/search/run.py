@@ -1,6 +1,6 @@
 """The graph search of a Causal-ACT checkpoint in the simulator (Algorithm 1, second loop).
 
-    summary = run_search("runs/causal_cpu", iterations=50)   # the training scene, search seeds 200000...
+    summary = run_search(load_policy("runs/causal_cpu"), iterations=50)   # the training scene, seeds 200000...
 
 `TargetedInterventionSearch` proposes the graphs and keeps the trace; this module supplies its rewards: the
 return (sum of the staged per-step rewards over the 400 steps) of an episode of the policy under the proposed
@@ -31,23 +31,8 @@ import numpy as np
 from tqdm import tqdm
 
 from causal_act.data.static_objects import varying_cells
-from causal_act.evaluation.ledger import (
-    DEFAULT_OOD_LOG,
-    held_out_scene,
-    log_ood,
-    resumed_records,
-    settings_key,
-)
-from causal_act.evaluation.policy_runner import PolicyRunner
-from causal_act.evaluation.rollout import (
-    LoadedPolicy,
-    checkpoint_pipeline,
-    episode_tasks,
-    load_policy,
-    make_env,
-    note,
-    worker_episode,
-)
+from causal_act.evaluation.ledger import DEFAULT_OOD_LOG, held_out_scene, log_ood, resumed_records
+from causal_act.evaluation.runner import RolloutRunner, make_env, note
 from causal_act.evaluation.shipped import is_shipped_model, outputs_folder
 from causal_act.policies.causal_act.graph import (
     expand_graph,
@@ -57,9 +42,10 @@ from causal_act.policies.causal_act.graph import (
     refine_graph,
 )
 from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, load_graph, save_graph
+from causal_act.policies.loaded import LoadedPolicy
 from causal_act.search.intervention import TargetedInterventionSearch
 from causal_act.seeds import SEED_RANGES, purpose_of
-from causal_act.utils.io import append_jsonl, read_jsonl, write_json_atomic
+from causal_act.utils.io import append_jsonl, read_jsonl, settings_key, write_json_atomic
 from causal_act.utils.provenance import provenance
 
 TRACE_FILE = "trace.jsonl"
@@ -115,7 +101,7 @@ def check_search_seeds(seeds: list[int], extra: dict) -> None:
 
 
 def run_search(
-    ckpt: "str | Path | LoadedPolicy",
+    policy: LoadedPolicy,
     scene=None,
     iterations: int = 50,
     episodes_per_iteration: int = 1,
@@ -141,7 +127,7 @@ def run_search(
     """Run (or resume) the search; returns the summary (also written to out_dir/search_summary.json).
 
     Args:
-        ckpt: a Causal-ACT `LoadedPolicy`, or a checkpoint directory or run folder (its best/ checkpoint).
+        policy: a Causal-ACT `LoadedPolicy` (`causal_act.policies.loaded.load_policy`).
         scene: where the episodes run; default the checkpoint's training scene (the authors searched there).
             The clean (OOD test) scene is refused unless allow_test_scene, and then logged to ood_log with why.
         iterations: sampled graphs (the search resumes from and extends an existing trace).
@@ -173,15 +159,12 @@ def run_search(
     from causal_act.sim.scene import load_scene, scene_tag  # MuJoCo: imported only when needed
 
     wall_start = time.perf_counter()
-    policy = load_policy(ckpt)
     ckpt_dir, model, config, extra = policy.ckpt_dir, policy.model, policy.config, policy.extra
     if not model.takes_graph:
         raise ValueError(f"the graph search needs a causal_act checkpoint; {ckpt_dir} holds a "
                          f"{model.policy_type!r} policy, which takes no graph")
     if not isinstance(iterations, int) or iterations < 1:
         raise ValueError(f"iterations must be an int >= 1; got {iterations!r}")
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1; got {workers}")
     scene = training_scene(extra) if scene is None else load_scene(scene)
     if (held := held_out_scene(scene)) is not None and not allow_test_scene:  # by content: a copy of clean is clean
         raise ValueError(f"refusing to search in {held!r}, a test scene: a graph "
@@ -203,12 +186,15 @@ def run_search(
     n_episodes = iterations * episodes_per_iteration
     seeds = [seed_start + e for e in range(n_episodes)]
     check_search_seeds(seeds, extra)
-    pipeline = checkpoint_pipeline(extra, config)
+    pipeline = policy.image_pipeline()
     if keep_varying and any(n % k for n, k in zip(pipeline.image_size, search_shape)):
         raise ValueError(f"keep_varying (--keep-varying): a {search_shape[0]} x {search_shape[1]} graph does not split "
                          f"the {pipeline.image_size[0]} x {pipeline.image_size[1]} camera image into equal cells")
-    probe = PolicyRunner(model, query_every=query_every, temporal_ensemble=temporal_ensemble)  # validates the mode
-    runner_kwargs = {"query_every": probe.query_every, "temporal_ensemble": probe.temporal_ensemble}
+    # The iterations' episodes: no out_dir (the search keeps its own ledger), the workers kept for the whole search.
+    rollouts = RolloutRunner(scene, pipeline, min(workers, per_iteration), query_every=query_every,
+                             temporal_ensemble=temporal_ensemble, progress=False)
+    query = rollouts.query(policy)  # validates the mode
+    runner_kwargs = {"query_every": query["query_every"], "temporal_ensemble": query["mode"] == "temporal_ensemble"}
 
     run_dir = policy.run_dir
     tag = scene_tag(scene.name, scene)
@@ -247,8 +233,7 @@ def run_search(
 
     with ExitStack() as stack:
         stack.callback(bar.close)
-        tasks = stack.enter_context(episode_tasks(policy, scene, pipeline, runner_kwargs, None,
-                                                  min(workers, per_iteration)))
+        stack.enter_context(rollouts)
 
         def reward_fn(pairs: list[tuple[np.ndarray, int]]) -> list[float]:
             # Every (graph, episode) pair of one iteration at once, in parallel with a pool. In a paired design
@@ -257,8 +242,7 @@ def run_search(
             if state["first_iteration"] is None:
                 state["first_iteration"] = k
             bar.update(k - bar.n)  # iterations recorded so far, resumed ones included
-            jobs = [(i, seed_start + e, to_policy_graph(g)) for i, (g, e) in enumerate(pairs)]
-            records = [rec for _, rec in sorted(tasks.run(_numbered_episode, jobs), key=lambda r: r[0])]
+            records = rollouts.run(policy, [seed_start + e for _, e in pairs], [to_policy_graph(g) for g, _ in pairs])
             for i, ((g, e), rec) in enumerate(zip(pairs, records)):
                 rec.update(iteration=k, episode=e, kept_fraction=round(float(g.mean()), 6), settings_key=key)
                 if graphs_per_iteration > 1:
@@ -359,12 +343,6 @@ def run_search(
 
 
 RULE_TEXT = {"positive": "1[w > 0]"}  # how the pictures name a rule (others by their own name, e.g. lcb:2)
-
-
-def _numbered_episode(i: int, seed: int, graph: np.ndarray) -> tuple[int, dict]:
-    """(i, the episode's record): a pool returns results as they finish, and a paired design's episodes share
-    their seeds, so the job's number puts them back in order."""
-    return i, worker_episode(seed, None, graph)
 
 
 def _draw_search(out_dir: Path, frame: np.ndarray, search: TargetedInterventionSearch, best: np.ndarray,

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import atexit
 import weakref
-from dataclasses import asdict, dataclass
 
 import gymnasium as gym
 import mujoco
@@ -20,6 +19,7 @@ from gymnasium import spaces
 from causal_act import ENV_ID, register_env  # noqa: F401  (registered on `import causal_act`; re-exported here)
 from causal_act.sim import constants as C
 from causal_act.sim.model import apply_look, build_model, place_distractors
+from causal_act.sim.pipeline import ImagePipeline
 from causal_act.sim.rendering import make_renderer
 from causal_act.sim.scene import Look, Scene, load_scene
 
@@ -42,45 +42,6 @@ def _close_renderers() -> None:
     # that it runs before MuJoCo's hook (atexit is last-in, first-out).
     for env in list(_OPEN_ENVS):
         env.close()
-
-
-@dataclass(frozen=True)
-class ImagePipeline:
-    """How a stored or policy image is made from the simulator: part of every dataset and checkpoint."""
-
-    image_size: tuple[int, int] = C.CAMERA_SIZE  # (H, W) the policy sees
-    render_size: tuple[int, int] | None = None  # (H, W) MuJoCo renders; None = image_size
-    quality: str = "fast"  # "fast": no shadows / multisampling; "full": gym-aloha's look
-
-    def __post_init__(self):
-        object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
-        rs = self.image_size if self.render_size is None else tuple(int(v) for v in self.render_size)
-        object.__setattr__(self, "render_size", rs)
-        h, w = self.image_size[0], self.image_size[1]
-        if rs[0] % h or rs[1] % w or rs[0] // h != rs[1] // w:
-            raise ValueError(
-                f"render_size {rs} must be the same integer multiple of image_size {self.image_size} in H and W"
-            )
-        if self.quality not in ("fast", "full"):
-            raise ValueError(f"quality must be 'fast' or 'full', got '{self.quality}'")
-
-    @property
-    def factor(self) -> int:
-        return self.render_size[0] // self.image_size[0]
-
-    @property
-    def downsample(self) -> str:
-        return "area" if self.factor > 1 else "none"
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["image_size"], d["render_size"] = list(self.image_size), list(self.render_size)
-        d["downsample"] = self.downsample
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "ImagePipeline":
-        return cls(image_size=tuple(d["image_size"]), render_size=tuple(d["render_size"]), quality=d["quality"])
 
 
 def area_downsample(image: np.ndarray, factor: int) -> np.ndarray:

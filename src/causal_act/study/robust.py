@@ -185,9 +185,9 @@ def time_episode(demos, stages: list[Stage], preset: str, seed: int) -> float:
     import torch
 
     from causal_act.evaluation.policy_runner import PolicyRunner
-    from causal_act.evaluation.rollout import make_env, run_episode
+    from causal_act.evaluation.runner import make_env, run_episode
     from causal_act.policies.factory import policy_config
-    from causal_act.sim.env import ImagePipeline
+    from causal_act.sim.pipeline import ImagePipeline
     from causal_act.training.speed import build_for_timing
 
     final = [s for s in stages if s.kind == "train"][-1].params

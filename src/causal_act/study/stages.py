@@ -18,17 +18,13 @@ from typing import Callable
 import numpy as np
 import torch
 
+from causal_act.evaluation.evaluate import supersede_evaluation_of_another_checkpoint
 from causal_act.evaluation.graphs import evaluate_graphs, resolve_graphs
-from causal_act.evaluation.rollout import (
-    file_sha256,
-    load_policy,
-    resolve_checkpoint,
-    supersede_evaluation_of_another_checkpoint,
-)
 from causal_act.policies.causal_act.graph import pack_graph
 from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, load_graph, save_graph
 from causal_act.policies.checkpoint import MODEL_FILE
 from causal_act.policies.factory import policy_config
+from causal_act.policies.loaded import LoadedPolicy, load_policy
 from causal_act.search.run import CONFIG_FILE as SEARCH_CONFIG_FILE
 from causal_act.search.run import FIT_FILE, SUMMARY_FILE, VIEW_FILE, run_search
 from causal_act.study.stage import WEIGHTS_KEY, run_trained_config, with_new_field_defaults
@@ -37,7 +33,7 @@ from causal_act.study.tables import write_tables
 from causal_act.training import trainer  # the module: a test replaces trainer.train
 from causal_act.training.resume import ResumeMismatch
 from causal_act.utils.cpu_share import allowed_workers
-from causal_act.utils.io import atomic_path, recover_dir, supersede, write_json_atomic
+from causal_act.utils.io import atomic_path, file_sha256, recover_dir, supersede, write_json_atomic
 
 RATES = ("touched", "lifted", "transferred")
 
@@ -81,9 +77,9 @@ def run_train(p: dict, threads: int, progress: bool = False) -> dict:
 
 def run_search_stage(p: dict, threads: int, progress: bool = False) -> dict:
     _set_threads(threads)
-    run = Path(p["run"])
-    _supersede_search_of_another_model(Path(p["search_dir"]), run)
-    summary = run_search(run, iterations=p["iterations"], seed_start=p["seed_start"], out_dir=p["search_dir"],
+    policy = load_policy(p["run"])
+    _supersede_search_of_another_model(Path(p["search_dir"]), policy)
+    summary = run_search(policy, iterations=p["iterations"], seed_start=p["seed_start"], out_dir=p["search_dir"],
                          ood_log=p["ood_log"], why="study graph search (training scene)", progress=progress,
                          workers=threads or allowed_workers(), **p.get("search_options", {}))
     graph = Path(p["graph"])  # the committed copy under OUT/graphs, which evaluations read
@@ -108,7 +104,7 @@ def run_eval(p: dict, threads: int) -> dict:
     graphs = resolve_graphs(p["graph_spec"], policy) if p["graph_spec"] else [(None, None)]
     first, last = p["seeds"]
     out = Path(p["eval_dir"])
-    supersede_evaluation_of_another_checkpoint(out, policy.ckpt_dir)
+    supersede_evaluation_of_another_checkpoint(out, policy)
     summaries, _ = evaluate_graphs(policy, p["scene"], range(first, last + 1), out, graphs, workers=max(1, threads),
                                    videos=0, ood_log=p["ood_log"], why=p["why"], progress=False)
     first_summary = summaries[0]
@@ -185,7 +181,7 @@ def run_release_stage(p: dict, threads: int, progress: bool = False) -> dict:
         if (Path(p["search_dir"]) / name).is_file():
             _copy_file(Path(p["search_dir"]) / name, dest / name)
     policy = load_policy(dest)
-    supersede_evaluation_of_another_checkpoint(Path(p["eval_dir"]), policy.ckpt_dir)
+    supersede_evaluation_of_another_checkpoint(Path(p["eval_dir"]), policy)
     first, last = p["seeds"]
     summaries, _ = evaluate_graphs(policy, p["scene"], range(first, last + 1), p["eval_dir"],
                                    resolve_graphs("best", policy), workers=threads or allowed_workers(), videos=0,
@@ -215,14 +211,13 @@ def _trained_other_config(run: Path, policy: str, policy_config: dict) -> bool:
     return old["policy_config"] != policy_config
 
 
-def _supersede_search_of_another_model(search_dir: Path, run: Path) -> None:
+def _supersede_search_of_another_model(search_dir: Path, policy: LoadedPolicy) -> None:
     """A search folder left by a model since retrained (another checkpoint) is moved aside."""
-
     try:
         searched = json.loads((search_dir / SEARCH_CONFIG_FILE).read_text())["ckpt_sha256"]
     except (OSError, ValueError, KeyError):
         return
-    if searched != file_sha256(resolve_checkpoint(run) / MODEL_FILE)[:16]:
+    if searched != policy.weights_sha:
         supersede(search_dir)
 
 

@@ -13,6 +13,7 @@ import shutil
 import threading
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import Any
 
 TMP_SUFFIX = ".partial"
 OLD_SUFFIX = ".old"  # a complete folder being replaced, kept until its successor is in place
@@ -126,6 +127,12 @@ def file_sha256(path: str | Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def settings_key(settings: dict[str, Any]) -> str:
+    """16 hex digits of the SHA-256 of `settings` as sorted JSON: the key of a job's settings (a ledger's lines,
+    `causal_act.evaluation.ledger`) and of a checkpoint's config.json (`causal_act.policies.loaded`)."""
+    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def write_json_atomic(path: str | Path, obj) -> None:

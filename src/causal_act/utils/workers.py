@@ -17,7 +17,10 @@ Spawned, never forked: a GL context must not cross a fork.
 
 `TaskRunner` is the one loop every rollout job (an evaluation, a graph search, a recording) runs its episodes
 with: the same task function over argument tuples, here (one worker) or in such a pool, with a per-process
-state built once by an initializer, and results handed back as they finish.
+*worker* object built once by a factory (an environment, a loaded policy), and results handed back as they
+finish. Each task is called with its process's worker as its first argument: no module state for a reader to
+track. (A pool process keeps its worker in `_PROCESS_WORKER`, set once by `_start_worker` and read only by
+`_run_task`, the two functions a pool process runs.)
 """
 
 from __future__ import annotations
@@ -67,60 +70,72 @@ def _watch(parent_pid: int) -> None:
             os._exit(1)
 
 
+# The worker object of this pool process (`TaskRunner`'s factory's result): set by `_start_worker` when the process
+# starts, passed by `_run_task` to every task; None in a process that is no pool worker.
+_PROCESS_WORKER: Any = None
+
+
 def _start_worker(parent_pid: int, payload: bytes) -> None:
+    global _PROCESS_WORKER
     exit_with_parent(parent_pid)
-    initializer, initargs = pickle.loads(payload)
-    if initializer is not None:
-        initializer(*initargs)
+    factory, args = pickle.loads(payload)
+    if factory is not None:
+        _PROCESS_WORKER = factory(*args)
+
+
+def _run_task(task: Callable, *args) -> Any:
+    return task(_PROCESS_WORKER, *args)
 
 
 class TaskRunner:
     """Runs a task function over argument tuples in this process (workers <= 1) or in a `worker_pool`.
 
-        with TaskRunner(workers, init_worker, initargs, close=close_worker) as tasks:
-            for result in tasks.run(worker_episode, [(seed,) for seed in seeds]):
+        with TaskRunner(workers, EpisodeWorker, factory_args) as tasks:
+            for result in tasks.run(EpisodeWorker.episode, [(seed,) for seed in seeds]):
                 ...  # in completion order
 
-    Each process that runs tasks first runs ``initializer(*initargs)`` (here: once, on entering; in a pool:
-    once per worker), which builds what every task reuses (an environment, a loaded policy) in a module-level
-    state. ``close`` (here only) releases that state on leaving: a worker's ends with its process.
+    Each process that runs tasks first builds its worker, ``factory(*factory_args)`` (here: once, on entering;
+    in a pool: once per process), which holds what every task reuses (an environment, a loaded policy); no
+    factory: the worker is None. Every task is called as ``task(worker, *a)``. On leaving, a worker built here
+    is closed (its ``close()``, if it has one); a pool worker's ends with its process.
     """
 
-    def __init__(self, workers: int, initializer: Callable | None = None, initargs: tuple = (),
-                 close: Callable[[], None] | None = None) -> None:
+    def __init__(self, workers: int, factory: Callable | None = None, factory_args: tuple = ()) -> None:
         if not isinstance(workers, int) or workers < 1:
             raise ValueError(f"workers must be an int >= 1; got {workers!r}")
         self.workers = workers
-        self._initializer, self._initargs, self._close = initializer, initargs, close
+        self._factory, self._factory_args = factory, factory_args
         self._pool: ProcessPoolExecutor | None = None
+        self._worker: Any = None  # this process's worker (workers == 1)
 
     def __enter__(self) -> "TaskRunner":
         if self.workers > 1:
-            self._pool = worker_pool(self.workers, self._initializer, self._initargs)
-        elif self._initializer is not None:
-            self._initializer(*self._initargs)
+            self._pool = worker_pool(self.workers, self._factory, self._factory_args)
+        elif self._factory is not None:
+            self._worker = self._factory(*self._factory_args)
         return self
 
     def __exit__(self, *exc) -> None:
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
-        elif self._close is not None:
-            self._close()
+        worker, self._worker = self._worker, None
+        if hasattr(worker, "close"):
+            worker.close()
 
     def run(self, task: Callable, args: Iterable[tuple], more: Callable[[int], bool] | None = None
             ) -> Iterator[Any]:
-        """``task(*a)`` for each tuple ``a`` of `args`, results as they finish. ``more(in_flight)``, if given, is
-        asked before each new task starts (with the number still running) and stops the run when False; `args`
-        is read lazily, so it may be an endless generator when `more` ends the run (a recording that stops
-        once enough episodes succeeded)."""
+        """``task(worker, *a)`` for each tuple ``a`` of `args`, results as they finish. ``more(in_flight)``, if
+        given, is asked before each new task starts (with the number still running) and stops the run when
+        False; `args` is read lazily, so it may be an endless generator when `more` ends the run (a recording
+        that stops once enough episodes succeeded)."""
         args = iter(args)
         if self._pool is None:
             while more is None or more(0):
                 a = next(args, None)
                 if a is None:
                     return
-                yield task(*a)
+                yield task(self._worker, *a)
             return
         pending: set = set()
         while True:
@@ -128,7 +143,7 @@ class TaskRunner:
                 a = next(args, None)
                 if a is None:
                     break
-                pending.add(self._pool.submit(task, *a))
+                pending.add(self._pool.submit(_run_task, task, *a))
             if not pending:
                 return
             finished, pending = wait(pending, return_when=FIRST_COMPLETED)
