@@ -32,8 +32,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 from learning_curve import checkpoints  # noqa: E402
 
 from causal_act.data.training_set import ChunkSampler, load_demonstrations, split_episodes  # noqa: E402
-from causal_act.evaluation.evaluate import evaluate  # noqa: E402
-from causal_act.evaluation.graphs import combine_summaries, resolve_graphs  # noqa: E402
+from causal_act.evaluation.evaluate import combine_summaries, evaluate  # noqa: E402
+from causal_act.evaluation.graphs import resolve_graphs  # noqa: E402
 from causal_act.evaluation.stats import rate_with_interval  # noqa: E402
 from causal_act.policies import keys as K  # noqa: E402
 from causal_act.policies.checkpoint import load_checkpoint  # noqa: E402

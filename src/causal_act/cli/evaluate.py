@@ -61,13 +61,14 @@ def add_subcommands(sub) -> None:
 
 def cmd_eval(args) -> int:
     # torch and MuJoCo: each command imports what it runs (`causal-act --help` loads neither)
-    from causal_act.evaluation.evaluate import markdown_table
-    from causal_act.evaluation.graphs import RANDOM_SUMMARY_FILE, evaluate_graphs, resolve_graphs
+    from causal_act.evaluation.evaluate import RANDOM_SUMMARY_FILE, evaluate_graphs, markdown_table
+    from causal_act.evaluation.graphs import resolve_graphs
     from causal_act.evaluation.shipped import outputs_folder
     from causal_act.policies.loaded import load_policy
     from causal_act.sim.scene import load_scene, scene_tag
 
     scene = load_scene(args.scene)  # fail fast on a bad scene name or file
+    name = scene_tag(args.scene, scene)
     policy = load_policy(args.ckpt)  # read once: the graphs and every evaluation below use this copy
     if args.graph is None:
         if policy.takes_graph:
@@ -76,7 +77,6 @@ def cmd_eval(args) -> int:
         graphs = [(None, None)]
     else:
         graphs = resolve_graphs(args.graph, policy)
-    name = scene_tag(args.scene, scene)
     # The default folder names every setting that changes the result, so that runs do not share a summary.
     folder = f"{name}_{args.seed_start}_{args.episodes}"
     folder += "_te" if args.temporal_ensemble else ""

@@ -14,6 +14,9 @@ What it guarantees:
 - out_dir/summary.json (written atomically) has the rates of touched / lifted / transferred with 95% Wilson
   intervals and everything needed to know what was measured (checkpoint, scene, seeds, versions, machine).
   A folder that holds the evaluation of another checkpoint, or of other settings, is refused.
+- `evaluate_graphs` evaluates under each graph of a --graph spec (`causal_act.evaluation.graphs.resolve_graphs`):
+  one subfolder per graph when there are several, and for ``random:N`` their `combine_summaries` beside them
+  (mean and range of each rate).
 - Every evaluation in the `clean` scene, the out-of-distribution test scene, is logged with a reason to an
   OOD log, so that how often the test scene was looked at is on record.
 """
@@ -22,8 +25,10 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable, Iterable
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -38,6 +43,7 @@ from causal_act.utils.io import supersede, write_json_atomic
 from causal_act.utils.provenance import provenance
 
 SUMMARY_FILE = "summary.json"
+RANDOM_SUMMARY_FILE = "random_summary.json"  # beside the per-graph folders of random:N
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -194,10 +200,10 @@ def evaluate(
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("no evaluation seeds given")
+    check_seeds(seeds, policy.extra, allow_seed_overlap)
     rollouts = RolloutRunner(scene, policy.image_pipeline(image_pipeline), workers, out_dir, query_every,
                              temporal_ensemble, videos, progress)
     scene, out_dir = rollouts.scene, rollouts.out_dir
-    check_seeds(seeds, policy.extra, allow_seed_overlap)
     if (held := held_out_scene(scene)) is not None and why == "unspecified":
         note(f"note: evaluating in {held!r}, a test scene, without a reason; "
              "say why (--why) so that the OOD log stays meaningful")
@@ -285,6 +291,66 @@ def summarize(policy: LoadedPolicy, rollouts: RolloutRunner, records: list[dict]
         "out_dir": str(rollouts.out_dir),
         **provenance(),
     }
+
+
+def evaluate_graphs(
+    policy: LoadedPolicy,
+    scene: Any,
+    seeds: Iterable[int],
+    out: str | Path,
+    graphs: list[tuple[str | None, Any]],
+    report: Callable[[Path, dict], None] | None = None,
+    **options: Any,
+) -> tuple[list[dict], dict | None]:
+    """`evaluate` under each (name, graph) of `graphs` (from `resolve_graphs`, or [(None, None)] for none).
+
+    One graph writes to `out`; several (random:N) to out/<name> each, with their `combine_summaries` written to
+    out/RANDOM_SUMMARY_FILE. report(folder, summary) is called after each graph. `options` go to `evaluate`.
+    Returns (the per-graph summaries, the combined summary or None)."""
+    out = Path(out)
+    seeds = list(seeds)
+    several = len(graphs) > 1  # random:N: one subfolder per graph, the combined summary beside them
+    summaries = []
+    for name, graph in graphs:
+        folder = out / name if several else out
+        summaries.append(evaluate(policy, scene, seeds, folder, graph=graph, graph_name=name, **options))
+        if report is not None:
+            report(folder, summaries[-1])
+    if not several:
+        return summaries, None
+    combined = combine_summaries(summaries, [name for name, _ in graphs])
+    write_json_atomic(out / RANDOM_SUMMARY_FILE, combined)
+    return summaries, combined
+
+
+def combine_summaries(summaries: list[dict], names: list[str]) -> dict:
+    """One summary for several graphs on the same seeds: each rate's mean and range (min, max) over graphs."""
+    if not summaries:
+        raise ValueError("combine_summaries: no summaries")
+    first = summaries[0]
+    if any(s["seeds"]["list"] != first["seeds"]["list"] for s in summaries):
+        raise ValueError("combine_summaries: the graphs were evaluated on different seeds")
+
+    def spread(values: list[float]) -> dict:
+        return {"mean": float(np.mean(values)), "min": float(np.min(values)), "max": float(np.max(values)),
+                "values": [float(v) for v in values]}
+
+    out = {
+        "ckpt": first["ckpt"], "ckpt_sha256": first["ckpt_sha256"], "policy_type": first["policy_type"],
+        "scene": first["scene"], "graphs": len(summaries), "episodes_per_graph": first["n"],
+        "seeds": {k: v for k, v in first["seeds"].items() if k != "list"}, "query": first["query"],
+    }
+    for key in ("touched", "lifted", "transferred"):
+        out[key] = spread([s[key]["rate"] for s in summaries])
+    out["mean_return"] = spread([s["mean_return"] for s in summaries])
+    out["per_graph"] = [
+        {"name": name, "kept_fraction": s["graph"]["kept_fraction"], "sha256": s["graph"]["sha256"],
+         "out_dir": s["out_dir"], **{k: s[k]["rate"] for k in ("touched", "lifted", "transferred")},
+         "mean_return": s["mean_return"]}
+        for name, s in zip(names, summaries)
+    ]
+    out["created"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    return out
 
 
 def _rate_cell(entry: dict) -> str:

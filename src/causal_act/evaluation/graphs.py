@@ -7,30 +7,22 @@
   g* has to beat;
 - a .npy file: a compact graph of the policy's granularity or an expanded mask (see `PolicyRunner`).
 
-`evaluate_graphs` evaluates under each of them (one subfolder per graph when there are several) and, for
-``random:N``, writes `combine_summaries` of the per-graph summaries beside them: mean and range of each rate.
-The grammar of the spec itself is in `graph_spec`.
+`causal_act.evaluation.evaluate.evaluate_graphs` evaluates under each of them. The grammar of the spec itself is
+in `graph_spec`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
-from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 
-from causal_act.evaluation.evaluate import evaluate
 from causal_act.evaluation.graph_spec import parse_graph_spec
 from causal_act.evaluation.runner import note
 from causal_act.policies.causal_act.graph import pack_graph
 from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, as_graph_array, load_graph
 from causal_act.policies.loaded import LoadedPolicy
-from causal_act.utils.io import write_json_atomic
-
-RANDOM_SUMMARY_FILE = "random_summary.json"
 
 
 def resolve_graphs(spec: str, policy: LoadedPolicy) -> list[tuple[str, np.ndarray]]:
@@ -67,63 +59,3 @@ def resolve_graphs(spec: str, policy: LoadedPolicy) -> list[tuple[str, np.ndarra
     if searched is not None and searched != policy.weights_sha and not adapted:
         note(f"warning: {path} was searched with another checkpoint ({side.get('checkpoint')}) than {ckpt_dir}")
     return [("best", g.astype(np.float32))]
-
-
-def evaluate_graphs(
-    policy: LoadedPolicy,
-    scene: Any,
-    seeds: Iterable[int],
-    out: str | Path,
-    graphs: list[tuple[str | None, Any]],
-    report: Callable[[Path, dict], None] | None = None,
-    **options: Any,
-) -> tuple[list[dict], dict | None]:
-    """`evaluate` under each (name, graph) of `graphs` (from `resolve_graphs`, or [(None, None)] for none).
-
-    One graph writes to `out`; several (random:N) to out/<name> each, with their `combine_summaries` written to
-    out/RANDOM_SUMMARY_FILE. report(folder, summary) is called after each graph. `options` go to `evaluate`.
-    Returns (the per-graph summaries, the combined summary or None)."""
-    out = Path(out)
-    seeds = list(seeds)
-    several = len(graphs) > 1  # random:N: one subfolder per graph, the combined summary beside them
-    summaries = []
-    for name, graph in graphs:
-        folder = out / name if several else out
-        summaries.append(evaluate(policy, scene, seeds, folder, graph=graph, graph_name=name, **options))
-        if report is not None:
-            report(folder, summaries[-1])
-    if not several:
-        return summaries, None
-    combined = combine_summaries(summaries, [name for name, _ in graphs])
-    write_json_atomic(out / RANDOM_SUMMARY_FILE, combined)
-    return summaries, combined
-
-
-def combine_summaries(summaries: list[dict], names: list[str]) -> dict:
-    """One summary for several graphs on the same seeds: each rate's mean and range (min, max) over graphs."""
-    if not summaries:
-        raise ValueError("combine_summaries: no summaries")
-    first = summaries[0]
-    if any(s["seeds"]["list"] != first["seeds"]["list"] for s in summaries):
-        raise ValueError("combine_summaries: the graphs were evaluated on different seeds")
-
-    def spread(values: list[float]) -> dict:
-        return {"mean": float(np.mean(values)), "min": float(np.min(values)), "max": float(np.max(values)),
-                "values": [float(v) for v in values]}
-
-    out = {
-        "ckpt": first["ckpt"], "ckpt_sha256": first["ckpt_sha256"], "policy_type": first["policy_type"],
-        "scene": first["scene"], "graphs": len(summaries), "episodes_per_graph": first["n"],
-        "seeds": {k: v for k, v in first["seeds"].items() if k != "list"}, "query": first["query"],
-    }
-    for key in ("touched", "lifted", "transferred"):
-        out[key] = spread([s[key]["rate"] for s in summaries])
-    out["mean_return"] = spread([s["mean_return"] for s in summaries])
-    out["per_graph"] = [
-        {"name": name, "kept_fraction": s["graph"]["kept_fraction"], "sha256": s["graph"]["sha256"],
-         "out_dir": s["out_dir"], **{k: s[k]["rate"] for k in ("touched", "lifted", "transferred")},
-         "mean_return": s["mean_return"]}
-        for name, s in zip(names, summaries)
-    ]
-    out["created"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
-    return out

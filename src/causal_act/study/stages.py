@@ -18,8 +18,8 @@ from typing import Callable
 import numpy as np
 import torch
 
-from causal_act.evaluation.evaluate import supersede_evaluation_of_another_checkpoint
-from causal_act.evaluation.graphs import evaluate_graphs, resolve_graphs
+from causal_act.evaluation.evaluate import evaluate_graphs, supersede_evaluation_of_another_checkpoint
+from causal_act.evaluation.graphs import resolve_graphs
 from causal_act.policies.causal_act.graph import pack_graph
 from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, load_graph, save_graph
 from causal_act.policies.checkpoint import MODEL_FILE
