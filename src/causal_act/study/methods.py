@@ -44,6 +44,11 @@ ATTRIBUTION_GRAPHS = 3
 # 12 iterations x 4 graphs = 48 episodes (the paper's search took 50), then the same stage 3 on that graph.
 BUDGET_SEARCH: tuple[tuple[str, object], ...] = (
     *((k, v) for k, v in WIDE_SEARCH if k != "iterations_scale"), ("iterations", 12))
+# Issue 45's no-search candidates, chosen on the development split (docs/journal/issue45.md): one fine-tune from
+# ACT (no stage 1, no search) under the demonstration graph, with the static objects erased (0.8) and pasted at
+# random places, sizes and colours (0.5); and the same with the training images' brightness jittered (+-50%).
+PASTE_OVERRIDES: tuple[tuple[str, object], ...] = (*STATIC_ERASING_OVERRIDES, ("static_paste", 0.5))
+PASTE_BRIGHTNESS_OVERRIDES: tuple[tuple[str, object], ...] = (*PASTE_OVERRIDES, ("brightness_jitter", 0.5))
 
 
 @dataclass(frozen=True)
@@ -117,6 +122,11 @@ MODELS: dict[str, ModelSpec] = {
     "causal_s48": ModelSpec("causal_s48", "causal-act", ID_SCENE, search=BUDGET_SEARCH, run_of="causal_ft3k"),
     "causal_s48se": ModelSpec("causal_s48se", "causal-act", ID_SCENE, overrides=STATIC_ERASING_OVERRIDES,
                               init_from="causal_ft3k", steps_fraction=0.25, anchor_from="causal_s48"),
+    # Issue 45's no-search candidates
+    "causal_dp": ModelSpec("causal_dp", "causal-act", ID_SCENE, overrides=PASTE_OVERRIDES, init_from="act",
+                           steps_fraction=0.25, anchor="demo"),
+    "causal_dpb": ModelSpec("causal_dpb", "causal-act", ID_SCENE, overrides=PASTE_BRIGHTNESS_OVERRIDES,
+                            init_from="act", steps_fraction=0.25, anchor="demo"),
 }
 METHODS: tuple[MethodSpec, ...] = (  # the paper's rows, in its table order
     MethodSpec("ACT", "act", "act"),
@@ -172,11 +182,17 @@ EXTRA_METHODS: tuple[MethodSpec, ...] = (
                compare_to=("Causal-ACT, static objects erased (searched graph)",)),
     MethodSpec("Causal-ACT, a 48-episode search + erasing", "s48", "causal_s48se", graph="best",
                compare_to=("Causal-ACT, static objects erased (searched graph)",)),
+    # Issue 45's no-search candidates: ACT fine-tuned once under the demonstration graph.
+    MethodSpec("Causal-ACT from ACT, demonstration graph + erasing + pasting", "dp", "causal_dp", graph="best",
+               compare_to=("Causal-ACT, static objects erased (searched graph)",)),
+    MethodSpec("Causal-ACT from ACT, demonstration graph + erasing + pasting + brightness", "dpb", "causal_dpb",
+               graph="best", compare_to=("Causal-ACT, static objects erased (searched graph)",)),
 )
 # The rows `reproduce --suite` runs by default: ACT, the shipped configuration and its attribution rows; each on
 # the ID scene, `clean` and every shift of the suite's final split (suite.json, suite.md).
 SUITE_ROWS = ("act", "act_se", "gstar", "se",
-              *(f"rnd{tag}_{i}" for tag in ATTRIBUTION_DENSITIES for i in range(ATTRIBUTION_GRAPHS)), "demo", "s48")
+              *(f"rnd{tag}_{i}" for tag in ATTRIBUTION_DENSITIES for i in range(ATTRIBUTION_GRAPHS)), "demo", "s48",
+              "dp", "dpb")
 # Rows pooled in the suite's table: the random graphs of one density, ATTRIBUTION_GRAPHS a seed.
 SUITE_GROUPS = {f"Causal-ACT, random graphs {DENSITY_LABELS[tag]} + erasing ({ATTRIBUTION_GRAPHS} a seed)":
                 tuple(f"rnd{tag}_{i}" for i in range(ATTRIBUTION_GRAPHS)) for tag in ATTRIBUTION_DENSITIES}
@@ -186,8 +202,8 @@ ALL_METHODS = METHODS + EXTRA_METHODS
 # suite's rows that do not wait for the long search first (the cheap-search and no-search graphs of issue 45, one
 # random graph of each density), so that a session cut short leaves whole rows.
 RUN_ORDER = ("act", "causal", "random", "full", "dr0", "drinf", "dr6", "dr3", "mask", "img", "random_img", "full_img",
-             "ft", "random_ft", "full_ft", "anc", "random_anc", "full_anc", "se", "full_se", "act_se", "s48", "demo",
-             "rnd50_0", "gstar", "rndgs_0", "rnd50_1", "rnd50_2", "rndgs_1", "rndgs_2")
+             "ft", "random_ft", "full_ft", "anc", "random_anc", "full_anc", "se", "full_se", "act_se", "dpb", "dp",
+             "s48", "demo", "rnd50_0", "gstar", "rndgs_0", "rnd50_1", "rnd50_2", "rndgs_1", "rndgs_2")
 TABLE1_METHODS = ("ACT", "Causal-ACT")
 METHOD_NAMES = tuple(m.name for m in METHODS)
 EXTRA_METHOD_NAMES = tuple(m.name for m in EXTRA_METHODS)
