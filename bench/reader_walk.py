@@ -99,7 +99,7 @@ def walk(argv: list[str]) -> list[tuple[str, str]]:
     order: list[tuple[str, str]] = []
     taint = Taint()
     followed: set[int] = set()  # ids of the frames of followed functions (their results are tainted)
-    inside_box = [0]  # frames of a box on the stack
+    inside_box = [0]  # frames of a box on the stack (of any box function entered, followed or not)
 
     def arguments(frame) -> list:
         code = frame.f_code
@@ -130,8 +130,8 @@ def walk(argv: list[str]) -> list[tuple[str, str]]:
                     order.append((path.split("/src/", 1)[1], unit[1]))
                 if code.co_varnames[:1] == ("self",):
                     taint.add(frame.f_locals["self"])
-                if boxed:
-                    inside_box[0] = 1
+            if boxed:  # followed or not, what a box calls is not followed (it is the box's own business)
+                inside_box[0] = 1
         elif event == "return":
             if inside_box[0]:
                 inside_box[0] -= boxed

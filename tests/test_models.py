@@ -15,16 +15,16 @@ import numpy as np
 import pytest
 
 from causal_act.cli.main import main
+from causal_act.evaluation.episode import make_env
 from causal_act.evaluation.graphs import resolve_graphs
 from causal_act.evaluation.policy_runner import PolicyRunner
-from causal_act.evaluation.runner import make_env
 from causal_act.evaluation.shipped import SHIPPED_POLICIES, is_shipped_model, outputs_folder
 from causal_act.evaluation.showcase import committed_study, preset_differences, run_showcase
 from causal_act.policies.act import ACTConfig, ACTPolicy
 from causal_act.policies.causal_act import CausalACTConfig, CausalACTPolicy
 from causal_act.policies.causal_act.graph_io import BEST_GRAPH_FILE, save_graph
 from causal_act.policies.checkpoint import load_checkpoint
-from causal_act.policies.loaded import checkpoint_pipeline, load_policy
+from causal_act.policies.loaded import load_policy
 from causal_act.sim import constants as C
 from causal_act.sim.scene import load_scene
 
@@ -52,9 +52,10 @@ def test_shipped_model_loads_and_rolls_out_in_both_scenes(policy):
     model, config, extra = load_checkpoint(path)  # verifies the weights' sha256 against config.json
     assert extra.get("preset") == "cpu" and config.hidden_dim == 128
     assert (path / "README.md").is_file(), "a shipped model has a model card"
-    graph = None if policy.graph is None else resolve_graphs(policy.graph, load_policy(path))[0][1]
+    loaded = load_policy(path)
+    graph = None if policy.graph is None else resolve_graphs(policy.graph, loaded)[0][1]
     runner = PolicyRunner(model, graph=graph)
-    pipeline = checkpoint_pipeline(extra, config)
+    pipeline = loaded.image_pipeline()
     for scene in ("distractors", "clean"):
         env = make_env(load_scene(scene), pipeline)
         obs, _ = env.reset(seed=300_000)

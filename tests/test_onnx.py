@@ -14,8 +14,8 @@ pytest.importorskip("onnx", reason="the [onnx] extra (onnx, onnxruntime) is not 
 pytest.importorskip("onnxruntime", reason="the [onnx] extra (onnx, onnxruntime) is not installed")
 
 from causal_act.cli.main import main  # noqa: E402
+from causal_act.evaluation.episode import make_env  # noqa: E402
 from causal_act.evaluation.graphs import resolve_graphs  # noqa: E402
-from causal_act.evaluation.runner import make_env  # noqa: E402
 from causal_act.interop.onnx import (  # noqa: E402
     IMAGE_INPUT,
     STATE_INPUT,

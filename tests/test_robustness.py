@@ -831,9 +831,9 @@ def test_eval_out_of_another_checkpoint_is_refused_and_a_study_moves_it_aside(tm
     assert len(err.strip().splitlines()) == 1
     assert (out / "summary.json").read_text() == summary and len(read_jsonl(out / "episodes.jsonl")) == 1
     # The same checkpoint resumes there; a study whose model was trained again moves the old folder aside.
-    supersede_evaluation_of_another_checkpoint(out, first)
+    supersede_evaluation_of_another_checkpoint(out, load_policy(first).identity)
     assert out.is_dir()
-    supersede_evaluation_of_another_checkpoint(out, second)
+    supersede_evaluation_of_another_checkpoint(out, load_policy(second).identity)
     assert not out.exists() and len(list(tmp_path.glob("eval.superseded-*"))) == 1
 
 

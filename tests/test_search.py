@@ -11,8 +11,8 @@ import pytest
 import torch
 
 from causal_act.cli.main import main
+from causal_act.evaluation.episode import EpisodeWorker
 from causal_act.evaluation.policy_runner import PolicyRunner
-from causal_act.evaluation.runner import EpisodeWorker
 from causal_act.policies.act import ACTConfig, ACTPolicy
 from causal_act.policies.causal_act import CausalACTConfig, CausalACTPolicy, expand_graph
 from causal_act.policies.causal_act.graph import unpack_graph

@@ -37,7 +37,7 @@ from search_ceiling import ALPHA, load, logo_r2  # noqa: E402  (the same reading
 
 def first_frames(ckpt: Path, seeds: list[int]) -> np.ndarray:
     """(N, H, W, 3) uint8: each search seed's top-camera frame at reset, as the policy's pipeline makes it."""
-    from causal_act.evaluation.runner import make_env
+    from causal_act.evaluation.episode import make_env
     from causal_act.policies.loaded import load_policy
     from causal_act.search.run import training_scene
     from causal_act.sim import constants as C

@@ -65,10 +65,14 @@ def cmd_eval(args) -> int:
     from causal_act.evaluation.graphs import resolve_graphs
     from causal_act.evaluation.shipped import outputs_folder
     from causal_act.policies.loaded import load_policy
-    from causal_act.sim.scene import load_scene, scene_tag
+    from causal_act.sim.scene import load_scene
 
     scene = load_scene(args.scene)  # fail fast on a bad scene name or file
-    name = scene_tag(args.scene, scene)
+    # The default folder names every setting that changes the result, so that runs do not share a summary.
+    folder = f"{scene.tag(args.scene)}_{args.seed_start}_{args.episodes}"
+    folder += "_te" if args.temporal_ensemble else ""
+    folder += f"_q{args.query_every}" if args.query_every else ""
+    folder += f"_graph-{graph_tag(args.graph)}" if args.graph else ""  # fail fast on a bad --graph spec
     policy = load_policy(args.ckpt)  # read once: the graphs and every evaluation below use this copy
     if args.graph is None:
         if policy.takes_graph:
@@ -77,11 +81,6 @@ def cmd_eval(args) -> int:
         graphs = [(None, None)]
     else:
         graphs = resolve_graphs(args.graph, policy)
-    # The default folder names every setting that changes the result, so that runs do not share a summary.
-    folder = f"{name}_{args.seed_start}_{args.episodes}"
-    folder += "_te" if args.temporal_ensemble else ""
-    folder += f"_q{args.query_every}" if args.query_every else ""
-    folder += f"_graph-{graph_tag(args.graph)}" if args.graph else ""
     out = args.out or outputs_folder(policy.ckpt_dir) / "eval" / folder  # a shipped model's: outside models/
     requested = {"image_size": args.image_size, "render_size": args.render_size, "quality": args.quality}
 

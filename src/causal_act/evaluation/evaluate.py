@@ -23,7 +23,6 @@ What it guarantees:
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable, Iterable
 from datetime import datetime, timezone
@@ -32,22 +31,27 @@ from typing import Any
 
 import numpy as np
 
-from causal_act.evaluation.ledger import DEFAULT_OOD_LOG, held_out_scene, log_ood
+from causal_act.evaluation.ledger import (
+    DEFAULT_OOD_LOG,
+    SUMMARY_FILE,
+    check_out_dir,
+    evaluation_of_another_checkpoint,
+    held_out_scene,
+    log_ood,
+)
 from causal_act.evaluation.runner import RolloutRunner, note
 from causal_act.evaluation.stats import rate_with_interval
 from causal_act.policies.causal_act.graph_io import as_graph_array, describe_graph
-from causal_act.policies.loaded import LoadedPolicy, checkpoint_identity, resolve_checkpoint
+from causal_act.policies.loaded import LoadedPolicy
 from causal_act.seeds import SEED_RANGES, purpose_of
-from causal_act.sim.scene import scene_content_key  # no MuJoCo
 from causal_act.utils.io import supersede, write_json_atomic
 from causal_act.utils.provenance import provenance
 
-SUMMARY_FILE = "summary.json"
 RANDOM_SUMMARY_FILE = "random_summary.json"  # beside the per-graph folders of random:N
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Seeds and the output folder: everything checked before any episode runs.
+# The seeds, checked before any episode runs; a folder of another checkpoint's evaluation, moved aside.
 # ----------------------------------------------------------------------------------------------------------
 def check_seeds(seeds: list[int], extra: dict, allow_seed_overlap: bool) -> None:
     """Refuse seeds the checkpoint's demonstrations used; flag seeds outside the final-eval range."""
@@ -77,78 +81,11 @@ def check_seeds(seeds: list[int], extra: dict, allow_seed_overlap: bool) -> None
              f"(by purpose: {outside}); fine for development, not for reported results")
 
 
-def evaluation_of_another_checkpoint(folder: Path, ckpt_sha: str, config_sha: str) -> dict | None:
-    """The summary in ``folder`` if it evaluated another checkpoint (other weights or config.json), else None."""
-    try:
-        summary = json.loads((Path(folder) / SUMMARY_FILE).read_text())
-    except (OSError, ValueError):
-        return None
-    if not isinstance(summary, dict):
-        return None
-    if summary.get("ckpt_sha256") != ckpt_sha or summary.get("ckpt_config_sha256", config_sha) != config_sha:
-        return summary
-    return None
-
-
-def _checkpoint_difference(other: dict, ckpt_dir: Path, ckpt_sha: str, config_sha: str) -> str:
-    """What tells the checkpoint of summary `other` from this one: its weights, or its config.json."""
-    there = f"{other.get('ckpt')}" if str(other.get("ckpt")) != str(ckpt_dir) else "the same path"
-    if other.get("ckpt_sha256") != ckpt_sha:
-        return (f"its weights differ ({there}, model.safetensors {other.get('ckpt_sha256')}; this one: {ckpt_dir}, "
-                f"{ckpt_sha})")
-    return (f"the weights are the same but config.json differs ({there}, config.json key "
-            f"{other.get('ckpt_config_sha256')}; this one: {ckpt_dir}, {config_sha})")
-
-
-def _settings_difference(folder: Path, scene, graph_info: dict | None, query: dict, pipeline: dict) -> list[str]:
-    """What the evaluation summarized in ``folder`` (of the same checkpoint) did otherwise: its scene's content,
-    graph, query mode or image pipeline, each named (empty if none, or if there is no summary)."""
-    try:
-        summary = json.loads((Path(folder) / SUMMARY_FILE).read_text())
-    except (OSError, ValueError):
-        return []
-    if not isinstance(summary, dict):
-        return []
-    out = []
-    theirs = summary.get("scene")
-    if isinstance(theirs, dict) and scene_content_key(theirs) != scene_content_key(scene):
-        same_name = theirs.get("name") == scene.name
-        out.append(f"scene: {theirs.get('name')!r} there, {scene.name!r} here"
-                   + (" (the same name, another layout)" if same_name else ""))
-    their_graph = (summary.get("graph") or {}).get("sha256")
-    if "graph" in summary and their_graph != (graph_info and graph_info["sha256"]):
-        out.append(f"graph: {(summary.get('graph') or {}).get('name')!r} there, "
-                   f"{graph_info and graph_info.get('name')!r} here")
-    if "query" in summary and summary["query"] != json.loads(json.dumps(query)):
-        out.append(f"query: {summary['query']} there, {query} here")
-    if "image_pipeline" in summary and summary["image_pipeline"] != json.loads(json.dumps(pipeline)):
-        out.append(f"image pipeline: {summary['image_pipeline']} there, {pipeline} here")
-    return out
-
-
-def check_out_dir(out_dir: Path, policy: LoadedPolicy, scene, graph_info: dict | None, query: dict,
-                  pipeline: dict) -> None:
-    """Refuse an out_dir whose summary is of another checkpoint, or of the same one under other settings (this
-    evaluation would replace it)."""
-    other = evaluation_of_another_checkpoint(out_dir, policy.weights_sha, policy.config_sha)
-    if other is not None:
-        raise ValueError(f"{out_dir} holds the evaluation of another checkpoint: "
-                         + _checkpoint_difference(other, policy.ckpt_dir, policy.weights_sha, policy.config_sha)
-                         + "; choose another --out, or move that folder away")
-    differs = _settings_difference(out_dir, scene, graph_info, query, pipeline)
-    if differs:
-        raise ValueError(f"{out_dir} holds an evaluation of other settings ({'; '.join(differs)}), whose "
-                         f"{SUMMARY_FILE} this one would replace: choose another --out, or move that folder away")
-
-
-def supersede_evaluation_of_another_checkpoint(eval_dir: str | Path, ckpt: "LoadedPolicy | str | Path"
-                                               ) -> Path | None:
-    """An evaluation folder (or one of its random:N subfolders) of another checkpoint than ``ckpt`` (a loaded
-    policy, or a checkpoint path: one since retrained, or a shipped model since replaced) is moved aside
-    (`utils.io.supersede`); its new name, or None."""
+def supersede_evaluation_of_another_checkpoint(eval_dir: str | Path, identity: tuple[str, str]) -> Path | None:
+    """An evaluation folder (or one of its random:N subfolders) of another checkpoint than the one of `identity`
+    (`LoadedPolicy.identity`, or `checkpoint_identity` of a checkpoint not loaded here) is moved aside
+    (`utils.io.supersede`): one since retrained, or a shipped model since replaced. Its new name, or None."""
     eval_dir = Path(eval_dir)
-    identity = (ckpt.weights_sha, ckpt.config_sha) if isinstance(ckpt, LoadedPolicy) \
-        else checkpoint_identity(resolve_checkpoint(ckpt))
     folders = [eval_dir, *(d for d in eval_dir.iterdir() if d.is_dir())] if eval_dir.is_dir() else []
     if any(evaluation_of_another_checkpoint(folder, *identity) for folder in folders):
         return supersede(eval_dir)
@@ -194,31 +131,37 @@ def evaluate(
         ood_log: JSONL file that records every evaluation in the clean (OOD) scene; None = do not record.
         why: the reason for an OOD evaluation, written to ood_log.
     """
-    from causal_act.sim.env import SimulationUnstable  # MuJoCo: imported only when needed
+    from causal_act.sim import constants as C  # MuJoCo: imported only when needed
+    from causal_act.sim.env import SimulationUnstable
 
     wall_start = time.perf_counter()
+    # 1. What runs, checked before any episode: the seeds, the graph, the image pipeline, the query mode.
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("no evaluation seeds given")
     check_seeds(seeds, policy.extra, allow_seed_overlap)
-    rollouts = RolloutRunner(scene, policy.image_pipeline(image_pipeline), workers, out_dir, query_every,
-                             temporal_ensemble, videos, progress)
-    scene, out_dir = rollouts.scene, rollouts.out_dir
-    if (held := held_out_scene(scene)) is not None and why == "unspecified":
-        note(f"note: evaluating in {held!r}, a test scene, without a reason; "
-             "say why (--why) so that the OOD log stays meaningful")
     graph = as_graph_array(graph)
     if graph is None and policy.takes_graph:
         raise ValueError(
             f"a causal_act policy needs a graph: its compact graph has shape {tuple(policy.model.graph_shape())} "
             f"({policy.config.graph_granularity!r} granularity); pass the searched g* or an all-ones graph"
         )
+    rollouts = RolloutRunner(scene, policy.image_pipeline(image_pipeline), workers, out_dir, query_every,
+                             temporal_ensemble, videos, progress)
+    scene, out_dir, pipeline = rollouts.scene, rollouts.out_dir, rollouts.pipeline.to_dict()
     query = rollouts.query(policy, graph, graph_name)
     graph_info = describe_graph(graph, graph_name)
     if graph_info is not None and policy.takes_graph and tuple(graph.shape) == tuple(policy.model.graph_shape()):
         graph_info["granularity"] = policy.config.graph_granularity  # a compact graph; absent for an expanded mask
-    check_out_dir(out_dir, policy, scene, graph_info, query, rollouts.pipeline.to_dict())
 
+    # 2. The folder and the OOD log: a folder of another evaluation is refused, a test scene without a reason noted.
+    check_out_dir(out_dir, policy, scene, graph_info, query, pipeline)
+    if (held := held_out_scene(scene)) is not None and why == "unspecified":
+        note(f"note: evaluating in {held!r}, a test scene, without a reason; "
+             "say why (--why) so that the OOD log stays meaningful")
+    ood = {"ckpt": str(policy.ckpt_dir), "ckpt_sha256": policy.weights_sha, "scene": scene.name}
+
+    # 3. The episodes: those out_dir/episodes.jsonl lacks for these settings run now, the others resumed.
     todo = rollouts.pending(policy, seeds, graph)
     run_start = time.perf_counter()
     try:
@@ -226,42 +169,17 @@ def evaluate(
     except SimulationUnstable as exc:  # a failure, not a result: no summary; the finished episodes stay
         finished = len(seeds) - len(rollouts.pending(policy, seeds, graph))
         log_ood(ood_log, scene, {
-            "time": datetime.now(timezone.utc).isoformat(timespec="seconds"), "ckpt": str(policy.ckpt_dir),
-            "ckpt_sha256": policy.weights_sha, "scene": scene.name,
+            "time": datetime.now(timezone.utc).isoformat(timespec="seconds"), **ood,
             "seeds": {"first": min(seeds), "last": max(seeds), "count": len(seeds)},
             "why": why, "failed": str(exc), "episodes_finished": finished, "out_dir": str(out_dir),
         })  # the episodes run before the failure were looked at
         raise SimulationUnstable(
             f"{exc}; {policy.ckpt_dir} was not evaluated: no {SUMMARY_FILE} written ({finished} of {len(seeds)} "
             f"episodes finished, in {rollouts.episodes_path})") from None
-    timing = {"workers": workers, "episodes_run_now": len(todo), "episodes_resumed": len(seeds) - len(todo),
-              "eval_wall_seconds": round(time.perf_counter() - wall_start, 2),
-              "wall_seconds_per_new_episode": round((time.perf_counter() - run_start) / len(todo), 3) if todo
-              else None}
-    summary = summarize(policy, rollouts, records, query, graph_info, timing)
-    write_json_atomic(out_dir / SUMMARY_FILE, summary)
 
-    log_ood(ood_log, scene, {
-        "time": summary["created"], "ckpt": str(policy.ckpt_dir), "ckpt_sha256": policy.weights_sha,
-        "scene": scene.name, "seeds": {"first": min(seeds), "last": max(seeds), "count": len(records)},
-        "why": why, "transferred": summary["transferred"]["rate"], "episodes_run_now": len(todo),
-        "out_dir": str(out_dir),
-    })
-    if progress:
-        print(markdown_table([summary]))
-    return summary
-
-
-def summarize(policy: LoadedPolicy, rollouts: RolloutRunner, records: list[dict], query: dict,
-              graph_info: dict | None, timing: dict) -> dict:
-    """The summary of an evaluation: every requested seed's record, whether run now or resumed. timing: workers,
-    episodes_run_now, episodes_resumed, eval_wall_seconds, wall_seconds_per_new_episode (in this order)."""
-    from causal_act.sim import constants as C  # MuJoCo: imported only when needed
-
-    config, extra = policy.config, policy.extra
-    seeds = [r["seed"] for r in records]
-    n = len(records)
-    return {
+    # 4. The summary of every requested seed's record, whether run now or resumed.
+    config, extra, n = policy.config, policy.extra, len(records)
+    summary = {
         "ckpt": str(policy.ckpt_dir),
         "ckpt_sha256": policy.weights_sha,
         "ckpt_config_sha256": policy.config_sha,
@@ -271,7 +189,7 @@ def summarize(policy: LoadedPolicy, rollouts: RolloutRunner, records: list[dict]
         "train_step": extra.get("step"),
         "train_seed": extra.get("train_seed"),
         "train_data": {k: v for k, v in (extra.get("dataset") or {}).items() if k != "seeds"} or None,
-        "scene": rollouts.scene.to_dict(),
+        "scene": scene.to_dict(),
         "n": n,
         "touched": rate_with_interval(sum(r["touched"] for r in records), n),
         "lifted": rate_with_interval(sum(r["lifted"] for r in records), n),
@@ -282,15 +200,28 @@ def summarize(policy: LoadedPolicy, rollouts: RolloutRunner, records: list[dict]
                   "purposes": sorted({purpose_of(s) for s in seeds}), "list": seeds},
         "query": query,
         "graph": graph_info,
-        "image_pipeline": rollouts.pipeline.to_dict(),
+        "image_pipeline": pipeline,
         "settings_key": records[0]["settings_key"],
-        **timing,  # workers, episodes run now and resumed, wall seconds
+        "workers": workers,
+        "episodes_run_now": len(todo),
+        "episodes_resumed": len(seeds) - len(todo),
+        "eval_wall_seconds": round(time.perf_counter() - wall_start, 2),
+        "wall_seconds_per_new_episode": round((time.perf_counter() - run_start) / len(todo), 3) if todo else None,
         "seconds_per_episode": round(float(np.mean([r["seconds"] for r in records])), 3),
         "episode_steps": C.EPISODE_STEPS,
         "videos": sorted(r["video"] for r in records if r.get("video")),
-        "out_dir": str(rollouts.out_dir),
+        "out_dir": str(out_dir),
         **provenance(),
     }
+    write_json_atomic(out_dir / SUMMARY_FILE, summary)
+    log_ood(ood_log, scene, {
+        "time": summary["created"], **ood, "seeds": {"first": min(seeds), "last": max(seeds), "count": n},
+        "why": why, "transferred": summary["transferred"]["rate"], "episodes_run_now": len(todo),
+        "out_dir": str(out_dir),
+    })
+    if progress:
+        print(markdown_table([summary]))
+    return summary
 
 
 def evaluate_graphs(

@@ -10,144 +10,43 @@ output folder, query mode), then `run(policy, seeds, graph=None)`. Every job tha
 
 What it guarantees:
 - With an out_dir, each finished episode is a line of out_dir/episodes.jsonl carrying the settings key of the
-  run (`settings`: the checkpoint's weights and config.json, the scene by content, the graph, the query mode, the
-  image pipeline); a rerun skips the seeds already there for the same key, so a killed job resumes. The first
-  `videos` seeds of a run are filmed to out_dir/videos/seed_<seed>.mp4.
+  run (`settings`: the checkpoint's weights and config.json, the scene by content (`Scene.identity`), the graph,
+  the query mode, the image pipeline); a rerun skips the seeds already there for the same key, so a killed job
+  resumes. The first `videos` seeds of a run are filmed to out_dir/videos/seed_<seed>.mp4.
 - The worker processes (spawned: a GL context must not cross a fork) each load the checkpoint once; with one
   worker the episodes run here, with the caller's copy of the policy. They start at the first run and stay
   while inside the runner's ``with`` block (a search's iterations reuse them); a run outside a block starts and
   ends its own.
-- Each process's simulator and policy is an `EpisodeWorker`, handed to every task (`utils.workers.TaskRunner`):
-  no module state.
+- Each process's simulator and policy is an `EpisodeWorker` (`causal_act.evaluation.episode`), handed to every
+  task (`utils.workers.TaskRunner`): no module state.
 """
 
 from __future__ import annotations
 
-import os
 import sys
-import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
-import imageio.v2 as imageio
-import torch
 from tqdm import tqdm
 
+from causal_act.evaluation.episode import EpisodeWorker
 from causal_act.evaluation.ledger import resumed_records
 from causal_act.evaluation.policy_runner import PolicyRunner
 from causal_act.policies.causal_act.graph_io import describe_graph
-from causal_act.policies.loaded import LoadedPolicy, load_model
+from causal_act.policies.loaded import LoadedPolicy
 from causal_act.sim.pipeline import ImagePipeline
-from causal_act.sim.scene import builtin_scene_of, load_scene, scene_content_key  # no MuJoCo
+from causal_act.sim.scene import load_scene  # no MuJoCo
 from causal_act.utils.io import append_jsonl, settings_key
 from causal_act.utils.workers import TaskRunner
 
 EPISODES_FILE = "episodes.jsonl"
 VIDEO_DIR = "videos"
-VIDEO_FPS = 50  # the control rate: videos play in real time
 
 
 def note(message: str) -> None:
     """A line for the user that does not break the progress bar."""
     tqdm.write(message, file=sys.stderr)
-
-
-def make_env(scene, pipeline: ImagePipeline):
-    """The simulator with no cameras in its observations: images are rendered only when needed."""
-    from causal_act.sim import TransferCubeEnv  # MuJoCo: imported only when needed
-
-    return TransferCubeEnv(scene, image_size=pipeline.image_size, render_size=pipeline.render_size,
-                           render_quality=pipeline.quality, cameras=())
-
-
-def run_episode(env, runner: PolicyRunner, seed: int, video_path: str | Path | None = None) -> dict:
-    """One 400-step episode of `runner`'s policy; renders every step only when a video is written."""
-    from causal_act.sim import constants as C  # MuJoCo: imported only when needed
-
-    start = time.perf_counter()
-    obs, info = env.reset(seed=seed)
-    runner.reset()
-    writer = tmp_video = None
-    if video_path is not None:
-        video_path = Path(video_path)
-        video_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp_video = video_path.with_name(video_path.stem + ".partial.mp4")  # renamed when complete
-        writer = imageio.get_writer(tmp_video, fps=VIDEO_FPS, macro_block_size=8)
-    total_reward = 0.0
-    try:
-        for t in range(C.EPISODE_STEPS):
-            if writer is not None:
-                frame = env.render_camera(C.TOP_CAMERA)  # one render serves the video and the policy
-                writer.append_data(frame)
-                image_fn = lambda: frame  # noqa: E731 - called within this iteration only
-            else:
-                image_fn = lambda: env.render_camera(C.TOP_CAMERA)  # noqa: E731
-            action = runner.select_action(t, obs["qpos"], image_fn, env.cube_pose)
-            obs, reward, _, _, info = env.step(action)
-            total_reward += reward
-        if writer is not None:
-            writer.append_data(env.render_camera(C.TOP_CAMERA))  # the final state
-            writer.close()
-            writer = None
-            os.replace(tmp_video, video_path)
-    finally:
-        if writer is not None:
-            writer.close()
-        if tmp_video is not None and tmp_video.exists():
-            tmp_video.unlink()
-    max_reward = int(info["max_reward"])
-    return {
-        "seed": int(seed),
-        "max_reward": max_reward,
-        "return": float(total_reward),
-        "touched": max_reward >= 1,
-        "lifted": max_reward >= 2,
-        "transferred": max_reward == C.MAX_REWARD,
-        "queries": runner.num_queries,
-        "video": None if video_path is None else str(video_path),
-        "seconds": round(time.perf_counter() - start, 3),
-    }
-
-
-class EpisodeWorker:
-    """One process's simulator and policy, built once per process by `TaskRunner` and handed to each task.
-
-    policy: the caller's LoadedPolicy (a job run here) or a checkpoint path (a pool worker loads it, once for
-    all its episodes). runner_kwargs: PolicyRunner's query mode. threads: torch's threads (pool workers share
-    the cores: one each)."""
-
-    def __init__(self, policy: "str | LoadedPolicy", scene, pipeline: dict, runner_kwargs: dict,
-                 threads: int | None = None) -> None:
-        if threads:
-            torch.set_num_threads(threads)  # workers share the cores; oversubscribed threads stall every op
-        self.model = policy.model if isinstance(policy, LoadedPolicy) else load_model(policy, notes=False)[0]
-        self.runner_kwargs = runner_kwargs
-        self.env = make_env(scene, ImagePipeline.from_dict(pipeline))
-
-    def close(self) -> None:
-        self.env.close()
-
-    def episode(self, seed: int, video_path: str | None = None, graph=None) -> dict:
-        """One episode under `graph` (None: the policy takes none)."""
-        return run_episode(self.env, PolicyRunner(self.model, graph=graph, **self.runner_kwargs), seed, video_path)
-
-
-def _numbered_episode(worker: EpisodeWorker, i: int, seed: int, video_path: str | None, graph) -> tuple[int, dict]:
-    """(i, the episode's record): a pool returns results as they finish, and a paired search's episodes share
-    their seeds, so the task's number puts them back in order."""
-    return i, worker.episode(seed, video_path, graph)
-
-
-def scene_identity(scene) -> dict | str:
-    """The scene as a run's settings know it: by its content, not its name. A scene with a built-in scene's
-    content (whatever its file calls it) is that scene's `to_dict()` (the keys of the evaluations written before
-    issue 48, which so still resume), randomized:K its own (a canonical name no file can take); any other scene
-    its `scene_content_key`."""
-    name = builtin_scene_of(scene)
-    if name is not None:
-        return load_scene(name).to_dict()
-    return scene.to_dict() if scene.is_randomized else scene_content_key(scene)
 
 
 class RolloutRunner:
@@ -199,7 +98,7 @@ class RolloutRunner:
         """What makes two runs the same: a run resumes only the episodes of the same `settings_key`."""
         graph_info = describe_graph(graph)
         return {"ckpt_sha256": policy.weights_sha, "ckpt_config_sha256": policy.config_sha,
-                "scene": scene_identity(self.scene), "graph": graph_info and graph_info["sha256"],
+                "scene": self.scene.identity.settings, "graph": graph_info and graph_info["sha256"],
                 "query": self.query(policy, graph), "image_pipeline": self.pipeline.to_dict()}
 
     def pending(self, policy: LoadedPolicy, seeds: Sequence[int], graph=None) -> list[int]:
@@ -208,7 +107,7 @@ class RolloutRunner:
         return [int(s) for s in seeds if int(s) not in done]
 
     def run(self, policy: LoadedPolicy, seeds: Sequence[int], graph=None) -> list[dict]:
-        """One record per seed (see `run_episode`), in the order of `seeds`: run now, or resumed from out_dir.
+        """One record per seed (see `EpisodeWorker.rollout`), in the order of `seeds`: run now, or resumed from out_dir.
 
         graph: the graph of every episode (None for a policy that takes none), or, without an out_dir, a list
         with one graph per seed (a search's proposals; a paired search repeats seeds)."""
@@ -240,7 +139,7 @@ class RolloutRunner:
                 with self._tasks(policy, len(todo)) as tasks:
                     jobs = [(i, seeds[i], self._video(seeds[i]) if seeds[i] in filmed else None, graphs[i])
                             for i in todo]
-                    for i, record in tasks.run(_numbered_episode, jobs):
+                    for i, record in tasks.run(EpisodeWorker.numbered_episode, jobs):
                         if key is not None:
                             record.update(settings_key=key, ckpt=str(policy.ckpt_dir), scene=self.scene.name)
                             append_jsonl(self.episodes_path, record)

@@ -20,7 +20,8 @@ import torch
 from tqdm import tqdm
 
 from causal_act.data.hdf5 import DatasetError, episode_files, read_attrs, read_episode
-from causal_act.evaluation.runner import make_env, note
+from causal_act.evaluation.episode import make_env
+from causal_act.evaluation.runner import note
 from causal_act.policies.causal_act.graph_io import as_graph_array
 from causal_act.policies.keys import ACTION, OBS_IMAGE, OBS_QPOS
 from causal_act.policies.loaded import LoadedPolicy

@@ -28,7 +28,7 @@ from causal_act.evaluation.model_card import RATES_FILE
 from causal_act.evaluation.runner import EPISODES_FILE, VIDEO_DIR
 from causal_act.evaluation.shipped import MODELS_DIR, SHIPPED_POLICIES, ShippedPolicy
 from causal_act.policies.checkpoint import read_checkpoint_metadata
-from causal_act.policies.loaded import load_policy
+from causal_act.policies.loaded import checkpoint_identity, load_policy, resolve_checkpoint
 from causal_act.seeds import ID_SCENE, OOD_SCENE, SEED_RANGES
 from causal_act.utils.io import read_jsonl, write_json_atomic
 from causal_act.utils.workers import TaskRunner
@@ -113,7 +113,7 @@ def _set_aside_older_models(jobs: list[tuple]) -> list[tuple]:
     model since replaced, e.g. by a `git pull`): it would not resume, and nothing written is deleted."""
     for job in jobs:
         ckpt, folder = job[0], job[4]
-        moved = supersede_evaluation_of_another_checkpoint(folder, ckpt)
+        moved = supersede_evaluation_of_another_checkpoint(folder, checkpoint_identity(resolve_checkpoint(ckpt)))
         if moved is not None:
             print(f"{folder} held the evaluation of an older {Path(ckpt).name}: moved to {moved}")
     return jobs

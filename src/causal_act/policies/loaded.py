@@ -87,78 +87,79 @@ def load_model(path: str | Path, notes: bool = True):
     return load_checkpoint(path, notes=notes)
 
 
-def checkpoint_pipeline(extra: dict, config, requested=None, fallback: dict | None = None) -> ImagePipeline:
-    """The ImagePipeline to roll a checkpoint out with: the one of its training data.
-
-    `requested` (an ImagePipeline or a dict of some of its fields, None entries ignored) is what the user asked
-    for; any field that differs from the checkpoint's is an error. A checkpoint without pipeline metadata uses
-    `fallback` (a whole stored pipeline, e.g. a dataset's) or else `requested`; for an image policy one of the
-    three is required. The pipeline must make the images the policy reads.
-    """
-    if isinstance(requested, ImagePipeline):
-        requested = requested.to_dict()
-    requested = {k: v for k, v in (requested or {}).items() if v is not None}
-    stored = (extra.get("dataset") or {}).get("image_pipeline") or fallback
-    if stored is not None:
-        pipeline = ImagePipeline.from_dict(stored)
-        have = pipeline.to_dict()
-        diffs = [f"{k}: {_plain(v)} vs {have.get(k)}" for k, v in requested.items() if _plain(v) != have.get(k)]
-        if diffs:
-            raise ValueError(
-                f"the requested image pipeline {requested} differs from the checkpoint's training pipeline {have} "
-                f"({'; '.join(diffs)}); a policy must see images made exactly as in training"
-            )
-    elif requested:
-        pipeline = ImagePipeline(requested.get("image_size", config.image_size), requested.get("render_size"),
-                                 requested.get("quality", "fast"))
-    elif config.input_mode == "image":
-        raise ValueError(
-            "the checkpoint's metadata has no extra['dataset']['image_pipeline'], so the images its policy was "
-            "trained on are unknown; give the pipeline explicitly (image size, render size, quality)"
-        )
-    else:  # blind / oracle policies read no image: the pipeline only shapes the videos
-        pipeline = ImagePipeline(tuple(config.image_size))
-    if config.input_mode == "image" and tuple(pipeline.image_size) != tuple(config.image_size):
-        raise ValueError(f"the image pipeline {pipeline.to_dict()} makes {pipeline.image_size} images but the "
-                         f"policy reads {tuple(config.image_size)}")
-    return pipeline
-
-
-def _plain(value):
-    """Tuples -> lists, so that requested values compare with JSON-loaded ones."""
-    return list(value) if isinstance(value, tuple) else value
-
-
 @dataclass(frozen=True)
 class LoadedPolicy:
-    """A checkpoint read once: what every rollout job (evaluation, search, sensitivity) needs of it."""
+    """A checkpoint read once: what every rollout job (evaluation, search, sensitivity) needs of it.
+
+        policy = LoadedPolicy.load("runs/act")    # or load_policy("runs/act")
+    """
 
     ckpt_dir: Path  # the checkpoint directory (RUN/best for a run folder), or the .onnx file
+    run_dir: Path  # where the checkpoint's default outputs go (`run_folder`)
     model: nn.Module  # the policy, in eval mode
     config: Any  # its config (ACTConfig / CausalACTConfig)
     extra: dict  # its training metadata (step, seed, dataset)
     weights_sha: str  # `checkpoint_identity`: the weights' and the whole config.json's hashes, which resumed
     config_sha: str  # results must share
 
+    @classmethod
+    def load(cls, ckpt: str | Path) -> "LoadedPolicy":
+        """Read a checkpoint directory, run folder (its best/), LeRobot plugin folder or ONNX file once."""
+        ckpt_dir = resolve_checkpoint(ckpt)
+        run_dir = run_folder(ckpt_dir)
+        if is_onnx(ckpt_dir) or is_lerobot_policy(ckpt_dir):
+            model, config, extra = load_any(ckpt_dir)  # fails early, with the file named, on a bad checkpoint
+            return cls(ckpt_dir, run_dir, model, config, extra, *checkpoint_identity(ckpt_dir))
+        model, config, meta, weights_sha = read_checkpoint(ckpt_dir)  # config.json read once, weights hashed once
+        return cls(ckpt_dir, run_dir, model, config, meta.get("extra", {}), weights_sha[:SHA_DIGITS],
+                   settings_key(meta))
+
     @property
-    def run_dir(self) -> Path:
-        """Where the checkpoint's default outputs go (`run_folder`)."""
-        return run_folder(self.ckpt_dir)
+    def identity(self) -> tuple[str, str]:
+        """(weights hash, config hash): what results of this checkpoint carry (`checkpoint_identity`)."""
+        return self.weights_sha, self.config_sha
 
     @property
     def takes_graph(self) -> bool:
         return self.model.takes_graph
 
     def image_pipeline(self, requested=None, fallback: dict | None = None) -> ImagePipeline:
-        """The ImagePipeline of the policy's training data (`checkpoint_pipeline`)."""
-        return checkpoint_pipeline(self.extra, self.config, requested, fallback)
+        """The ImagePipeline to roll the policy out with: the one of its training data.
+
+        `requested` (an ImagePipeline or a dict of some of its fields, None entries ignored) is what the user asked
+        for; any field that differs from the checkpoint's is an error. A checkpoint without pipeline metadata uses
+        `fallback` (a whole stored pipeline, e.g. a dataset's) or else `requested`; for an image policy one of the
+        three is required. The pipeline must make the images the policy reads.
+        """
+        config = self.config
+        if isinstance(requested, ImagePipeline):
+            requested = requested.to_dict()
+        requested = {k: v for k, v in (requested or {}).items() if v is not None}
+        stored = (self.extra.get("dataset") or {}).get("image_pipeline") or fallback
+        if stored is not None:
+            pipeline = ImagePipeline.from_dict(stored)
+            have = pipeline.to_dict()
+            plain = {k: list(v) if isinstance(v, tuple) else v for k, v in requested.items()}  # as JSON loads them
+            diffs = [f"{k}: {v} vs {have.get(k)}" for k, v in plain.items() if v != have.get(k)]
+            if diffs:
+                raise ValueError(
+                    f"the requested image pipeline {requested} differs from the checkpoint's training pipeline "
+                    f"{have} ({'; '.join(diffs)}); a policy must see images made exactly as in training"
+                )
+        elif requested:
+            pipeline = ImagePipeline(requested.get("image_size", config.image_size), requested.get("render_size"),
+                                     requested.get("quality", "fast"))
+        elif config.input_mode == "image":
+            raise ValueError(
+                "the checkpoint's metadata has no extra['dataset']['image_pipeline'], so the images its policy was "
+                "trained on are unknown; give the pipeline explicitly (image size, render size, quality)"
+            )
+        else:  # blind / oracle policies read no image: the pipeline only shapes the videos
+            pipeline = ImagePipeline(tuple(config.image_size))
+        if config.input_mode == "image" and tuple(pipeline.image_size) != tuple(config.image_size):
+            raise ValueError(f"the image pipeline {pipeline.to_dict()} makes {pipeline.image_size} images but the "
+                             f"policy reads {tuple(config.image_size)}")
+        return pipeline
 
 
-def load_policy(ckpt: str | Path) -> LoadedPolicy:
-    """Read a checkpoint directory, run folder (its best/), LeRobot plugin folder or ONNX file once."""
-    ckpt_dir = resolve_checkpoint(ckpt)
-    if is_onnx(ckpt_dir) or is_lerobot_policy(ckpt_dir):
-        model, config, extra = load_any(ckpt_dir)  # fails early, with the file named, on a bad checkpoint
-        return LoadedPolicy(ckpt_dir, model, config, extra, *checkpoint_identity(ckpt_dir))
-    model, config, meta, weights_sha = read_checkpoint(ckpt_dir)  # config.json read once, the weights hashed once
-    return LoadedPolicy(ckpt_dir, model, config, meta.get("extra", {}), weights_sha[:SHA_DIGITS], settings_key(meta))
+load_policy = LoadedPolicy.load  # the usual spelling: policy = load_policy("runs/act")

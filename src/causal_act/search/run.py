@@ -23,7 +23,9 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from contextlib import ExitStack, closing
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -31,8 +33,9 @@ import numpy as np
 from tqdm import tqdm
 
 from causal_act.data.static_objects import varying_cells
+from causal_act.evaluation.episode import make_env
 from causal_act.evaluation.ledger import DEFAULT_OOD_LOG, held_out_scene, log_ood, resumed_records
-from causal_act.evaluation.runner import RolloutRunner, make_env, note
+from causal_act.evaluation.runner import RolloutRunner, note
 from causal_act.evaluation.shipped import is_shipped_model, outputs_folder
 from causal_act.policies.causal_act.graph import (
     expand_graph,
@@ -156,128 +159,64 @@ def run_search(
             outputs/models/NAME/search_<scene>.
     """
     from causal_act.sim import constants as C  # MuJoCo: imported only when needed
-    from causal_act.sim.scene import load_scene, scene_tag  # MuJoCo: imported only when needed
 
     wall_start = time.perf_counter()
     ckpt_dir, model, config, extra = policy.ckpt_dir, policy.model, policy.config, policy.extra
+    # 1. What is searched: a Causal-ACT policy, in a scene that is no test scene, over a search space, on seeds
+    #    that are neither training nor final-evaluation seeds, through the checkpoint's image pipeline.
     if not model.takes_graph:
         raise ValueError(f"the graph search needs a causal_act checkpoint; {ckpt_dir} holds a "
                          f"{model.policy_type!r} policy, which takes no graph")
     if not isinstance(iterations, int) or iterations < 1:
         raise ValueError(f"iterations must be an int >= 1; got {iterations!r}")
-    scene = training_scene(extra) if scene is None else load_scene(scene)
-    if (held := held_out_scene(scene)) is not None and not allow_test_scene:  # by content: a copy of clean is clean
-        raise ValueError(f"refusing to search in {held!r}, a test scene: a graph "
-                         "chosen there is selected on the test set. Search in the training scene (the default), "
-                         "or pass allow_test_scene / --allow-test-scene (logged to the OOD log)")
-    search_granularity, to_policy_graph = _search_space(config, granularity)
-    search_shape = graph_shape(search_granularity, model.feature_shape())
-    if keep_varying and (getattr(config, "graph_site", "features") != "image" or len(search_shape) != 2
-                         or parse_granularity(search_granularity)[0] not in ("token", "grid")):
-        raise ValueError(f"keep_varying (--keep-varying) needs an image-site policy searched at token or grid "
-                         f"granularity, whose cells split the camera image evenly; {ckpt_dir} has graph_site="
-                         f"{getattr(config, 'graph_site', 'features')!r}, search granularity {search_granularity!r}")
-    support = None if within is None else _support(within, search_granularity, search_shape, model.feature_shape())
-    search = TargetedInterventionSearch(search_shape, temperature=temperature, alpha=alpha,
+    scene = _search_scene(extra, scene, allow_test_scene)
+    space = SearchSpace.of(policy, granularity, within, keep_varying)
+    search = TargetedInterventionSearch(space.shape, temperature=temperature, alpha=alpha,
                                         episodes_per_iteration=episodes_per_iteration, seed=search_seed,
                                         graphs_per_iteration=graphs_per_iteration,
-                                        keep_probability=keep_probability, rule=rule, support=support)
-    per_iteration = graphs_per_iteration * episodes_per_iteration  # episodes run per iteration
-    n_episodes = iterations * episodes_per_iteration
-    seeds = [seed_start + e for e in range(n_episodes)]
+                                        keep_probability=keep_probability, rule=rule, support=space.support)
+    seeds = [seed_start + e for e in range(iterations * episodes_per_iteration)]
     check_search_seeds(seeds, extra)
     pipeline = policy.image_pipeline()
-    if keep_varying and any(n % k for n, k in zip(pipeline.image_size, search_shape)):
-        raise ValueError(f"keep_varying (--keep-varying): a {search_shape[0]} x {search_shape[1]} graph does not split "
+    if keep_varying and any(n % k for n, k in zip(pipeline.image_size, space.shape)):
+        raise ValueError(f"keep_varying (--keep-varying): a {space.shape[0]} x {space.shape[1]} graph does not split "
                          f"the {pipeline.image_size[0]} x {pipeline.image_size[1]} camera image into equal cells")
     # The iterations' episodes: no out_dir (the search keeps its own ledger), the workers kept for the whole search.
-    rollouts = RolloutRunner(scene, pipeline, min(workers, per_iteration), query_every=query_every,
-                             temporal_ensemble=temporal_ensemble, progress=False)
+    rollouts = RolloutRunner(scene, pipeline, min(workers, graphs_per_iteration * episodes_per_iteration),
+                             query_every=query_every, temporal_ensemble=temporal_ensemble, progress=False)
     query = rollouts.query(policy)  # validates the mode
     runner_kwargs = {"query_every": query["query_every"], "temporal_ensemble": query["mode"] == "temporal_ensemble"}
 
-    run_dir = policy.run_dir
-    tag = scene_tag(scene.name, scene)
-    space_tag = "" if search_granularity == config.graph_granularity else "_" + _granularity_tag(search_granularity)
-    if out_dir is None and is_shipped_model(ckpt_dir):  # read-only: everything, its graph too, outside models/
-        out_dir = outputs_folder(ckpt_dir) / f"search_{tag}{space_tag}"
-    explicit_out = out_dir
-    out_dir = Path(out_dir) if out_dir is not None else run_dir / f"search_{tag}{space_tag}"
-    out_dir.mkdir(parents=True, exist_ok=True)
-    ckpt_sha = policy.weights_sha
-    # Everything besides the trace header that a resumed search must share (iterations may grow).
-    settings = {"ckpt_sha256": ckpt_sha, "scene": scene.to_dict(), "seed_start": seed_start,
-                "graph_granularity": config.graph_granularity, "search_granularity": search_granularity,
+    # 2. Where it goes, and what a resumed search must share; the look at a test scene logged up front.
+    out_dir, graph_dir = _search_folders(policy, scene, space, out_dir)
+    settings = {"ckpt_sha256": policy.weights_sha, "scene": scene.to_dict(), "seed_start": seed_start,
+                "graph_granularity": config.graph_granularity, "search_granularity": space.granularity,
                 "feature_shape": list(model.feature_shape()), "query": runner_kwargs,
                 "image_pipeline": pipeline.to_dict(), "search": search.settings()}
     if keep_varying:  # changes g* (not the trace): a finished search rerun without it would rewrite g* otherwise
         settings["keep_varying"] = True  # (absent when off, so that the searches written before it still resume)
     _check_or_write_settings(out_dir / CONFIG_FILE, settings)
-    if support is not None:
-        save_graph(out_dir / SUPPORT_FILE, to_policy_graph(support), meta={
-            "granularity": config.graph_granularity, "source": str(within), "kept_fraction": float(support.mean())})
+    if space.support is not None:
+        save_graph(out_dir / SUPPORT_FILE, space.to_policy_graph(space.support), meta={
+            "granularity": config.graph_granularity, "source": str(within),
+            "kept_fraction": float(space.support.mean())})
     if (held := held_out_scene(scene)) is not None and why == "unspecified":
         note(f"note: searching in {held!r}, a test scene, without a reason; say why (--why)")
-    # Logged up front: a killed search has looked at the test scene too.
-    log_ood(ood_log, scene, {
+    log_ood(ood_log, scene, {  # a killed search has looked at the test scene too
         "time": datetime.now(timezone.utc).isoformat(timespec="seconds"), "kind": "graph search",
-        "ckpt": str(ckpt_dir), "ckpt_sha256": ckpt_sha, "scene": scene.name,
-        "seeds": {"first": seeds[0], "last": seeds[-1], "count": n_episodes}, "why": why, "out_dir": str(out_dir),
+        "ckpt": str(ckpt_dir), "ckpt_sha256": policy.weights_sha, "scene": scene.name,
+        "seeds": {"first": seeds[0], "last": seeds[-1], "count": len(seeds)}, "why": why, "out_dir": str(out_dir),
     })
-
     key = settings_key(settings)
-    trace = out_dir / TRACE_FILE
-    episodes_path = out_dir / EPISODES_FILE
-    bar = tqdm(total=iterations, desc=f"search {scene.name}", unit="it", disable=not progress)
-    state = {"first_iteration": None, "iteration": None, "returns": []}
 
-    with ExitStack() as stack:
-        stack.callback(bar.close)
-        stack.enter_context(rollouts)
-
-        def reward_fn(pairs: list[tuple[np.ndarray, int]]) -> list[float]:
-            # Every (graph, episode) pair of one iteration at once, in parallel with a pool. In a paired design
-            # the iteration's graphs share its episodes, so row i of the ledger is graph i // E, episode i % E.
-            k = pairs[0][1] // episodes_per_iteration
-            if state["first_iteration"] is None:
-                state["first_iteration"] = k
-            bar.update(k - bar.n)  # iterations recorded so far, resumed ones included
-            records = rollouts.run(policy, [seed_start + e for _, e in pairs], [to_policy_graph(g) for g, _ in pairs])
-            for i, ((g, e), rec) in enumerate(zip(pairs, records)):
-                rec.update(iteration=k, episode=e, kept_fraction=round(float(g.mean()), 6), settings_key=key)
-                if graphs_per_iteration > 1:
-                    rec["graph_index"] = i // episodes_per_iteration
-                append_jsonl(episodes_path, rec)
-            returns = [r["return"] for r in records]
-            done = search.iteration_returns() + [float(np.mean(returns))]
-            bar.set_postfix(ret=f"{done[-1]:.0f}", mean=f"{np.mean(done):.1f}")
-            return returns
-
-        diagnostics = search.run(reward_fn, iterations=iterations, trace_path=trace, batch=True)
-        bar.update(search.iteration - bar.n)
-
-        # The picture's frame: the first search episode's scene at reset, through the checkpoint's pipeline;
-        # with keep_varying, every search seed's (what the camera sees before the robot moves).
-        frame_env = stack.enter_context(closing(make_env(scene, pipeline)))
-        reset_frames = []
-        for seed in (seeds[: search.iteration * episodes_per_iteration] if keep_varying else seeds[:1]):
-            frame_env.reset(seed=seed)
-            reset_frames.append(frame_env.render_camera(C.TOP_CAMERA))
-        frame = reset_frames[0]
-
+    # 3. The iterations, their episodes through the runner (resumed from the trace), and the frames at reset.
+    diagnostics, resumed, reset_frames = _run_iterations(
+        search, rollouts, policy, space, out_dir, key, iterations, seed_start, seeds if keep_varying else seeds[:1],
+        progress)
     wall = time.perf_counter() - wall_start
-    resumed = search.iteration if state["first_iteration"] is None else state["first_iteration"]
-    best = search.best_graph()
-    varying = None
-    if keep_varying:  # (R, C) bool: the cells that differ between the resets
-        varying = varying_cells(np.stack(reset_frames), tuple(best.shape))
-        best = (best.astype(bool) | varying).astype(np.uint8)
-    returns = search.iteration_returns()
-    if not np.any(search.w):
-        note("warning: every search return was the same, so w = 0 and the rule keeps nothing"
-             + (" (g* is only what varies at reset)" if keep_varying else "")
-             + "; the search had no signal (does the policy ever touch the cube?)")
-    episodes = _search_episodes(episodes_path, key, search.iteration * episodes_per_iteration, graphs_per_iteration)
+
+    # 4. g* = the rule's graph (with keep_varying, and what varies at reset), saved where `eval --graph best` looks.
+    best = _best_graph(search, reset_frames if keep_varying else None, diagnostics)
     n_done = search.iteration * episodes_per_iteration  # seeds used (a paired design reuses each per graph)
     search_settings = {"iterations": search.iteration, "episodes_per_iteration": episodes_per_iteration,
                        "graphs_per_iteration": graphs_per_iteration, "keep_probability": keep_probability,
@@ -286,38 +225,35 @@ def run_search(
                        "temperature": temperature, "alpha": alpha, "search_seed": search_seed,
                        "seed_start": seed_start, "seed_last": seed_start + n_done - 1,
                        "scene": scene.name, "query": runner_kwargs}
-    if varying is not None:  # what the rule alone kept, and what the resets added
-        diagnostics["best_graph_kept_fraction"] = float(best.mean())
-        diagnostics["varying_cells"] = np.argwhere(varying).tolist()
-        diagnostics["rule_graph"] = search.best_graph().astype(np.uint8).tolist()
     diag = {"r2_loo": diagnostics["r2_loo"], "r2_loo_means": diagnostics["r2_loo_means"],
             "kept_fraction": diagnostics["best_graph_kept_fraction"],
             "best_sampled_return": diagnostics["best_sampled_return"],
             "best_sampled_iteration": diagnostics["best_sampled_iteration"],
             "mean_return": diagnostics["mean_return"], "wall_seconds": round(wall, 2),
             "iterations_run_now": search.iteration - resumed}
-    best_file = BEST_GRAPH_FILE if not space_tag else f"graph_best{space_tag}.npy"
-    graph_dir = run_dir if explicit_out is None else out_dir  # --out: everything goes there
-    best_path = save_graph(graph_dir / best_file, to_policy_graph(best), meta={
-        "granularity": config.graph_granularity, "search_granularity": search_granularity,
+    trace, episodes_path = out_dir / TRACE_FILE, out_dir / EPISODES_FILE
+    best_file = BEST_GRAPH_FILE if not space.tag else f"graph_best{space.tag}.npy"
+    effects = search.effects() if best.size <= 4096 else None
+    best_path = save_graph(graph_dir / best_file, space.to_policy_graph(best), meta={
+        "granularity": config.graph_granularity, "search_granularity": space.granularity,
         "search_graph": best.astype(np.uint8).tolist() if best.size <= 4096 else None,
         "feature_shape": list(model.feature_shape()),
-        "checkpoint": str(ckpt_dir), "ckpt_sha256": ckpt_sha, "source": str(trace),
-        "search": search_settings, "diagnostics": diag,
-        "effects": search.effects() if best.size <= 4096 else None,
+        "checkpoint": str(ckpt_dir), "ckpt_sha256": policy.weights_sha, "source": str(trace),
+        "search": search_settings, "diagnostics": diag, "effects": effects,
     })
 
+    # 5. The pictures and the summary.
     image_site = getattr(config, "graph_site", "features") == "image"
-    _draw_search(out_dir, frame, search, best, search_granularity, model.feature_shape(),
+    _draw_search(out_dir, reset_frames[0], search, best, space.granularity, model.feature_shape(),
                  None if image_site else config.backbone_stride, scene.name, episodes_per_iteration, image_site,
                  keep_varying)
-
+    episodes = _search_episodes(episodes_path, key, n_done, graphs_per_iteration)
     summary = {
         "ckpt": str(ckpt_dir),
-        "ckpt_sha256": ckpt_sha,
+        "ckpt_sha256": policy.weights_sha,
         "policy_type": model.policy_type,
         "graph_granularity": config.graph_granularity,
-        "search_granularity": search_granularity,
+        "search_granularity": space.granularity,
         "graph_shape": list(best.shape),
         "feature_shape": list(model.feature_shape()),
         "scene": scene.to_dict(),
@@ -326,8 +262,8 @@ def run_search(
                         "iterations_run_now": search.iteration - resumed,
                         "seconds_per_new_iteration": round(wall / (search.iteration - resumed), 3)
                         if search.iteration > resumed else None},
-        "returns": returns,
-        "effects": search.effects() if best.size <= 4096 else None,
+        "returns": search.iteration_returns(),
+        "effects": effects,
         "search_episodes": {k: int(sum(r[k] for r in episodes)) for k in ("touched", "lifted", "transferred")}
         | {"n": len(episodes)},
         "episode_steps": C.EPISODE_STEPS,
@@ -340,6 +276,127 @@ def run_search(
     }
     write_json_atomic(out_dir / SUMMARY_FILE, summary)
     return summary
+
+
+def _best_graph(search: TargetedInterventionSearch, reset_frames: list[np.ndarray] | None, diagnostics: dict
+                ) -> np.ndarray:
+    """g*: the search's rule applied to its fit, and, given the frames at the search seeds' resets
+    (keep_varying), every cell that differs between them; `diagnostics` then records what each added."""
+    best = search.best_graph()
+    varying = None
+    if reset_frames is not None:  # (R, C) bool: the cells that differ between the resets
+        varying = varying_cells(np.stack(reset_frames), tuple(best.shape))
+        best = (best.astype(bool) | varying).astype(np.uint8)
+    if not np.any(search.w):
+        note("warning: every search return was the same, so w = 0 and the rule keeps nothing"
+             + (" (g* is only what varies at reset)" if varying is not None else "")
+             + "; the search had no signal (does the policy ever touch the cube?)")
+    if varying is not None:  # what the rule alone kept, and what the resets added
+        diagnostics["best_graph_kept_fraction"] = float(best.mean())
+        diagnostics["varying_cells"] = np.argwhere(varying).tolist()
+        diagnostics["rule_graph"] = search.best_graph().astype(np.uint8).tolist()
+    return best
+
+
+def _search_scene(extra: dict, scene, allow_test_scene: bool):
+    """The Scene searched: `scene` (a name, file or Scene), by default the checkpoint's training scene; a test
+    scene (by content: a copy of clean is clean) is refused unless allowed."""
+    from causal_act.sim.scene import load_scene
+
+    scene = training_scene(extra) if scene is None else load_scene(scene)
+    if (held := held_out_scene(scene)) is not None and not allow_test_scene:
+        raise ValueError(f"refusing to search in {held!r}, a test scene: a graph "
+                         "chosen there is selected on the test set. Search in the training scene (the default), "
+                         "or pass allow_test_scene / --allow-test-scene (logged to the OOD log)")
+    return scene
+
+
+@dataclass(frozen=True)
+class SearchSpace:
+    """The graphs a search proposes: their granularity and shape, how one becomes the policy's compact graph, the
+    support every proposal is restricted to (--within), and the tag of a space other than the policy's own."""
+
+    granularity: str
+    shape: tuple[int, ...]
+    to_policy_graph: Callable[[np.ndarray], np.ndarray]
+    support: np.ndarray | None
+    tag: str  # "" for the policy's own granularity, else "_<granularity>" (its folder's and best graph's names)
+
+    @classmethod
+    def of(cls, policy: LoadedPolicy, granularity: str | None, within, keep_varying: bool) -> "SearchSpace":
+        config, feature_shape = policy.config, policy.model.feature_shape()
+        search_granularity, to_policy_graph = _search_space(config, granularity)
+        shape = graph_shape(search_granularity, feature_shape)
+        if keep_varying and (getattr(config, "graph_site", "features") != "image" or len(shape) != 2
+                             or parse_granularity(search_granularity)[0] not in ("token", "grid")):
+            raise ValueError(f"keep_varying (--keep-varying) needs an image-site policy searched at token or grid "
+                             f"granularity, whose cells split the camera image evenly; {policy.ckpt_dir} has "
+                             f"graph_site={getattr(config, 'graph_site', 'features')!r}, search granularity "
+                             f"{search_granularity!r}")
+        support = None if within is None else _support(within, search_granularity, shape, feature_shape)
+        tag = "" if search_granularity == config.graph_granularity else "_" + _granularity_tag(search_granularity)
+        return cls(search_granularity, shape, to_policy_graph, support, tag)
+
+
+def _search_folders(policy: LoadedPolicy, scene, space: SearchSpace, out_dir) -> tuple[Path, Path]:
+    """(out_dir, the folder of g*): by default RUN/search_<scene>[_<space>] with g* in RUN; a shipped model's
+    (read-only) everything in outputs/models/NAME/search_...; an explicit out_dir holds everything, g* too."""
+    folder = f"search_{scene.tag()}{space.tag}"
+    if out_dir is None and is_shipped_model(policy.ckpt_dir):  # read-only: everything, its graph too, outside models/
+        out_dir = outputs_folder(policy.ckpt_dir) / folder
+    graph_dir = policy.run_dir if out_dir is None else Path(out_dir)
+    out_dir = Path(out_dir) if out_dir is not None else policy.run_dir / folder
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return out_dir, graph_dir
+
+
+def _run_iterations(search: TargetedInterventionSearch, rollouts: RolloutRunner, policy: LoadedPolicy,
+                    space: SearchSpace, out_dir: Path, key: str, iterations: int, seed_start: int,
+                    frame_seeds: list[int], progress: bool) -> tuple[dict, int, list[np.ndarray]]:
+    """Run (or resume from out_dir/trace.jsonl) the search's iterations, each episode a line of
+    out_dir/episodes.jsonl; then the camera's frames at the reset of `frame_seeds` (those the search used).
+    (the search's diagnostics, the iterations resumed, the frames)."""
+    from causal_act.sim import constants as C  # MuJoCo: imported only when needed
+
+    episodes_per_iteration, graphs_per_iteration = search.episodes_per_iteration, search.graphs_per_iteration
+    episodes_path = out_dir / EPISODES_FILE
+    bar = tqdm(total=iterations, desc=f"search {rollouts.scene.name}", unit="it", disable=not progress)
+    first_iteration = None
+
+    def reward_fn(pairs: list[tuple[np.ndarray, int]]) -> list[float]:
+        # Every (graph, episode) pair of one iteration at once, in parallel with a pool. In a paired design
+        # the iteration's graphs share its episodes, so row i of the ledger is graph i // E, episode i % E.
+        nonlocal first_iteration
+        k = pairs[0][1] // episodes_per_iteration
+        if first_iteration is None:
+            first_iteration = k
+        bar.update(k - bar.n)  # iterations recorded so far, resumed ones included
+        records = rollouts.run(policy, [seed_start + e for _, e in pairs],
+                               [space.to_policy_graph(g) for g, _ in pairs])
+        for i, ((g, e), rec) in enumerate(zip(pairs, records)):
+            rec.update(iteration=k, episode=e, kept_fraction=round(float(g.mean()), 6), settings_key=key)
+            if graphs_per_iteration > 1:
+                rec["graph_index"] = i // episodes_per_iteration
+            append_jsonl(episodes_path, rec)
+        returns = [r["return"] for r in records]
+        done = search.iteration_returns() + [float(np.mean(returns))]
+        bar.set_postfix(ret=f"{done[-1]:.0f}", mean=f"{np.mean(done):.1f}")
+        return returns
+
+    with ExitStack() as stack:
+        stack.callback(bar.close)
+        stack.enter_context(rollouts)
+        diagnostics = search.run(reward_fn, iterations=iterations, trace_path=out_dir / TRACE_FILE, batch=True)
+        bar.update(search.iteration - bar.n)
+        # The picture's frame: the first search episode's scene at reset, through the checkpoint's pipeline;
+        # with keep_varying, every search seed's (what the camera sees before the robot moves).
+        frame_env = stack.enter_context(closing(make_env(rollouts.scene, rollouts.pipeline)))
+        frames = []
+        for seed in frame_seeds[: search.iteration * episodes_per_iteration]:
+            frame_env.reset(seed=seed)
+            frames.append(frame_env.render_camera(C.TOP_CAMERA))
+    resumed = search.iteration if first_iteration is None else first_iteration
+    return diagnostics, resumed, frames
 
 
 RULE_TEXT = {"positive": "1[w > 0]"}  # how the pictures name a rule (others by their own name, e.g. lcb:2)

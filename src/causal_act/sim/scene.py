@@ -151,6 +151,14 @@ class Randomization:
 
 
 @dataclass(frozen=True)
+class SceneIdentity:
+    """What tells a scene apart for the results made in it (`Scene.identity`, computed once per scene)."""
+
+    content_key: str  # `scene_content_key`: what it puts in the world (the OOD log's and a summary's scene check)
+    settings: dict | str  # what a run's settings key holds of it: by content, not name (`Scene.identity`)
+
+
+@dataclass(frozen=True)
 class Scene:
     name: str
     distractors: tuple[Distractor, ...] = ()
@@ -203,6 +211,23 @@ class Scene:
         if r is not None and r.camera > 0:
             camera = CameraOffset(pos=tuple(float(v) for v in rng.uniform(-r.camera, r.camera, size=3)))
         return Look(table, lighting, camera)
+
+    @functools.cached_property
+    def identity(self) -> SceneIdentity:
+        """The scene by its content, computed once: its `scene_content_key`, and what a run's settings key holds of
+        it. A scene with a built-in scene's content (whatever its file calls it) is keyed by that scene's
+        `to_dict()` (the keys of the evaluations written before issue 48, which so still resume), randomized:K by
+        its own (a canonical name no file can take); any other scene by its content key."""
+        content_key = scene_content_key(self)
+        builtin = builtin_scene_of(self)
+        settings = load_scene(builtin).to_dict() if builtin is not None \
+            else self.to_dict() if self.is_randomized else content_key
+        return SceneIdentity(content_key, settings)
+
+    def tag(self, spec: "str | Path | None" = None) -> str:
+        """The scene as part of a file or folder name (`scene_tag`); `spec`: what it was loaded from (a scene
+        file's stem names it), by default its name."""
+        return scene_tag(self.name if spec is None else spec, self)
 
     def with_physical(self, physical: bool) -> "Scene":
         return replace(self, physical=physical)
@@ -695,6 +720,7 @@ __all__ = [
     "Randomization",
     "TableLook",
     "Scene",
+    "SceneIdentity",
     "SceneWarning",
     "boxes_overlap",
     "builtin_scene_of",

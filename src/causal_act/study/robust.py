@@ -184,8 +184,8 @@ def time_episode(demos, stages: list[Stage], preset: str, seed: int) -> float:
     untimed episode (the renderer's start)."""
     import torch
 
+    from causal_act.evaluation.episode import EpisodeWorker, make_env
     from causal_act.evaluation.policy_runner import PolicyRunner
-    from causal_act.evaluation.runner import make_env, run_episode
     from causal_act.policies.factory import policy_config
     from causal_act.sim.pipeline import ImagePipeline
     from causal_act.training.speed import build_for_timing
@@ -201,7 +201,8 @@ def time_episode(demos, stages: list[Stage], preset: str, seed: int) -> float:
         env = make_env(demos.scene["name"], ImagePipeline.from_dict(demos.image_pipeline or {}))
         try:
             with torch.no_grad():
-                return min(run_episode(env, runner, seed=SEED_RANGES["dev"][0] + i)["seconds"] for i in range(2))
+                return min(EpisodeWorker.rollout(env, runner, seed=SEED_RANGES["dev"][0] + i)["seconds"]
+                           for i in range(2))
         finally:
             env.close()
     finally:

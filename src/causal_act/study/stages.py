@@ -104,7 +104,7 @@ def run_eval(p: dict, threads: int) -> dict:
     graphs = resolve_graphs(p["graph_spec"], policy) if p["graph_spec"] else [(None, None)]
     first, last = p["seeds"]
     out = Path(p["eval_dir"])
-    supersede_evaluation_of_another_checkpoint(out, policy)
+    supersede_evaluation_of_another_checkpoint(out, policy.identity)
     summaries, _ = evaluate_graphs(policy, p["scene"], range(first, last + 1), out, graphs, workers=max(1, threads),
                                    videos=0, ood_log=p["ood_log"], why=p["why"], progress=False)
     first_summary = summaries[0]
@@ -181,7 +181,7 @@ def run_release_stage(p: dict, threads: int, progress: bool = False) -> dict:
         if (Path(p["search_dir"]) / name).is_file():
             _copy_file(Path(p["search_dir"]) / name, dest / name)
     policy = load_policy(dest)
-    supersede_evaluation_of_another_checkpoint(Path(p["eval_dir"]), policy)
+    supersede_evaluation_of_another_checkpoint(Path(p["eval_dir"]), policy.identity)
     first, last = p["seeds"]
     summaries, _ = evaluate_graphs(policy, p["scene"], range(first, last + 1), p["eval_dir"],
                                    resolve_graphs("best", policy), workers=threads or allowed_workers(), videos=0,
