@@ -1036,6 +1036,13 @@ def test_suite_json_rows_hold_id_every_shift_and_the_worst_clutter_shift(tmp_pat
     cells = next(s for s in plan_stages(cfg) if s.kind == "suite").params["cells"]
     Path(next(c["file"] for c in cells if c["split"] == "shift-recolour")).unlink()
     assert [m["split"] for m in build_suite(cells)["missing"]] == ["shift-recolour"]  # the one file removed
+    # a row with a clutter shift missing for every seed has no worst clutter shift yet (one over the others would
+    # flatter it)
+    for c in cells:
+        if c["split"] == "shift-recolour" and c["method"] == "ACT" and Path(c["file"]).is_file():
+            Path(c["file"]).unlink()
+    act = next(r for r in build_suite(cells)["rows"] if r["method"] == "ACT")
+    assert act["worst_clutter_shift"] is None and act["worst_clutter_shift_name"].startswith("incomplete")
 
 
 def test_fixed_graph_stage_draws_random_graphs_by_count_and_reads_the_demonstrations(tmp_path):

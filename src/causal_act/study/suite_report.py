@@ -66,7 +66,10 @@ def _row(method: str, alias: str, by_split: dict[str, list[dict]]) -> dict:
             shifts[entry["shift"]] = entry
     row["shifts"] = shifts
     clutter = {k: v for k, v in shifts.items() if v["clutter"]}
-    if clutter:
+    if clutter and len(clutter) < sum(CLUTTER.values()):  # a worst over some shifts only would flatter the row
+        row["worst_clutter_shift"] = None
+        row["worst_clutter_shift_name"] = f"incomplete: {len(clutter)} of {sum(CLUTTER.values())} clutter shifts"
+    elif clutter:
         worst = min(clutter, key=lambda k: clutter[k]["mean"])
         row["worst_clutter_shift"] = clutter[worst]["mean"]
         row["worst_clutter_shift_name"] = worst
