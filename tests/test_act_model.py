@@ -743,3 +743,32 @@ def test_brightness_jitter_dims_or_brightens_each_training_image_by_its_own_fact
     for bad in (-0.1, 1.0, "dim"):
         with pytest.raises(ValueError, match="brightness_jitter"):
             tiny_config(brightness_jitter=bad)
+
+
+def test_placed_colours_are_what_the_resets_place_and_pasted_copies_keep_away_from_them():
+    import numpy as np
+
+    from causal_act.data.erasing import paste_static_objects
+    from causal_act.data.static_objects import placed_colours, static_objects_of
+
+    frames = _table_frames(n=31)  # the red square is placed anew in each frame; the yellow one never moves
+    colours = placed_colours(frames)
+    np.testing.assert_array_equal(colours, [[220, 30, 30]])  # the red one's colour only
+    assert placed_colours(np.repeat(frames[:1], 5, axis=0)).shape == (0, 3)  # nothing placed anew
+    objects = static_objects_of(frames)
+    chw = [torch.from_numpy(a).permute(2, 0, 1).float() / 255.0 for a in (objects.background, objects.fill)]
+    labels = torch.from_numpy(objects.labels)
+    x = torch.from_numpy(np.repeat(frames[:1], 256, axis=0)).permute(0, 3, 1, 2).float() / 255.0  # (256, 3, 64, 64)
+    red = torch.from_numpy(colours).float() / 255.0  # (1, 3)
+
+    def copy_colours(**kw):  # the colour drawn for each image's copy (its shading is 1: a flat square)
+        torch.manual_seed(0)
+        out = paste_static_objects(x, *chw, labels, objects.compact(), p=1.0, scale=(1.0, 1.0), **kw)
+        changed = (out != x).any(dim=1)  # (256, 64, 64)
+        return torch.stack([out[i, :, changed[i]].mean(dim=1) for i in range(len(x)) if changed[i].any()])
+
+    near = torch.cdist(copy_colours(), red).min()  # any colour: some copies come close to the red cube's
+    kept = torch.cdist(copy_colours(avoid=red, margin=0.5), red)  # (N, 1)
+    assert near < 0.5 <= kept.min()
+    with pytest.raises(ValueError, match="static_paste_margin"):
+        tiny_config(static_paste_margin=-1.0)

@@ -67,8 +67,12 @@ def erase_static_objects(x: Tensor, background: Tensor, fill: Tensor, labels: Te
     return torch.where((where & shown)[:, None], fill[None].to(x.dtype), x)  # (B, 3, H, W)
 
 
+COLOUR_DRAWS = 8  # paste_static_objects: colour candidates a copy, when some colours are to be avoided
+
+
 def paste_static_objects(x: Tensor, background: Tensor, fill: Tensor, labels: Tensor, objects: list[int],
                          p: float, scale: tuple[float, float] = (0.75, 1.5), tolerance: float = 30 / 255,
+                         avoid: Tensor | None = None, margin: float = 0.0,
                          generator: torch.Generator | None = None) -> Tensor:
     """Static-object pasting, the converse of erasing: each object of ``objects`` (labels of ``labels``, (H, W)) is,
     with probability ``p`` in each image of ``x`` (B, 3, H, W, in [0, 1]), copied from ``background`` (3, H, W) to
@@ -78,14 +82,23 @@ def paste_static_objects(x: Tensor, background: Tensor, fill: Tensor, labels: Te
     table, not the robot or the floor; the copy's centre is drawn uniformly among the surface's pixels that the
     image shows (the image equals the still background there), and it is drawn only on such pixels: never over an
     arm or the cube, which differ from the background. So the policy meets things it never saw, anywhere on the
-    table, near the task too, and learns to act the same. Draws from ``generator`` (None: torch's global RNG)."""
+    table, near the task too, and learns to act the same. With ``avoid`` (K, 3) colours in [0, 1] and a
+    ``margin`` > 0, each copy's colour is the first of `COLOUR_DRAWS` uniform draws at least ``margin`` (RGB
+    distance) from every one of them (the farthest if none is): no copy looks like what the task moves.
+    Draws from ``generator`` (None: torch's global RNG)."""
     b, _, h, w = x.shape
     kw = {"generator": generator, "device": x.device}
     shown = ((x - background[None]).abs() <= tolerance).all(dim=1)  # (B, H, W): the background is visible
     out = x.clone()
     pasted = torch.rand(b, len(objects), **kw) < p  # (B, K)
     factors = scale[0] + (scale[1] - scale[0]) * torch.rand(b, len(objects), **kw)  # (B, K)
-    colours = torch.rand(b, len(objects), 3, **kw)  # (B, K, 3)
+    if avoid is not None and len(avoid) and margin > 0:
+        draws = torch.rand(b, len(objects), COLOUR_DRAWS, 3, **kw)  # (B, K, T, 3)
+        far = torch.cdist(draws.flatten(0, 2), avoid.to(draws)).min(dim=1).values.view(draws.shape[:3])  # (B, K, T)
+        pick = torch.where((far >= margin).any(dim=2), (far >= margin).int().argmax(dim=2), far.argmax(dim=2))
+        colours = draws.gather(2, pick[..., None, None].expand(-1, -1, 1, 3))[:, :, 0]  # (B, K, 3)
+    else:
+        colours = torch.rand(b, len(objects), 3, **kw)  # (B, K, 3)
     for j, k in enumerate(objects):
         ys, xs = torch.nonzero(labels == k, as_tuple=True)
         y0, y1, x0, x1 = int(ys.min()), int(ys.max()) + 1, int(xs.min()), int(xs.max()) + 1
@@ -122,9 +135,10 @@ class ImageErasing:
     """The erasing `ACTConfig.image_erasing` / `static_erasing` ask for, of a batch's OBS_IMAGE (B, 3, H, W)."""
 
     def __init__(self, rectangles: int = 0, rectangle_size: tuple[int, int] = (4, 12), static_p: float = 0.0,
-                 static_objects: Any = None, paste_p: float = 0.0, brightness: float = 0.0) -> None:
+                 static_objects: Any = None, paste_p: float = 0.0, brightness: float = 0.0,
+                 paste_margin: float = 0.0) -> None:
         self.rectangles, self.rectangle_size, self.static_p = int(rectangles), tuple(rectangle_size), float(static_p)
-        self.paste_p, self.brightness = float(paste_p), float(brightness)
+        self.paste_p, self.brightness, self.paste_margin = float(paste_p), float(brightness), float(paste_margin)
         self.static_count, self.static_labels = 0, None
         if static_objects is not None:
             def chw(img):  # (H, W, 3) uint8 -> (3, H, W) in [0, 1]
@@ -133,7 +147,8 @@ class ImageErasing:
             self.static_background, self.static_fill = chw(static_objects.background), chw(static_objects.fill)
             self.static_labels = torch.as_tensor(static_objects.labels).long()  # (H, W)
             self.static_count = int(static_objects.count)
-            self.compact_objects = static_objects.compact()  # what pasting copies
+            self.compact_objects = static_objects.compact()  # what pasting copies ...
+            self.placed_colours = torch.as_tensor(static_objects.placed).float() / 255.0  # ... not in these colours
 
     @classmethod
     def for_policy(cls, config: Any, static_objects: Any = None) -> ImageErasing | None:
@@ -148,7 +163,8 @@ class ImageErasing:
             raise ValueError(f"static objects found at {static_objects.labels.shape} but the policy's images are "
                              f"{tuple(config.image_size)}")
         return cls(image_erasing, config.image_erasing_size, static_p,
-                   static_objects if static_p or paste_p else None, paste_p, brightness)
+                   static_objects if static_p or paste_p else None, paste_p, brightness,
+                   getattr(config, "static_paste_margin", 0.0))
 
     def __call__(self, batch: Mapping[str, Tensor], policy: Any = None) -> dict[str, Tensor]:
         """A copy of ``batch`` whose OBS_IMAGE is the erased image, float in [0, 1]. With a ``policy`` that takes
@@ -169,7 +185,8 @@ class ImageErasing:
                                      self.static_labels.to(dev), self.static_count, self.static_p)
         if self.paste_p:  # after the erasing: an object may go from its place and appear at another
             x = paste_static_objects(x, self.static_background.to(dev), self.static_fill.to(dev),
-                                     self.static_labels.to(dev), self.compact_objects, self.paste_p)
+                                     self.static_labels.to(dev), self.compact_objects, self.paste_p,
+                                     avoid=self.placed_colours.to(dev), margin=self.paste_margin)
         if self.brightness:
             x = jitter_brightness(x, self.brightness)
         return {**batch, OBS_IMAGE: x}

@@ -23,7 +23,7 @@ numpy and scipy only: no torch, no simulator.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy import ndimage
@@ -34,6 +34,8 @@ CONTRAST = 40  # levels (of 255) in some channel between an object's pixel and t
 MIN_PIXELS = 4  # varying_cells: pixels of a cell that must differ in one frame (a 2 x 2 patch, not a stray pixel)
 COMPACT_SIDE = 3  # a compact object (a thing on the table, not an edge of the robot): at least 3 pixels each way ...
 COMPACT_FILL = 0.8  # ... filling at least 80% of its bounding box
+PLACED_LEVELS = 4  # placed_colours: the colours of what resets place, quantized to 4 levels a channel ...
+PLACED_SHARE = 0.1  # ... each kept if it holds 10% of those pixels
 
 
 @dataclass(frozen=True)
@@ -45,6 +47,9 @@ class StaticObjects:
     fill: np.ndarray
     labels: np.ndarray
     count: int
+    # (K, 3) uint8: the colours of what each episode's reset places anew (`placed_colours`: the target cube here),
+    # which static-object pasting can keep its copies away from; empty when not found.
+    placed: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
 
     def sizes(self) -> list[int]:
         """Pixels of each object, in label order."""
@@ -70,7 +75,9 @@ def find_static_objects(demos, episodes: list[int], every: int = FRAME_EVERY, wi
     if not episodes:
         raise ValueError("find_static_objects needs at least one episode")
     frames = np.stack([demos.frame(e, t) for e in episodes for t in range(0, len(demos.qpos[e]), every)])
-    return static_objects_of(frames, window=window, contrast=contrast)
+    objects = static_objects_of(frames, window=window, contrast=contrast)
+    first = np.stack([demos.frame(e, 0) for e in episodes])  # (E, H, W, 3): each reset's scene
+    return replace(objects, placed=placed_colours(first, contrast=contrast)) if len(episodes) > 1 else objects
 
 
 def static_objects_of(frames: np.ndarray, window: int = WINDOW, contrast: float = CONTRAST) -> StaticObjects:
@@ -102,6 +109,25 @@ def varying_cells(frames: np.ndarray, grid: tuple[int, int], contrast: float = C
     differs = (np.abs(frames.astype(np.float32) - median) > contrast).any(axis=-1)  # (N, H, W)
     per_cell = differs.reshape(n, rows, h // rows, cols, w // cols).sum(axis=(2, 4))  # (N, R, C)
     return (per_cell >= min_pixels).any(axis=0)
+
+
+def placed_colours(first_frames: np.ndarray, contrast: float = CONTRAST, levels: int = PLACED_LEVELS,
+                   share: float = PLACED_SHARE) -> np.ndarray:
+    """(K, 3) uint8: the colours of what the episodes' resets place anew, from their first frames (N, H, W, 3)
+    uint8: the pixels that differ from the frames' per-pixel median by more than `contrast` levels in some
+    channel (the target cube here; the arms start where they always do), their colours quantized to `levels` a
+    channel, and the mean colour of each quantized colour that holds at least `share` of those pixels."""
+    frames = np.asarray(first_frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+        raise ValueError(f"frames must be (N, H, W, 3) uint8; got {frames.shape} {frames.dtype}")
+    median = np.median(frames, axis=0)  # (H, W, 3)
+    pixels = frames[(np.abs(frames.astype(np.float32) - median) > contrast).any(axis=-1)]  # (P, 3)
+    if len(pixels) == 0:
+        return np.zeros((0, 3), np.uint8)
+    bins = (pixels.astype(np.int64) * levels // 256) @ np.array([levels * levels, levels, 1])  # (P,)
+    kept = [b for b, n in zip(*np.unique(bins, return_counts=True)) if n >= share * len(pixels)]
+    return np.stack([pixels[bins == b].mean(axis=0).round() for b in kept]).astype(np.uint8) if kept else \
+        np.zeros((0, 3), np.uint8)
 
 
 def demonstration_cells(demos, episodes: list[int], grid: tuple[int, int], every: int = FRAME_EVERY) -> np.ndarray:

@@ -21,8 +21,9 @@ from causal_act.training.resume import differences
 # Config fields a fine-tuning may change: how it is optimized and regularized (Causal-ACT's: which training graphs
 # it draws, at which granularity: a graph's granularity changes no weight's shape), not what the network is.
 TRAINING_FIELDS = ("lr", "lr_backbone", "weight_decay", "betas", "batch_size", "dropout", "kl_weight",
-                   "image_erasing", "image_erasing_size", "static_erasing", "static_paste", "brightness_jitter",
-                   "graph_granularity", "graph_sampling", "graph_p", "graph_p_max", "graph_anchor", "graph_anchor_mode")
+                   "image_erasing", "image_erasing_size", "static_erasing", "static_paste", "static_paste_margin",
+                   "brightness_jitter", "graph_granularity", "graph_sampling", "graph_p", "graph_p_max",
+                   "graph_anchor", "graph_anchor_mode")
 NORMALIZATION_TOLERANCE = 1e-6
 
 

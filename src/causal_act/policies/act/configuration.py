@@ -103,6 +103,9 @@ class ACTConfig:
             image, to a place, size and colour drawn at random, where the image shows the still background (never
             over the arms or the cube; `data.erasing.paste_static_objects`), so that things appearing anywhere,
             near the task too, are no reason to act otherwise (0: never). Train mode only.
+        static_paste_margin: with static_paste, each copy's colour is kept at least this RGB distance (colours in
+            [0, 1]) from the colours of what the demonstrations' resets place anew (the target cube:
+            `data.static_objects.placed_colours`), so no copy looks like it (0: any colour).
         brightness_jitter: each training image multiplied by a factor drawn from [1 - a, 1 + a], after the
             erasing and pasting (`data.erasing.jitter_brightness`): a dimmer or brighter light is no reason to act
             otherwise (0: never). Train mode only.
@@ -151,6 +154,7 @@ class ACTConfig:
     image_erasing_size: tuple[int, int] = field(default=(4, 12))
     static_erasing: float = 0.0
     static_paste: float = 0.0
+    static_paste_margin: float = 0.0
     brightness_jitter: float = 0.0
 
     def __post_init__(self) -> None:
@@ -228,6 +232,9 @@ class ACTConfig:
             raise ValueError(f"ACTConfig.static_erasing must be a probability in [0, 1]; got {self.static_erasing!r}")
         if not _is_number(self.static_paste) or not 0.0 <= self.static_paste <= 1.0:
             raise ValueError(f"ACTConfig.static_paste must be a probability in [0, 1]; got {self.static_paste!r}")
+        if not _is_number(self.static_paste_margin) or not 0.0 <= self.static_paste_margin <= math.sqrt(3):
+            raise ValueError("ACTConfig.static_paste_margin must be an RGB distance in [0, sqrt(3)]; got "
+                             f"{self.static_paste_margin!r}")
         if not _is_number(self.brightness_jitter) or not 0.0 <= self.brightness_jitter < 1.0:
             raise ValueError(f"ACTConfig.brightness_jitter must be in [0, 1); got {self.brightness_jitter!r}")
 
