@@ -732,7 +732,10 @@ def test_the_headline_rows_run_first_and_the_tables_keep_the_papers_order(tmp_pa
         *(f"Causal-ACT, adapted to random graph {i} ({d}) + erasing" for d in ("at g*'s density", "at 0.5")
           for i in range(3)),
         "Causal-ACT, demonstration graph + erasing",
-        "Causal-ACT, a 48-episode search + erasing"]  # the paper's, extras (issues 44-45's suite rows last)
+        "Causal-ACT, a 48-episode search + erasing",
+        "Causal-ACT from ACT, demonstration graph + erasing + pasting",
+        "Causal-ACT from ACT, demonstration graph + erasing + pasting + brightness",
+    ]  # the paper's, extras (issues 44-45's suite rows last)
 
 
 def test_the_masking_only_row_is_an_extra_on_seed_0_outside_the_papers_tables(tmp_path, fake_stages):
