@@ -9,6 +9,7 @@ import importlib.util
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from causal_act.cli.main import main
@@ -16,7 +17,7 @@ from causal_act.data.record import RecordConfig, record_dataset
 from causal_act.evaluation import model_card
 from causal_act.seeds import SEED_RANGES
 from causal_act.study import stages as S
-from causal_act.study.methods import RECOMMENDED
+from causal_act.study.methods import RECOMMENDED, Recipe
 from causal_act.study.plan import plan_stages
 from causal_act.study.robust import DONE, RELEASE_STAGE, TO_RUN, RobustConfig, plan_robust, stage_status
 from causal_act.study.stage import LOCATION_KEYS
@@ -24,7 +25,8 @@ from causal_act.study.stage import LOCATION_KEYS
 ROOT = Path(__file__).resolve().parents[1]
 SIZE = "120x160"  # the cpu preset's images, rendered at that size (the study renders 480 x 640 and downsamples)
 TINY_RUN = ["--steps", "4", "--search-iterations", "1", "--card-episodes", "1", "--threads", "1", "--no-timing"]
-STAGES = ["train-act_s0", "train-causal_ft3k_s0", "search-causal_wide_s0", "train-causal_se_s0", RELEASE_STAGE]
+STAGES = ["train-act_s0", "graph-causal_dp_s0", "train-causal_dp_s0", RELEASE_STAGE]  # the recommended row, `dp`
+SEARCHED = ["train-act_s0", "train-causal_ft3k_s0", "search-causal_wide_s0", "train-causal_se_s0", RELEASE_STAGE]
 
 
 @pytest.fixture(scope="module")
@@ -46,13 +48,20 @@ def test_robust_makes_a_policy_with_its_graph_and_card_resumes_and_refuses_other
     out = tmp_path / "robust_cpu"
     assert robust(demos, out) == 0
     printed = capsys.readouterr().out
-    assert "5 of 5 stages to run" in printed and "x ACT's training alone" in printed
+    n = len(STAGES)
+    assert f"{n} of {n} stages to run" in printed and "x ACT's training alone" in printed
     for i, name in enumerate(STAGES, 1):  # a line before each stage, with the time left in all
-        assert f"[{i}/5] {name}: " in printed and "left in all" in printed
+        assert f"[{i}/{n}] {name}: " in printed and "left in all" in printed
     policy = out / "policy"
-    for name in ("config.json", "model.safetensors", "graph_best.npy", "graph_best.json", "search_summary.json",
-                 "README.md", "rates.json"):
+    for name in ("config.json", "model.safetensors", "graph_best.npy", "graph_best.json", "README.md", "rates.json"):
         assert (policy / name).is_file(), name
+    # Its graph is the one it was fine-tuned under: the demonstrations' cells, made with no rollout.
+    graph_stage = json.loads((out / "stages" / "graph-causal_dp_s0.json").read_text())
+    assert np.array_equal(np.load(policy / "graph_best.npy"), np.load(graph_stage["result"]["graph"]))
+    assert not (policy / "search_summary.json").exists()
+    # ... the graph `causal-act graph` reads from the same demonstrations, by hand.
+    assert main(["graph", "--data", str(demos), "--out", str(tmp_path / "demo.npy")]) == 0
+    assert np.array_equal(np.load(tmp_path / "demo.npy"), np.load(policy / "graph_best.npy"))
     # The card: measured under g* on development seeds of the training scene only, never on the test scene.
     rates = json.loads((policy / "rates.json").read_text())["evaluations"]
     assert [(r["scene"], r["first_seed"], r["episodes"]) for r in rates] == [("distractors", SEED_RANGES["dev"][0],
@@ -76,12 +85,11 @@ def test_robust_makes_a_policy_with_its_graph_and_card_resumes_and_refuses_other
                  "--workers", "1", "--videos", "0"]) == 0
 
     # Rerun: nothing runs again.
-    monkeypatch.setitem(S.EXECUTORS, "train", _must_not_run)
-    monkeypatch.setitem(S.EXECUTORS, "search", _must_not_run)
-    monkeypatch.setitem(S.EXECUTORS, "release", _must_not_run)
+    for kind in ("train", "graph", "search", "release"):
+        monkeypatch.setitem(S.EXECUTORS, kind, _must_not_run)
     capsys.readouterr()
     assert robust(demos, out) == 0
-    assert "0 of 5 stages to run" in capsys.readouterr().out
+    assert f"0 of {n} stages to run" in capsys.readouterr().out
 
     # Other settings in the same OUT are refused, naming the difference.
     for option, value in (("--seed", "1"), ("--card-episodes", "2")):
@@ -90,20 +98,20 @@ def test_robust_makes_a_policy_with_its_graph_and_card_resumes_and_refuses_other
         err = capsys.readouterr().err
         assert f"{option}" in err and "other settings" in err, err
 
-    # As if killed in stage 4: its result missing, its run folder (RUN/last) there; the card made before is stale.
+    # As if killed in stage 3: its result missing, its run folder (RUN/last) there; the card made before is stale.
     monkeypatch.undo()
-    (out / "stages" / "train-causal_se_s0.json").unlink()
+    (out / "stages" / "train-causal_dp_s0.json").unlink()
     cfg = RobustConfig(data=demos, out=out, steps=4, search_iterations=1, card_episodes=1, threads=1)
     status = stage_status(plan_robust(cfg))
-    assert [status[n] for n in STAGES[:3]] == [DONE] * 3 and status[STAGES[3]] == TO_RUN
+    assert [status[s] for s in STAGES[:2]] == [DONE] * 2 and status[STAGES[2]] == TO_RUN
     assert status[RELEASE_STAGE] != DONE
     ran = []
-    for kind in ("train", "search", "release"):
-        monkeypatch.setitem(S.EXECUTORS, kind, _recording(S.EXECUTORS[kind], ran))
+    for kind in ("train", "graph", "search", "release"):
+        monkeypatch.setitem(S.EXECUTORS, kind, _recording(kind, S.EXECUTORS[kind], ran))
     assert robust(demos, out) == 0
     assert ran == ["train", "release"]
-    record = json.loads((out / "stages" / "train-causal_se_s0.json").read_text())
-    assert record["result"]["resumed"] is True  # from OUT/runs/causal_se_s0/last
+    record = json.loads((out / "stages" / "train-causal_dp_s0.json").read_text())
+    assert record["result"]["resumed"] is True  # from OUT/runs/causal_dp_s0/last
 
 
 def test_the_dry_run_estimates_every_stage_from_the_timed_steps_and_writes_nothing(demos, tmp_path, capsys,
@@ -118,7 +126,8 @@ def test_the_dry_run_estimates_every_stage_from_the_timed_steps_and_writes_nothi
     lines = {line.split()[0]: line for line in printed.splitlines() if line.split() and line.split()[0] in STAGES}
     assert list(lines) == STAGES and all(line.endswith("to run") for line in lines.values())
     assert "act 12000 steps" in lines["train-act_s0"]  # the preset's, at the default sizes: the real recipe
-    assert "750 iterations x 4 graphs = 3000 episodes" in lines["search-causal_wide_s0"]
+    assert "causal-act 3000 steps, from act_s0" in lines["train-causal_dp_s0"]  # a quarter of ACT's, from ACT
+    assert "the demonstrations' graph (no rollout)" in lines["graph-causal_dp_s0"]
     assert "timed on this machine now" in printed and "an episode: " in printed and "x ACT's training alone" in printed
     # The trainings by the timed step (x the trainer's overheads), the rollouts by the timed episode.
     assert " 113 min  to run" in lines["train-act_s0"]  # 0.5 s x 12,000 steps x 1.13 (TRAIN_WALL_OVER_STEPS)
@@ -133,15 +142,22 @@ def test_demonstrations_of_another_scene_are_refused(demos, tmp_path, capsys, mo
     assert "demonstrations of scene 'clean'; the recipe trains on 'distractors'" in capsys.readouterr().err
 
 
-def test_its_stages_are_the_studys_for_the_recommended_row(demos, tmp_path):
-    cfg = RobustConfig(data=demos, out=tmp_path / "o")
+@pytest.mark.parametrize("recipe, stages", [(RECOMMENDED, STAGES), (Recipe("se", "issue 27's"), SEARCHED)],
+                         ids=["recommended", "searched"])
+def test_its_stages_are_the_studys_for_the_row_and_its_graph_is_the_one_it_trained_under(demos, tmp_path, recipe,
+                                                                                        stages):
+    """The recommended row (`dp`: no rollout before the card) and a searched one (`se`, the shipped recipe)."""
+    cfg = RobustConfig(data=demos, out=tmp_path / "o", recipe=recipe)
     mine = {s.name: s for s in plan_robust(cfg)}
     study = {s.name: s for s in plan_stages(cfg.study(2))}
-    assert RECOMMENDED.row.alias == "se" and list(mine) == STAGES
-    for name in STAGES[:-1]:
+    assert list(mine) == stages
+    for name in stages[:-1]:
         what = {k: v for k, v in mine[name].params.items() if k not in LOCATION_KEYS}
         assert what == {k: v for k, v in study[name].params.items() if k not in LOCATION_KEYS}, name
         assert mine[name].params.get("data", str(demos)) == str(demos)
+    trained_under = mine[stages[-2]].params["anchor_graph"]
+    assert mine[RELEASE_STAGE].params["graph_file"] == trained_under == mine[stages[-3]].params["graph"]
+    assert bool(mine[RELEASE_STAGE].params["search_dir"]) == (recipe.method == "se")
 
 
 def test_the_release_bench_writes_its_card_with_the_packages_code():
@@ -155,9 +171,8 @@ def _must_not_run(*args, **kwargs):
     raise AssertionError("a finished stage ran again")
 
 
-def _recording(run, ran: list):
-    def wrapped(p, threads, progress=False):
-        kind = "release" if "graph_file" in p and "label" in p else "search" if "search_dir" in p else "train"
+def _recording(kind: str, run, ran: list):
+    def wrapped(p, threads, **progress):
         ran.append(kind)
-        return run(p, threads, progress=progress)
+        return run(p, threads, **progress)
     return wrapped

@@ -1,10 +1,12 @@
-"""``causal-act search``: the targeted-intervention search for a Causal-ACT checkpoint's graph."""
+"""``causal-act search``: the targeted-intervention search for a Causal-ACT checkpoint's graph; ``causal-act
+graph``: a graph read from the demonstrations alone, with no rollout (the recommended recipe's)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 from causal_act.cli.options import NON_NEGATIVE, OUT_FILE, OUT_FOLDER, POSITIVE
+from causal_act.presets import PRESET_NAMES, presets_help
 from causal_act.utils.cpu_share import allowed_workers
 
 
@@ -56,6 +58,15 @@ def add_subcommands(sub) -> None:
     p.add_argument("--why", default="unspecified", help="why the clean (OOD test) scene is used (logged)")
     p.set_defaults(func=cmd_search)
 
+    p = sub.add_parser("graph", help="the demonstrations' graph: the image cells where their frames change (no "
+                                     "rollout; `train --graph-anchor G.npy`, `eval --graph G.npy`)")
+    p.add_argument("--data", type=Path, required=True, help="demonstrations of the training scene")
+    p.add_argument("--out", type=OUT_FILE, required=True, help="the graph, G.npy (with its G.json sidecar)")
+    p.add_argument("--preset", default="cpu", choices=PRESET_NAMES, help=presets_help())
+    p.add_argument("--granularity", default="token",
+                   help="the policy's graph granularity: token (one bit a cell, the recipe's) or grid:RxC")
+    p.set_defaults(func=cmd_graph)
+
 
 def cmd_search(args) -> int:
     from causal_act.policies.loaded import load_policy
@@ -84,4 +95,16 @@ def cmd_search(args) -> int:
         added = [tuple(cell) for cell in d["varying_cells"] if tuple(cell) not in rule_kept]
         print(f"{s['settings']['rule']} keeps {len(rule_kept)} cells; what varies at reset adds {len(added)}: {added}")
     print(f"wrote {s['best_graph']} and {Path(s['files']['trace']).parent}/ (trace, summary, pictures)")
+    return 0
+
+
+def cmd_graph(args) -> int:
+    """The cells where the training episodes' frames change (the arms' band, the cube's square), as the study's
+    graph stage makes it for an image-site policy of ``--preset`` (`study.stages.run_graph_stage`)."""
+    from causal_act.study.stages import run_graph_stage
+
+    made = run_graph_stage({"anchor": "demo", "policy": "causal-act", "preset": args.preset, "data": str(args.data),
+                            "overrides": {"graph_site": "image", "graph_granularity": args.granularity},
+                            "graph": str(args.out)}, threads=1)
+    print(f"{args.out}: the demonstrations' graph, {made['kept']} of {made['cells']} cells kept")
     return 0

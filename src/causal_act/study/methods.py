@@ -49,6 +49,10 @@ BUDGET_SEARCH: tuple[tuple[str, object], ...] = (
 # random places, sizes and colours (0.5); and the same with the training images' brightness jittered (+-50%).
 PASTE_OVERRIDES: tuple[tuple[str, object], ...] = (*STATIC_ERASING_OVERRIDES, ("static_paste", 0.5))
 PASTE_BRIGHTNESS_OVERRIDES: tuple[tuple[str, object], ...] = (*PASTE_OVERRIDES, ("brightness_jitter", 0.5))
+# F + margin (docs/journal/issue45.md): every compact object pasted, its copies' colours kept 0.5 away from what
+# the resets place (the cube's), brightness jittered.
+PASTE_MARGIN_OVERRIDES: tuple[tuple[str, object], ...] = (*STATIC_ERASING_OVERRIDES, ("static_paste", 1.0),
+                                                          ("static_paste_margin", 0.5), ("brightness_jitter", 0.5))
 
 
 @dataclass(frozen=True)
@@ -127,6 +131,8 @@ MODELS: dict[str, ModelSpec] = {
                            steps_fraction=0.25, anchor="demo"),
     "causal_dpb": ModelSpec("causal_dpb", "causal-act", ID_SCENE, overrides=PASTE_BRIGHTNESS_OVERRIDES,
                             init_from="act", steps_fraction=0.25, anchor="demo"),
+    "causal_dpbm": ModelSpec("causal_dpbm", "causal-act", ID_SCENE, overrides=PASTE_MARGIN_OVERRIDES,
+                             init_from="act", steps_fraction=0.25, anchor="demo"),
 }
 METHODS: tuple[MethodSpec, ...] = (  # the paper's rows, in its table order
     MethodSpec("ACT", "act", "act"),
@@ -187,12 +193,15 @@ EXTRA_METHODS: tuple[MethodSpec, ...] = (
                compare_to=("Causal-ACT, static objects erased (searched graph)",)),
     MethodSpec("Causal-ACT from ACT, demonstration graph + erasing + pasting + brightness", "dpb", "causal_dpb",
                graph="best", compare_to=("Causal-ACT, static objects erased (searched graph)",)),
+    MethodSpec("Causal-ACT from ACT, demonstration graph + erasing + every object pasted away from the cube's "
+               "colours + brightness", "dpbm", "causal_dpbm", graph="best",
+               compare_to=("Causal-ACT, static objects erased (searched graph)",)),
 )
 # The rows `reproduce --suite` runs by default: ACT, the shipped configuration and its attribution rows; each on
 # the ID scene, `clean` and every shift of the suite's final split (suite.json, suite.md).
 SUITE_ROWS = ("act", "act_se", "gstar", "se",
               *(f"rnd{tag}_{i}" for tag in ATTRIBUTION_DENSITIES for i in range(ATTRIBUTION_GRAPHS)), "demo", "s48",
-              "dp", "dpb")
+              "dp", "dpb", "dpbm")
 # Rows pooled in the suite's table: the random graphs of one density, ATTRIBUTION_GRAPHS a seed.
 SUITE_GROUPS = {f"Causal-ACT, random graphs {DENSITY_LABELS[tag]} + erasing ({ATTRIBUTION_GRAPHS} a seed)":
                 tuple(f"rnd{tag}_{i}" for i in range(ATTRIBUTION_GRAPHS)) for tag in ATTRIBUTION_DENSITIES}
@@ -203,7 +212,7 @@ ALL_METHODS = METHODS + EXTRA_METHODS
 # random graph of each density), so that a session cut short leaves whole rows.
 RUN_ORDER = ("act", "causal", "random", "full", "dr0", "drinf", "dr6", "dr3", "mask", "img", "random_img", "full_img",
              "ft", "random_ft", "full_ft", "anc", "random_anc", "full_anc", "se", "full_se", "act_se", "dpb", "dp",
-             "s48", "demo", "rnd50_0", "gstar", "rndgs_0", "rnd50_1", "rnd50_2", "rndgs_1", "rndgs_2")
+             "dpbm", "s48", "demo", "rnd50_0", "gstar", "rndgs_0", "rnd50_1", "rnd50_2", "rndgs_1", "rndgs_2")
 TABLE1_METHODS = ("ACT", "Causal-ACT")
 METHOD_NAMES = tuple(m.name for m in METHODS)
 EXTRA_METHOD_NAMES = tuple(m.name for m in EXTRA_METHODS)
@@ -253,11 +262,13 @@ class Recipe:
         return MODELS[self.row.model]
 
 
-# Issue 27's round-10 configuration, the shipped models/causal-act-cpu (docs/causal_act.md, "The image-site
-# configuration"): ACT; stage 1 on random image-site graphs from it (a quarter of the steps); the wide paired search
-# (3,000 episodes at the default 50 iterations, lcb:1.5); stage 3 on g* with static objects erased (a quarter more).
-RECOMMENDED = Recipe("se", "ACT, then Causal-ACT fine-tuned from it on random image-site graphs, its graph searched "
-                           "(3,000 paired episodes, lcb:1.5), then fine-tuned on g* with static objects erased")
+# Issue 45's development choice (docs/journal/issue45.md, rules fixed before the results): ACT, then one fine-tune
+# from it (a quarter of its steps) under the demonstration graph (the cells where the demonstrations' frames change;
+# no rollout, no search), the static objects erased and pasted at random places. On the development split it beat
+# issue 27's configuration (`se`, the shipped models/causal-act-cpu) on the worst clutter shift at about 1.25x
+# ACT's training instead of 1.8x; the study's suite rows report both on the final split.
+RECOMMENDED = Recipe("dp", "ACT, then Causal-ACT fine-tuned once from it under the demonstrations' graph (the "
+                           "image cells where their frames change; no search) with static objects erased and pasted")
 
 
 CONFIGURATIONS: tuple[Configuration, ...] = tuple(

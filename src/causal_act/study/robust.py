@@ -1,7 +1,8 @@
 """`causal-act robust`: from demonstrations to a robust policy in one resumable command.
 
 The recipe is the study's recommended row (`methods.RECOMMENDED`): its model's stages exactly as the study plans
-them for one training seed (`plan.plan_stages`: ACT, stage 1 fine-tuned from it, the wide search, stage 3 on g*),
+them for one training seed (`plan.plan_stages`; for the row `dp`: ACT, the demonstrations' graph, one fine-tune
+from ACT under it; for `se`: ACT, stage 1 fine-tuned from it, the wide search, stage 3 on g*),
 trained on the user's demonstrations instead of a recording stage, then a ``release`` stage (`stages.EXECUTORS`)
 that makes OUT/policy, a normal checkpoint folder with its graph and model card, evaluated on development seeds
 of the training scene. OUT holds what the study's WORK and OUT would: runs/, search/, graphs/, stages/ (a stage's
@@ -38,7 +39,7 @@ CARD_EVAL_DIR = "card_eval"
 DEFAULT_CARD_EPISODES = 100
 RELEASE_STAGE = "release-policy"
 # A stage's estimate is scaled by what the finished stages of its group took against theirs.
-GROUPS = {"train": "train", "search": "rollouts", "release": "rollouts"}
+GROUPS = {"train": "train", "graph": "graph", "search": "rollouts", "release": "rollouts"}
 MADE_IN = {"train": "run", "search": "search_dir"}  # the folder a stage makes
 OPTION = {"data": "--data", "preset": "--preset", "seed": "--seed", "steps": "--steps",
           "search_iterations": "--search-iterations", "card_episodes": "--card-episodes", "episodes": "--data",
@@ -146,20 +147,29 @@ def plan_robust(cfg: RobustConfig, episodes: int | None = None) -> list[Stage]:
         s = replace(s, params=params, deps=tuple(d for d in s.deps if d in needed))
         stages.append(replace(s, cost_s=rollout_cost(s, EPISODE_SECONDS[cfg.preset], cfg.workers()))
                       if s.kind == "search" else s)
-    search = next(s for s in stages if s.name == f"search-{model_name(search_model(model.key), cfg.seed)}")
+    graph = graph_stage(stages, cfg.recipe, cfg.seed)
     first = SEED_RANGES["dev"][0]
     policy = cfg.out / POLICY_DIR
     release = {"model": model_name(model.key, cfg.seed), "run": by_name[target].params["run"],
-               "graph_file": search.params["graph"], "search_dir": search.params["search_dir"], "out": str(policy),
+               "graph_file": graph.params["graph"], "search_dir": graph.params.get("search_dir"), "out": str(policy),
                "scene": model.scene, "seeds": [first, first + cfg.card_episodes - 1],
                "label": "development, training scene", "eval_dir": str(cfg.out / CARD_EVAL_DIR),
                "ood_log": str(cfg.out / OOD_LOG_FILE),
                "notes": [f"made by `{shlex.join(cfg.command())}`: {cfg.recipe.summary} (the study's row "
-                         f"{row.name!r}, docs/causal_act.md); SOURCE is its stage 1"]}
-    card = Stage(RELEASE_STAGE, "release", release, deps=(target, search.name),
+                         f"{row.name!r}, docs/causal_act.md); SOURCE is the model it was fine-tuned from"]}
+    card = Stage(RELEASE_STAGE, "release", release, deps=(target, graph.name),
                  outputs=tuple(str(policy / f) for f in ("model.safetensors", "graph_best.npy", "README.md")),
                  result=str(cfg.out / STAGES_DIR / f"{RELEASE_STAGE}.json"))
     return stages + [replace(card, cost_s=rollout_cost(card, EPISODE_SECONDS[cfg.preset], cfg.workers()))]
+
+
+def graph_stage(stages: list[Stage], recipe: Recipe, seed: int) -> Stage:
+    """The stage that makes the graph the recipe's model runs under: its fixed graph's (`ModelSpec.anchor`, e.g.
+    the demonstrations') or the search whose g* it was adapted to (or that searched the model itself)."""
+    model = recipe.model
+    name = (f"graph-{model_name(model.key, seed)}" if model.anchor is not None
+            else f"search-{model_name(search_model(model.key), seed)}")
+    return next(s for s in stages if s.name == name)
 
 
 def rollout_episodes(stage: Stage) -> tuple[int, int]:
@@ -214,8 +224,10 @@ def describe(stage: Stage, train_steps: int) -> str:
     p = stage.params
     if stage.kind == "train":
         source = f", from {Path(p['init_from']).parent.name}" if p.get("init_from") else ""
-        anchor = ", on g*" if p.get("anchor_graph") else ""
+        anchor = f", on {Path(p['anchor_graph']).stem}" if p.get("anchor_graph") else ""
         return f"{p['policy']} {p['steps'] or train_steps} steps{source}{anchor}"
+    if stage.kind == "graph":
+        return "the demonstrations' graph (no rollout)" if p["anchor"] == "demo" else f"graph {p['anchor']}"
     if stage.kind == "search":
         per = (p.get("search_options") or {}).get("graphs_per_iteration", 1)
         return f"{p['iterations']} iterations x {per} graphs = {p['iterations'] * per} episodes"

@@ -58,12 +58,15 @@ def execute_stage(stage: dict, threads: int, env: dict[str, str], progress: bool
     """Run one stage (in a worker process or here); returns its result with wall time. ``progress``: the
     stage's own progress bar (trainings, searches, the release's evaluation)."""
     os.environ.update(env)
-    from causal_act.study.stages import EXECUTORS  # in the stage's own process: it imports what it runs
+    from causal_act.study.stages import EXECUTORS, WITH_PROGRESS  # in the stage's own process: it imports what it runs
 
     start = time.perf_counter()
     started = _now()
     run = EXECUTORS[stage["kind"]]
-    result = run(stage["params"], threads, progress=True) if progress else run(stage["params"], threads)
+    if progress and stage["kind"] in WITH_PROGRESS:
+        result = run(stage["params"], threads, progress=True)
+    else:
+        result = run(stage["params"], threads)
     return {"stage": stage["name"], "kind": stage["kind"], "params": stage["params"], "result": result,
             "wall_seconds": round(time.perf_counter() - start, 2), "started": started, "finished": _now(),
             "threads": threads, "env": env}

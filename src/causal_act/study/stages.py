@@ -165,8 +165,8 @@ def run_suite_stage(p: dict, threads: int) -> dict:
 
 
 def run_release_stage(p: dict, threads: int, progress: bool = False) -> dict:
-    """A trained model as a normal checkpoint folder (`causal-act robust`'s OUT/policy): RUN/best's files, the
-    searched g* as graph_best.npy with its sidecar, the search's summary and pictures; evaluated under g* on
+    """A trained model as a normal checkpoint folder (`causal-act robust`'s OUT/policy): RUN/best's files, its
+    graph as graph_best.npy with its sidecar (a searched g* with the search's summary and pictures); evaluated under it on
     development seeds of the training scene (never a test scene; the evaluation resumes), with its model card
     (README.md, named after the folder OUT/policy is in) and rates.json (`evaluation.model_card`)."""
     from causal_act.evaluation.model_card import README_FILE, model_card, write_rates
@@ -177,7 +177,7 @@ def run_release_stage(p: dict, threads: int, progress: bool = False) -> dict:
     for name in ("config.json", MODEL_FILE):
         _copy_file(run / "best" / name, dest / name)
     _copy_graph(Path(p["graph_file"]), dest / BEST_GRAPH_FILE)
-    for name in (SUMMARY_FILE, FIT_FILE, VIEW_FILE):
+    for name in (SUMMARY_FILE, FIT_FILE, VIEW_FILE) if p.get("search_dir") else ():  # a searched graph's
         if (Path(p["search_dir"]) / name).is_file():
             _copy_file(Path(p["search_dir"]) / name, dest / name)
     policy = load_policy(dest)
@@ -199,6 +199,7 @@ EXECUTORS: dict[str, Callable[..., dict]] = {  # (params, threads[, progress=...
     "record": run_record, "train": run_train, "search": run_search_stage, "eval": run_eval,
     "tables": run_tables_stage, "graph": run_graph_stage, "suite": run_suite_stage, "release": run_release_stage,
 }
+WITH_PROGRESS = frozenset({"train", "search", "release"})  # the kinds that take progress=True (a bar of their own)
 
 
 def _trained_other_config(run: Path, policy: str, policy_config: dict) -> bool:
