@@ -735,6 +735,8 @@ def test_the_headline_rows_run_first_and_the_tables_keep_the_papers_order(tmp_pa
         "Causal-ACT, a 48-episode search + erasing",
         "Causal-ACT from ACT, demonstration graph + erasing + pasting",
         "Causal-ACT from ACT, demonstration graph + erasing + pasting + brightness",
+        "Causal-ACT from ACT, demonstration graph + erasing + every object pasted away from the cube's colours + "
+        "brightness",
     ]  # the paper's, extras (issues 44-45's suite rows last)
 
 
