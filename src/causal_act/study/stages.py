@@ -166,9 +166,9 @@ def run_suite_stage(p: dict, threads: int) -> dict:
 
 def run_release_stage(p: dict, threads: int, progress: bool = False) -> dict:
     """A trained model as a normal checkpoint folder (`causal-act robust`'s OUT/policy): RUN/best's files, its
-    graph as graph_best.npy with its sidecar (a searched g* with the search's summary and pictures); evaluated under it on
-    development seeds of the training scene (never a test scene; the evaluation resumes), with its model card
-    (README.md, named after the folder OUT/policy is in) and rates.json (`evaluation.model_card`)."""
+    graph as graph_best.npy with its sidecar (a searched g* with the search's summary and pictures); evaluated
+    under it on development seeds of the training scene (never a test scene; the evaluation resumes), with its
+    model card (README.md, named after the folder OUT/policy is in) and rates.json (`evaluation.model_card`)."""
     from causal_act.evaluation.model_card import README_FILE, model_card, write_rates
 
     _set_threads(threads or 1)
