@@ -126,12 +126,23 @@ def test_the_dry_run_estimates_every_stage_from_the_timed_steps_and_writes_nothi
     lines = {line.split()[0]: line for line in printed.splitlines() if line.split() and line.split()[0] in STAGES}
     assert list(lines) == STAGES and all(line.endswith("to run") for line in lines.values())
     assert "act 12000 steps" in lines["train-act_s0"]  # the preset's, at the default sizes: the real recipe
-    assert "causal-act 3000 steps, from act_s0" in lines["train-causal_dp_s0"]  # a quarter of ACT's, from ACT
+    assert "causal-act 3000 steps, from act_s0, on its fixed graph" in lines["train-causal_dp_s0"]  # from ACT
     assert "the demonstrations' graph (no rollout)" in lines["graph-causal_dp_s0"]
     assert "timed on this machine now" in printed and "an episode: " in printed and "x ACT's training alone" in printed
     # The trainings by the timed step (x the trainer's overheads), the rollouts by the timed episode.
     assert " 113 min  to run" in lines["train-act_s0"]  # 0.5 s x 12,000 steps x 1.13 (TRAIN_WALL_OVER_STEPS)
     assert not (out / "robust.json").exists() and not (out / "stages").exists()
+
+
+def test_the_searched_recipe_is_one_option_away(demos, tmp_path, capsys):
+    """`--recipe se`: issue 27's recipe (the shipped models/causal-act-cpu), its search in the plan."""
+    assert main(["robust", "--data", str(demos), "--out", str(tmp_path / "se"), "--recipe", "se", "--dry-run",
+                 "--no-timing"]) == 0
+    printed = capsys.readouterr().out
+    lines = {line.split()[0]: line for line in printed.splitlines() if line.split() and line.split()[0] in SEARCHED}
+    assert list(lines) == SEARCHED
+    assert "750 iterations x 4 graphs = 3000 episodes" in lines["search-causal_wide_s0"]
+    assert "from causal_ft3k_s0, on g*" in lines["train-causal_se_s0"]
 
 
 def test_demonstrations_of_another_scene_are_refused(demos, tmp_path, capsys, monkeypatch):

@@ -9,14 +9,14 @@ from pathlib import Path
 from causal_act.cli.options import NON_NEGATIVE, OUT_FOLDER, POSITIVE
 from causal_act.cli.train import parse_override
 from causal_act.presets import PRESET_NAMES, presets_help
-from causal_act.study.methods import RECOMMENDED
+from causal_act.study.methods import RECIPES, RECOMMENDED
 from causal_act.study.robust import DEFAULT_CARD_EPISODES  # the planner only: torch is not loaded here
 
 
 def add_subcommands(sub) -> None:
     p = sub.add_parser(
         "robust", help="one command from demonstrations to a robust policy: OUT/policy with its graph and model card",
-        description=f"{RECOMMENDED.summary} (the study's recommended row, docs/causal_act.md), "
+        description=f"{RECOMMENDED.summary} (by default: the study's recommended row, docs/causal_act.md), "
                     "and write OUT/policy: a checkpoint folder with graph_best.npy and a model "
                     "card measured on development seeds of the training scene. Rerun the same command to resume: "
                     "finished stages (OUT/stages/*.json) are skipped, a killed training or search continues.",
@@ -26,6 +26,8 @@ def add_subcommands(sub) -> None:
     p.add_argument("--out", type=OUT_FOLDER, required=True, help="everything it makes; OUT/policy the result")
     p.add_argument("--preset", default="cpu", choices=PRESET_NAMES, help=presets_help())
     p.add_argument("--seed", type=NON_NEGATIVE, default=0, help="training seed")
+    p.add_argument("--recipe", default=RECOMMENDED.method, choices=list(RECIPES),
+                   help="the study's row to make: " + "; ".join(f"{k}: {r.summary}" for k, r in RECIPES.items()))
     p.add_argument("--threads", type=POSITIVE, default=None,
                    help="torch threads of a training and rollout workers of a search (default: what the machine "
                         "gives, as `causal-act train` chooses)")
@@ -56,6 +58,6 @@ def cmd_robust(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     cfg = RobustConfig(data=args.data, out=args.out, preset=args.preset, seed=args.seed, steps=args.steps,
                        search_iterations=args.search_iterations, card_episodes=args.card_episodes,
-                       threads=args.threads, overrides=dict(args.overrides))
+                       threads=args.threads, overrides=dict(args.overrides), recipe=RECIPES[args.recipe])
     run_robust(cfg, timing=not args.no_timing, dry_run=args.dry_run)
     return 0

@@ -269,6 +269,13 @@ class Recipe:
 # ACT's training instead of 1.8x; the study's suite rows report both on the final split.
 RECOMMENDED = Recipe("dp", "ACT, then Causal-ACT fine-tuned once from it under the demonstrations' graph (the "
                            "image cells where their frames change; no search) with static objects erased and pasted")
+# `causal-act robust --recipe ROW`: the recommended one, and issue 27's (the shipped models/causal-act-cpu: ACT;
+# stage 1 on random image-site graphs from it; the wide paired search, 3,000 episodes, lcb:1.5; stage 3 on g* with
+# static objects erased).
+RECIPES = {r.method: r for r in (
+    RECOMMENDED,
+    Recipe("se", "ACT, then Causal-ACT fine-tuned from it on random image-site graphs, its graph searched (3,000 "
+                 "paired episodes, lcb:1.5), then fine-tuned on g* with static objects erased (issue 27's)"))}
 
 
 CONFIGURATIONS: tuple[Configuration, ...] = tuple(

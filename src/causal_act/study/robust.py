@@ -43,7 +43,7 @@ GROUPS = {"train": "train", "graph": "graph", "search": "rollouts", "release": "
 MADE_IN = {"train": "run", "search": "search_dir"}  # the folder a stage makes
 OPTION = {"data": "--data", "preset": "--preset", "seed": "--seed", "steps": "--steps",
           "search_iterations": "--search-iterations", "card_episodes": "--card-episodes", "episodes": "--data",
-          "overrides": "--set"}
+          "overrides": "--set", "recipe": "--recipe"}
 
 
 @dataclass(frozen=True)
@@ -87,6 +87,8 @@ class RobustConfig:
                 argv += [OPTION[name], str(getattr(self, name))]
         if self.card_episodes != DEFAULT_CARD_EPISODES:
             argv += ["--card-episodes", str(self.card_episodes)]
+        if self.recipe != RECOMMENDED:
+            argv += ["--recipe", self.recipe.method]
         for key, value in self.overrides.items():
             argv += ["--set", f"{key}={json.dumps(value)}"]
         return argv
@@ -224,7 +226,8 @@ def describe(stage: Stage, train_steps: int) -> str:
     p = stage.params
     if stage.kind == "train":
         source = f", from {Path(p['init_from']).parent.name}" if p.get("init_from") else ""
-        anchor = f", on {Path(p['anchor_graph']).stem}" if p.get("anchor_graph") else ""
+        fixed = p.get("anchor_graph", "").endswith("_anchor.npy")  # a graph stage's (plan.anchor_file), not g*
+        anchor = (", on its fixed graph" if fixed else ", on g*") if p.get("anchor_graph") else ""
         return f"{p['policy']} {p['steps'] or train_steps} steps{source}{anchor}"
     if stage.kind == "graph":
         return "the demonstrations' graph (no rollout)" if p["anchor"] == "demo" else f"graph {p['anchor']}"
