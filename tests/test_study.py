@@ -467,6 +467,17 @@ def test_independent_stages_run_in_parallel_and_after_their_dependencies(tmp_pat
         assert finished.index(f"act_s{seed}") < finished.index(str(cfg.out / "evals" / f"act_s{seed}_ood.json"))
 
 
+def test_one_job_runs_the_plans_first_ready_stage_next_so_a_cut_study_leaves_whole_rows(tmp_path, fake_stages):
+    """Inline (one job): after each stage the next is the plan's first ready one, so a row's evaluations run
+    before the next row's training (before: every training ready at the start ran first)."""
+    cfg = _cfg(tmp_path, methods=("ACT",), train_seeds=(0, 1))
+    report = run_stages(needed_stages(plan_stages(cfg)), pool="inline", threads=1, **QUIET)
+    assert report.ok
+    order = [name for kind, name in fake_stages if kind in ("train", "eval")]
+    first_eval = next(i for i, name in enumerate(order) if "act_s0_" in str(name))
+    assert order[0] == "act_s0" and order.index("act_s1") > first_eval, order
+
+
 def _fake_trainer(note):
     """trainer.train's stand-in: tells ``note`` its config and writes, like the trainer, the best model."""
     def train(cfg, progress=True):

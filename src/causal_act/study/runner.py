@@ -186,10 +186,10 @@ def run_stages(todo: list[Stage], jobs: int = 1, pool: str = "process", gpus: tu
                 del waiting[s.name]
                 log(f"[{_clock()}] start {s.name} (est. {format_duration(s.cost_s)}"
                     f"{'' if gpu is None else f', GPU {gpu}'})")
-                if executor is None:
-                    record, error = _call(s, threads, env)
+                if executor is None:  # one stage at a time: then look again, in the plan's order (RUN_ORDER: a
+                    record, error = _call(s, threads, env)  # row's evaluations before the next row's training)
                     finish(s, record, error)
-                    continue
+                    break
                 running[executor.submit(execute_stage, s.to_dict(), threads, env)] = (s, gpu, time.perf_counter())
             if not running:
                 if waiting and not any(ready(s) for s in waiting.values()):
