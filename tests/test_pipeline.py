@@ -69,6 +69,7 @@ def test_robust_makes_a_policy_with_its_graph_and_card_resumes_and_refuses_other
     card = (policy / "README.md").read_text()
     assert card.startswith("# robust_cpu\n") and "| development, training scene | `distractors` | 1 |" in card
     assert "--graph-anchor graph_best.npy" in card and "made by `causal-act robust" in card
+    assert "the cells where the training demonstrations' frames change" in card and "no search" in card
     assert "`clean` |" not in card and not (out / "ood_log.jsonl").exists()  # nothing looked at a test scene
     # Each stage's result records its estimate beside what it took (the next estimates are scaled by them).
     for name in STAGES:

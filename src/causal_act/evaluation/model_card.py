@@ -89,15 +89,18 @@ def model_card(name: str, run: Path, dest: Path, results: list[tuple[str, dict]]
     lines += [f"- {note}" for note in notes]
     if graph:
         g = json.loads((dest / "graph_best.json").read_text())
-        search = json.loads((dest / "search_summary.json").read_text()) if (dest / "search_summary.json").is_file() \
-            else {}
-        settings, diag = search.get("settings") or {}, search.get("diagnostics") or {}
-        rule = (g.get("meta") or {}).get("rule") or settings.get("rule")
-        lines += [f"- graph: `graph_best.npy` (rule `{rule}`), keeps {g.get('kept_fraction', float('nan')):.1%} of "
-                  f"its bits, from a search in `distractors` (search seeds from 200,000; {diag.get('episodes')} "
-                  f"episodes, {settings.get('graphs_per_iteration')} graphs an iteration, keep probability "
-                  f"{settings.get('keep_probability')}; leave-one-seed-out R^2 "
-                  f"{_number(diag.get('r2_loo'))}); `graph_view.png`, `search_fit.png`"]
+        kept = f"keeps {g.get('kept_fraction', float('nan')):.1%} of its bits"
+        if (dest / "search_summary.json").is_file():
+            search = json.loads((dest / "search_summary.json").read_text())
+            settings, diag = search.get("settings") or {}, search.get("diagnostics") or {}
+            rule = (g.get("meta") or {}).get("rule") or settings.get("rule")
+            lines += [f"- graph: `graph_best.npy` (rule `{rule}`), {kept}, from a search in `distractors` (search "
+                      f"seeds from 200,000; {diag.get('episodes')} episodes, {settings.get('graphs_per_iteration')} "
+                      f"graphs an iteration, keep probability {settings.get('keep_probability')}; leave-one-seed-out "
+                      f"R^2 {_number(diag.get('r2_loo'))}); `graph_view.png`, `search_fit.png`"]
+        else:  # a fixed graph (the demonstrations', a random one): its sidecar says where it came from
+            source = (g.get("meta") or {}).get("source") or "a fixed graph"
+            lines += [f"- graph: `graph_best.npy`, {kept}: {source}; no search"]
     lines += ["", "## Measured rates", "",
               "Transfer rate [95% Wilson interval], touched and lifted rates; one episode per seed.", "",
               "| seeds | scene | episodes | transfer | touched | lifted |", "|---|---|---|---|---|---|"]
