@@ -748,6 +748,8 @@ def test_the_headline_rows_run_first_and_the_tables_keep_the_papers_order(tmp_pa
         "Causal-ACT from ACT, demonstration graph + erasing + pasting + brightness",
         "Causal-ACT from ACT, demonstration graph + erasing + every object pasted away from the cube's colours + "
         "brightness",
+        "Causal-ACT from ACT, demonstration graph + erasing + every object pasted away from the cube's colours + "
+        "brightness, 4,500 steps",
     ]  # the paper's, extras (issues 44-45's suite rows last)
 
 

@@ -133,6 +133,9 @@ MODELS: dict[str, ModelSpec] = {
                             init_from="act", steps_fraction=0.25, anchor="demo"),
     "causal_dpbm": ModelSpec("causal_dpbm", "causal-act", ID_SCENE, overrides=PASTE_MARGIN_OVERRIDES,
                              init_from="act", steps_fraction=0.25, anchor="demo"),
+    # ... trained longer: 4,500 steps instead of 3,000 (issue 45's G, docs/journal/issue45.md)
+    "causal_dpbml": ModelSpec("causal_dpbml", "causal-act", ID_SCENE, overrides=PASTE_MARGIN_OVERRIDES,
+                              init_from="act", steps_fraction=0.375, anchor="demo"),
 }
 METHODS: tuple[MethodSpec, ...] = (  # the paper's rows, in its table order
     MethodSpec("ACT", "act", "act"),
@@ -196,12 +199,15 @@ EXTRA_METHODS: tuple[MethodSpec, ...] = (
     MethodSpec("Causal-ACT from ACT, demonstration graph + erasing + every object pasted away from the cube's "
                "colours + brightness", "dpbm", "causal_dpbm", graph="best",
                compare_to=("Causal-ACT, static objects erased (searched graph)",)),
+    MethodSpec("Causal-ACT from ACT, demonstration graph + erasing + every object pasted away from the cube's "
+               "colours + brightness, 4,500 steps", "dpbml", "causal_dpbml", graph="best",
+               compare_to=("Causal-ACT, static objects erased (searched graph)",)),
 )
 # The rows `reproduce --suite` runs by default: ACT, the shipped configuration and its attribution rows; each on
 # the ID scene, `clean` and every shift of the suite's final split (suite.json, suite.md).
 SUITE_ROWS = ("act", "act_se", "gstar", "se",
               *(f"rnd{tag}_{i}" for tag in ATTRIBUTION_DENSITIES for i in range(ATTRIBUTION_GRAPHS)), "demo", "s48",
-              "dp", "dpb", "dpbm")
+              "dp", "dpb", "dpbm", "dpbml")
 # Rows pooled in the suite's table: the random graphs of one density, ATTRIBUTION_GRAPHS a seed.
 SUITE_GROUPS = {f"Causal-ACT, random graphs {DENSITY_LABELS[tag]} + erasing ({ATTRIBUTION_GRAPHS} a seed)":
                 tuple(f"rnd{tag}_{i}" for i in range(ATTRIBUTION_GRAPHS)) for tag in ATTRIBUTION_DENSITIES}
@@ -212,7 +218,7 @@ ALL_METHODS = METHODS + EXTRA_METHODS
 # random graph of each density), so that a session cut short leaves whole rows.
 RUN_ORDER = ("act", "causal", "random", "full", "dr0", "drinf", "dr6", "dr3", "mask", "img", "random_img", "full_img",
              "ft", "random_ft", "full_ft", "anc", "random_anc", "full_anc", "se", "full_se", "act_se", "dpb", "dp",
-             "dpbm", "s48", "demo", "rnd50_0", "gstar", "rndgs_0", "rnd50_1", "rnd50_2", "rndgs_1", "rndgs_2")
+             "dpbm", "dpbml", "s48", "demo", "rnd50_0", "gstar", "rndgs_0", "rnd50_1", "rnd50_2", "rndgs_1", "rndgs_2")
 TABLE1_METHODS = ("ACT", "Causal-ACT")
 METHOD_NAMES = tuple(m.name for m in METHODS)
 EXTRA_METHOD_NAMES = tuple(m.name for m in EXTRA_METHODS)
