@@ -271,8 +271,8 @@ class Recipe:
 # Issue 45's development choice (docs/journal/issue45.md, rules fixed before the results): ACT, then one fine-tune
 # from it (a quarter of its steps) under the demonstration graph (the cells where the demonstrations' frames change;
 # no rollout, no search), the static objects erased and pasted at random places. On the development split it beat
-# issue 27's configuration (`se`, the shipped models/causal-act-cpu) on the worst clutter shift at about 1.25x
-# ACT's training instead of 1.8x; the study's suite rows report both on the final split.
+# issue 27's configuration (`se`, the shipped models/causal-act-cpu) on the worst clutter shift, at 1.36x ACT's
+# training measured end to end (docs/causal_act.md) instead of an estimated 1.8x; the suite rows report both.
 RECOMMENDED = Recipe("dp", "ACT, then Causal-ACT fine-tuned once from it under the demonstrations' graph (the "
                            "image cells where their frames change; no search) with static objects erased and pasted")
 # `causal-act robust --recipe ROW`: the recommended one, and issue 27's (the shipped models/causal-act-cpu: ACT;
