@@ -726,6 +726,24 @@ def test_static_pasting_copies_the_objects_to_new_places_never_over_the_arms_or_
             tiny_config(static_paste=bad)
 
 
+def test_a_copys_centre_is_drawn_uniformly_among_the_free_pixels_and_only_there():
+    from causal_act.data.erasing import draw_true_index
+
+    mask = torch.zeros(3, 10, dtype=torch.bool)
+    mask[0, [1, 4, 5, 9]] = True  # four free pixels
+    mask[1, 7] = True  # one
+    torch.manual_seed(0)
+    n = 4000
+    u = torch.rand(n, 3)
+    picks = torch.stack([draw_true_index(mask, u[i]) for i in range(n)])  # (n, 3)
+    counts = torch.bincount(picks[:, 0], minlength=10)
+    assert set(torch.nonzero(counts).flatten().tolist()) == {1, 4, 5, 9}  # only the free ones, each of them
+    assert (counts[[1, 4, 5, 9]] - n / 4).abs().max() < 4 * (n * 0.25 * 0.75) ** 0.5  # uniform, within 4 sd
+    assert (picks[:, 1] == 7).all() and (picks[:, 2] == -1).all()  # the only one; none: -1
+    assert draw_true_index(mask, torch.tensor([0.0, 0.0, 0.0])).tolist() == [1, 7, -1]
+    assert draw_true_index(mask, torch.tensor([0.9999, 0.9999, 0.5])).tolist() == [9, 7, -1]
+
+
 def test_brightness_jitter_dims_or_brightens_each_training_image_by_its_own_factor():
     from causal_act.data.erasing import jitter_brightness
 

@@ -19,6 +19,7 @@ trainer):
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -70,10 +71,47 @@ def erase_static_objects(x: Tensor, background: Tensor, fill: Tensor, labels: Te
 COLOUR_DRAWS = 8  # paste_static_objects: colour candidates a copy, when some colours are to be avoided
 
 
+@dataclass(frozen=True)
+class PasteTemplate:
+    """One compact static object as pasting copies it (`paste_templates`): the same for every batch."""
+
+    mask: Tensor  # (h_k, w_k) float, 1 on the object's pixels of its bounding box
+    shading: Tensor  # (h_k, w_k): the background's luminance over the object's mean (1 on average over it)
+    surface: Tensor  # (H, W) bool: the surface it lies on (the background has the colour around the object)
+
+
+def paste_templates(background: Tensor, fill: Tensor, labels: Tensor, objects: list[int],
+                    tolerance: float = 30 / 255) -> list[PasteTemplate]:
+    """What `paste_static_objects` copies of each object of ``objects`` (labels of ``labels``, (H, W)), cut from
+    ``background`` (3, H, W) and ``fill`` (3, H, W); computed once a run (`ImageErasing`), not once a batch."""
+    out = []
+    for k in objects:
+        ys, xs = torch.nonzero(labels == k, as_tuple=True)
+        y0, y1, x0, x1 = int(ys.min()), int(ys.max()) + 1, int(xs.min()), int(xs.max()) + 1
+        mask = (labels[y0:y1, x0:x1] == k).float()  # (h_k, w_k)
+        luma = background[:, y0:y1, x0:x1].mean(dim=0)  # (h_k, w_k)
+        shading = luma / luma[mask > 0].mean().clamp_min(1e-3)  # (h_k, w_k)
+        surface_colour = fill[:, ys, xs].mean(dim=1)  # (3,): what lies around the object
+        surface = ((background - surface_colour[:, None, None]).abs() <= tolerance).all(dim=0)  # (H, W)
+        out.append(PasteTemplate(mask, shading, surface))
+    return out
+
+
+def draw_true_index(mask: Tensor, u: Tensor) -> Tensor:
+    """For each row of ``mask`` (N, M) bool, the index of one of its True entries, the floor(u * count)-th for
+    ``u`` (N,) uniform in [0, 1): drawn uniformly among the row's True entries with one number a row (where
+    `torch.multinomial` draws M); -1 for a row with none."""
+    counts = mask.sum(dim=1)  # (N,)
+    k = (u * counts).long().clamp(max=(counts - 1).clamp(min=0))  # (N,): which True entry, 0-based
+    index = torch.searchsorted(mask.cumsum(dim=1), (k + 1)[:, None]).squeeze(1)  # (N,): the (k + 1)-th True
+    return torch.where(counts > 0, index, -1)
+
+
 def paste_static_objects(x: Tensor, background: Tensor, fill: Tensor, labels: Tensor, objects: list[int],
                          p: float, scale: tuple[float, float] = (0.75, 1.5), tolerance: float = 30 / 255,
                          avoid: Tensor | None = None, margin: float = 0.0,
-                         generator: torch.Generator | None = None) -> Tensor:
+                         generator: torch.Generator | None = None,
+                         templates: list[PasteTemplate] | None = None) -> Tensor:
     """Static-object pasting, the converse of erasing: each object of ``objects`` (labels of ``labels``, (H, W)) is,
     with probability ``p`` in each image of ``x`` (B, 3, H, W, in [0, 1]), copied from ``background`` (3, H, W) to
     another place on the surface it lies on, its size scaled by a factor drawn from ``scale`` and its colour drawn
@@ -85,9 +123,11 @@ def paste_static_objects(x: Tensor, background: Tensor, fill: Tensor, labels: Te
     table, near the task too, and learns to act the same. With ``avoid`` (K, 3) colours in [0, 1] and a
     ``margin`` > 0, each copy's colour is the first of `COLOUR_DRAWS` uniform draws at least ``margin`` (RGB
     distance) from every one of them (the farthest if none is): no copy looks like what the task moves.
+    ``templates``: `paste_templates` of these arguments, when the caller keeps them (computed here otherwise).
     Draws from ``generator`` (None: torch's global RNG)."""
     b, _, h, w = x.shape
     kw = {"generator": generator, "device": x.device}
+    templates = paste_templates(background, fill, labels, objects, tolerance) if templates is None else templates
     shown = ((x - background[None]).abs() <= tolerance).all(dim=1)  # (B, H, W): the background is visible
     out = x.clone()
     pasted = torch.rand(b, len(objects), **kw) < p  # (B, K)
@@ -99,26 +139,22 @@ def paste_static_objects(x: Tensor, background: Tensor, fill: Tensor, labels: Te
         colours = draws.gather(2, pick[..., None, None].expand(-1, -1, 1, 3))[:, :, 0]  # (B, K, 3)
     else:
         colours = torch.rand(b, len(objects), 3, **kw)  # (B, K, 3)
-    for j, k in enumerate(objects):
-        ys, xs = torch.nonzero(labels == k, as_tuple=True)
-        y0, y1, x0, x1 = int(ys.min()), int(ys.max()) + 1, int(xs.min()), int(xs.max()) + 1
-        mask = (labels[y0:y1, x0:x1] == k).float()  # (h_k, w_k)
-        luma = background[:, y0:y1, x0:x1].mean(dim=0)  # (h_k, w_k)
-        shading = luma / luma[mask > 0].mean().clamp_min(1e-3)  # (h_k, w_k): 1 on average over the object
-        surface_colour = fill[:, ys, xs].mean(dim=1)  # (3,): what lies around the object
-        surface = ((background - surface_colour[:, None, None]).abs() <= tolerance).all(dim=0)  # (H, W)
+    where = torch.rand(b, len(objects), **kw)  # (B, K): which free pixel each copy's centre is
+    for j, t in enumerate(templates):
+        free = (t.surface.to(x.device)[None] & shown).flatten(1)  # (B, H * W)
+        centres = draw_true_index(free, where[:, j]).tolist()  # (B,): -1 where nothing is free
+        mask, shading = t.mask.to(x.device), t.shading.to(x.device)
         for i in torch.nonzero(pasted[:, j]).flatten().tolist():
-            free = (surface & shown[i]).flatten()  # (H * W,)
-            if not free.any():
+            centre = centres[i]
+            if centre < 0:
                 continue
-            centre = int(torch.multinomial(free.float(), 1, generator=generator))
-            size = [max(1, min(d, round(float(factors[i, j]) * d))) for d in (y1 - y0, x1 - x0)]
+            size = [max(1, min(d, round(float(factors[i, j]) * d))) for d in mask.shape]
             m = torch.nn.functional.interpolate(mask[None, None], size=size, mode="nearest")[0, 0] > 0  # (h', w')
             s = torch.nn.functional.interpolate(shading[None, None], size=size, mode="nearest")[0, 0]  # (h', w')
             top = min(max(centre // w - size[0] // 2, 0), h - size[0])
             left = min(max(centre % w - size[1] // 2, 0), w - size[1])
             rows, cols = slice(top, top + size[0]), slice(left, left + size[1])
-            draw = m & shown[i, rows, cols] & surface[rows, cols]  # (h', w')
+            draw = m & shown[i, rows, cols] & t.surface[rows, cols].to(x.device)  # (h', w')
             colour = (s[None] * colours[i, j, :, None, None]).clamp(0.0, 1.0).to(x.dtype)  # (3, h', w')
             out[i, :, rows, cols] = torch.where(draw[None], colour, out[i, :, rows, cols])
     return out
@@ -149,6 +185,8 @@ class ImageErasing:
             self.static_count = int(static_objects.count)
             self.compact_objects = static_objects.compact()  # what pasting copies ...
             self.placed_colours = torch.as_tensor(static_objects.placed).float() / 255.0  # ... not in these colours
+            self.paste_templates = paste_templates(self.static_background, self.static_fill, self.static_labels,
+                                                   self.compact_objects)  # ... cut out once
 
     @classmethod
     def for_policy(cls, config: Any, static_objects: Any = None) -> ImageErasing | None:
@@ -186,7 +224,8 @@ class ImageErasing:
         if self.paste_p:  # after the erasing: an object may go from its place and appear at another
             x = paste_static_objects(x, self.static_background.to(dev), self.static_fill.to(dev),
                                      self.static_labels.to(dev), self.compact_objects, self.paste_p,
-                                     avoid=self.placed_colours.to(dev), margin=self.paste_margin)
+                                     avoid=self.placed_colours.to(dev), margin=self.paste_margin,
+                                     templates=self.paste_templates)
         if self.brightness:
             x = jitter_brightness(x, self.brightness)
         return {**batch, OBS_IMAGE: x}

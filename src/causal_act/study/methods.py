@@ -275,13 +275,16 @@ class Recipe:
 # training measured end to end (docs/causal_act.md) instead of an estimated 1.8x; the suite rows report both.
 RECOMMENDED = Recipe("dp", "ACT, then Causal-ACT fine-tuned once from it under the demonstrations' graph (the "
                            "image cells where their frames change; no search) with static objects erased and pasted")
-# `causal-act robust --recipe ROW`: the recommended one, and issue 27's (the shipped models/causal-act-cpu: ACT;
+# `causal-act robust --recipe ROW`: the recommended one; issue 27's (the shipped models/causal-act-cpu: ACT;
 # stage 1 on random image-site graphs from it; the wide paired search, 3,000 episodes, lcb:1.5; stage 3 on g* with
-# static objects erased).
+# static objects erased); and issue 45's G (the best development variant, docs/journal/issue45.md).
 RECIPES = {r.method: r for r in (
     RECOMMENDED,
     Recipe("se", "ACT, then Causal-ACT fine-tuned from it on random image-site graphs, its graph searched (3,000 "
-                 "paired episodes, lcb:1.5), then fine-tuned on g* with static objects erased (issue 27's)"))}
+                 "paired episodes, lcb:1.5), then fine-tuned on g* with static objects erased (issue 27's)"),
+    Recipe("dpbml", "ACT, then Causal-ACT fine-tuned once from it (4,500 steps) under the demonstrations' graph "
+                    "with static objects erased, every one pasted away from the cube's colours, and brightness "
+                    "jitter (issue 45's G)"))}
 
 
 CONFIGURATIONS: tuple[Configuration, ...] = tuple(
