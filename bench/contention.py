@@ -15,7 +15,10 @@ small recorded dataset as a user would, once per configuration, in turn:
 
 A configuration's figure is the median seconds a step over the training's logged windows after the first
 (metrics.jsonl: batch / samples_per_s of each 10-step window), and with `--repeats R` the median over R interleaved
-rounds (one run of a configuration varies by up to 30% on a shared VM: use R >= 3 to compare within 1.25x).
+rounds, each starting one configuration later than the one before (no configuration always runs first, just
+after the case's competitors started or the previous configuration ended); one run of a configuration varies by
+up to 1.7x on a shared VM (bench/results/contention_epyc_avx512_r3.json): use R >= 3 and long runs to compare
+within 1.25x.
 The best fixed choice is the fastest of the four;
 the targets: default within 1.25x of it in every case, and never over 1.05x the previous default (2-spin) with
 nothing else running. Writes `bench/results/contention_<host>.json` with `rows` (case, default_s_per_step,
@@ -115,8 +118,9 @@ def main(argv=None) -> int:
             try:
                 time.sleep(8 if any(k == "train" for k, _ in CASES[case]) else 1)  # a training loads first
                 runs = {config: [] for config in CONFIGS}
-                for _ in range(args.repeats):  # interleaved: a slow phase of the machine hits every config
-                    for config in CONFIGS:
+                for r in range(args.repeats):  # interleaved: a slow phase of the machine hits every config ...
+                    order = list(CONFIGS)[r % len(CONFIGS):] + list(CONFIGS)[:r % len(CONFIGS)]  # ... each first once
+                    for config in order:
                         runs[config].append(_train(config, data, work, args.steps))
                 results = {c: {**r[-1], "s_per_step": statistics.median(x["s_per_step"] for x in r),
                                "repeats": [round(x["s_per_step"], 4) for x in r]} for c, r in runs.items()}
