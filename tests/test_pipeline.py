@@ -25,7 +25,8 @@ from causal_act.study.stage import LOCATION_KEYS
 ROOT = Path(__file__).resolve().parents[1]
 SIZE = "120x160"  # the cpu preset's images, rendered at that size (the study renders 480 x 640 and downsamples)
 TINY_RUN = ["--steps", "4", "--search-iterations", "1", "--card-episodes", "1", "--threads", "1", "--no-timing"]
-STAGES = ["train-act_s0", "graph-causal_dp_s0", "train-causal_dp_s0", RELEASE_STAGE]  # the recommended row, `dp`
+MODEL = RECOMMENDED.model.key  # the recommended row's model (`causal_dp` for `dp`)
+STAGES = ["train-act_s0", f"graph-{MODEL}_s0", f"train-{MODEL}_s0", RELEASE_STAGE]  # no rollout before the card
 SEARCHED = ["train-act_s0", "train-causal_ft3k_s0", "search-causal_wide_s0", "train-causal_se_s0", RELEASE_STAGE]
 
 
@@ -56,7 +57,7 @@ def test_robust_makes_a_policy_with_its_graph_and_card_resumes_and_refuses_other
     for name in ("config.json", "model.safetensors", "graph_best.npy", "graph_best.json", "README.md", "rates.json"):
         assert (policy / name).is_file(), name
     # Its graph is the one it was fine-tuned under: the demonstrations' cells, made with no rollout.
-    graph_stage = json.loads((out / "stages" / "graph-causal_dp_s0.json").read_text())
+    graph_stage = json.loads((out / "stages" / f"graph-{MODEL}_s0.json").read_text())
     assert np.array_equal(np.load(policy / "graph_best.npy"), np.load(graph_stage["result"]["graph"]))
     assert not (policy / "search_summary.json").exists()
     # ... the graph `causal-act graph` reads from the same demonstrations, by hand.
@@ -101,7 +102,7 @@ def test_robust_makes_a_policy_with_its_graph_and_card_resumes_and_refuses_other
 
     # As if killed in stage 3: its result missing, its run folder (RUN/last) there; the card made before is stale.
     monkeypatch.undo()
-    (out / "stages" / "train-causal_dp_s0.json").unlink()
+    (out / "stages" / f"train-{MODEL}_s0.json").unlink()
     cfg = RobustConfig(data=demos, out=out, steps=4, search_iterations=1, card_episodes=1, threads=1)
     status = stage_status(plan_robust(cfg))
     assert [status[s] for s in STAGES[:2]] == [DONE] * 2 and status[STAGES[2]] == TO_RUN
@@ -111,8 +112,8 @@ def test_robust_makes_a_policy_with_its_graph_and_card_resumes_and_refuses_other
         monkeypatch.setitem(S.EXECUTORS, kind, _recording(kind, S.EXECUTORS[kind], ran))
     assert robust(demos, out) == 0
     assert ran == ["train", "release"]
-    record = json.loads((out / "stages" / "train-causal_dp_s0.json").read_text())
-    assert record["result"]["resumed"] is True  # from OUT/runs/causal_dp_s0/last
+    record = json.loads((out / "stages" / f"train-{MODEL}_s0.json").read_text())
+    assert record["result"]["resumed"] is True  # from OUT/runs/<model>_s0/last
 
 
 def test_the_dry_run_estimates_every_stage_from_the_timed_steps_and_writes_nothing(demos, tmp_path, capsys,
@@ -127,8 +128,9 @@ def test_the_dry_run_estimates_every_stage_from_the_timed_steps_and_writes_nothi
     lines = {line.split()[0]: line for line in printed.splitlines() if line.split() and line.split()[0] in STAGES}
     assert list(lines) == STAGES and all(line.endswith("to run") for line in lines.values())
     assert "act 12000 steps" in lines["train-act_s0"]  # the preset's, at the default sizes: the real recipe
-    assert "causal-act 3000 steps, from act_s0, on its fixed graph" in lines["train-causal_dp_s0"]  # from ACT
-    assert "the demonstrations' graph (no rollout)" in lines["graph-causal_dp_s0"]
+    steps = round(12000 * RECOMMENDED.model.steps_fraction)  # a fraction of ACT's: 3,000 for `dp`
+    assert f"causal-act {steps} steps, from act_s0, on its fixed graph" in lines[STAGES[2]]  # from ACT
+    assert "the demonstrations' graph (no rollout)" in lines[STAGES[1]]
     assert "timed on this machine now" in printed and "an episode: " in printed and "x ACT's training alone" in printed
     # The trainings by the timed step (x the trainer's overheads), the rollouts by the timed episode.
     assert " 113 min  to run" in lines["train-act_s0"]  # 0.5 s x 12,000 steps x 1.13 (TRAIN_WALL_OVER_STEPS)

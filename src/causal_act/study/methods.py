@@ -269,22 +269,24 @@ class Recipe:
 
 
 # Issue 45's development choice (docs/journal/issue45.md, rules fixed before the results): ACT, then one fine-tune
-# from it (a quarter of its steps) under the demonstration graph (the cells where the demonstrations' frames change;
-# no rollout, no search), the static objects erased and pasted at random places. On the development split it beat
-# issue 27's configuration (`se`, the shipped models/causal-act-cpu) on the worst clutter shift, at 1.36x ACT's
-# training measured end to end (docs/causal_act.md) instead of an estimated 1.8x; the suite rows report both.
-RECOMMENDED = Recipe("dp", "ACT, then Causal-ACT fine-tuned once from it under the demonstrations' graph (the "
-                           "image cells where their frames change; no search) with static objects erased and pasted")
-# `causal-act robust --recipe ROW`: the recommended one; issue 27's (the shipped models/causal-act-cpu: ACT;
-# stage 1 on random image-site graphs from it; the wide paired search, 3,000 episodes, lcb:1.5; stage 3 on g* with
-# static objects erased); and issue 45's G (the best development variant, docs/journal/issue45.md).
+# from it (4,500 steps, 0.375 of its own) under the demonstration graph (the cells where the demonstrations' frames
+# change; no rollout, no search), the static objects erased, every compact one pasted at random places, sizes and
+# colours kept away from the cube's, and the light's brightness jittered: variant G, the best development variant
+# on every scene of the suite's development split. Measured end to end at 1.43x ACT's training (docs/causal_act.md),
+# within the issue's 1.5x once the pasting's step was made cheap (session 32); `dp` (the previous choice, 3,000
+# steps, half the objects pasted, 1.36x) and issue 27's `se` stay one option away; the suite rows report all three.
+RECOMMENDED = Recipe("dpbml", "ACT, then Causal-ACT fine-tuned once from it (4,500 steps) under the demonstrations' "
+                              "graph (the image cells where their frames change; no search) with static objects "
+                              "erased, every one pasted away from the cube's colours, and brightness jitter")
+# `causal-act robust --recipe ROW`: the recommended one; issue 45's previous choice `dp`; and issue 27's (the
+# shipped models/causal-act-cpu: ACT; stage 1 on random image-site graphs from it; the wide paired search, 3,000
+# episodes, lcb:1.5; stage 3 on g* with static objects erased).
 RECIPES = {r.method: r for r in (
     RECOMMENDED,
+    Recipe("dp", "ACT, then Causal-ACT fine-tuned once from it (3,000 steps) under the demonstrations' graph with "
+                 "static objects erased and half of them pasted (issue 45's first choice)"),
     Recipe("se", "ACT, then Causal-ACT fine-tuned from it on random image-site graphs, its graph searched (3,000 "
-                 "paired episodes, lcb:1.5), then fine-tuned on g* with static objects erased (issue 27's)"),
-    Recipe("dpbml", "ACT, then Causal-ACT fine-tuned once from it (4,500 steps) under the demonstrations' graph "
-                    "with static objects erased, every one pasted away from the cube's colours, and brightness "
-                    "jitter (issue 45's G)"))}
+                 "paired episodes, lcb:1.5), then fine-tuned on g* with static objects erased (issue 27's)"))}
 
 
 CONFIGURATIONS: tuple[Configuration, ...] = tuple(
