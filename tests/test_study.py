@@ -1050,6 +1050,10 @@ def test_suite_json_rows_hold_id_every_shift_and_the_worst_clutter_shift(tmp_pat
     pooled = rows["Causal-ACT, random graphs at 0.5 + erasing (3 a seed)"]
     assert pooled["complete"] and pooled["shifts"]["near-square"]["episodes"] == 3 * 2 * 2  # 3 graphs, 2 seeds
     assert suite["missing"] == [] and "near-square" in (cfg.out / "suite.md").read_text()
+    from PIL import Image
+
+    with Image.open(cfg.out / "suite.png") as picture:  # every row a line of cells, for people
+        assert picture.format == "PNG" and picture.height > 100 and picture.width > picture.height
     # a missing evaluation is listed, not filled
     cells = next(s for s in plan_stages(cfg) if s.kind == "suite").params["cells"]
     Path(next(c["file"] for c in cells if c["split"] == "shift-recolour")).unlink()

@@ -1,7 +1,8 @@
 """The shift suite's table (issue 44): every suite row on the ID scene, `clean` and each final shift.
 
 `write_suite(out, cells)` reads the evaluation records the plan names (`cells`: method, train_seed, split, scene,
-file) and writes OUT/suite.json (for machines) and OUT/suite.md (for people). A row holds, for the ID scene and
+file) and writes OUT/suite.json (for machines), OUT/suite.md and OUT/suite.png (for people: every row's mean
+transfer in every scene, one coloured cell each). A row holds, for the ID scene and
 every shift (clean counted as a removal shift), the mean transfer over training seeds, its 95% t-interval over
 seeds and the pooled Wilson interval over episodes; `worst_clutter_shift` is the row's lowest clutter-family
 mean (removal, move, recolour, unseen, added, near), the number a user's cluttered table is judged by; lighting,
@@ -221,9 +222,52 @@ def markdown(suite: dict) -> str:
     return "\n".join(lines)
 
 
+def heatmap(path: Path, suite: dict) -> None:
+    """Every row's mean transfer on the ID scene, `clean` and each shift (clutter shifts, then lighting, table and
+    camera), one cell each, coloured from red (0) to green (1) and written in; a blank cell is not yet run."""
+    import matplotlib  # only for the figure: slow to import
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    rows = suite["rows"]
+    splits = [CLEAN_SPLIT, *(f"shift-{s.name}" for s in SHIFTS if s.clutter),
+              *(f"shift-{s.name}" for s in SHIFTS if not s.clutter)]
+    columns = ["ID", *(SHIFT_LABEL[s] for s in splits)]
+    values = np.full((len(rows), len(columns)), np.nan)  # (rows, 1 + shifts)
+    for i, r in enumerate(rows):
+        entries = [r.get("id_intervals"), *(r["shifts"].get(SHIFT_LABEL[s]) for s in splits)]
+        values[i] = [e["mean"] if e else np.nan for e in entries]
+    fig, ax = plt.subplots(figsize=(1.0 + 0.55 * len(columns) + 4.5, 0.9 + 0.32 * len(rows)))
+    ax.imshow(np.ma.masked_invalid(values), cmap="RdYlGn", vmin=0.0, vmax=1.0, aspect="auto")
+    for (i, j), v in np.ndenumerate(values):
+        if not np.isnan(v):
+            ax.text(j, i, f"{v:.2f}"[1:] if v < 1 else "1.0", ha="center", va="center", fontsize=6.5)
+    ax.set_xticks(range(len(columns)), columns, rotation=60, ha="right", fontsize=7)
+    def label(r: dict) -> str:  # the alias first (it tells the rows apart), then the name as far as it fits
+        alias = r["alias"] if "pooled_from" not in r else r["alias"].split("_")[0] + " pooled"
+        name = r["method"] if len(r["method"]) <= 64 else r["method"][:63] + "..."
+        return f"{alias} ({len(r['seeds'])}): {name}"
+
+    ax.set_yticks(range(len(rows)), [label(r) for r in rows], fontsize=6.5)
+    clutter_end = 1 + 1 + sum(1 for s in SHIFTS if s.clutter)  # ID, clean, the clutter shifts
+    for x in (0.5, clutter_end - 0.5):  # ID | clutter | lighting, table, camera
+        ax.axvline(x, color="k", lw=1.2)
+    ax.set_title("mean transfer on the final split (row: alias (training seeds): method); "
+                 "ID | clutter | light, table, camera",
+                 fontsize=8)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
+    plt.close(fig)
+
+
 def write_suite(out: Path, cells: list[dict]) -> dict:
     suite = build_suite(cells)
     write_json_atomic(out / "suite.json", suite)
     with atomic_path(out / "suite.md") as tmp:
         tmp.write_text(markdown(suite))
+    if suite["rows"]:
+        heatmap(out / "suite.png", suite)
     return {"rows": len(suite["rows"]), "missing": len(suite["missing"])}
