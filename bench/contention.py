@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/contention.py                          # about 10-15 minutes; a quiet machine
     .venv/bin/python bench/contention.py --steps 20 --cases idle --out /tmp/contention_smoke.json   # smoke
+    .venv/bin/python bench/contention.py --steps 250 --repeats 3 --out OUT.json --resume  # the cases OUT lacks
 
 For each case (nothing else running; 1 or 2 busy loops at nice 0; the same at nice 19; a second training at
 today's default threads, at nice 0 and 19) it runs `causal-act train --policy act --preset cpu --steps N` on a
@@ -23,7 +24,8 @@ The best fixed choice is the fastest of the four;
 the targets: default within 1.25x of it in every case, and never over 1.05x the previous default (2-spin) with
 nothing else running. Writes `bench/results/contention_<host>.json` with `rows` (case, default_s_per_step,
 best_s_per_step, best_config, previous_default_s_per_step, every config's figure, the threads the default chose).
-Run it alone: every case's competitors are started by the script.
+Run it alone: every case's competitors are started by the script. It writes OUT after every case; `--resume`
+keeps the cases OUT holds (measured with the same steps, repeats and CPU) and runs the others.
 """
 
 from __future__ import annotations
@@ -106,14 +108,16 @@ def main(argv=None) -> int:
     p.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
     p.add_argument("--data", type=Path, default=None, help="a recorded dataset (default: record 4 episodes)")
     p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--resume", action="store_true",
+                   help="keep the cases OUT already holds (same steps, repeats and CPU) and run the others")
     args = p.parse_args(argv)
     host = platform.node() or "host"
     out = args.out or ROOT / "bench" / "results" / f"contention_{_cpu_tag()}.json"
-    rows = []
+    rows = _resumed_rows(out, args) if args.resume else []
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         data = args.data or _dataset(work)
-        for case in args.cases:
+        for case in [c for c in args.cases if c not in {r["case"] for r in rows}]:
             competitors = [_competitor(kind, nice, data, work) for kind, nice in CASES[case]]
             try:
                 time.sleep(8 if any(k == "train" for k, _ in CASES[case]) else 1)  # a training loads first
@@ -138,19 +142,43 @@ def main(argv=None) -> int:
                    "default_chose": results["default"]["chose"], "default_changes": results["default"]["changes"],
                    "configs": {c: round(r["s_per_step"], 4) for c, r in results.items()},
                    "repeats": {c: r["repeats"] for c, r in results.items()}}
-            rows.append(row)
+            rows.append({**row, "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
             print(json.dumps(row), flush=True)
-    result = {"bench": "contention", "host": host, "cpu": _cpu_name(), "cores": os.cpu_count(), "steps": args.steps,
-              "repeats": args.repeats,
+            _write(out, host, args, rows)  # after every case: a run cut short keeps what it measured (--resume)
+    _write(out, host, args, rows)
+    print(f"wrote {out}")
+    return 0
+
+
+def _write(out: Path, host: str, args, rows: list[dict]) -> None:
+    result = {"bench": "contention", "host": host, "cpu": _cpu_name(), "cpu_tag": _cpu_tag(), "cores": os.cpu_count(),
+              "steps": args.steps, "repeats": args.repeats, "complete": set(CASES) <= {r["case"] for r in rows},
               "rows": rows, "targets": {"default_over_best_max": 1.25, "idle_default_over_previous_max": 1.05},
               "met": {"default_within_1.25x_of_best": all(r["default_over_best"] <= 1.25 for r in rows),
                       "idle_not_slower_than_previous": all(r["default_over_previous"] <= 1.05 for r in rows
                                                            if r["case"] == "idle")},
               "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1) + "\n")
-    print(f"wrote {out}")
-    return 0
+    tmp = out.with_name(out.name + ".partial")
+    tmp.write_text(json.dumps(result, indent=1) + "\n")
+    tmp.replace(out)
+
+
+def _resumed_rows(out: Path, args) -> list[dict]:
+    """The rows of an earlier run at OUT, if it measured the same way on the same CPU (else a clear error)."""
+    if not out.exists():
+        return []
+    try:
+        earlier = json.loads(out.read_text())
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"--resume: {out} is not a contention result ({e})") from e
+    theirs = {k: earlier.get(k) for k in ("steps", "repeats", "cpu", "cpu_tag", "cores")}
+    ours = {"steps": args.steps, "repeats": args.repeats, "cpu": _cpu_name(), "cpu_tag": _cpu_tag(),
+            "cores": os.cpu_count()}
+    if theirs != ours:
+        raise SystemExit(f"--resume: {out} was measured with {theirs}, this run would be {ours}: "
+                         "use another --out or the same settings")
+    return list(earlier["rows"])
 
 
 def _cpu_name() -> str:
