@@ -141,9 +141,9 @@ def paste_static_objects(x: Tensor, background: Tensor, fill: Tensor, labels: Te
         colours = torch.rand(b, len(objects), 3, **kw)  # (B, K, 3)
     where = torch.rand(b, len(objects), **kw)  # (B, K): which free pixel each copy's centre is
     for j, t in enumerate(templates):
-        free = (t.surface.to(x.device)[None] & shown).flatten(1)  # (B, H * W)
+        mask, shading, surface = (v.to(x.device) for v in (t.mask, t.shading, t.surface))
+        free = (surface[None] & shown).flatten(1)  # (B, H * W)
         centres = draw_true_index(free, where[:, j]).tolist()  # (B,): -1 where nothing is free
-        mask, shading = t.mask.to(x.device), t.shading.to(x.device)
         for i in torch.nonzero(pasted[:, j]).flatten().tolist():
             centre = centres[i]
             if centre < 0:
@@ -154,7 +154,7 @@ def paste_static_objects(x: Tensor, background: Tensor, fill: Tensor, labels: Te
             top = min(max(centre // w - size[0] // 2, 0), h - size[0])
             left = min(max(centre % w - size[1] // 2, 0), w - size[1])
             rows, cols = slice(top, top + size[0]), slice(left, left + size[1])
-            draw = m & shown[i, rows, cols] & t.surface[rows, cols].to(x.device)  # (h', w')
+            draw = m & shown[i, rows, cols] & surface[rows, cols]  # (h', w')
             colour = (s[None] * colours[i, j, :, None, None]).clamp(0.0, 1.0).to(x.dtype)  # (3, h', w')
             out[i, :, rows, cols] = torch.where(draw[None], colour, out[i, :, rows, cols])
     return out
